@@ -1,0 +1,192 @@
+"""Vehicle profiles (``vehicles/*.toml``): the linear model of a vehicle with its autopilot's
+inner loop closed, the meaning of its input, its limits and its autopilot flavour (SPEC §4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from gfmav.core.dynamics import LinearModel
+from gfmav.errors import ConfigError
+from gfmav.tomlkit import Table, read_toml
+
+__all__ = [
+    "AUTOPILOTS", "FRAMES", "INPUT_KINDS", "Limits", "StubParams", "VehicleProfile",
+    "load_vehicle", "vehicle_dirs", "GRAVITY_M_S2",
+]
+
+AUTOPILOTS = ("px4", "ardupilot", "stub")
+FRAMES = ("multirotor", "rover")
+INPUT_KINDS = ("velocity", "acceleration", "attitude")
+GRAVITY_M_S2 = 9.80665
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds the runtime applies to the law's output before it is streamed."""
+
+    speed_m_s: float = 10.0
+    """Largest horizontal speed setpoint (velocity input), m/s."""
+    accel_m_s2: float = 5.0
+    """Largest horizontal acceleration setpoint (acceleration input), m/s²."""
+    tilt_rad: float = 0.5
+    """Largest tilt per axis (attitude input), rad."""
+    climb_m_s: float = 3.0
+    """Largest climb or sink rate, m/s."""
+
+
+@dataclass(frozen=True)
+class StubParams:
+    """How the built-in stub vehicle flies this profile outside the linear model."""
+
+    alt_tau_s: float = 1.0
+    """Time constant of the first-order altitude response, s."""
+    tracker_kp: float = 1.0
+    """Position tracker gain (position setpoints on a non-position profile), 1/s."""
+    tracker_kv: float = 2.0
+    """Position tracker velocity gain, 1/s."""
+    boot_delay_s: float = 0.0
+    """Time after start before the vehicle is armable (estimator warm-up), s."""
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleProfile:
+    """One vehicle type: model, input meaning, limits, autopilot.
+
+    The state order is free; the output ``y = C x`` is the horizontal position
+    ``[north, east]`` in metres, and ``C A x + C B u`` its velocity.
+    """
+
+    name: str
+    """Profile name (the file stem)."""
+    path: str
+    """File the profile was read from."""
+    autopilot: str
+    """Autopilot flavour: ``px4``, ``ardupilot`` or ``stub``."""
+    frame: str
+    """``multirotor`` (flies at an altitude) or ``rover`` (ground)."""
+    input: str
+    """What ``u`` is on the wire: ``velocity`` (m/s north, east), ``acceleration`` (m/s² north, east)
+    or ``attitude`` (``[tilt_n, tilt_e]`` rad, ``tilt_n = -pitch``, ``tilt_e = roll``, yaw 0)."""
+    model: LinearModel
+    """``(A, B, C)`` with the autopilot's inner loop closed."""
+    limits: Limits = field(default_factory=Limits)
+    K1: np.ndarray | None = None
+    """Optional state-feedback gain (``A + B K1`` Hurwitz)."""
+    L0: np.ndarray | None = None
+    """Optional observer gain (``A + L0 C`` Hurwitz)."""
+    lqr_Q: np.ndarray | None = None
+    """LQR state weight used when ``K1`` is not given (default identity)."""
+    lqr_R: np.ndarray | None = None
+    """LQR input weight used when ``K1`` is not given (default identity)."""
+    description: str = ""
+    stub: StubParams = field(default_factory=StubParams)
+
+
+def vehicle_dirs() -> list[Path]:
+    """Where profile names are looked up: ``./vehicles`` first, then the shipped profiles."""
+    dirs = [Path.cwd() / "vehicles"]
+    shipped = resources.files("gfmav").joinpath("data", "vehicles")
+    dirs.append(Path(str(shipped)))
+    source = Path(__file__).resolve().parent.parent / "vehicles"
+    dirs.append(source)
+    return dirs
+
+
+def resolve_vehicle(name_or_path: str, relative_to: Path | None = None) -> Path:
+    """A profile path from a file path or a bare profile name."""
+    p = Path(name_or_path)
+    candidates = []
+    if p.suffix == ".toml" or "/" in name_or_path:
+        candidates.append(p if p.is_absolute() or relative_to is None else relative_to / p)
+        candidates.append(p)
+    else:
+        if relative_to is not None:
+            candidates.append(relative_to / "vehicles" / f"{name_or_path}.toml")
+            candidates.append(relative_to.parent / "vehicles" / f"{name_or_path}.toml")
+        candidates += [d / f"{name_or_path}.toml" for d in vehicle_dirs()]
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise ConfigError(f"vehicle profile {name_or_path!r} not found (looked in "
+                      f"{', '.join(str(c.parent) for c in candidates[:3])})")
+
+
+def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> VehicleProfile:
+    """Read and validate a vehicle profile.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and key: malformed TOML, unknown keys, wrong shapes,
+        non-finite numbers, ``rank B < m``.
+    """
+    path = resolve_vehicle(str(name_or_path), relative_to)
+    t = Table(read_toml(path), str(path))
+    name = t.str("name", path.stem)
+    autopilot = t.str("autopilot", "stub", AUTOPILOTS)
+    frame = t.str("frame", "multirotor", FRAMES)
+    kind = t.str("input", choices=INPUT_KINDS)
+    description = t.str("description", "")
+
+    mt = t.table("model")
+    A = mt.matrix("A")
+    if A.shape[0] != A.shape[1]:
+        raise mt.error("A", f"must be square, got {A.shape[0]}x{A.shape[1]}")
+    n = A.shape[0]
+    B = mt.matrix("B")
+    if B.shape[0] != n:
+        raise mt.error("B", f"must have {n} rows (the size of A), got {B.shape[0]}")
+    C = mt.matrix("C")
+    if C.shape != (2, n):
+        raise mt.error("C", f"must be 2x{n} (horizontal position [north, east]), "
+                            f"got {C.shape[0]}x{C.shape[1]}")
+    mt.done()
+    m = B.shape[1]
+    if np.linalg.matrix_rank(B) < m:
+        raise t.error("model.B", f"rank B = {np.linalg.matrix_rank(B)} < m = {m} (Eq. 1 needs full column rank)")
+    if m != 2:
+        raise t.error("model.B", f"the input must be 2-D (north, east) for a {kind} setpoint, got m = {m}")
+
+    lt = t.table("limits", None)
+    limits = Limits()
+    if lt is not None:
+        limits = Limits(
+            speed_m_s=lt.float("speed_m_s", Limits.speed_m_s, gt=0),
+            accel_m_s2=lt.float("accel_m_s2", Limits.accel_m_s2, gt=0),
+            tilt_rad=lt.float("tilt_rad", Limits.tilt_rad, gt=0),
+            climb_m_s=lt.float("climb_m_s", Limits.climb_m_s, gt=0),
+        )
+        if limits.tilt_rad >= np.pi / 2:
+            raise lt.error("tilt_rad", f"must be below pi/2, got {limits.tilt_rad:g}")
+        lt.done()
+
+    gt = t.table("gains", None)
+    K1 = L0 = None
+    lqr_Q = lqr_R = None
+    if gt is not None:
+        K1 = gt.matrix("K1", None, shape=(m, n))
+        L0 = gt.matrix("L0", None, shape=(n, 2))
+        lqr_Q = gt.matrix("lqr_Q", None, shape=(n, n))
+        lqr_R = gt.matrix("lqr_R", None, shape=(m, m))
+        gt.done()
+
+    st = t.table("stub", None)
+    stub = StubParams()
+    if st is not None:
+        stub = StubParams(
+            alt_tau_s=st.float("alt_tau_s", StubParams.alt_tau_s, gt=0),
+            tracker_kp=st.float("tracker_kp", StubParams.tracker_kp, gt=0),
+            tracker_kv=st.float("tracker_kv", StubParams.tracker_kv, gt=0),
+            boot_delay_s=st.float("boot_delay_s", StubParams.boot_delay_s, ge=0),
+        )
+        st.done()
+    t.done()
+    return VehicleProfile(
+        name=name, path=str(path), autopilot=autopilot, frame=frame, input=kind,
+        model=LinearModel(A, B, C), limits=limits, K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R,
+        description=description, stub=stub,
+    )
