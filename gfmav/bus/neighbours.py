@@ -1,0 +1,373 @@
+"""Neighbour state over Zenoh: the publisher of an agent's own state and the table of
+its neighbours' latest state (SPEC §4).
+
+The Zenoh callback of :class:`NeighbourTable` only appends ``(payload bytes, receive
+time)`` to a bounded per-agent deque; decoding, checks and counting happen in
+:meth:`NeighbourTable.snapshot` on the caller's thread. Every received payload is
+decoded once, so each malformed one is counted, and the decoded latest state is kept
+until a newer one arrives.
+
+Ages are measured on the *receiver's* clock, from when the payload arrived: agents on
+different machines need not share a clock for staleness to be judged. The message's
+``stamp_s`` travels for the control law's use.
+"""
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from functools import partial
+
+import zenoh
+
+from gfmav.bus.keys import check_name, state_key
+from gfmav.bus.payload import PayloadError, StateMsg, decode, encode
+
+__all__ = [
+    "DEFAULT_MAX_AGE_S",
+    "INBOX_LEN",
+    "Neighbour",
+    "NeighbourStats",
+    "NeighbourTable",
+    "StatePublisher",
+]
+
+DEFAULT_MAX_AGE_S = 0.5
+"""Age past which a neighbour's state is stale and left out of a snapshot, in s.
+
+Ten steps of a 20 Hz loop, or 25 of a 50 Hz loop: long enough to ride out a few lost
+messages, short enough that an agent does not steer on a neighbour's old position.
+"""
+
+INBOX_LEN = 64
+"""Payloads held per agent between two snapshots; older ones are dropped (and show up
+as lost sequence numbers)."""
+
+_SEQ_MOD = 2**32
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """A neighbour's latest valid state, as seen at a snapshot."""
+
+    agent: str
+    """The neighbour's id."""
+    msg: StateMsg
+    """Its latest valid state message."""
+    received_s: float
+    """When that message arrived, on the table's clock, in s."""
+    age_s: float
+    """Snapshot time minus `received_s`, in s."""
+
+    @property
+    def y(self) -> tuple[float, ...]:
+        """The neighbour's measured output ``y_j``."""
+        return self.msg.y
+
+    @property
+    def yhat(self) -> tuple[float, ...]:
+        """The neighbour's ``ŷ_j`` (its ``y_j`` for a leader)."""
+        return self.msg.yhat
+
+
+@dataclass(frozen=True)
+class NeighbourStats:
+    """What a :class:`NeighbourTable` has counted for one neighbour since it was opened."""
+
+    received: int
+    """Payloads decoded so far, valid or not."""
+    malformed: int
+    """Payloads refused: undecodable, another kind, another agent's name, wrong dimension."""
+    lost: int
+    """Sequence numbers skipped between consecutive valid messages."""
+    duplicates: int
+    """Valid messages repeating the previous sequence number (ignored)."""
+    restarts: int
+    """Times the sequence number went back, read as the publisher restarting."""
+    last_seq: int | None
+    """Sequence number of the latest valid message, None before the first."""
+    last_error: str | None
+    """Reason the latest malformed payload was refused, None if none was."""
+
+
+class _Track:
+    """Mutable per-agent bookkeeping, guarded by the table's lock."""
+
+    __slots__ = (
+        "latest",
+        "received_s",
+        "received",
+        "malformed",
+        "lost",
+        "duplicates",
+        "restarts",
+        "last_error",
+    )
+
+    def __init__(self) -> None:
+        self.latest: StateMsg | None = None
+        self.received_s = 0.0
+        self.received = 0
+        self.malformed = 0
+        self.lost = 0
+        self.duplicates = 0
+        self.restarts = 0
+        self.last_error: str | None = None
+
+
+class NeighbourTable:
+    """Latest state of a set of neighbours, subscribed on their state keys.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session (see :func:`~gfmav.bus.session.open_session`).
+    mission : str
+        Mission name, the second key chunk.
+    agents : iterable of str
+        Ids of the neighbours to follow; each one's ``state`` key is subscribed.
+    max_age_s : float
+        Age past which a state is stale, in s (default :data:`DEFAULT_MAX_AGE_S`).
+    clock : callable, optional
+        Returns the current time in s; ``time.monotonic`` by default. It is called on
+        Zenoh's thread to stamp each arrival, and by :meth:`snapshot` when no time is given.
+    dim : int, optional
+        Expected output dimension ``p``; states of another dimension count as malformed.
+
+    Raises
+    ------
+    ConfigError
+        If a name cannot be a key chunk.
+    ValueError
+        If `max_age_s` is not positive.
+
+    Notes
+    -----
+    Use as a context manager, or call :meth:`close`, to undeclare the subscribers.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        mission: str,
+        agents: Iterable[str],
+        max_age_s: float = DEFAULT_MAX_AGE_S,
+        clock: Callable[[], float] = time.monotonic,
+        dim: int | None = None,
+    ) -> None:
+        agents = tuple(dict.fromkeys(check_name(a) for a in agents))
+        if not max_age_s > 0:
+            raise ValueError(f"max_age_s must be positive, got {max_age_s}")
+        self.mission = check_name(mission, "mission")
+        self.agents = agents
+        self.max_age_s = float(max_age_s)
+        self.dim = dim
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._inbox = {a: deque(maxlen=INBOX_LEN) for a in agents}
+        self._tracks = {a: _Track() for a in agents}
+        self._subscribers = [
+            session.declare_subscriber(state_key(mission, a), partial(self._hand_over, a))
+            for a in agents
+        ]
+
+    def _hand_over(self, agent: str, sample: zenoh.Sample) -> None:
+        # Runs on Zenoh's thread: store and return. deque.append is thread-safe.
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._inbox[agent].append((sample.payload.to_bytes(), self._clock()))
+
+    def _drain(self) -> None:
+        for agent, inbox in self._inbox.items():
+            track = self._tracks[agent]
+            while True:
+                try:
+                    data, received_s = inbox.popleft()
+                except IndexError:
+                    break
+                track.received += 1
+                try:
+                    msg = self._check(agent, decode(data))
+                except PayloadError as exc:
+                    track.malformed += 1
+                    track.last_error = str(exc)
+                    continue
+                self._accept(track, msg, received_s)
+
+    def _check(self, agent: str, msg: object) -> StateMsg:
+        if not isinstance(msg, StateMsg):
+            raise PayloadError(f"a {type(msg).__name__} arrived on the state key of {agent}")
+        if msg.agent != agent:
+            raise PayloadError(f"state of {msg.agent!r} arrived on the key of {agent!r}")
+        if self.dim is not None and len(msg.y) != self.dim:
+            raise PayloadError(f"state of dimension {len(msg.y)}, expected {self.dim}")
+        return msg
+
+    @staticmethod
+    def _accept(track: _Track, msg: StateMsg, received_s: float) -> None:
+        if track.latest is not None:
+            step = (msg.seq - track.latest.seq) % _SEQ_MOD
+            if step == 0:
+                track.duplicates += 1
+                return
+            if step < _SEQ_MOD // 2:
+                track.lost += step - 1
+            else:
+                track.restarts += 1
+        track.latest = msg
+        track.received_s = received_s
+
+    def snapshot(self, now: float | None = None) -> dict[str, Neighbour]:
+        """The neighbours whose latest valid state is fresh.
+
+        Parameters
+        ----------
+        now : float, optional
+            Current time on the table's clock, in s; the clock is read when omitted.
+
+        Returns
+        -------
+        dict of str to Neighbour
+            One entry per neighbour whose latest valid state has ``age_s <= max_age_s``;
+            stale and never-heard neighbours are absent.
+        """
+        now = self._clock() if now is None else now
+        with self._lock:
+            self._drain()
+            out = {}
+            for agent, track in self._tracks.items():
+                if track.latest is None:
+                    continue
+                age_s = now - track.received_s
+                if age_s <= self.max_age_s:
+                    out[agent] = Neighbour(agent, track.latest, track.received_s, age_s)
+            return out
+
+    def ages(self, now: float | None = None) -> dict[str, float]:
+        """Age of every neighbour's latest valid state, stale or not, in s.
+
+        Parameters
+        ----------
+        now : float, optional
+            Current time on the table's clock; the clock is read when omitted.
+
+        Returns
+        -------
+        dict of str to float
+            Neighbours never heard from are absent (telemetry carries this dict).
+        """
+        now = self._clock() if now is None else now
+        with self._lock:
+            self._drain()
+            return {
+                agent: now - track.received_s
+                for agent, track in self._tracks.items()
+                if track.latest is not None
+            }
+
+    def stats(self) -> dict[str, NeighbourStats]:
+        """Counters per neighbour (every followed agent has an entry)."""
+        with self._lock:
+            self._drain()
+            return {
+                agent: NeighbourStats(
+                    received=t.received,
+                    malformed=t.malformed,
+                    lost=t.lost,
+                    duplicates=t.duplicates,
+                    restarts=t.restarts,
+                    last_seq=None if t.latest is None else t.latest.seq,
+                    last_error=t.last_error,
+                )
+                for agent, t in self._tracks.items()
+            }
+
+    def close(self) -> None:
+        """Undeclare the subscribers; harmless if called twice or after the session closed."""
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self._subscribers = []
+
+    def __enter__(self) -> "NeighbourTable":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+class _Publisher:
+    """A declared Zenoh publisher for one agent's messages of one type."""
+
+    _msg_type: type
+    _priority: zenoh.Priority
+
+    def __init__(self, session: zenoh.Session, key: str, agent: str) -> None:
+        self.agent = agent
+        self.key = key
+        # DROP: a late sample is worth less than the next one, and a slow link must
+        # never block the control loop.
+        self._publisher = session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=self._priority,
+            express=True,
+        )
+
+    def publish(self, msg: object) -> None:
+        """Encode `msg` and put it on this publisher's key.
+
+        Raises
+        ------
+        PayloadError
+            If `msg` is of the wrong type or names another agent.
+        """
+        if not isinstance(msg, self._msg_type):
+            raise PayloadError(
+                f"{type(self).__name__} publishes {self._msg_type.__name__}, "
+                f"not {type(msg).__name__}"
+            )
+        if msg.agent != self.agent:
+            raise PayloadError(f"message of {msg.agent!r} cannot go on the key of {self.agent!r}")
+        self._publisher.put(encode(msg))
+
+    @property
+    def matched(self) -> bool:
+        """True when at least one subscriber matches the key (Zenoh's matching status)."""
+        return self._publisher.matching_status.matching
+
+    def close(self) -> None:
+        """Undeclare the publisher; harmless if called twice or after the session closed."""
+        self._publisher.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+class StatePublisher(_Publisher):
+    """Publishes one agent's :class:`~gfmav.bus.payload.StateMsg` on its state key.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session.
+    mission, agent : str
+        Mission and agent names (key chunks).
+
+    Notes
+    -----
+    Congestion control DROP, express (no batching), priority DATA_HIGH. Use as a context
+    manager or call :meth:`close`.
+    """
+
+    _msg_type = StateMsg
+    _priority = zenoh.Priority.DATA_HIGH
+
+    def __init__(self, session: zenoh.Session, mission: str, agent: str) -> None:
+        super().__init__(session, state_key(mission, agent), agent)
+
+    def publish(self, msg: StateMsg) -> None:
+        """Encode `msg` and put it on the state key (raises PayloadError on a wrong agent)."""
+        super().publish(msg)

@@ -1,0 +1,259 @@
+"""Time-varying formation references ``h_i(t)`` and their exact derivatives ``h_i'(t)``.
+
+Two kinds: the paper's rotating polygon (Section 4), and component-wise expressions of ``t``
+read from a mission file. Expressions are parsed into a small expression tree (never Python
+``eval``) and differentiated symbolically, so ``h'`` is exact.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "Formation", "RotatingPolygon", "ExpressionFormation", "Expr", "parse_expression",
+    "ExpressionError", "FormationSet",
+]
+
+
+class ExpressionError(ValueError):
+    """An expression that is not a safe, differentiable function of ``t``."""
+
+
+# ---------------------------------------------------------------------------- expressions
+
+class Expr:
+    """A node of a differentiable expression of ``t``."""
+
+    def __call__(self, t):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def diff(self) -> Expr:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class _Const(Expr):
+    value: float
+
+    def __call__(self, t):
+        return self.value + 0.0 * np.asarray(t, dtype=float)
+
+    def diff(self):
+        return _Const(0.0)
+
+
+@dataclass(frozen=True)
+class _T(Expr):
+    def __call__(self, t):
+        return np.asarray(t, dtype=float)
+
+    def diff(self):
+        return _Const(1.0)
+
+
+@dataclass(frozen=True)
+class _Bin(Expr):
+    op: str
+    a: Expr
+    b: Expr
+
+    def __call__(self, t):
+        x, y = self.a(t), self.b(t)
+        if self.op == "+":
+            return x + y
+        if self.op == "-":
+            return x - y
+        if self.op == "*":
+            return x * y
+        if self.op == "/":
+            return x / y
+        return np.power(x, y)
+
+    def diff(self):
+        a, b, da, db = self.a, self.b, self.a.diff(), self.b.diff()
+        if self.op in "+-":
+            return _Bin(self.op, da, db)
+        if self.op == "*":
+            return _Bin("+", _Bin("*", da, b), _Bin("*", a, db))
+        if self.op == "/":
+            return _Bin("/", _Bin("-", _Bin("*", da, b), _Bin("*", a, db)), _Bin("*", b, b))
+        if isinstance(b, _Const):  # d(a^c) = c a^(c-1) a'
+            return _Bin("*", _Bin("*", _Const(b.value), _Bin("**", a, _Const(b.value - 1))), da)
+        # d(a^b) = a^b (b' ln a + b a'/a)
+        return _Bin("*", self, _Bin("+", _Bin("*", db, _Fn("log", a)), _Bin("/", _Bin("*", b, da), a)))
+
+
+_FUNCS = {
+    "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "log": np.log,
+    "sqrt": np.sqrt, "tanh": np.tanh, "sinh": np.sinh, "cosh": np.cosh, "atan": np.arctan,
+}
+
+
+@dataclass(frozen=True)
+class _Fn(Expr):
+    name: str
+    a: Expr
+
+    def __call__(self, t):
+        return _FUNCS[self.name](self.a(t))
+
+    def diff(self):
+        a, da = self.a, self.a.diff()
+        outer = {
+            "sin": lambda: _Fn("cos", a),
+            "cos": lambda: _Bin("-", _Const(0.0), _Fn("sin", a)),
+            "tan": lambda: _Bin("+", _Const(1.0), _Bin("*", _Fn("tan", a), _Fn("tan", a))),
+            "exp": lambda: _Fn("exp", a),
+            "log": lambda: _Bin("/", _Const(1.0), a),
+            "sqrt": lambda: _Bin("/", _Const(0.5), _Fn("sqrt", a)),
+            "tanh": lambda: _Bin("-", _Const(1.0), _Bin("*", _Fn("tanh", a), _Fn("tanh", a))),
+            "sinh": lambda: _Fn("cosh", a),
+            "cosh": lambda: _Fn("sinh", a),
+            "atan": lambda: _Bin("/", _Const(1.0), _Bin("+", _Const(1.0), _Bin("*", a, a))),
+        }[self.name]()
+        return _Bin("*", outer, da)
+
+
+_BINOPS = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.Pow: "**"}
+_NAMES = {"pi": math.pi, "e": math.e, "tau": 2 * math.pi}
+
+
+def parse_expression(text: str, constants: dict[str, float] | None = None) -> Expr:
+    """Parse ``text`` (numbers, ``t``, ``pi``, ``e``, named constants, ``+ - * / **``, and
+    sin cos tan exp log sqrt tanh sinh cosh atan) into a differentiable :class:`Expr`.
+
+    Raises
+    ------
+    ExpressionError
+        Anything else: attribute access, other names or calls, comparisons, ...
+    """
+    consts = dict(_NAMES, **(constants or {}))
+    try:
+        tree = ast.parse(text, mode="eval")
+    except SyntaxError as e:
+        raise ExpressionError(f"cannot parse {text!r}: {e.msg}") from None
+
+    def build(node) -> Expr:
+        if isinstance(node, ast.Constant) and isinstance(node.value, int | float) \
+                and not isinstance(node.value, bool):
+            return _Const(float(node.value))
+        if isinstance(node, ast.Name):
+            if node.id == "t":
+                return _T()
+            if node.id in consts:
+                return _Const(float(consts[node.id]))
+            raise ExpressionError(f"unknown name {node.id!r} in {text!r} (only t, pi, e, tau)")
+        if isinstance(node, ast.BinOp) and type(node.op) in _BINOPS:
+            return _Bin(_BINOPS[type(node.op)], build(node.left), build(node.right))
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.UAdd):
+            inner = build(node.operand)
+            return inner if isinstance(node.op, ast.UAdd) else _Bin("-", _Const(0.0), inner)
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+                and node.func.id in _FUNCS and len(node.args) == 1 and not node.keywords):
+            return _Fn(node.func.id, build(node.args[0]))
+        raise ExpressionError(f"{ast.unparse(node)!r} is not allowed in {text!r}")
+
+    return build(tree.body)
+
+
+# ---------------------------------------------------------------------------- formations
+
+class Formation:
+    """``h_i(t)`` in the leader's state space and its exact derivative."""
+
+    n0: int
+
+    def h(self, t: float) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def hdot(self, t: float) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class RotatingPolygon(Formation):
+    """The paper's rotating polygon (Section 4) for the leader state ``[p_n, v_n, p_e, v_e]``.
+
+    ``φ = ω t + φ_k``; ``h = [r sin φ, r ω cos φ, r cos φ, −r ω sin φ]``, so that with ``ω = 1``
+    it is the paper's ``[r sin φ, r cos φ, r cos φ, −r sin φ]``.
+    """
+
+    radius_m: float
+    phase_rad: float
+    rate_rad_s: float = 1.0
+    n0: int = 4
+
+    def h(self, t):
+        r, w = self.radius_m, self.rate_rad_s
+        phi = w * t + self.phase_rad
+        s, c = np.sin(phi), np.cos(phi)
+        return np.array([r * s, r * w * c, r * c, -r * w * s])
+
+    def hdot(self, t):
+        r, w = self.radius_m, self.rate_rad_s
+        phi = w * t + self.phase_rad
+        s, c = np.sin(phi), np.cos(phi)
+        return np.array([r * w * c, -r * w * w * s, -r * w * s, -r * w * w * c])
+
+
+@dataclass(frozen=True, eq=False)
+class ExpressionFormation(Formation):
+    """One expression of ``t`` per component of ``h_i``, differentiated symbolically."""
+
+    texts: tuple[str, ...]
+    exprs: tuple[Expr, ...]
+    dexprs: tuple[Expr, ...]
+
+    @classmethod
+    def parse(cls, texts, constants=None) -> ExpressionFormation:
+        exprs = tuple(parse_expression(s, constants) for s in texts)
+        return cls(tuple(texts), exprs, tuple(e.diff() for e in exprs))
+
+    @property
+    def n0(self) -> int:  # type: ignore[override]
+        return len(self.exprs)
+
+    def h(self, t):
+        return np.array([e(t) for e in self.exprs], dtype=float)
+
+    def hdot(self, t):
+        return np.array([e(t) for e in self.dexprs], dtype=float)
+
+
+class FormationSet:
+    """``h`` and ``h'`` of all followers at once, shape ``(M, n0)``.
+
+    Rotating polygons (the common case, and the one that scales to large swarms) are
+    evaluated as arrays; other formations one by one.
+    """
+
+    def __init__(self, formations: list[Formation]):
+        self.formations = list(formations)
+        self.M = len(formations)
+        self.n0 = formations[0].n0 if formations else 0
+        poly = [k for k, f in enumerate(formations) if isinstance(f, RotatingPolygon)]
+        self._poly = np.array(poly, dtype=int)
+        self._r = np.array([formations[k].radius_m for k in poly])
+        self._w = np.array([formations[k].rate_rad_s for k in poly])
+        self._ph = np.array([formations[k].phase_rad for k in poly])
+        self._other = [k for k in range(self.M) if k not in set(poly)]
+
+    def both(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(h, h')`` at time ``t``, each ``(M, n0)``."""
+        h = np.empty((self.M, self.n0))
+        hd = np.empty((self.M, self.n0))
+        if self._poly.size:
+            r, w = self._r, self._w
+            phi = w * t + self._ph
+            s, c = np.sin(phi), np.cos(phi)
+            rs, rc = r * s, r * c
+            h[self._poly] = np.stack([rs, w * rc, rc, -w * rs], axis=1)
+            hd[self._poly] = np.stack([w * rc, -w * w * rs, -w * rs, -w * w * rc], axis=1)
+        for k in self._other:
+            h[k] = self.formations[k].h(t)
+            hd[k] = self.formations[k].hdot(t)
+        return h, hd
