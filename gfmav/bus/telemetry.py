@@ -13,15 +13,15 @@ from dataclasses import dataclass
 
 import zenoh
 
+from gfmav.bus._publisher import Publisher
 from gfmav.bus.keys import all_telemetry_key, check_name, parse_key, telemetry_key
-from gfmav.bus.neighbours import _Publisher
 from gfmav.bus.payload import PayloadError, TelemetryMsg, decode
 from gfmav.errors import ConfigError
 
 __all__ = ["TelemetryPublisher", "TelemetryEntry", "TelemetryTable"]
 
 
-class TelemetryPublisher(_Publisher):
+class TelemetryPublisher(Publisher):
     """Publishes one agent's :class:`~gfmav.bus.payload.TelemetryMsg` on its telemetry key.
 
     Parameters
@@ -84,7 +84,8 @@ class TelemetryTable:
     ) -> None:
         self.mission = check_name(mission, "mission")
         self._clock = clock
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # guards _arrivals, shared with Zenoh's thread
+        self._read_lock = threading.Lock()  # guards _latest and _malformed
         self._arrivals: dict[str, tuple[bytes, float]] = {}
         self._latest: dict[str, tuple[TelemetryMsg, float]] = {}
         self._malformed: dict[str, int] = {}
@@ -128,16 +129,18 @@ class TelemetryTable:
             Agents never heard from are absent.
         """
         now = self._clock() if now is None else now
-        self._drain()
-        return {
-            agent: TelemetryEntry(msg, received_s, now - received_s)
-            for agent, (msg, received_s) in self._latest.items()
-        }
+        with self._read_lock:
+            self._drain()
+            return {
+                agent: TelemetryEntry(msg, received_s, now - received_s)
+                for agent, (msg, received_s) in self._latest.items()
+            }
 
     def malformed(self) -> dict[str, int]:
         """Count of refused telemetry payloads per agent (a latest-value table may hide some)."""
-        self._drain()
-        return dict(self._malformed)
+        with self._read_lock:
+            self._drain()
+            return dict(self._malformed)
 
     def close(self) -> None:
         """Undeclare the subscriber."""

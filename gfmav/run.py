@@ -1,0 +1,100 @@
+"""What a run is: the time series of every state, observer, output and force of a mission.
+
+The offline simulator, the live runtime and the recording reader all produce a
+:class:`RunData`; metrics, figures and reports take nothing else, so an offline run and a
+live one are handled by the same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["RunData"]
+
+
+@dataclass(eq=False)
+class RunData:
+    """Time series of one run. ``T`` samples, ``M`` followers, ``N`` leaders.
+
+    Follower states of different sizes are stored padded to ``n_max`` with NaN.
+    Positions are in the mission frame: ``[north, east]`` metres, altitude up from the origin.
+    """
+
+    mission: str
+    """Mission name."""
+    source: str
+    """``simulate``, ``run`` or ``demo``."""
+    safety: bool
+    """Law (21) (True) or law (5) (False)."""
+    follower_ids: list[str]
+    leader_ids: list[str]
+    follower_group: list[str]
+    """Group id of each follower."""
+    leader_group: list[str]
+    """Group id of each leader."""
+    t: np.ndarray
+    """(T,) mission time, s."""
+    y: np.ndarray
+    """(T, M, p) follower outputs (horizontal position)."""
+    h_y: np.ndarray
+    """(T, M, p) output formation offsets ``C0 h_i``."""
+    x0: np.ndarray
+    """(T, N, n0) leader states."""
+    y0: np.ndarray
+    """(T, N, p) leader outputs."""
+    eta: np.ndarray
+    """(T, M, n0) leader-observer states ``η̂_i``."""
+    x: np.ndarray
+    """(T, M, n_max) follower states (NaN-padded)."""
+    xhat: np.ndarray
+    """(T, M, n_max) state-observer states ``x̂_i`` (NaN-padded)."""
+    u: np.ndarray
+    """(T, M, m_max) control inputs as computed by the law (before any bound)."""
+    F: np.ndarray
+    """(T, M, p) potential-field force sums ``F_i``."""
+    follower_alt_m: np.ndarray
+    """(T, M) follower altitudes."""
+    leader_alt_m: np.ndarray
+    """(T, N) leader altitudes."""
+    pairs: np.ndarray
+    """(P, 2) follower index pairs that carry potential fields."""
+    D_CA_min: float
+    D_CM_max: float
+    wall_time_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+    """Free-form run information (loop statistics, solver figures, ...), JSON-serialisable."""
+
+    @property
+    def M(self) -> int:
+        return len(self.follower_ids)
+
+    def leader_index(self) -> np.ndarray:
+        """For every follower, the index of its group's leader."""
+        return np.array([self.leader_group.index(g) for g in self.follower_group])
+
+    def tracking_error(self) -> np.ndarray:
+        """(T, M) ``‖y_i − h_yi − y_0g‖`` (Eq. 3)."""
+        return np.linalg.norm(self.y - self.h_y - self.y0[:, self.leader_index()], axis=2)
+
+    def leader_observer_error(self) -> np.ndarray:
+        """(T, M) ``‖η̂_i − x_0g‖``."""
+        return np.linalg.norm(self.eta - self.x0[:, self.leader_index()], axis=2)
+
+    def state_observer_error(self) -> np.ndarray:
+        """(T, M) ``‖x̂_i − x_i‖``."""
+        return np.sqrt(np.nansum((self.xhat - self.x) ** 2, axis=2))
+
+    def pair_distances(self) -> np.ndarray:
+        """(T, P) distances of the safety pairs."""
+        I, J = self.pairs[:, 0], self.pairs[:, 1]
+        return np.linalg.norm(self.y[:, I] - self.y[:, J], axis=2)
+
+    def group_pairs(self, group: str) -> np.ndarray:
+        """(K, 2) indices of every same-group follower pair of ``group``."""
+        idx = [k for k, g in enumerate(self.follower_group) if g == group]
+        return np.array([(a, b) for n, a in enumerate(idx) for b in idx[n + 1:]], dtype=int).reshape(-1, 2)
+
+    def groups(self) -> list[str]:
+        return list(dict.fromkeys(self.leader_group))
