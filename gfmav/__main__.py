@@ -1,0 +1,5 @@
+import sys
+
+from gfmav.cli import main
+
+sys.exit(main())

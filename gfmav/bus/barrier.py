@@ -1,0 +1,264 @@
+"""A start barrier over Zenoh: the agents of a mission agree on one start epoch.
+
+Each agent proposes ``clock() + lead_s`` once, when its barrier is created, and from
+then on publishes a :class:`~gfmav.bus.payload.ReadyMsg` on
+``gfmav/<mission>/<agent>/ready`` carrying the *largest* proposal it has seen, its own
+included: every ``period_s``, and at once when that largest value changes or a new
+peer is heard. An agent is done when every expected agent's latest message carries the
+same value as its own.
+
+Why the value is the same everywhere: proposals only grow, and each is the maximum of
+some agents' initial proposals. When agent *i* sees every agent publish ``P``, every
+initial proposal is at most ``P`` (an agent never publishes less than its own), and
+``P`` is one of them, so ``P`` is the maximum of all initial proposals, which is what
+every other agent converges to. Once done, an agent freezes ``P`` and keeps
+publishing it until closed, so that slower agents finish too: keep the barrier open
+until the start epoch. An agent that joins after the others are done, with a later
+proposal, never sees agreement and times out, rather than starting at another time.
+"""
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+
+import zenoh
+
+from gfmav.bus.keys import all_ready_key, check_name, parse_key, ready_key
+from gfmav.bus.payload import PayloadError, ReadyMsg, decode, encode
+from gfmav.errors import ConfigError, GfmavError
+
+__all__ = ["DEFAULT_LEAD_S", "DEFAULT_PERIOD_S", "BarrierError", "StartBarrier"]
+
+DEFAULT_LEAD_S = 2.0
+"""Time from an agent's arrival at the barrier to the start it proposes, in s."""
+
+DEFAULT_PERIOD_S = 0.1
+"""Interval between two ready messages of one agent, in s."""
+
+
+class BarrierError(GfmavError, TimeoutError):
+    """The agents did not agree on a start epoch in time (names the missing agents)."""
+
+
+class StartBarrier:
+    """One agent's side of the start barrier.
+
+    A background thread publishes and listens from construction until :meth:`close`.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session.
+    mission, agent : str
+        Mission and this agent's names (key chunks).
+    expected_agents : iterable of str
+        Every agent that must be ready; this agent is added if missing.
+    clock : callable, optional
+        Returns wall-clock (unix) time in s, ``time.time`` by default; read once, for
+        this agent's proposal. Agents on different machines need synchronised clocks
+        (NTP, PTP) for the agreed epoch to mean the same instant.
+    lead_s : float
+        This agent proposes ``clock() + lead_s``.
+    period_s : float
+        Interval between ready messages, in s.
+
+    Raises
+    ------
+    ConfigError
+        If a name cannot be a key chunk.
+    ValueError
+        If `lead_s` is negative or `period_s` not positive.
+
+    Notes
+    -----
+    Use as a context manager, or call :meth:`close`. The Zenoh callback only queues
+    the payload; decoding and the agreement logic run on the barrier's thread.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        mission: str,
+        agent: str,
+        expected_agents: Iterable[str],
+        clock: Callable[[], float] = time.time,
+        lead_s: float = DEFAULT_LEAD_S,
+        period_s: float = DEFAULT_PERIOD_S,
+    ) -> None:
+        if not (math.isfinite(lead_s) and lead_s >= 0):
+            raise ValueError(f"lead_s must be finite and non-negative, got {lead_s}")
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be positive, got {period_s}")
+        self.mission = check_name(mission, "mission")
+        self.agent = check_name(agent)
+        self.expected = frozenset(check_name(a) for a in expected_agents) | {agent}
+        # This agent's initial proposal (unix time, s), fixed for the barrier's life.
+        self.own_proposal_s = float(clock()) + lead_s
+        # Ready payloads that could not be decoded or named the wrong agent.
+        self.malformed = 0
+        self._period_s = period_s
+        self._proposal_s = self.own_proposal_s
+        self._votes: dict[str, float] = {}
+        self._unexpected: set[str] = set()
+        self._epoch_s: float | None = None
+        self._failure: BaseException | None = None
+        self._inbox: deque[tuple[str, bytes]] = deque()
+        self._wake = threading.Condition()
+        self._stopping = False
+        self._done = threading.Event()
+        self._state_lock = threading.Lock()
+        self._publisher = session.declare_publisher(
+            ready_key(mission, agent),
+            congestion_control=zenoh.CongestionControl.DROP,
+            express=True,
+        )
+        self._subscriber = session.declare_subscriber(all_ready_key(mission), self._hand_over)
+        self._thread = threading.Thread(
+            target=self._run, name=f"gfmav-barrier-{agent}", daemon=True
+        )
+        self._thread.start()
+
+    def _hand_over(self, sample: zenoh.Sample) -> None:
+        # Runs on Zenoh's thread: queue the payload and wake the barrier's thread.
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._wake:
+                self._inbox.append((str(sample.key_expr), sample.payload.to_bytes()))
+                self._wake.notify()
+
+    def _run(self) -> None:
+        next_publish = time.monotonic()
+        try:
+            while True:
+                with self._wake:
+                    while not (self._stopping or self._inbox):
+                        remaining = next_publish - time.monotonic()
+                        if remaining <= 0:
+                            break
+                        self._wake.wait(remaining)
+                    if self._stopping:
+                        return
+                    items = list(self._inbox)
+                    self._inbox.clear()
+                if self._absorb(items) or time.monotonic() >= next_publish:
+                    self._publish(ready=True)
+                    next_publish = time.monotonic() + self._period_s
+                self._check_agreement()
+        except Exception as exc:  # reported by wait() rather than lost with the thread
+            self._failure = exc
+            self._done.set()
+
+    def _absorb(self, items: list[tuple[str, bytes]]) -> bool:
+        """Take in received payloads; True when this agent should publish at once."""
+        urgent = False
+        with self._state_lock:
+            for key, data in items:
+                try:
+                    sender = parse_key(key)[1]
+                    msg = decode(data)
+                    if not isinstance(msg, ReadyMsg) or msg.agent != sender:
+                        raise PayloadError("not this agent's ready message")
+                except (ConfigError, PayloadError):
+                    self.malformed += 1
+                    continue
+                if sender == self.agent:
+                    continue
+                if sender not in self.expected:
+                    self._unexpected.add(sender)
+                    continue
+                if not msg.ready:
+                    self._votes.pop(sender, None)
+                    continue
+                urgent |= sender not in self._votes
+                self._votes[sender] = msg.start_epoch_s
+                if self._epoch_s is None and msg.start_epoch_s > self._proposal_s:
+                    self._proposal_s = msg.start_epoch_s
+                    urgent = True
+        return urgent
+
+    def _check_agreement(self) -> None:
+        with self._state_lock:
+            if self._epoch_s is not None:
+                return
+            others = self.expected - {self.agent}
+            if all(self._votes.get(a) == self._proposal_s for a in others):
+                self._epoch_s = self._proposal_s
+                self._done.set()
+
+    def _publish(self, ready: bool) -> None:
+        with self._state_lock:
+            value = self._proposal_s
+        self._publisher.put(encode(ReadyMsg(self.agent, ready, value)))
+
+    @property
+    def epoch_s(self) -> float | None:
+        """The agreed start epoch (unix time, s), None until agreed."""
+        return self._epoch_s
+
+    def wait(self, timeout_s: float) -> float:
+        """Block until the agents agree, and return the start epoch.
+
+        Parameters
+        ----------
+        timeout_s : float
+            Longest wait, in s of real time.
+
+        Returns
+        -------
+        float
+            The agreed start epoch, unix time in s; identical on every agent. It may
+            already be past if the agents took longer than `lead_s` to gather.
+
+        Raises
+        ------
+        BarrierError
+            On timeout, naming the agents not heard from and those not yet agreeing.
+        GfmavError
+            If the barrier's thread failed (for instance, its session was closed).
+        """
+        if not self._done.wait(timeout_s):
+            raise BarrierError(self._describe_wait(timeout_s))
+        if self._failure is not None:
+            raise GfmavError(f"start barrier of {self.agent} failed: {self._failure}")
+        return self._epoch_s
+
+    def _describe_wait(self, timeout_s: float) -> str:
+        with self._state_lock:
+            others = sorted(self.expected - {self.agent})
+            missing = [a for a in others if a not in self._votes]
+            differing = [
+                f"{a} ({self._votes[a]:.3f})"
+                for a in others
+                if a in self._votes and self._votes[a] != self._proposal_s
+            ]
+            parts = [f"start barrier of mission {self.mission} timed out after {timeout_s:g} s"]
+            if missing:
+                parts.append(f"no ready message from {', '.join(missing)}")
+            if differing:
+                parts.append(f"not agreeing with {self._proposal_s:.3f}: {', '.join(differing)}")
+            if self._unexpected:
+                parts.append(f"ignored unexpected {', '.join(sorted(self._unexpected))}")
+        return "; ".join(parts)
+
+    def close(self) -> None:
+        """Stop the thread; withdraw this agent if it had not agreed yet."""
+        with self._wake:
+            if self._stopping:
+                return
+            self._stopping = True
+            self._wake.notify()
+        self._thread.join()
+        if self._epoch_s is None and self._failure is None:
+            try:
+                self._publish(ready=False)
+            except zenoh.ZError:
+                pass  # the session is already closed: nobody to tell
+        self._subscriber.undeclare()
+        self._publisher.undeclare()
+
+    def __enter__(self) -> "StartBarrier":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()

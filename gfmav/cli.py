@@ -1,0 +1,212 @@
+"""The ``gfmav`` command line. Every gfmav error becomes one line and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gfmav import __version__
+from gfmav.errors import GfmavError
+
+__all__ = ["main"]
+
+
+def _matrix(a: np.ndarray) -> list:
+    return np.round(np.asarray(a, dtype=float), 12).tolist()
+
+
+def design_json(d) -> dict:
+    """The JSON object of ``gfmav design --json``."""
+    return {
+        "lambda_min": d.lambda_min, "mu": d.mu, "P0": _matrix(d.P0), "K0": _matrix(d.K0),
+        "followers": {f.id: {
+            "X": _matrix(f.X), "U": _matrix(f.U), "K1": _matrix(f.K1), "K2": _matrix(f.K2),
+            "K3": _matrix(f.K3), "L0": _matrix(f.L0), "M": _matrix(f.M),
+            "feasibility_residual": f.feasibility_residual,
+            "K1_designed": f.K1_designed, "L0_designed": f.L0_designed,
+        } for f in d.followers},
+    }
+
+
+def _fmt(a: np.ndarray, indent: str) -> str:
+    a = np.where(np.abs(a) < 1e-12, 0.0, a)
+    rows = [" ".join(f"{v:9.4f}" for v in row) for row in np.atleast_2d(a)]
+    return ("\n" + indent).join(rows)
+
+
+def design_text(m, d) -> str:
+    out = [f"mission {m.name}: {len(m.followers)} followers in {len(m.groups)} groups",
+           f"lambda_min = {d.lambda_min:.6f}   (smallest Re λ of L_F)",
+           f"mu         = {d.mu:.6f}   (bound 1/(2 lambda_min) = {1 / (2 * d.lambda_min):.6f})",
+           "P0 =", "    " + _fmt(d.P0, "    "), "K0 =", "    " + _fmt(d.K0, "    ")]
+    for f in d.followers:
+        out.append(f"follower {f.id} ({next(a for a in m.followers if a.id == f.id).vehicle.name})")
+        for name in ("X", "U", "K1", "K2", "K3", "L0", "M"):
+            tag = " (designed)" if (name == "K1" and f.K1_designed) or (name == "L0" and f.L0_designed) else ""
+            out.append(f"  {name}{tag} =")
+            out.append("      " + _fmt(getattr(f, name), "      "))
+        out.append(f"  feasibility residual (6) = {f.feasibility_residual:.3g}")
+    return "\n".join(out)
+
+
+def _load(mission_path):
+    from gfmav.core.design import design
+    from gfmav.mission import load_mission
+
+    m = load_mission(mission_path)
+    try:
+        d = design(m.problem())
+    except GfmavError as e:
+        raise type(e)(f"{m.path}: {e}") from None
+    return m, d
+
+
+def cmd_design(args) -> int:
+    m, d = _load(args.mission)
+    if args.json:
+        print(json.dumps(design_json(d)))
+    else:
+        print(design_text(m, d))
+    return 0
+
+
+def default_out(kind: str, mission: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{stamp}-{kind}-{mission}"
+    out, k = base, 1
+    while out.exists():
+        k += 1
+        out = Path(f"{base}-{k}")
+    return out
+
+
+def _progress(total: float, description: str, enabled: bool):
+    """A rich progress bar on stderr, or a no-op."""
+    from contextlib import nullcontext
+
+    if not enabled:
+        return nullcontext(lambda t: None)
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    class _Bar:
+        def __enter__(self):
+            from rich.console import Console
+
+            self.p = Progress(TextColumn("{task.description}"), BarColumn(),
+                              TextColumn("{task.completed:5.1f}/{task.total:.0f} s"),
+                              TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+            self.p.__enter__()
+            self.task = self.p.add_task(description, total=total)
+            last = [0.0]
+
+            def update(t):
+                if t - last[0] >= total / 200 or t >= total:
+                    last[0] = t
+                    self.p.update(self.task, completed=min(float(t), total))
+            return update
+
+        def __exit__(self, *exc):
+            return self.p.__exit__(*exc)
+
+    return _Bar()
+
+
+def cmd_simulate(args) -> int:
+    from gfmav.metrics import metrics
+    from gfmav.plots import draw_figures
+    from gfmav.record import write_run
+    from gfmav.report import format_summary
+    from gfmav.sim import simulate
+
+    m, d = _load(args.mission)
+    t_end = args.t_end if args.t_end is not None else m.horizon_s
+    if not t_end > 0:
+        raise GfmavError(f"--t-end must be > 0, got {t_end:g}")
+    show = not args.json and sys.stderr.isatty()
+    safety = not args.no_safety
+    with _progress(t_end, f"simulate {m.name} ({'law 21' if safety else 'law 5'})", show) as upd:
+        run = simulate(m, d, safety=safety, t_end=t_end, progress=upd)
+    counterpart = simulate(m, d, safety=not safety, t_end=t_end)
+    out = Path(args.out) if args.out else default_out("simulate", m.name)
+    out.mkdir(parents=True, exist_ok=True)
+    write_run(run, out / "run.mcap")
+    write_run(counterpart, out / f"counterpart-{'no-safety' if safety else 'safety'}.mcap")
+    summary = metrics(run)
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    safe_run, other = (run, counterpart) if safety else (counterpart, run)
+    figures = draw_figures(run, out, counterpart=counterpart)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+        print(f"run written to {out}/ (run.mcap, metrics.json, {len(figures)} figures)")
+    del safe_run, other
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gfmav", description=__doc__)
+    p.add_argument("--version", action="version", version=f"gfmav {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("design", help="run Algorithm 1 on a mission and print the gains")
+    s.add_argument("mission", nargs="?", help="mission file (default: the embedded default mission)")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.set_defaults(func=cmd_design)
+
+    s = sub.add_parser("simulate", help="simulate the closed loop offline, record it and draw the figures")
+    s.add_argument("mission", nargs="?", help="mission file (default: the embedded default mission)")
+    s.add_argument("--no-safety", action="store_true", help="law (5): no potential fields")
+    s.add_argument("--t-end", type=float, default=None, metavar="S", help="horizon in s (default: the mission's)")
+    s.add_argument("--out", metavar="DIR", help="run folder (default: runs/<time>-simulate-<mission>)")
+    s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    s.set_defaults(func=cmd_simulate)
+
+    for name, target in _EXTRA:
+        target(sub)
+    return p
+
+
+_EXTRA: list = []
+"""(name, add_parser) of subcommands registered by other modules (stub, agent, run, demo, ...)."""
+
+
+def _register_extras():
+    import importlib
+
+    for module in ("sim_stub.cli", "gfmav.runtime.cli", "gfmav.monitor", "gfmav.report"):
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name and module.startswith(e.name):
+                continue
+            raise
+        add = getattr(mod, "add_subcommands", None)
+        if add is not None:
+            _EXTRA.append((module, add))
+
+
+def main(argv: list[str] | None = None) -> int:
+    _EXTRA.clear()
+    _register_extras()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except GfmavError as e:
+        print(f"gfmav: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("gfmav: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

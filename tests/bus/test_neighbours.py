@@ -1,0 +1,230 @@
+import threading
+
+import pytest
+
+from gfmav.bus.keys import state_key
+from gfmav.bus.neighbours import DEFAULT_MAX_AGE_S, INBOX_LEN, NeighbourTable, StatePublisher
+from gfmav.bus.payload import PayloadError, ReadyMsg, StateMsg, encode
+from gfmav.bus.session import open_session
+
+from .conftest import FakeClock, loopback, wait_until
+
+MISSION = "t1"
+
+
+def _state(agent="b", seq=0, y=(1.0, 2.0), yhat=(0.5, 0.5), **kw):
+    return StateMsg(agent=agent, seq=seq, stamp_s=0.1 * seq, wall_s=1.7e9, y=y, yhat=yhat, **kw)
+
+
+def _publish_when_matched(publisher, msg):
+    wait_until(lambda: publisher.matched, what="a subscriber matching the publisher")
+    publisher.publish(msg)
+
+
+def test_published_state_arrives_in_the_neighbour_table(mesh):
+    a, b = mesh(2)
+    with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
+        msg = _state(seq=5, leader=True)
+        _publish_when_matched(pub, msg)
+        wait_until(lambda: "b" in table.snapshot(), what="b's state in the table")
+        seen = table.snapshot()["b"]
+        assert seen.msg == msg
+        assert seen.y == (1.0, 2.0) and seen.yhat == (0.5, 0.5)
+        assert 0.0 <= seen.age_s <= DEFAULT_MAX_AGE_S
+        assert table.stats()["b"].last_seq == 5
+
+
+def test_three_peers_each_see_the_two_others(mesh):
+    sessions = mesh(3)
+    names = ["a", "b", "c"]
+    tables = [
+        NeighbourTable(s, MISSION, [n for n in names if n != me])
+        for s, me in zip(sessions, names, strict=True)
+    ]
+    pubs = [StatePublisher(s, MISSION, n) for s, n in zip(sessions, names, strict=True)]
+    # Matching says one subscriber is known, not all three: publish until all have heard.
+    expected = {me: {n for n in names if n != me} for me in names}
+    seq = 0
+
+    def everyone_heard_everyone():
+        nonlocal seq
+        seq += 1
+        for k, pub in enumerate(pubs):
+            pub.publish(_state(agent=names[k], seq=seq, y=(float(k), 0.0)))
+        return all(set(t.ages()) == expected[me] for t, me in zip(tables, names, strict=True))
+
+    wait_until(everyone_heard_everyone, what="every agent hearing the two others")
+    for table, me in zip(tables, names, strict=True):
+        assert {n: nb.y[0] for n, nb in table.snapshot().items()} == {
+            n: float(names.index(n)) for n in expected[me]
+        }
+    for table in tables:
+        table.close()
+
+
+def test_state_older_than_max_age_is_dropped_from_snapshots(mesh):
+    a, b = mesh(2)
+    clock = FakeClock(100.0)
+    with (
+        NeighbourTable(a, MISSION, ["b"], clock=clock) as table,
+        StatePublisher(b, MISSION, "b") as pub,
+    ):
+        _publish_when_matched(pub, _state())
+        wait_until(lambda: "b" in table.snapshot(), what="b's state in the table")
+        assert table.snapshot(now=100.0 + DEFAULT_MAX_AGE_S)["b"].age_s == DEFAULT_MAX_AGE_S
+        assert "b" not in table.snapshot(now=100.0 + DEFAULT_MAX_AGE_S + 1e-6)
+        clock.t = 101.0
+        assert table.snapshot() == {}
+        assert table.ages() == {"b": pytest.approx(1.0)}
+        # A fresh message brings the neighbour back.
+        pub.publish(_state(seq=1))
+        wait_until(lambda: "b" in table.snapshot(), what="b back in the table")
+        assert table.snapshot()["b"].received_s == 101.0
+
+
+def test_custom_max_age(mesh):
+    a, b = mesh(2)
+    clock = FakeClock(0.0)
+    with NeighbourTable(a, MISSION, ["b"], max_age_s=0.05, clock=clock) as table:
+        with StatePublisher(b, MISSION, "b") as pub:
+            _publish_when_matched(pub, _state())
+            wait_until(lambda: table.ages() == {"b": 0.0}, what="b heard")
+            assert "b" in table.snapshot(now=0.05)
+            assert "b" not in table.snapshot(now=0.051)
+
+
+def test_malformed_payloads_are_counted_and_do_not_stop_the_table(mesh):
+    a, b = mesh(2)
+    with NeighbourTable(a, MISSION, ["b"], dim=2) as table, StatePublisher(b, MISSION, "b") as pub:
+        wait_until(lambda: pub.matched, what="matching subscriber")
+        key = state_key(MISSION, "b")
+        bad = [
+            b"",
+            b"garbage",
+            b"GF\x09\x01" + bytes(40),
+            encode(_state())[:-3],
+            encode(_state(agent="c")),  # another agent's state on b's key
+            encode(ReadyMsg(agent="b", ready=True, start_epoch_s=1.0)),  # wrong kind
+            encode(_state(y=(1.0, 2.0, 3.0), yhat=(0.0, 0.0, 0.0))),  # wrong dimension
+        ]
+        for data in bad:
+            b.put(key, data)
+        pub.publish(_state(seq=1))
+        wait_until(lambda: "b" in table.snapshot(), what="the valid state after the bad ones")
+        stats = table.stats()["b"]
+        assert stats.malformed == len(bad)
+        assert stats.received == len(bad) + 1
+        assert "dimension 3" in stats.last_error
+        assert table.snapshot()["b"].msg.seq == 1
+
+
+def test_a_delete_on_the_key_is_not_counted_as_malformed(mesh):
+    a, b = mesh(2)
+    with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
+        wait_until(lambda: pub.matched, what="matching subscriber")
+        b.delete(state_key(MISSION, "b"))
+        pub.publish(_state(seq=1))
+        wait_until(lambda: "b" in table.snapshot(), what="b's state")
+        assert table.stats()["b"].malformed == 0
+
+
+def test_sequence_gaps_duplicates_and_restarts_are_counted(mesh):
+    a, b = mesh(2)
+    with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
+        wait_until(lambda: pub.matched, what="matching subscriber")
+        sequence = (1, 2, 6, 6, 7, 0, 1, 2**32 - 2, 2**32 - 1, 0, 2)
+        for seq in sequence:
+            pub.publish(_state(seq=seq))
+        wait_until(lambda: table.stats()["b"].received == len(sequence), what="all arrivals")
+        stats = table.stats()["b"]
+        assert stats.lost == 3 + 1  # 2 -> 6, and 0 -> 2 after wrapping past 2**32 - 1
+        assert stats.duplicates == 1  # 6, 6
+        assert stats.restarts == 2  # 7 -> 0, and 1 -> 2**32 - 2 (a jump back modulo 2**32)
+        assert stats.last_seq == 2
+
+
+def test_inbox_is_bounded_and_overflow_shows_as_lost(mesh):
+    a, b = mesh(2)
+    arrivals = []
+    with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
+        raw = a.declare_subscriber(state_key(MISSION, "b"), lambda s: arrivals.append(1))
+        _publish_when_matched(pub, _state(seq=0))
+        wait_until(lambda: table.stats()["b"].received == 1, what="first state")
+        last = 3 * INBOX_LEN
+        for seq in range(1, last + 1):
+            pub.publish(_state(seq=seq))
+        wait_until(lambda: len(arrivals) == last + 1, what="all states at the raw subscriber")
+        wait_until(lambda: table.stats()["b"].last_seq == last, what="last state in the table")
+        stats = table.stats()["b"]
+        assert stats.received <= 1 + INBOX_LEN + 1
+        assert stats.lost + (stats.received - 1) == last
+        raw.undeclare()
+
+
+def test_agents_not_followed_are_ignored(mesh):
+    a, b = mesh(2)
+    with NeighbourTable(a, MISSION, ["b"]) as table:
+        with StatePublisher(b, MISSION, "x") as other, StatePublisher(b, MISSION, "b") as pub:
+            assert not other.matched
+            other.publish(_state(agent="x"))
+            _publish_when_matched(pub, _state())
+            wait_until(lambda: "b" in table.snapshot(), what="b's state")
+            assert set(table.snapshot()) == {"b"} and set(table.stats()) == {"b"}
+
+
+def test_publisher_refuses_another_agents_message(mesh):
+    (a,) = mesh(1)
+    with StatePublisher(a, MISSION, "b") as pub:
+        with pytest.raises(PayloadError, match="key of 'b'"):
+            pub.publish(_state(agent="c"))
+        with pytest.raises(PayloadError, match="not ReadyMsg"):
+            pub.publish(ReadyMsg(agent="b", ready=True, start_epoch_s=0.0))
+
+
+def test_table_refuses_non_positive_max_age(mesh):
+    (a,) = mesh(1)
+    with pytest.raises(ValueError, match="max_age_s"):
+        NeighbourTable(a, MISSION, ["b"], max_age_s=0.0)
+
+
+def test_table_survives_its_session_closing(mesh):
+    a, b = mesh(2)
+    table = NeighbourTable(a, MISSION, ["b"])
+    a.close()
+    assert table.snapshot() == {}
+    table.close()
+    table.close()
+
+
+def test_callback_runs_on_zenoh_thread_and_only_queues(mesh, monkeypatch):
+    """Decoding happens in snapshot(), on the caller's thread, not in the callback."""
+    import gfmav.bus.neighbours as neighbours
+
+    decoded_on = []
+    real_decode = neighbours.decode
+
+    def spy(data):
+        decoded_on.append(threading.current_thread())
+        return real_decode(data)
+
+    monkeypatch.setattr(neighbours, "decode", spy)
+    a, b = mesh(2)
+    with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
+        _publish_when_matched(pub, _state())
+        wait_until(lambda: len(table._inbox["b"]) == 1, what="a queued payload")
+        assert decoded_on == []
+        assert "b" in table.snapshot()
+        assert decoded_on == [threading.current_thread()]
+
+
+def test_sessions_in_client_mode_meet_through_a_router():
+    router_endpoint = loopback()
+    with (
+        open_session(listen=[router_endpoint], mode="router"),
+        open_session(connect=[router_endpoint], mode="client") as a,
+        open_session(connect=[router_endpoint], mode="client") as b,
+        NeighbourTable(a, MISSION, ["b"]) as table,
+        StatePublisher(b, MISSION, "b") as pub,
+    ):
+        _publish_when_matched(pub, _state())
+        wait_until(lambda: "b" in table.snapshot(), what="b's state through the router")
