@@ -17,7 +17,7 @@ __all__ = ["main"]
 
 
 def _matrix(a: np.ndarray) -> list:
-    return np.round(np.asarray(a, dtype=float), 12).tolist()
+    return (np.round(np.asarray(a, dtype=float), 12) + 0.0).tolist()
 
 
 def design_json(d) -> dict:
@@ -117,13 +117,13 @@ def _progress(total: float, description: str, enabled: bool):
 
 
 def cmd_simulate(args) -> int:
+    m, d = _load(args.mission)
     from gfmav.metrics import metrics
     from gfmav.plots import draw_figures
     from gfmav.record import write_run
     from gfmav.report import format_summary
     from gfmav.sim import simulate
 
-    m, d = _load(args.mission)
     t_end = args.t_end if args.t_end is not None else m.horizon_s
     if not t_end > 0:
         raise GfmavError(f"--t-end must be > 0, got {t_end:g}")
