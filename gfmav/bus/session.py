@@ -83,7 +83,8 @@ def make_config(
     Returns
     -------
     zenoh.Config
-        With ``mode``, ``scouting/multicast/enabled = false`` and, where given,
+        With ``mode``, ``scouting/multicast/enabled = false``,
+        ``open/return_conditions/connect_scouted = false`` and, where given,
         ``connect/endpoints`` and ``listen/endpoints`` set over the file's values.
 
     Raises
@@ -104,6 +105,10 @@ def make_config(
             raise LinkError(f"Zenoh config {config_file}: {_one_line(exc)}") from None
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
+    # Peers learnt by gossip are connected in the background; waiting for them in
+    # zenoh.open (up to scouting/delay, 500 ms) buys nothing, since gfmav waits for its
+    # peers where it matters (start barrier, matching status, presence).
+    config.insert_json5("open/return_conditions/connect_scouted", "false")
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:

@@ -67,6 +67,7 @@ def test_config_has_explicit_endpoints_and_multicast_scouting_off():
     assert json.loads(config.get_json("mode")) == "peer"
     assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7448"]
+    assert json.loads(config.get_json("open/return_conditions/connect_scouted")) is False
 
 
 def test_config_file_is_read_and_arguments_override_it(tmp_path):
