@@ -32,7 +32,8 @@ def declare_presence(session: zenoh.Session, mission: str, agent: str) -> zenoh.
     Returns
     -------
     zenoh.LivelinessToken
-        Undeclare it, or use it as a context manager, to announce the agent has left.
+        Keep a reference for as long as the agent runs: dropping the token undeclares
+        it. Undeclare it, or use it as a context manager, to announce the agent has left.
 
     Raises
     ------
