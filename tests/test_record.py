@@ -1,0 +1,261 @@
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from gfmav.errors import RecordingError
+from gfmav.record import (
+    RUN_FILE,
+    SCHEMAS,
+    RecordingWarning,
+    RunMeta,
+    RunRecorder,
+    find_recording,
+    read_recording,
+    read_run,
+    write_run,
+)
+
+ARRAYS = ["t", "y", "h_y", "x0", "y0", "eta", "x", "xhat", "u", "F", "follower_alt_m",
+          "leader_alt_m", "pairs"]
+
+
+@pytest.fixture(scope="module")
+def run(mission, paper_design):
+    from gfmav.sim import simulate
+
+    return simulate(mission, paper_design, safety=True, t_end=10)
+
+
+@pytest.fixture(scope="module")
+def padded_run(run):
+    """The run with a follower of a smaller state and input (NaN padding), a missing
+    value and infinities, as a heterogeneous or live run may hold."""
+    T, M = len(run.t), run.M
+    x = np.concatenate([run.x, np.full((T, M, 1), np.nan)], axis=2)
+    xhat = np.concatenate([run.xhat, np.full((T, M, 1), np.nan)], axis=2)
+    x[:, 0, 4] = xhat[:, 0, 4] = np.linspace(-1.0, 1.0, T)  # follower 0 has n = 5
+    u = run.u.copy()
+    u[:, 3, 1] = np.nan  # follower 3 has m = 1
+    y = run.y.copy()
+    y[7, 2, 0] = np.nan
+    F = run.F.copy()
+    F[5, 1] = [np.inf, -np.inf]
+    return dataclasses.replace(run, x=x, xhat=xhat, u=u, y=y, F=F,
+                               extra={**run.extra, "note": "padded", "nested": {"a": [1, 2]}})
+
+
+@pytest.fixture(scope="module")
+def recorded(run, tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / RUN_FILE
+    write_run(run, path)
+    return path
+
+
+def assert_same(a, b, prefix: int | None = None):
+    for name in ARRAYS:
+        va, vb = getattr(a, name), getattr(b, name)
+        if prefix is not None and name != "pairs":
+            va = va[:prefix]
+        assert va.shape == vb.shape, name
+        assert va.dtype == vb.dtype, name
+        assert np.array_equal(va, vb, equal_nan=True), name
+    for name in ["mission", "source", "safety", "follower_ids", "leader_ids",
+                 "follower_group", "leader_group", "D_CA_min", "D_CM_max"]:
+        assert getattr(a, name) == getattr(b, name), name
+
+
+def test_round_trip_is_exact(run, recorded):
+    rec = read_recording(recorded)
+    assert rec.complete and rec.problem is None and rec.warning() is None
+    assert_same(run, rec.run)
+    assert rec.run.wall_time_s == run.wall_time_s
+    assert rec.run.extra == run.extra
+
+
+def test_round_trip_keeps_nan_padding_and_infinities(padded_run, tmp_path):
+    back = read_run(write_run(padded_run, tmp_path / "p.mcap"))
+    assert_same(padded_run, back)
+    assert np.isnan(back.x[:, 1:, 4]).all() and not np.isnan(back.x[:, 0, 4]).any()
+    assert np.isnan(back.u[:, 3, 1]).all()
+    assert back.F[5, 1, 0] == np.inf and back.F[5, 1, 1] == -np.inf
+    assert back.extra == padded_run.extra
+
+
+def test_recording_is_plain_mcap_with_json_schemas(recorded, run):
+    with open(recorded, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert {"/gfmav/meta", "/gfmav/end"} <= set(topics)
+        assert {f"/gfmav/follower/{i}" for i in run.follower_ids} <= set(topics)
+        assert {f"/gfmav/leader/{j}" for j in run.leader_ids} <= set(topics)
+        assert all(c.message_encoding == "json" for c in topics.values())
+        assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+        assert {s.name for s in summary.schemas.values()} == set(SCHEMAS)
+        n = 0
+        for _, _channel, msg in reader.iter_messages(topics=["/gfmav/follower/1"]):
+            d = json.loads(msg.data)
+            assert msg.log_time == round(d["t"] * 1e9)
+            n += 1
+        assert n == len(run.t)
+
+
+def test_find_recording_resolves_a_run_folder(recorded):
+    assert find_recording(recorded.parent) == recorded
+    assert find_recording(recorded) == recorded
+
+
+def _cut_offsets(size):
+    return sorted({*range(0, 400, 37), *np.linspace(400, size - 1, 25).astype(int), size - 1})
+
+
+def test_truncated_file_gives_the_prefix_with_a_warning(run, recorded, tmp_path):
+    data = recorded.read_bytes()
+    recovered = 0
+    for off in _cut_offsets(len(data)):
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[:off])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                back = read_run(cut)
+            except RecordingError as exc:
+                assert "cut.mcap" in str(exc) and "\n" not in str(exc)
+                assert off < len(data) // 2  # only a cut before the first sample chunk
+                continue
+        assert [w.category for w in caught] == [RecordingWarning]
+        msg = str(caught[0].message)
+        assert "cut.mcap" in msg and f"read the first {len(back.t)} samples" in msg
+        assert "\n" not in msg
+        recovered += 1
+        assert len(back.t) <= len(run.t)
+        assert_same(run, back, prefix=len(back.t))
+    assert recovered >= 20
+    cut.write_bytes(data[: len(data) // 2])
+    rec = read_recording(cut)
+    assert not rec.complete and 0 < rec.samples < len(run.t)
+    assert "ends inside a record" in rec.problem
+
+
+def test_corrupt_bytes_give_the_prefix_before_the_damage(run, recorded, tmp_path):
+    data = bytearray(recorded.read_bytes())
+    pos = int(len(data) * 0.6)
+    data[pos:pos + 16] = bytes(16)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.warns(RecordingWarning, match="bad.mcap"):
+        back = read_run(bad)
+    assert 0 < len(back.t) < len(run.t)
+    assert_same(run, back, prefix=len(back.t))
+
+
+@pytest.mark.parametrize("content", [b"", b"hello", os.urandom(4096),
+                                     b"\x89MCAP0\r\n" + os.urandom(300)])
+def test_garbage_is_not_a_recording(tmp_path, content):
+    p = tmp_path / "junk.mcap"
+    p.write_bytes(content)
+    with pytest.raises(RecordingError, match="junk.mcap") as err:
+        read_run(p)
+    assert "\n" not in str(err.value)
+
+
+def test_other_mcap_is_not_a_gfmav_recording(tmp_path):
+    p = tmp_path / "other.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b'{"type":"object"}')
+        ch = w.register_channel("/other", "json", sid)
+        w.add_message(ch, 0, b'{"a":1}', 0)
+        w.finish()
+    with pytest.raises(RecordingError, match=r"other\.mcap: not a gfmav recording"):
+        read_run(p)
+
+
+def test_missing_file_and_folder_without_recording(tmp_path):
+    with pytest.raises(RecordingError, match="no recording"):
+        read_run(tmp_path)
+    with pytest.raises(RecordingError, match="nothing-here"):
+        read_run(tmp_path / "nothing-here.mcap")
+
+
+def _feed(rec: RunRecorder, run, n: int):
+    for k in range(n):
+        rec.add_sample(run.t[k], y=run.y[k], h_y=run.h_y[k], eta=run.eta[k], x=run.x[k],
+                       xhat=run.xhat[k], u=run.u[k], F=run.F[k],
+                       follower_alt_m=run.follower_alt_m[k], x0=run.x0[k], y0=run.y0[k],
+                       leader_alt_m=run.leader_alt_m[k])
+
+
+def test_streaming_recorder_left_open_is_readable(run, tmp_path):
+    path = tmp_path / "live.mcap"
+    rec = RunRecorder(path, RunMeta.from_run(run), flush_period_s=0.5)
+    try:
+        _feed(rec, run, 300)  # 6 s at 50 Hz; the last flush was at t = 5.5 s at the latest
+        snapshot = tmp_path / "snapshot.mcap"
+        shutil.copy(path, snapshot)  # what a kill at this instant leaves on disk
+    finally:
+        rec.close()
+    with pytest.warns(RecordingWarning, match="snapshot.mcap"):
+        back = read_run(snapshot)
+    assert 250 <= len(back.t) < 300
+    assert_same(run, back, prefix=len(back.t))
+    full = read_recording(path)
+    assert full.complete and full.samples == 300
+
+
+def test_streaming_recorder_killed_by_the_os(run, tmp_path):
+    path = tmp_path / "killed.mcap"
+    code = f"""
+import os, numpy as np
+from gfmav.record import RunMeta, RunRecorder
+M, N = {run.M}, {len(run.leader_ids)}
+rec = RunRecorder({str(path)!r}, RunMeta(
+    mission="m", source="run", safety=True, follower_ids=[str(i) for i in range(M)],
+    leader_ids=["L" + str(j) for j in range(N)], follower_group=["1"] * M,
+    leader_group=["1"] * N, pairs=np.zeros((0, 2), int), D_CA_min=0.65, D_CM_max=55.0),
+    flush_period_s=0.2)
+for k in range(100):
+    z = np.full((M, 2), float(k))
+    rec.add_sample(k * 0.02, y=z, h_y=z, eta=np.zeros((M, 4)), x=[np.zeros(4)] * (M - 1)
+                   + [np.zeros(3)], xhat=np.zeros((M, 4)), u=z, F=z,
+                   follower_alt_m=np.full(M, 30.0), x0=np.zeros((N, 4)), y0=np.zeros((N, 2)),
+                   leader_alt_m=np.full(N, 20.0))
+os._exit(9)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)
+    assert proc.returncode == 9, proc.stderr.decode()
+    rec = read_recording(path)
+    assert not rec.complete
+    assert "never closed" in rec.problem
+    assert 80 <= rec.samples < 100
+    assert np.array_equal(rec.run.y[:, 0, 0], np.arange(rec.samples, dtype=float))
+    assert rec.run.x.shape[2] == 4 and np.isnan(rec.run.x[:, -1, 3]).all()
+
+
+def test_recorder_closes_the_file_when_the_block_raises(run, tmp_path):
+    path = tmp_path / "r.mcap"
+    with pytest.raises(KeyError), RunRecorder(path, RunMeta.from_run(run)) as rec:
+        _feed(rec, run, 20)
+        raise KeyError("boom")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back = read_run(path)
+    assert len(back.t) == 20
+
+
+def test_recorder_refuses_samples_after_close(run, tmp_path):
+    rec = RunRecorder(tmp_path / "r.mcap", RunMeta.from_run(run))
+    rec.close()
+    rec.close()
+    with pytest.raises(ValueError, match="closed"):
+        _feed(rec, run, 1)
