@@ -87,6 +87,10 @@ def _agent(value: Any, what: str = "agent") -> str:
 
 
 def _float(name: str, value: Any) -> float:
+    if type(value) is float:  # the common case, without the ABC check below
+        if not math.isfinite(value):
+            raise PayloadError(f"field {name} is not finite ({value})")
+        return value
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise PayloadError(f"field {name} must be a number, not {type(value).__name__}")
     out = float(value)
@@ -106,14 +110,18 @@ def _floats(name: str, value: Any) -> tuple[float, ...]:
         value = value.tolist()
     if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
         raise PayloadError(f"field {name} must be a sequence of numbers")
-    out = tuple(_float(f"{name}[{k}]", v) for k, v in enumerate(value))
+    out = tuple(value)
+    if not all(type(v) is float and math.isfinite(v) for v in out):
+        out = tuple(_float(f"{name}[{k}]", v) for k, v in enumerate(out))
     if not 1 <= len(out) <= MAX_DIM:
         raise PayloadError(f"field {name} has {len(out)} values, expected 1 to {MAX_DIM}")
     return out
 
 
 def _int(name: str, value: Any, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+    if type(value) is not int and (
+        isinstance(value, bool) or not isinstance(value, numbers.Integral)
+    ):
         raise PayloadError(f"field {name} must be an integer, not {type(value).__name__}")
     out = int(value)
     if not 0 <= out <= hi:

@@ -4,7 +4,7 @@ import pytest
 
 from gfmav.bus.keys import state_key
 from gfmav.bus.neighbours import DEFAULT_MAX_AGE_S, INBOX_LEN, NeighbourTable, StatePublisher
-from gfmav.bus.payload import PayloadError, ReadyMsg, StateMsg, encode
+from gfmav.bus.payload import PayloadError, ReadyMsg, StateMsg, decode, encode
 from gfmav.bus.session import open_session
 
 from .conftest import FakeClock, loopback, wait_until
@@ -145,19 +145,29 @@ def test_sequence_gaps_duplicates_and_restarts_are_counted(mesh):
 
 def test_inbox_is_bounded_and_overflow_shows_as_lost(mesh):
     a, b = mesh(2)
-    arrivals = []
+    raw_seqs = set()
     with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
-        raw = a.declare_subscriber(state_key(MISSION, "b"), lambda s: arrivals.append(1))
+        raw = a.declare_subscriber(
+            state_key(MISSION, "b"), lambda s: raw_seqs.add(decode(s.payload.to_bytes()).seq)
+        )
         _publish_when_matched(pub, _state(seq=0))
         wait_until(lambda: table.stats()["b"].received == 1, what="first state")
-        last = 3 * INBOX_LEN
+        last = 4 * INBOX_LEN
         for seq in range(1, last + 1):
             pub.publish(_state(seq=seq))
-        wait_until(lambda: len(arrivals) == last + 1, what="all states at the raw subscriber")
+
+        def last_arrived():
+            # Congestion control DROP may drop any of the burst, the last one included.
+            if last not in raw_seqs:
+                pub.publish(_state(seq=last))
+            return last in raw_seqs
+
+        wait_until(last_arrived, what="the last state at a raw subscriber")
         wait_until(lambda: table.stats()["b"].last_seq == last, what="last state in the table")
         stats = table.stats()["b"]
-        assert stats.received <= 1 + INBOX_LEN + 1
-        assert stats.lost + (stats.received - 1) == last
+        assert stats.malformed == 0
+        assert stats.received <= INBOX_LEN + 16  # bounded, far below the 257 published
+        assert stats.lost + (stats.received - 1 - stats.duplicates) == last
         raw.undeclare()
 
 

@@ -1,0 +1,130 @@
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from gfmav.bus.barrier import BarrierError, StartBarrier
+from gfmav.bus.keys import ready_key
+from gfmav.bus.payload import ReadyMsg, encode
+from gfmav.errors import GfmavError
+
+from .conftest import wait_until
+
+MISSION = "t4"
+NAMES = ("a", "b", "c")
+
+
+def _wait_all(barriers, timeout_s=10.0):
+    with ThreadPoolExecutor(len(barriers)) as pool:
+        return list(pool.map(lambda b: b.wait(timeout_s), barriers))
+
+
+def test_three_agents_in_three_sessions_agree_on_the_latest_proposal(mesh):
+    sessions = mesh(3)
+    # Distinct, fixed clocks make the expected answer exact: max(1000 + k) + lead.
+    barriers = [
+        StartBarrier(s, MISSION, n, NAMES, clock=lambda k=k: 1000.0 + k, lead_s=2.0)
+        for k, (s, n) in enumerate(zip(sessions, NAMES, strict=True))
+    ]
+    try:
+        assert _wait_all(barriers) == [1004.0, 1004.0, 1004.0]
+        assert [b.epoch_s for b in barriers] == [1004.0] * 3
+    finally:
+        for barrier in barriers:
+            barrier.close()
+
+
+def test_agents_arriving_at_different_times_agree_on_one_future_epoch(mesh):
+    sessions = mesh(3)
+    barriers = []
+    try:
+        with ThreadPoolExecutor(3) as pool:
+            futures = []
+            for session, name in zip(sessions, NAMES, strict=True):
+                barrier = StartBarrier(session, MISSION, name, NAMES, lead_s=1.0, period_s=0.05)
+                barriers.append(barrier)
+                futures.append(pool.submit(barrier.wait, 10.0))
+                # Stagger the arrivals: each later one proposes a later epoch.
+                time.sleep(0.02)
+            epochs = [f.result() for f in futures]
+        assert len(set(epochs)) == 1
+        assert epochs[0] == max(b.own_proposal_s for b in barriers)
+        assert epochs[0] > time.time()
+    finally:
+        for barrier in barriers:
+            barrier.close()
+
+
+def test_timeout_names_the_missing_agents(mesh):
+    (a,) = mesh(1)
+    with StartBarrier(a, MISSION, "a", NAMES, period_s=0.02) as barrier:
+        with pytest.raises(BarrierError, match="no ready message from b, c") as info:
+            barrier.wait(0.2)
+    assert isinstance(info.value, GfmavError)
+    assert "\n" not in str(info.value)
+
+
+def test_a_late_agent_with_a_later_proposal_does_not_change_an_agreed_epoch(mesh):
+    a, b, c = mesh(3)
+    expected = ("a", "b")
+    with (
+        StartBarrier(a, MISSION, "a", expected, clock=lambda: 10.0) as first,
+        StartBarrier(b, MISSION, "b", expected, clock=lambda: 11.0) as second,
+    ):
+        assert _wait_all([first, second]) == [13.0, 13.0]
+        # "b" restarts elsewhere, after the others agreed, and proposes a later start.
+        with StartBarrier(c, MISSION, "b", expected, clock=lambda: 20.0, period_s=0.02) as late:
+            with pytest.raises(BarrierError, match=r"not agreeing with 22\.000: a \(13\.000\)"):
+                late.wait(0.3)
+        assert first.epoch_s == second.epoch_s == 13.0
+
+
+def _matched_publisher(session, key):
+    publisher = session.declare_publisher(key)
+    wait_until(lambda: publisher.matching_status.matching, what=f"a subscriber on {key}")
+    return publisher
+
+
+def test_unexpected_and_malformed_ready_messages_are_ignored(mesh):
+    a, b = mesh(2)
+    with StartBarrier(a, MISSION, "a", ("a", "b"), clock=lambda: 0.0, period_s=0.02) as barrier:
+        as_b = _matched_publisher(b, ready_key(MISSION, "b"))
+        as_z = _matched_publisher(b, ready_key(MISSION, "z"))
+        as_b.put(b"not a payload")
+        as_b.put(encode(ReadyMsg("z", True, 1e12)))  # another agent's name on b's key
+        as_z.put(encode(ReadyMsg("z", True, 1e12)))  # an agent not expected
+        wait_until(lambda: barrier.malformed == 2, what="two malformed ready messages")
+        with pytest.raises(BarrierError, match="no ready message from b; ignored unexpected z"):
+            barrier.wait(0.1)
+        with StartBarrier(b, MISSION, "b", ("a", "b"), clock=lambda: 1.0) as other:
+            assert _wait_all([barrier, other]) == [3.0, 3.0]
+
+
+def test_an_agent_that_withdraws_is_waited_for_again(mesh):
+    a, b = mesh(2)
+    with StartBarrier(a, MISSION, "a", ("a", "b"), clock=lambda: 0.0, period_s=0.02) as barrier:
+        as_b = _matched_publisher(b, ready_key(MISSION, "b"))
+        # Below a's proposal of 2.0, so "a" cannot be done on this message.
+        as_b.put(encode(ReadyMsg("b", True, 1.0)))
+        with pytest.raises(BarrierError, match=r"not agreeing with 2\.000: b \(1\.000\)"):
+            barrier.wait(0.3)
+        as_b.put(encode(ReadyMsg("b", False, 1.0)))
+        with pytest.raises(BarrierError, match="no ready message from b$"):
+            barrier.wait(0.3)
+
+
+def test_closing_the_session_under_a_barrier_is_reported_by_wait(mesh):
+    a, b = mesh(2)
+    barrier = StartBarrier(a, MISSION, "a", ("a", "b"), period_s=0.01)
+    a.close()
+    with pytest.raises(GfmavError, match="failed"):
+        barrier.wait(2.0)
+    barrier.close()
+
+
+def test_bad_arguments_are_refused(mesh):
+    (a,) = mesh(1)
+    with pytest.raises(ValueError, match="period_s"):
+        StartBarrier(a, MISSION, "a", NAMES, period_s=0.0)
+    with pytest.raises(ValueError, match="lead_s"):
+        StartBarrier(a, MISSION, "a", NAMES, lead_s=-1.0)
