@@ -9,8 +9,10 @@ Format ``gfmav.run`` version 1
 An `MCAP <https://mcap.dev>`_ file. Every channel has ``message_encoding = "json"`` and a
 schema with ``encoding = "jsonschema"`` (:data:`SCHEMAS`), so any MCAP tool decodes it
 without gfmav. The header's ``library`` field starts with ``gfmav/``. Chunks are
-zstd-compressed and closed at least every :data:`FLUSH_PERIOD_S` of mission time, so a
-recorder that is killed leaves a file whose complete chunks can still be read.
+zstd-compressed, at most :data:`CHUNK_SIZE` bytes before compression; a live recorder
+also closes one at least every :data:`FLUSH_PERIOD_S` of mission time, so a recorder that
+is killed leaves a file whose complete chunks can still be read. Messages appear in sample
+order: every follower, then every leader, of sample ``k`` before sample ``k + 1``.
 
 ``log_time`` and ``publish_time`` of every message are the mission time in nanoseconds
 (``max(0, round(t · 1e9))``); the exact float is in the payload's ``t``.
@@ -79,7 +81,7 @@ from gfmav.run import RunData
 __all__ = [
     "FORMAT", "VERSION", "RUN_FILE", "FLUSH_PERIOD_S", "SCHEMAS", "RunMeta", "RunRecorder",
     "Recording", "RecordingWarning", "write_run", "read_run", "read_recording",
-    "find_recording",
+    "find_recording", "CHUNK_SIZE",
 ]
 
 FORMAT = "gfmav.run"

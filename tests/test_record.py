@@ -198,16 +198,17 @@ def _feed(rec: RunRecorder, run, n: int):
 
 def test_streaming_recorder_left_open_is_readable(run, tmp_path):
     path = tmp_path / "live.mcap"
-    rec = RunRecorder(path, RunMeta.from_run(run), flush_period_s=0.5)
+    # chunks far larger than the run: only the periodic flush puts samples on disk
+    rec = RunRecorder(path, RunMeta.from_run(run), flush_period_s=0.5, chunk_size=1 << 30)
     try:
-        _feed(rec, run, 300)  # 6 s at 50 Hz; the last flush was at t = 5.5 s at the latest
+        _feed(rec, run, 300)  # 6 s at 50 Hz; the last flush was at t = 5.5 s
         snapshot = tmp_path / "snapshot.mcap"
         shutil.copy(path, snapshot)  # what a kill at this instant leaves on disk
     finally:
         rec.close()
     with pytest.warns(RecordingWarning, match="snapshot.mcap"):
         back = read_run(snapshot)
-    assert 250 <= len(back.t) < 300
+    assert 270 <= len(back.t) < 300
     assert_same(run, back, prefix=len(back.t))
     full = read_recording(path)
     assert full.complete and full.samples == 300
