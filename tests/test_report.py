@@ -1,0 +1,126 @@
+import pytest
+
+from gfmav.errors import RecordingError
+from gfmav.metrics import metrics
+from gfmav.record import RUN_FILE, write_run
+from gfmav.report import (
+    COUNTERPART_FILE,
+    compare_metrics,
+    flatten_metrics,
+    format_comparison,
+    format_summary,
+    report,
+)
+
+
+@pytest.fixture(scope="module")
+def runs(mission, paper_design):
+    from gfmav.sim import simulate
+
+    return (simulate(mission, paper_design, safety=True, t_end=10),
+            simulate(mission, paper_design, safety=False, t_end=10),
+            simulate(mission, paper_design, safety=True, t_end=10))
+
+
+@pytest.fixture(scope="module")
+def folders(runs, tmp_path_factory):
+    safe, unsafe, twin = runs
+    out = {}
+    for name, run in [("safe", safe), ("unsafe", unsafe), ("twin", twin)]:
+        d = tmp_path_factory.mktemp(name)
+        write_run(run, d / RUN_FILE)
+        out[name] = d
+    return out
+
+
+@pytest.fixture(scope="module")
+def safe_report(folders):
+    return report(folders["safe"], compare_path=folders["safe"] / RUN_FILE)
+
+
+def test_report_draws_into_the_run_folder_and_gives_the_runs_metrics(runs, folders,
+                                                                    safe_report):
+    r = safe_report
+    assert r["out_dir"] == str(folders["safe"])
+    names = sorted(p.rsplit("/", 1)[1] for p in r["figures"])
+    assert names == sorted(["fig2_trajectories_3d.png", "fig3_plan_view.png",
+                            "fig4_distances_group1.png", "fig4_distances_group2.png",
+                            "fig6_leader_observer_errors.png",
+                            "fig7_state_observer_errors.png", "fig8_tracking_errors.png"])
+    assert all((folders["safe"] / n).stat().st_size > 0 for n in names)
+    assert r["metrics"] == metrics(runs[0])
+    assert r["run"]["complete"] and r["warnings"] == []
+
+
+def test_comparing_a_recording_with_itself_gives_zero_differences(safe_report):
+    diff = safe_report["compare"]["diff"]
+    assert "groups.1.min_distance" in diff and "safety_violations" in diff
+    assert all(d["diff"] == 0.0 for d in diff.values()), diff
+
+
+def test_two_simulations_of_the_same_run_differ_only_in_wall_time(runs):
+    diff = compare_metrics(metrics(runs[0]), metrics(runs[2]))
+    assert {k for k, d in diff.items() if d["diff"] != 0.0} <= {"wall_time_s"}
+
+
+def test_safety_against_no_safety_gives_the_papers_differences(runs):
+    safe, unsafe = metrics(runs[0]), metrics(runs[1])
+    diff = compare_metrics(safe, unsafe)
+    assert diff["safety_violations"]["a"] == 0 and diff["safety_violations"]["diff"] > 0
+    assert diff["groups.1.max_distance"]["diff"] > 0  # law (5) loses connectivity
+    assert diff["groups.2.min_distance"]["diff"] < 0  # law (5) collides
+    assert diff["groups.2.min_distance"]["b"] < runs[1].D_CA_min
+    d = diff["groups.1.max_distance"]
+    assert d["diff"] == d["b"] - d["a"]
+
+
+def test_report_uses_a_counterpart_beside_the_recording(runs, folders, tmp_path):
+    write_run(runs[0], tmp_path / RUN_FILE)
+    write_run(runs[1], tmp_path / COUNTERPART_FILE)
+    r = report(tmp_path, out_dir=tmp_path / "figs", compare_path=folders["unsafe"])
+    assert r["counterpart"]["metrics"] == metrics(runs[1])
+    assert r["compare"]["diff"]["safety_violations"]["diff"] > 0
+    assert (tmp_path / "figs" / "fig4_distances_group2.png").is_file()
+
+
+def test_report_of_a_cut_off_recording_warns_in_its_result(folders, tmp_path):
+    data = (folders["safe"] / RUN_FILE).read_bytes()
+    (tmp_path / RUN_FILE).write_bytes(data[: len(data) * 2 // 3])
+    r = report(tmp_path)
+    assert not r["run"]["complete"]
+    assert len(r["warnings"]) == 1 and "incomplete" in r["warnings"][0]
+
+
+def test_report_of_a_folder_without_recording_is_a_recording_error(tmp_path):
+    with pytest.raises(RecordingError, match="no recording"):
+        report(tmp_path)
+
+
+def test_flatten_joins_nested_keys():
+    assert flatten_metrics({"a": 1, "groups": {"1": {"min": 2.0}}}) == \
+        {"a": 1, "groups.1.min": 2.0}
+    diff = compare_metrics({"x": 1.0, "g": {"1": None}}, {"x": 3.0, "y": 2})
+    assert diff == {"x": {"a": 1.0, "b": 3.0, "diff": 2.0},
+                    "g.1": {"a": None, "b": None, "diff": None},
+                    "y": {"a": None, "b": 2, "diff": None}}
+
+
+def test_summary_reads_as_text(runs):
+    m = metrics(runs[1])
+    text = format_summary(m)
+    lines = text.splitlines()
+    assert len(lines) == 7
+    assert any(ln.startswith("tracking error") and ln.endswith(" m") for ln in lines)
+    g2 = next(ln for ln in lines if ln.startswith("group 2"))
+    assert f"min {m['groups']['2']['min_distance']:.5g} m" in g2
+    assert any(ln.startswith("safety events") and ln.endswith(str(m["safety_violations"]))
+               for ln in lines)
+    m["groups"]["3"] = {"min_distance": None, "max_distance": None}
+    assert "group 3: same-group pair distance" in format_summary(m)
+    assert "min —, max —" in format_summary(m)
+
+
+def test_comparison_table_has_one_line_per_metric(runs):
+    diff = compare_metrics(metrics(runs[0]), metrics(runs[1]))
+    table = format_comparison(diff, "law 21", "law 5").splitlines()
+    assert table[0].split()[0] == "metric" and len(table) == len(diff) + 1
