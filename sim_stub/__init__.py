@@ -1,0 +1,134 @@
+"""sim_stub: MAVLink stub vehicles that fly a vehicle profile's linear model.
+
+A stub is what a MAVLink client (pymavlink, MAVSDK, MAVProxy, QGroundControl, the gfmav
+runtime) takes for an autopilot: HEARTBEAT, arming, modes, takeoff and landing, setpoints
+under the autopilot's OFFBOARD/GUIDED rules with their failsafes, parameters, telemetry.
+Underneath, the horizontal motion is the profile's ``x' = A x + B u`` integrated exactly
+(SPEC §4). Many stubs share one process and one asyncio loop.
+
+Starting
+--------
+::
+
+    python -m sim_stub --profile vehicles/multirotor_velocity.toml --instance 0
+    gfmav stub [MISSION]          # one stub per agent, leaders then followers
+
+Each prints the line ``stub 'NAME' sysid S (FLAVOUR): listening on udp H:L, streaming to
+H:R``. Options: ``--base-port``, ``--host`` (where the stream goes), ``--bind`` (default
+127.0.0.1; 0.0.0.0 to serve another machine), ``--sysid``, ``--speedup K``, ``--lockstep``,
+``--home LAT,LON,ALT``, ``--x0 ...``, ``--boot-delay S``, ``--rate-hz``, ``--duration S``.
+
+Ports
+-----
+=========================  ==========================  ===================  =========
+profile ``autopilot``      stream goes to (remote R)   stub listens (L)      system id
+=========================  ==========================  ===================  =========
+``px4``, ``stub``          127.0.0.1:14540+i           14580+i              i+1
+``ardupilot``              127.0.0.1:14550+10*i        14555+10*i           i+1
+=========================  ==========================  ===================  =========
+
+The PX4 row is PX4's multi-vehicle SITL (instance ``i`` streams to 14540+i from port
+14580+i, ``MAV_SYS_ID = i+1``). The ArduPilot row is ``sim_vehicle.py -I i`` with MAVProxy
+(``--out 127.0.0.1:14550+10*i``); ArduPilot gives every instance system id 1 unless
+``--auto-sysid`` or ``SYSID_THISMAV`` says otherwise, the stub uses i+1 so that several
+fit on one network. Replies go to whoever sent a command (and to R); a client that sends to L
+first (``udpout:127.0.0.1:14580``) also gets the stream, as with PX4. ``--base-port``
+moves R (and L with it).
+
+Clients
+-------
+- pymavlink: ``mavutil.mavlink_connection("udpin:0.0.0.0:14540")``, then
+  ``wait_heartbeat()``; modes with ``set_mode("OFFBOARD")`` (PX4) or ``set_mode("GUIDED")``.
+- MAVSDK (native binding, ``mavsdk>=4``): ``await mavsdk.add_any_connection(
+  "udpin://0.0.0.0:14540")``, ``await mavsdk.first_autopilot(10)``, then the ``action``,
+  ``telemetry``, ``offboard`` plugins as with PX4.
+- MAVProxy: ``mavproxy.py --master udpin:0.0.0.0:14540`` (ArduPilot layout:
+  ``--master udpin:0.0.0.0:14550``); QGroundControl listens on 14550 by default, so start
+  the stub with ``--base-port 14550`` or add a UDP link on 14540 in QGC's comm links.
+- Replacing a stub by real SITL needs no client change: PX4 ``make px4_sitl`` (or
+  ``Tools/simulation/gazebo-classic/sitl_multiple_run.sh -n N``) streams to 14540+i;
+  ArduPilot ``sim_vehicle.py -v ArduCopter -I i`` (MAVProxy) to 14550+10*i. Set
+  ``SYSID_THISMAV`` on ArduPilot when several vehicles share a network.
+
+Flavours
+--------
+``px4`` (PX4 v1.14-like), ``stub`` (the same rules and protocol; HEARTBEAT says PX4 so
+that clients drive it as PX4), ``ardupilot`` (Copter 4.5 or Rover by the profile's
+``frame``). Mode numbers come from :mod:`gfmav.mavlink.modes`.
+
+- PX4: boots in POSCTL; simulated modes POSCTL and AUTO.LOITER (hold), OFFBOARD,
+  AUTO.TAKEOFF, AUTO.LAND; others are refused with COMMAND_ACK DENIED and a STATUSTEXT.
+  OFFBOARD (by DO_SET_MODE or arming in it) is refused until setpoints have streamed for
+  1 s with no gap over 0.5 s. Armed in OFFBOARD, no setpoint for COM_OF_LOSS_T (1 s)
+  switches to the COM_OBL_RC_ACT mode (stub default 5 = Hold; 4 = Land, 0 = Position) and
+  sends a STATUSTEXT. NAV_TAKEOFF climbs to ``param7`` (AMSL) or MIS_TAKEOFF_ALT (2.5 m)
+  when NaN, then holds; a multirotor disarms itself 10 s after arming without takeoff
+  (COM_DISARM_PRFLT) and 2 s after landing (COM_DISARM_LAND). Streams run from start.
+- ArduPilot Copter: boots in STABILIZE; GUIDED, LOITER, LAND, BRAKE (and STABILIZE,
+  held) simulated. Only HEARTBEAT is sent until a client asks (SET_MESSAGE_INTERVAL or
+  REQUEST_DATA_STREAM). Setpoints are taken in GUIDED only; velocity, acceleration or
+  attitude setpoints that stop for GUID_TIMEOUT (3 s) make it stop and hold, still in
+  GUIDED. NAV_TAKEOFF needs GUIDED and arming, ``param7`` metres above home. Armed and not
+  taken off within DISARM_DELAY (10 s) it disarms itself; it disarms on touchdown in LAND.
+- ArduPilot Rover: boots in MANUAL (stopped); HOLD, LOITER, GUIDED simulated; no takeoff
+  or landing; GUIDED timeout as Copter.
+- All: arming refused during ``boot_delay_s`` with the reason as STATUSTEXT; disarming
+  refused in the air unless forced (``param2 = 21196``); every COMMAND_LONG/COMMAND_INT
+  addressed to the stub gets a COMMAND_ACK (unknown commands: UNSUPPORTED); REQUEST_MESSAGE,
+  SET/GET_MESSAGE_INTERVAL, AUTOPILOT_VERSION, HOME_POSITION, TIMESYNC replies,
+  PARAM_REQUEST_LIST/READ/SET for the flavour's few parameters (PX4 bytewise, ArduPilot
+  C-cast encoding), MISSION_COUNT 0 for a mission download.
+
+Setpoints and the tracker
+-------------------------
+SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED, position/velocity/acceleration by
+``type_mask``) and SET_ATTITUDE_TARGET (quaternion; ``tilt_n = -pitch``, ``tilt_e =
+roll``; thrust ignored, altitude held). When a setpoint carries the field named by the
+profile's input and no position, that field is ``u``. Otherwise (position setpoints,
+velocity on an acceleration profile, ...) a tracker inverts the model's output dynamics:
+``a = a_ff + kv (v_ff + kp (p_sp - y) - y')`` and ``u`` solves ``C A^2 x + C A B u = a``
+(``C B = 0``) or ``C A x + C B u = v_ref`` (``C B`` invertible), with the profile's
+``tracker_kp``/``tracker_kv``; see :mod:`sim_stub.vehicle`. Holding, takeoff and landing
+use the same tracker on a fixed point. Values beyond the profile's limits are clamped,
+counted and reported (STATUSTEXT at most every 2 s); NaN/inf setpoints, other frames,
+force setpoints and rate-only attitude targets are refused and counted. The altitude
+follows its target with a first-order lag ``alt_tau_s``, limited to ``climb_m_s``.
+
+Frames: LOCAL_POSITION_NED is relative to the vehicle's own home (where it was switched
+on), GLOBAL_POSITION_INT is absolute: mission origin + mission-frame position, converted
+by :mod:`gfmav.mavlink.geo` (which the runtime uses to convert back).
+
+Bad input (garbage, truncated or CRC-broken frames, unknown ids, other system ids, NaN,
+absurd modes) is dropped or refused and counted in ``StubVehicle.counters``; it never
+stops the stub or corrupts its state.
+
+Time and tests
+--------------
+Time is a :class:`sim_stub.clock.Clock`. ``--speedup K`` runs K times real time; the
+physics step stays fixed (100 Hz simulated), telemetry rates are in simulated time. In
+Python, ``StubVehicle.advance(dt)`` steps the pure model; ``StubServer(clock=ManualClock())``
+with ``server.step(n)`` (or :class:`sim_stub.server.StubThread`) runs real UDP endpoints in
+lockstep. Fault injection: :class:`sim_stub.faults.LossyLink` wraps an endpoint (loss,
+delay, jitter, duplication) without touching the transport.
+
+Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies),
+:mod:`sim_stub.server` (asyncio UDP), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`,
+:mod:`sim_stub.cli`.
+"""
+
+__all__ = ["StubVehicle", "StubServer", "StubThread", "ManualClock", "RealTimeClock"]
+
+
+def __getattr__(name):
+    # Lazy, so that ``import sim_stub`` does no work (and ``sim_stub.vehicle`` stays the
+    # only thing a pure user imports).
+    if name == "StubVehicle":
+        from sim_stub.vehicle import StubVehicle
+        return StubVehicle
+    if name in ("StubServer", "StubThread"):
+        from sim_stub import server
+        return getattr(server, name)
+    if name in ("ManualClock", "RealTimeClock"):
+        from sim_stub import clock
+        return getattr(clock, name)
+    raise AttributeError(f"module 'sim_stub' has no attribute {name!r}")

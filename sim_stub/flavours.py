@@ -1,0 +1,506 @@
+"""Autopilot flavours of the stub: one strategy class per autopilot, no ``if px4:`` elsewhere.
+
+A flavour decides everything in which PX4 and ArduPilot differ as seen from a MAVLink
+client: identity in HEARTBEAT and AUTOPILOT_VERSION, mode numbers and which modes may be
+entered or armed in, how a takeoff is commanded, which parameters exist and how they are
+encoded, which streams run before a client asks, what happens when setpoints stop, when
+the vehicle disarms itself, and the default UDP port layout. :class:`sim_stub.vehicle.StubVehicle`
+asks its flavour and carries out the answer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING
+
+from gfmav.mavlink.codec import mavlink2 as ml
+from gfmav.mavlink.modes import (
+    ARDUCOPTER,
+    ARDUROVER,
+    MAV_MODE_FLAG_AUTO_ENABLED,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MAV_MODE_FLAG_GUIDED_ENABLED,
+    MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_MODE_FLAG_STABILIZE_ENABLED,
+    PX4_MULTIROTOR,
+    PX4_ROVER,
+    ModeTable,
+    px4_custom_mode,
+)
+
+if TYPE_CHECKING:
+    from sim_stub.vehicle import StubVehicle
+
+__all__ = [
+    "Behaviour", "ParamSpec", "PortLayout", "Flavour", "Px4Flavour", "StubFlavour",
+    "ArduCopterFlavour", "ArduRoverFlavour", "flavour_for", "PX4_PORTS", "ARDUPILOT_PORTS",
+    "FORCE_MAGIC",
+]
+
+FORCE_MAGIC = 21196
+"""``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that skips the checks (PX4 and ArduPilot)."""
+
+
+class Behaviour(Enum):
+    """What the simulated vehicle does in a mode."""
+
+    HOLD = "hold"
+    """Stop and hold the position where the mode was entered (and the altitude target)."""
+    EXTERNAL = "external"
+    """Fly the streamed setpoints (PX4 OFFBOARD, ArduPilot GUIDED)."""
+    TAKEOFF = "takeoff"
+    """Climb to the takeoff altitude over the takeoff point, then switch to the hold mode."""
+    LAND = "land"
+    """Descend at the landing speed over the current point, then stay landed."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter of the minimal parameter protocol."""
+
+    name: str
+    default: float
+    param_type: int
+    """``MAV_PARAM_TYPE`` (9 = REAL32, 6 = INT32, 2 = INT8, 4 = INT16)."""
+    lo: float
+    hi: float
+    allowed: tuple[float, ...] | None = None
+    """When given, the only values accepted (enumerations)."""
+    doc: str = ""
+
+    def check(self, value: float) -> str | None:
+        """Why ``value`` is refused, or ``None``."""
+        if not math.isfinite(value):
+            return f"{self.name}: not a finite number"
+        if self.param_type != ml.MAV_PARAM_TYPE_REAL32 and value != int(value):
+            return f"{self.name}: must be an integer"
+        if not self.lo <= value <= self.hi:
+            return f"{self.name}: {value:g} outside [{self.lo:g}, {self.hi:g}]"
+        if self.allowed is not None and value not in self.allowed:
+            return f"{self.name}: {value:g} not one of {', '.join(f'{a:g}' for a in self.allowed)}"
+        return None
+
+
+@dataclass(frozen=True)
+class PortLayout:
+    """UDP ports of instance ``i``: the stream goes to ``base + stride*i``; the stub binds
+    ``base + stride*i + local_offset`` (where clients may also send to)."""
+
+    base_port: int
+    stride: int
+    local_offset: int
+
+    def remote_port(self, instance: int) -> int:
+        return self.base_port + self.stride * instance
+
+    def local_port(self, instance: int) -> int:
+        return self.remote_port(instance) + self.local_offset
+
+
+PX4_PORTS = PortLayout(base_port=14540, stride=1, local_offset=40)
+"""PX4 multi-vehicle SITL: instance ``i`` streams to 14540+i from its own port 14580+i."""
+ARDUPILOT_PORTS = PortLayout(base_port=14550, stride=10, local_offset=5)
+"""ArduPilot ``sim_vehicle.py -I i``: MAVProxy's ``--out 127.0.0.1:14550+10*i``; the stub
+binds 14555+10*i, inside the instance's block of ten and unused by sim_vehicle.py."""
+
+_REAL32 = ml.MAV_PARAM_TYPE_REAL32
+_INT32 = ml.MAV_PARAM_TYPE_INT32
+_INT16 = ml.MAV_PARAM_TYPE_INT16
+_INT8 = ml.MAV_PARAM_TYPE_INT8
+
+#: Telemetry the stub can stream or send on request, by message id.
+STREAMABLE = (
+    ml.MAVLINK_MSG_ID_HEARTBEAT, ml.MAVLINK_MSG_ID_SYS_STATUS, ml.MAVLINK_MSG_ID_ATTITUDE,
+    ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, ml.MAVLINK_MSG_ID_HOME_POSITION,
+)
+
+
+class Flavour:
+    """Behaviour shared by every flavour; subclasses fill in the differences."""
+
+    name = "abstract"
+    autopilot_type = ml.MAV_AUTOPILOT_GENERIC
+    param_bytewise = True
+    ports = PX4_PORTS
+    flight_sw_version = 0
+    modes: ModeTable
+    behaviours: dict[str, Behaviour]
+    """The modes the stub simulates; every other mode of the table is refused."""
+    armable: frozenset[str]
+    initial_mode: str
+    deny_prefix = "Arming denied: "
+    params: tuple[ParamSpec, ...] = ()
+
+    def __init__(self, frame: str):
+        self.frame = frame
+
+    # identity ---------------------------------------------------------------------------
+    def mav_type(self) -> int:
+        return ml.MAV_TYPE_GROUND_ROVER if self.frame == "rover" else ml.MAV_TYPE_QUADROTOR
+
+    def capabilities(self) -> int:
+        caps = (ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | ml.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | ml.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | ml.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | ml.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+        if self.param_bytewise:
+            caps |= ml.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+        else:
+            caps |= ml.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        return caps
+
+    def base_mode(self, v: StubVehicle) -> int:
+        flags = (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+                 | MAV_MODE_FLAG_GUIDED_ENABLED)
+        if v.behaviour in (Behaviour.EXTERNAL, Behaviour.TAKEOFF, Behaviour.LAND):
+            flags |= MAV_MODE_FLAG_AUTO_ENABLED
+        if v.armed:
+            flags |= MAV_MODE_FLAG_SAFETY_ARMED
+        return flags
+
+    def streams_at_start(self, rate_hz: float) -> dict[int, float]:
+        """Message id -> interval (s) of the streams running before any client asks."""
+        return {}
+
+    # modes -----------------------------------------------------------------------------
+    def mode_from_command(self, param1: float, param2: float, param3: float) -> int | None:
+        """``custom_mode`` asked for by MAV_CMD_DO_SET_MODE, ``None`` if malformed."""
+        raise NotImplementedError
+
+    def mode_refusal(self, v: StubVehicle, name: str) -> str | None:
+        """Why the vehicle may not enter mode ``name`` now (already known to be simulated)."""
+        if v.booting:
+            return f"{name} denied: {v.boot_reason()}"
+        return None
+
+    def arm_refusal(self, v: StubVehicle) -> str | None:
+        if v.booting:
+            return self.deny_prefix + v.boot_reason()
+        if v.mode not in self.armable:
+            return self.deny_prefix + f"cannot arm in {v.mode}"
+        return None
+
+    def disarm_refusal(self, v: StubVehicle) -> str | None:
+        if v.in_air:
+            return "Disarming denied: not landed"
+        return None
+
+    # takeoff and landing ------------------------------------------------------------------
+    def takeoff(self, v: StubVehicle, params: tuple[float, ...]) -> str | None:
+        """Carry out MAV_CMD_NAV_TAKEOFF; the refusal reason, or ``None`` when accepted."""
+        raise NotImplementedError
+
+    def land(self, v: StubVehicle) -> str | None:
+        """Carry out MAV_CMD_NAV_LAND."""
+        if self.modes.land is None:
+            return "Land denied: a rover cannot land"
+        why = self.mode_refusal(v, self.modes.land)
+        if why is None:
+            v.set_mode(self.modes.land)
+        return why
+
+    def land_speed_m_s(self, v: StubVehicle) -> float:
+        raise NotImplementedError
+
+    # setpoints -----------------------------------------------------------------------------
+    def accepts_setpoints(self, v: StubVehicle) -> bool:
+        """Whether a setpoint received now is kept (PX4 keeps them in any mode)."""
+        return True
+
+    def check_setpoint_loss(self, v: StubVehicle) -> None:
+        """Called every physics step: react to a setpoint stream that stopped."""
+
+    def auto_disarm_delay_s(self, v: StubVehicle) -> float | None:
+        """How long the vehicle stays armed on the ground before disarming itself."""
+        return None
+
+    def request_data_stream(self, v: StubVehicle, stream_id: int, rate_hz: float,
+                            start: bool) -> bool:
+        """REQUEST_DATA_STREAM; ``False`` when the flavour ignores it."""
+        return False
+
+
+class Px4Flavour(Flavour):
+    """PX4 v1.14-like (multirotor and rover).
+
+    - Boots in POSCTL. Arming in POSCTL, AUTO.LOITER, AUTO.TAKEOFF or OFFBOARD (with a live
+      setpoint stream); a multirotor disarms itself when not taken off within
+      COM_DISARM_PRFLT (10 s) and COM_DISARM_LAND (2 s) after touching down.
+    - OFFBOARD is refused until setpoints have streamed for 1 s with no gap over 0.5 s
+      (real PX4 is more lenient; a client that satisfies the stub satisfies PX4). Armed in
+      OFFBOARD, a gap over COM_OF_LOSS_T (1 s) switches to the COM_OBL_RC_ACT mode
+      (stub default 5 = Hold; 4 = Land, 0 = Position) with a STATUSTEXT.
+    - NAV_TAKEOFF: ``param7`` is the AMSL altitude; NaN (MAVSDK) or less than 1 m above
+      home means MIS_TAKEOFF_ALT. The vehicle enters AUTO.TAKEOFF and AUTO.LOITER on
+      arrival. NAV_LAND enters AUTO.LAND (MPC_LAND_SPEED).
+    - Streams run from start; integer parameters are encoded bytewise.
+    """
+
+    name = "px4"
+    autopilot_type = ml.MAV_AUTOPILOT_PX4
+    param_bytewise = True
+    ports = PX4_PORTS
+    flight_sw_version = (1 << 24) | (14 << 16) | (0 << 8) | ml.FIRMWARE_VERSION_TYPE_OFFICIAL
+    initial_mode = "POSCTL"
+    prestream_s = 1.0
+    """How long setpoints must have streamed before OFFBOARD is accepted, s."""
+    max_gap_s = 0.5
+    """Largest gap that still counts as a stream (2 Hz), s."""
+    params = (
+        ParamSpec("COM_OF_LOSS_T", 1.0, _REAL32, 0.0, 60.0,
+                  doc="Offboard loss timeout, s"),
+        ParamSpec("COM_OBL_RC_ACT", 5, _INT32, 0, 7, allowed=(0, 4, 5),
+                  doc="Offboard loss action: 0 Position, 4 Land, 5 Hold"),
+        ParamSpec("COM_DISARM_PRFLT", 10.0, _REAL32, -1.0, 20.0,
+                  doc="Auto-disarm when not taken off, s (< 0: never)"),
+        ParamSpec("COM_DISARM_LAND", 2.0, _REAL32, -1.0, 20.0,
+                  doc="Auto-disarm after landing, s (< 0: never)"),
+        ParamSpec("MIS_TAKEOFF_ALT", 2.5, _REAL32, 0.0, 80.0, doc="Takeoff altitude, m"),
+        ParamSpec("MPC_LAND_SPEED", 0.7, _REAL32, 0.1, 5.0, doc="Landing speed, m/s"),
+    )
+
+    def __init__(self, frame: str):
+        super().__init__(frame)
+        self.modes = PX4_ROVER if frame == "rover" else PX4_MULTIROTOR
+        self.behaviours = {
+            "POSCTL": Behaviour.HOLD, "AUTO.LOITER": Behaviour.HOLD,
+            "OFFBOARD": Behaviour.EXTERNAL,
+        }
+        if frame != "rover":
+            self.behaviours |= {"AUTO.TAKEOFF": Behaviour.TAKEOFF, "AUTO.LAND": Behaviour.LAND}
+        self.armable = frozenset({"POSCTL", "AUTO.LOITER", "AUTO.TAKEOFF", "OFFBOARD"})
+
+    def streams_at_start(self, rate_hz: float) -> dict[int, float]:
+        fast = 1.0 / rate_hz
+        return {
+            ml.MAVLINK_MSG_ID_SYS_STATUS: 1.0, ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+            ml.MAVLINK_MSG_ID_HOME_POSITION: 2.0,
+            ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED: fast, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: fast,
+            ml.MAVLINK_MSG_ID_ATTITUDE: fast,
+        }
+
+    def mode_from_command(self, param1, param2, param3):
+        if not all(math.isfinite(p) for p in (param1, param2, param3)):
+            return None
+        if not int(param1) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        main, sub = int(param2), int(param3)
+        if not (0 <= main <= 255 and 0 <= sub <= 255):
+            return None
+        return px4_custom_mode(main, sub)
+
+    def stream_live(self, v: StubVehicle) -> bool:
+        return v.last_setpoint_t is not None and v.t - v.last_setpoint_t <= self.max_gap_s
+
+    def stream_established(self, v: StubVehicle) -> bool:
+        return self.stream_live(v) and v.t - v.stream_start_t >= self.prestream_s - 1e-9
+
+    def mode_refusal(self, v, name):
+        why = super().mode_refusal(v, name)
+        if why is None and self.behaviours[name] is Behaviour.EXTERNAL \
+                and not self.stream_established(v):
+            why = f"Offboard denied: no setpoint stream for {self.prestream_s:g} s"
+        return why
+
+    def arm_refusal(self, v):
+        why = super().arm_refusal(v)
+        if why is None and self.behaviours[v.mode] is Behaviour.EXTERNAL \
+                and not self.stream_live(v):
+            why = self.deny_prefix + "no offboard setpoint stream"
+        return why
+
+    def takeoff(self, v, params):
+        if self.frame == "rover":
+            return "Takeoff denied: a rover cannot take off"
+        if not v.armed:
+            return "Takeoff denied: disarmed"
+        if v.in_air:
+            return "Takeoff denied: already flying"
+        why = self.mode_refusal(v, "AUTO.TAKEOFF")
+        if why is not None:
+            return why
+        alt = v.param("MIS_TAKEOFF_ALT")
+        amsl = params[6]
+        if math.isfinite(amsl) and amsl - v.home.alt_m >= 1.0:
+            alt = amsl - v.home.alt_m
+        v.set_mode("AUTO.TAKEOFF", takeoff_alt_m=alt)
+        return None
+
+    def land_speed_m_s(self, v):
+        return v.param("MPC_LAND_SPEED")
+
+    def check_setpoint_loss(self, v):
+        if v.armed and v.behaviour is Behaviour.EXTERNAL and v.last_setpoint_t is not None \
+                and v.t - v.last_setpoint_t > v.param("COM_OF_LOSS_T"):
+            action = int(v.param("COM_OBL_RC_ACT"))
+            target = {0: "POSCTL", 4: "AUTO.LAND", 5: "AUTO.LOITER"}.get(action, "AUTO.LOITER")
+            if target not in self.behaviours:
+                target = "AUTO.LOITER"
+            v.failsafe(target, f"Failsafe: offboard lost, switching to {target}")
+
+    def auto_disarm_delay_s(self, v):
+        if self.frame == "rover":
+            return None
+        delay = v.param("COM_DISARM_LAND" if v.has_flown else "COM_DISARM_PRFLT")
+        return None if delay < 0 else delay
+
+
+class StubFlavour(Px4Flavour):
+    """The ``stub`` autopilot: the PX4 rule set and protocol, unchanged.
+
+    It reports itself as PX4 in HEARTBEAT so that MAVSDK, QGroundControl and the runtime's
+    PX4 strategy drive it as they drive PX4; only the AUTOPILOT_VERSION vendor id differs.
+    """
+
+    name = "stub"
+
+
+class _ArduPilotFlavour(Flavour):
+    """ArduPilot 4.5-like behaviour shared by Copter and Rover.
+
+    - Nothing but HEARTBEAT (and TIMESYNC and replies) is sent until a client asks with
+      SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM (POSITION: GLOBAL_POSITION_INT and
+      LOCAL_POSITION_NED; EXTRA1: ATTITUDE; EXTENDED_STATUS: SYS_STATUS and
+      EXTENDED_SYS_STATE; ALL: every one).
+    - Setpoints are only taken in GUIDED (others are counted and dropped). When velocity,
+      acceleration or attitude setpoints stop for GUID_TIMEOUT (3 s) the vehicle stops
+      and holds where it is, staying in GUIDED; position targets do not time out.
+    - Parameters use the C-cast encoding.
+    """
+
+    autopilot_type = ml.MAV_AUTOPILOT_ARDUPILOTMEGA
+    param_bytewise = False
+    ports = ARDUPILOT_PORTS
+    flight_sw_version = (4 << 24) | (5 << 16) | (0 << 8) | ml.FIRMWARE_VERSION_TYPE_OFFICIAL
+    deny_prefix = "PreArm: "
+
+    def mode_from_command(self, param1, param2, param3):
+        if not all(math.isfinite(p) for p in (param1, param2)):
+            return None
+        if not int(param1) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        mode = int(param2)
+        return mode if 0 <= mode <= 255 else None
+
+    def base_mode(self, v):
+        return super().base_mode(v) | MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+
+    def accepts_setpoints(self, v):
+        return v.behaviour is Behaviour.EXTERNAL
+
+    def check_setpoint_loss(self, v):
+        sp = v.target
+        if v.behaviour is Behaviour.EXTERNAL and sp is not None and sp.times_out \
+                and v.t - sp.t > v.param("GUID_TIMEOUT"):
+            v.stop_here("Guided: setpoint timeout, stopping")
+
+    def request_data_stream(self, v, stream_id, rate_hz, start):
+        groups = {
+            ml.MAV_DATA_STREAM_EXTENDED_STATUS: (ml.MAVLINK_MSG_ID_SYS_STATUS,
+                                                 ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+            ml.MAV_DATA_STREAM_POSITION: (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                          ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+            ml.MAV_DATA_STREAM_EXTRA1: (ml.MAVLINK_MSG_ID_ATTITUDE,),
+        }
+        if stream_id == ml.MAV_DATA_STREAM_ALL:
+            ids = tuple(i for g in groups.values() for i in g)
+        else:
+            ids = groups.get(stream_id, ())
+        for mid in ids:
+            v.set_stream(mid, 1.0 / rate_hz if start and rate_hz > 0 else 0.0)
+        return True
+
+
+class ArduCopterFlavour(_ArduPilotFlavour):
+    """ArduCopter: boots in STABILIZE; GUIDED, LOITER, LAND, BRAKE simulated (STABILIZE
+    holds, as a copter with centred sticks and no pilot would be kept by the stub).
+
+    - Arming is refused in LAND and BRAKE; armed and not taken off within DISARM_DELAY
+      (10 s), or landed, the copter disarms itself.
+    - NAV_TAKEOFF only in GUIDED and armed: ``param7`` is the altitude above home (m); the
+      copter climbs and stays in GUIDED holding that point.
+    - NAV_LAND enters LAND (LAND_SPEED, cm/s); after touchdown it disarms at once.
+    """
+
+    name = "ardupilot"
+    initial_mode = "STABILIZE"
+    params = (
+        ParamSpec("GUID_TIMEOUT", 3.0, _REAL32, 0.1, 5.0, doc="Guided mode timeout, s"),
+        ParamSpec("DISARM_DELAY", 10, _INT8, 0, 127, doc="Auto-disarm delay, s (0: never)"),
+        ParamSpec("LAND_SPEED", 50, _INT16, 30, 200, doc="Landing speed, cm/s"),
+    )
+
+    def __init__(self, frame: str):
+        super().__init__(frame)
+        self.modes = ARDUCOPTER
+        self.behaviours = {
+            "STABILIZE": Behaviour.HOLD, "LOITER": Behaviour.HOLD, "BRAKE": Behaviour.HOLD,
+            "GUIDED": Behaviour.EXTERNAL, "LAND": Behaviour.LAND,
+        }
+        self.armable = frozenset({"STABILIZE", "LOITER", "GUIDED"})
+
+    def takeoff(self, v, params):
+        if not v.armed:
+            return "Takeoff denied: motors not armed"
+        if v.behaviour is not Behaviour.EXTERNAL:
+            return "Takeoff denied: not in GUIDED"
+        if v.in_air:
+            return "Takeoff denied: already flying"
+        alt = params[6]
+        if not (math.isfinite(alt) and alt > 0):
+            return "Takeoff denied: param7 must be > 0 m"
+        v.guided_takeoff(alt)
+        return None
+
+    def land_speed_m_s(self, v):
+        return v.param("LAND_SPEED") / 100.0
+
+    def auto_disarm_delay_s(self, v):
+        if v.has_flown and v.behaviour is Behaviour.LAND:
+            return 0.0
+        delay = v.param("DISARM_DELAY")
+        return None if delay <= 0 else delay
+
+
+class ArduRoverFlavour(_ArduPilotFlavour):
+    """ArduRover: boots in MANUAL (stopped: no pilot input); HOLD, LOITER, GUIDED simulated.
+
+    Takeoff and landing are refused; GUID_TIMEOUT is exposed although Rover's timeout is
+    fixed at 3 s upstream; no auto-disarm.
+    """
+
+    name = "ardupilot"
+    initial_mode = "MANUAL"
+    params = (
+        ParamSpec("GUID_TIMEOUT", 3.0, _REAL32, 0.1, 5.0, doc="Guided setpoint timeout, s"),
+    )
+
+    def __init__(self, frame: str):
+        super().__init__(frame)
+        self.modes = ARDUROVER
+        self.behaviours = {
+            "MANUAL": Behaviour.HOLD, "HOLD": Behaviour.HOLD, "LOITER": Behaviour.HOLD,
+            "GUIDED": Behaviour.EXTERNAL,
+        }
+        self.armable = frozenset(self.behaviours)
+
+    def takeoff(self, v, params):
+        return "Takeoff denied: a rover cannot take off"
+
+    def land_speed_m_s(self, v):
+        return 0.5
+
+
+def flavour_for(autopilot: str, frame: str) -> Flavour:
+    """The flavour of a profile's ``autopilot`` and ``frame``."""
+    if autopilot == "px4":
+        return Px4Flavour(frame)
+    if autopilot == "stub":
+        return StubFlavour(frame)
+    if autopilot == "ardupilot":
+        return ArduRoverFlavour(frame) if frame == "rover" else ArduCopterFlavour(frame)
+    raise ValueError(f"unknown autopilot {autopilot!r}")

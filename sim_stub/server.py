@@ -1,0 +1,312 @@
+"""UDP endpoints for stub vehicles: many vehicles on one asyncio loop.
+
+Each vehicle gets its own UDP socket (bound to its *local* address) and a
+:class:`gfmav.mavlink.codec.Codec`; nothing here is a pymavlink connection. Every message
+the vehicle emits goes to its *remote* address (where a client listens, e.g.
+``udpin:0.0.0.0:14540``) and to every address that sent it something in the last
+:data:`PEER_TTL_S` seconds, so commands are answered where they came from (as PX4 does).
+
+Time comes from a :class:`sim_stub.clock.Clock`. :meth:`StubServer.run` drives the
+vehicles from a real-time clock (``speedup`` times faster), catching up missed physics
+steps up to one simulated second, or in ``lockstep`` advancing exactly one tick of
+simulated time per tick, so that a slow machine slows simulated time down instead of
+skipping it. Without :meth:`run`, :meth:`StubServer.step` advances a
+:class:`~sim_stub.clock.ManualClock` by whole physics steps (tests, deterministic runs).
+:class:`StubThread` runs a server on a loop in a background thread for synchronous callers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from gfmav.errors import LinkError
+from gfmav.mavlink.codec import Codec
+from sim_stub.clock import Clock, ManualClock, RealTimeClock
+from sim_stub.vehicle import StubVehicle
+
+__all__ = ["VehicleEndpoint", "StubServer", "StubThread", "PEER_TTL_S", "EndpointInfo"]
+
+PEER_TTL_S = 10.0
+"""A client that sent nothing for this long (real seconds) gets no more messages."""
+_MAX_PEERS = 8
+
+
+@dataclass(frozen=True)
+class EndpointInfo:
+    """Where one stub vehicle listens and streams."""
+
+    name: str
+    system_id: int
+    autopilot: str
+    local: tuple[str, int]
+    remote: tuple[str, int]
+
+    def describe(self) -> str:
+        lh, lp = self.local
+        rh, rp = self.remote
+        return (f"stub {self.name!r} sysid {self.system_id} ({self.autopilot}): listening on "
+                f"udp {lh}:{lp}, streaming to {rh}:{rp} - connect with udpin:0.0.0.0:{rp} "
+                f"(MAVSDK udpin://0.0.0.0:{rp})")
+
+
+class VehicleEndpoint(asyncio.DatagramProtocol):
+    """The datagram protocol of one vehicle: decode, hand to the vehicle, send its outbox."""
+
+    def __init__(self, vehicle: StubVehicle, remote: tuple[str, int],
+                 local: tuple[str, int] = ("127.0.0.1", 0)):
+        self.vehicle = vehicle
+        self.codec = Codec(vehicle.system_id, 1)
+        self.remote = (remote[0], int(remote[1]))
+        self.local = (local[0], int(local[1]))
+        self.transport = None
+        self._peers: dict[tuple, float] = {}
+        self._time = None
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        self._time = asyncio.get_running_loop().time
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        if self.transport is None:
+            return self.local
+        return self.transport.get_extra_info("sockname")[:2]
+
+    def info(self) -> EndpointInfo:
+        v = self.vehicle
+        return EndpointInfo(v.name, v.system_id, v.flavour.name, self.local_address, self.remote)
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        c = self.vehicle.counters
+        decoded = self.codec.decode(data)
+        c.rx_bad_frames += decoded.bad_frames
+        c.rx_unknown_id += len(decoded.unknown)
+        c.rx_truncated += decoded.truncated > 0
+        if addr[:2] != self.remote and (decoded.messages or addr in self._peers):
+            self._peers[addr] = self._time()
+            if len(self._peers) > _MAX_PEERS:
+                del self._peers[min(self._peers, key=self._peers.get)]
+        for msg in decoded.messages:
+            self.vehicle.handle(msg)
+        self.flush()
+
+    def error_received(self, exc) -> None:
+        self.vehicle.counters.tx_errors += 1
+
+    def flush(self) -> None:
+        """Encode and send everything the vehicle queued."""
+        msgs = self.vehicle.drain()
+        if not msgs or self.transport is None or self.transport.is_closing():
+            return
+        now = self._time()
+        stale = [a for a, t in self._peers.items() if now - t > PEER_TTL_S]
+        for a in stale:
+            del self._peers[a]
+        targets = [self.remote, *self._peers]
+        for msg in msgs:
+            try:
+                buf = self.codec.encode(msg)
+            except Exception:  # a field out of its wire range: drop that message only
+                self.vehicle.counters.tx_errors += 1
+                continue
+            for addr in targets:
+                try:
+                    self.transport.sendto(buf, addr)
+                except OSError:
+                    self.vehicle.counters.tx_errors += 1
+
+
+class StubServer:
+    """Stub vehicles sharing one asyncio loop and one clock.
+
+    Parameters
+    ----------
+    clock : Clock, optional
+        Default: a :class:`RealTimeClock` with ``speedup``, or a :class:`ManualClock`
+        with ``lockstep``.
+    speedup : float
+        Simulated seconds per real second in :meth:`run`.
+    lockstep : bool
+        :meth:`run` advances simulated time by exactly one tick per tick (never skips).
+    """
+
+    def __init__(self, clock: Clock | None = None, *, speedup: float = 1.0, lockstep: bool = False,
+                 tick_s: float = 0.01):
+        if clock is None:
+            clock = ManualClock() if lockstep else RealTimeClock(speedup)
+        self.clock = clock
+        self.speedup = float(speedup)
+        self.lockstep = lockstep
+        self.tick_s = float(tick_s)
+        """Real seconds between two ticks of :meth:`run`."""
+        self.endpoints: list[VehicleEndpoint] = []
+        self._wrappers: dict[int, Callable] = {}
+        self.overruns = 0
+        """Times :meth:`run` gave up simulated time it could not catch up with."""
+        self._running = False
+
+    def add(self, vehicle: StubVehicle, remote: tuple[str, int],
+            local: tuple[str, int] = ("127.0.0.1", 0),
+            link: Callable[[asyncio.DatagramProtocol], asyncio.DatagramProtocol] | None = None,
+            ) -> VehicleEndpoint:
+        """Register a vehicle; ``link`` wraps its protocol (e.g. a
+        :class:`sim_stub.faults.LossyLink`)."""
+        ep = VehicleEndpoint(vehicle, remote, local)
+        self.endpoints.append(ep)
+        if link is not None:
+            self._wrappers[id(ep)] = link
+        return ep
+
+    @property
+    def vehicles(self) -> list[StubVehicle]:
+        return [ep.vehicle for ep in self.endpoints]
+
+    async def start(self) -> list[EndpointInfo]:
+        """Bind every endpoint; :class:`LinkError` (one line) when an address is taken."""
+        loop = asyncio.get_running_loop()
+        for ep in self.endpoints:
+            if ep.transport is not None:
+                continue
+            wrap = self._wrappers.get(id(ep))
+            factory = (lambda ep=ep, wrap=wrap: wrap(ep)) if wrap else (lambda ep=ep: ep)
+            try:
+                await loop.create_datagram_endpoint(factory, local_addr=ep.local)
+            except OSError as e:
+                await self.close()
+                host, port = ep.local
+                raise LinkError(f"cannot listen on udp {host}:{port} for "
+                                f"{ep.vehicle.name!r}: {e.strerror or e}") from None
+        self.advance_to(self.clock.now())
+        return [ep.info() for ep in self.endpoints]
+
+    def advance_to(self, t: float) -> None:
+        """Run every vehicle up to simulated time ``t`` and send what fell due."""
+        for ep in self.endpoints:
+            ep.vehicle.advance_to(t)
+            ep.flush()
+
+    def step(self, n: int = 1) -> float:
+        """Lockstep: advance a :class:`ManualClock` by ``n`` physics steps; the new time."""
+        if not isinstance(self.clock, ManualClock):
+            raise TypeError("step() needs a ManualClock (StubServer(lockstep=True))")
+        dt = self.endpoints[0].vehicle.dt if self.endpoints else 0.01
+        t = self.clock.advance(n * dt)
+        self.advance_to(t)
+        return t
+
+    async def run(self, duration_s: float | None = None) -> None:
+        """Drive the vehicles from the clock until cancelled (or ``duration_s`` real seconds)."""
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        deadline = start
+        self._running = True
+        dt = self.endpoints[0].vehicle.dt if self.endpoints else 0.01
+        try:
+            while self._running:
+                if duration_s is not None and loop.time() - start >= duration_s:
+                    break
+                if self.lockstep:
+                    if isinstance(self.clock, ManualClock):
+                        self.clock.advance(self.tick_s * self.speedup)
+                else:
+                    behind = self.clock.now() - self.endpoints[0].vehicle.t if self.endpoints else 0
+                    if behind > 1.0 and isinstance(self.clock, RealTimeClock):
+                        self.clock.slip(behind - dt)
+                        self.overruns += 1
+                self.advance_to(self.clock.now())
+                deadline += self.tick_s
+                now = loop.time()
+                if deadline < now:
+                    deadline = now
+                await asyncio.sleep(deadline - now)
+        finally:
+            self._running = False
+
+    def stop(self) -> None:
+        self._running = False
+
+    async def close(self) -> None:
+        self._running = False
+        for ep in self.endpoints:
+            if ep.transport is not None:
+                ep.transport.close()
+        await asyncio.sleep(0)
+
+
+class StubThread:
+    """A :class:`StubServer` on its own event loop in a daemon thread.
+
+    For synchronous callers (tests, benchmarks, notebooks)::
+
+        server = StubServer(clock=ManualClock())
+        server.add(vehicle, remote=("127.0.0.1", port))
+        with StubThread(server) as stub:   # binds; runs the clock unless it is manual
+            stub.step(100)                 # one simulated second at 100 Hz
+            stub.call(lambda: server.vehicles[0].mode)
+    """
+
+    def __init__(self, server: StubServer, run: bool | None = None):
+        self.server = server
+        if run is None:
+            # A ManualClock without lockstep is stepped by the caller only.
+            run = server.lockstep or not isinstance(server.clock, ManualClock)
+        self._run = run
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, daemon=True,
+                                        name="sim_stub")
+        self._task = None
+        self.infos: list[EndpointInfo] = []
+
+    def __enter__(self) -> StubThread:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def start(self) -> list[EndpointInfo]:
+        self._thread.start()
+        try:
+            self.infos = self.submit(self.server.start()).result(timeout=10)
+        except BaseException:
+            self._stop_loop()
+            raise
+        if self._run:
+            self._task = asyncio.run_coroutine_threadsafe(self.server.run(), self.loop)
+        return self.infos
+
+    def submit(self, coro) -> concurrent.futures.Future:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop)
+
+    def call(self, fn: Callable, *args, timeout: float = 10.0):
+        """Run ``fn(*args)`` on the server's loop and return its result."""
+        async def _call():
+            return fn(*args)
+        return self.submit(_call()).result(timeout=timeout)
+
+    def step(self, n: int = 1) -> float:
+        return self.call(self.server.step, n)
+
+    def close(self) -> None:
+        if not self._thread.is_alive():
+            return
+        self.server.stop()
+        if self._task is not None:
+            try:
+                self._task.result(timeout=5)
+            except Exception:
+                pass
+        try:
+            self.submit(self.server.close()).result(timeout=5)
+        finally:
+            self._stop_loop()
+
+    def _stop_loop(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(timeout=5)
+        if not self.loop.is_running():
+            self.loop.close()

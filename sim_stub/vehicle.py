@@ -1,0 +1,892 @@
+"""The stub vehicle as a pure state machine: MAVLink messages in, MAVLink messages out.
+
+No sockets, no clock, no asyncio. :meth:`StubVehicle.handle` takes one decoded message
+(pymavlink objects are plain data here) and queues the replies; :meth:`StubVehicle.advance`
+moves simulated time on in fixed physics steps and queues the telemetry that falls due;
+:meth:`StubVehicle.drain` hands the queued messages to whoever sends them.
+
+Dynamics (SPEC §4)
+------------------
+The horizontal state ``x`` is the profile's, in the mission frame (``C x`` = mission-frame
+north/east), and follows ``x' = A x + B u`` exactly: ``u`` is held over each physics step
+(default 100 Hz) and the step is the zero-order-hold map of :func:`gfmav.core.dynamics.zoh`.
+``u`` is
+
+- the setpoint field named by the profile's input when the setpoint carries it and no
+  position (velocity profile: ``vx, vy``; acceleration profile: ``afx, afy``; attitude
+  profile: SET_ATTITUDE_TARGET's ``[tilt_n, tilt_e] = [-pitch, roll]``);
+- otherwise the output of the *tracker*, which inverts the model's output dynamics. For a
+  relative-degree-2 output (``C B = 0``, every shipped profile) it asks for the output
+  acceleration ``a = a_ff + kv (v_ref - y')`` with ``v_ref = v_ff + kp (p_sp - y)``
+  (speed-limited) and solves ``C A^2 x + C A B u = a`` for ``u``; for relative degree 1 it
+  solves ``C A x + C B u = v_ref``. ``kp = tracker_kp``, ``kv = tracker_kv`` of the
+  profile's ``[stub]`` table; terms whose setpoint field is absent are dropped. The loop on
+  the output is ``e'' + kv e' + kv kp e = 0`` (defaults 1 and 2: natural frequency
+  ``sqrt 2`` rad/s, damping 0.71). Attitude setpoints on a non-attitude profile enter as
+  ``a_ff = g tan(tilt)``. Holding, takeoff and landing track the point where they began.
+
+The altitude is not part of the model: it follows its target with a first-order lag
+(``alt_tau_s``), rate-limited to ``limits.climb_m_s``; targets come from takeoff, landing
+(at the flavour's landing speed), position ``z`` (``alt = -z``) or velocity ``vz``
+(integrated). A multirotor moves horizontally only when armed and above 0.1 m; a rover
+whenever armed. Setpoint fields beyond the profile's limits are clamped, counted and
+reported by STATUSTEXT (at most one every 2 s per kind); NaN/inf setpoints are refused.
+
+Frames: LOCAL_POSITION_NED is relative to the vehicle's home (where it was switched on:
+``C x0``); GLOBAL_POSITION_INT is the mission-frame position converted around the
+mission origin with :class:`gfmav.mavlink.geo.LocalTangentPlane`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from gfmav.core.dynamics import zoh
+from gfmav.errors import ConfigError
+from gfmav.mavlink.codec import (
+    AttitudeTargetMask,
+    euler_from_quaternion,
+    param_from_wire,
+    param_to_wire,
+    position_target_fields,
+    quaternion_from_euler,
+    tilt_from_quaternion,
+)
+from gfmav.mavlink.codec import mavlink2 as ml
+from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
+from gfmav.vehicle import GRAVITY_M_S2, VehicleProfile
+from sim_stub.flavours import FORCE_MAGIC, STREAMABLE, Behaviour, Flavour, flavour_for
+
+__all__ = ["StubVehicle", "Counters", "Setpoint", "DEFAULT_ORIGIN", "AIR_M"]
+
+DEFAULT_ORIGIN = GeoPoint(47.397742, 8.545594, 488.0)
+"""PX4 SITL's default home (Zurich), used when neither mission nor CLI gives an origin."""
+AIR_M = 0.1
+"""Above this altitude a multirotor is in the air, m."""
+
+_STATUSTEXT_MIN_INTERVAL_S = 2.0
+_ACK = ml.MAV_RESULT_ACCEPTED
+_DENIED = ml.MAV_RESULT_DENIED
+_UNSUPPORTED = ml.MAV_RESULT_UNSUPPORTED
+_FAILED = ml.MAV_RESULT_FAILED
+
+
+@dataclass
+class Counters:
+    """What the vehicle has seen and done; every refusal and oddity is counted here."""
+
+    rx_messages: int = 0
+    rx_bad_frames: int = 0
+    """Garbage bytes, bad CRC, bad length (counted by the transport's codec)."""
+    rx_truncated: int = 0
+    """Datagrams ending in an unfinished frame."""
+    rx_unknown_id: int = 0
+    rx_other_target: int = 0
+    """Messages addressed to another system or component."""
+    rx_ignored: int = 0
+    """Well-formed messages the stub does not act on."""
+    rx_invalid: int = 0
+    """Messages with values the stub refuses (NaN, out of range, unknown parameter)."""
+    setpoints: int = 0
+    setpoints_clamped: int = 0
+    setpoints_rejected: int = 0
+    """Non-finite values, unsupported frame or type mask."""
+    setpoints_ignored: int = 0
+    """Well-formed setpoints the flavour does not take in the current mode."""
+    commands: int = 0
+    commands_denied: int = 0
+    commands_unsupported: int = 0
+    failsafes: int = 0
+    statustexts: int = 0
+    statustexts_suppressed: int = 0
+    tx_messages: int = 0
+    tx_errors: int = 0
+    physics_steps: int = 0
+    nonfinite_state: int = 0
+    """Physics steps discarded because the state would have become NaN/inf."""
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A setpoint in the mission frame, as the physics step uses it."""
+
+    t: float
+    """Simulated time it was received, s."""
+    pos_ne: np.ndarray | None = None
+    """Mission-frame north/east, m."""
+    vel_ne: np.ndarray | None = None
+    acc_ne: np.ndarray | None = None
+    u: np.ndarray | None = None
+    """The profile's input itself, when the setpoint carried it."""
+    alt_m: float | None = None
+    """Altitude above home, m."""
+    climb_m_s: float | None = None
+    """Climb rate (``-vz``), m/s, when the altitude is rate-controlled."""
+    yaw_rad: float | None = None
+    times_out: bool = False
+    """Velocity/acceleration/attitude control (ArduPilot's GUID_TIMEOUT applies)."""
+
+
+class StubVehicle:
+    """One simulated vehicle with its autopilot.
+
+    Parameters
+    ----------
+    profile : VehicleProfile
+        Model, input kind, limits, stub parameters and autopilot flavour.
+    system_id : int
+        MAVLink system id (component id is 1, the autopilot).
+    origin : GeoPoint
+        Geodetic mission origin; the vehicle's home is ``origin`` shifted by ``C x0``.
+    x0 : array, optional
+        Initial state in the mission frame (default zeros).
+    flavour : Flavour, optional
+        Default: from ``profile.autopilot`` and ``profile.frame``.
+    boot_delay_s : float, optional
+        Time before the vehicle is armable (default ``profile.stub.boot_delay_s``).
+    telemetry_rate_hz : float
+        Rate of LOCAL_POSITION_NED, GLOBAL_POSITION_INT and ATTITUDE for flavours that
+        stream from start.
+    physics_rate_hz : float
+        Fixed rate of the physics step.
+    """
+
+    def __init__(self, profile: VehicleProfile, *, system_id: int = 1,
+                 origin: GeoPoint = DEFAULT_ORIGIN, x0=None, flavour: Flavour | None = None,
+                 boot_delay_s: float | None = None, telemetry_rate_hz: float = 10.0,
+                 physics_rate_hz: float = 100.0, name: str | None = None):
+        if not 1 <= int(system_id) <= 255:
+            raise ConfigError(f"system id must be 1..255, got {system_id}")
+        if not (telemetry_rate_hz > 0 and physics_rate_hz > 0):
+            raise ConfigError("telemetry and physics rates must be > 0 Hz")
+        self.profile = profile
+        self.name = name or profile.name
+        self.system_id = int(system_id)
+        self.flavour = flavour or flavour_for(profile.autopilot, profile.frame)
+        self.dt = 1.0 / float(physics_rate_hz)
+        self.boot_delay_s = (profile.stub.boot_delay_s if boot_delay_s is None
+                             else float(boot_delay_s))
+        self.counters = Counters()
+        self._prepare_model(profile)
+
+        n = profile.model.n
+        x = np.zeros(n) if x0 is None else np.array(x0, dtype=float).reshape(-1)
+        if x.shape != (n,) or not np.all(np.isfinite(x)):
+            raise ConfigError(f"{self.name}: x0 must be {n} finite numbers, got {x0!r}")
+        self.x = x
+        self.u = np.zeros(2)
+        self.home_ne = self._C @ x
+        self.plane = LocalTangentPlane(origin)
+        lat, lon, _ = self.plane.to_geodetic(self.home_ne[0], self.home_ne[1], 0.0)
+        self.home = GeoPoint(float(lat), float(lon), origin.alt_m)
+
+        self.steps = 0
+        self.t = 0.0
+        self._t_requested = 0.0
+        self.alt_m = 0.0
+        self.alt_target_m = 0.0
+        self.alt_rate_m_s = 0.0
+        self.yaw_rad = 0.0
+        self.armed = False
+        self.has_flown = False
+        self.ground_since: float | None = None
+        self.takeoff_alt_m = 0.0
+        self.hold_ne = self.home_ne.copy()
+        self.target: Setpoint | None = None
+        self.last_setpoint_t: float | None = None
+        self.stream_start_t = 0.0
+        self.mode = self.flavour.initial_mode
+        self.behaviour = self.flavour.behaviours[self.mode]
+
+        self.params = {p.name: float(p.default) for p in self.flavour.params}
+        self._param_specs = {p.name: p for p in self.flavour.params}
+        self.streams: dict[int, float] = {}
+        self._next_due: dict[int, float] = {}
+        self.set_stream(ml.MAVLINK_MSG_ID_HEARTBEAT, 1.0)
+        for mid, interval in self.flavour.streams_at_start(telemetry_rate_hz).items():
+            self.set_stream(mid, interval)
+        self._last_text_t: dict[str, float] = {}
+        self.outbox: list = []
+        self._after_ack: list = []
+
+    # model -------------------------------------------------------------------------------
+    def _prepare_model(self, profile: VehicleProfile) -> None:
+        A, B, C = profile.model.A, profile.model.B, profile.model.C
+        self._A, self._B, self._C = A, B, C
+        self._Ad, self._Bd = zoh(A, B, self.dt)
+        self._CA = C @ A
+        self._CB = C @ B
+        self._CAA = C @ A @ A
+        CAB = C @ A @ B
+        scale = max(1.0, float(np.abs(B).max()))
+        if np.linalg.matrix_rank(self._CB, tol=1e-9 * scale) == 2:
+            self._rel_degree = 1
+            self._inv = np.linalg.pinv(self._CB)
+        elif np.abs(self._CB).max() <= 1e-9 * scale and np.linalg.matrix_rank(CAB) == 2:
+            self._rel_degree = 2
+            self._inv = np.linalg.pinv(CAB)
+        else:
+            raise ConfigError(f"{profile.path}: the stub's position tracker needs C B or "
+                              f"(with C B = 0) C A B of rank 2")
+        self._kp = profile.stub.tracker_kp
+        self._kv = profile.stub.tracker_kv
+        self._alt_decay = math.exp(-self.dt / profile.stub.alt_tau_s)
+        self._is_rover = profile.frame == "rover"
+
+    # public state ------------------------------------------------------------------------
+    @property
+    def position_ne_m(self) -> np.ndarray:
+        """Mission-frame north/east, m."""
+        return self._C @ self.x
+
+    @property
+    def local_position_ne_m(self) -> np.ndarray:
+        """North/east relative to home, m (LOCAL_POSITION_NED)."""
+        return self._C @ self.x - self.home_ne
+
+    @property
+    def moving(self) -> bool:
+        return self.armed and (self._is_rover or self.alt_m > AIR_M)
+
+    @property
+    def velocity_ne_m_s(self) -> np.ndarray:
+        if not self.moving:
+            return np.zeros(2)
+        return self._CA @ self.x + self._CB @ self.u
+
+    @property
+    def in_air(self) -> bool:
+        return not self._is_rover and self.alt_m > AIR_M
+
+    @property
+    def booting(self) -> bool:
+        return self.t < self.boot_delay_s
+
+    def boot_reason(self) -> str:
+        return f"EKF not ready ({self.boot_delay_s - self.t:.1f} s)"
+
+    def param(self, name: str) -> float:
+        return self.params[name]
+
+    def drain(self) -> list:
+        """The queued outgoing messages (the queue is emptied)."""
+        out, self.outbox = self.outbox, []
+        self.counters.tx_messages += len(out)
+        return out
+
+    # time --------------------------------------------------------------------------------
+    def advance(self, dt: float) -> None:
+        """Move simulated time on by ``dt`` s (whole physics steps; the rest is carried)."""
+        if not dt >= 0:
+            raise ValueError(f"dt must be >= 0, got {dt!r}")
+        self.advance_to(self._t_requested + dt)
+
+    def advance_to(self, t: float) -> None:
+        """Run every physics step up to simulated time ``t``."""
+        self._t_requested = max(self._t_requested, float(t))
+        target_steps = int(math.floor(self._t_requested / self.dt + 1e-9))
+        while self.steps < target_steps:
+            self._step()
+
+    def _step(self) -> None:
+        self.flavour.check_setpoint_loss(self)
+        h = self.dt
+        self._step_altitude(h)
+        if self.moving:
+            u = self._clamp_u(self._control())
+            x = self._Ad @ self.x + self._Bd @ u
+            if np.all(np.isfinite(x)):
+                self.x, self.u = x, u
+            else:
+                self.counters.nonfinite_state += 1
+        else:
+            self.u = np.zeros(2)
+        self.steps += 1
+        self.t = self.steps * h
+        self.counters.physics_steps += 1
+        self._after_step()
+        self._emit_due()
+
+    def _step_altitude(self, h: float) -> None:
+        if self._is_rover:
+            return
+        old = self.alt_m
+        if not self.armed:
+            self.alt_m = self.alt_target_m = 0.0
+        elif self.behaviour is Behaviour.LAND:
+            self.alt_target_m = 0.0
+            self.alt_m = max(0.0, old - self.flavour.land_speed_m_s(self) * h)
+        else:
+            if self.behaviour is Behaviour.TAKEOFF:
+                self.alt_target_m = self.takeoff_alt_m
+            elif self.behaviour is Behaviour.EXTERNAL and self.target is not None:
+                sp = self.target
+                if sp.alt_m is not None:
+                    self.alt_target_m = sp.alt_m
+                elif sp.climb_m_s is not None:
+                    self.alt_target_m += sp.climb_m_s * h
+            self.alt_target_m = max(0.0, self.alt_target_m)
+            new = self.alt_target_m + (old - self.alt_target_m) * self._alt_decay
+            step = self.profile.limits.climb_m_s * h
+            self.alt_m = max(0.0, min(old + step, max(old - step, new)))
+        self.alt_rate_m_s = (self.alt_m - old) / h
+
+    def _after_step(self) -> None:
+        if self.in_air:
+            self.has_flown = True
+            self.ground_since = None
+        elif self.armed and self.ground_since is None:
+            self.ground_since = self.t
+        if self.behaviour is Behaviour.TAKEOFF and self.armed \
+                and self.alt_m >= 0.95 * self.takeoff_alt_m:
+            self.set_mode(self.flavour.modes.hold)
+        if self.armed and not self.in_air and self.ground_since is not None \
+                and self.alt_target_m <= AIR_M and self.behaviour is not Behaviour.TAKEOFF:
+            delay = self.flavour.auto_disarm_delay_s(self)
+            if delay is not None and self.t - self.ground_since >= delay:
+                self.disarm()
+                self.statustext("Disarmed: landed" if self.has_flown
+                                else "Disarmed: no takeoff after arming", ml.MAV_SEVERITY_INFO)
+
+    # control -----------------------------------------------------------------------------
+    def _hold_setpoint(self) -> Setpoint:
+        return Setpoint(t=self.t, pos_ne=self.hold_ne, vel_ne=np.zeros(2))
+
+    def _control(self) -> np.ndarray:
+        sp = self.target if self.behaviour is Behaviour.EXTERNAL else None
+        if sp is None:
+            sp = self._hold_setpoint()
+        if sp.u is not None:
+            return sp.u
+        return self._track(sp)
+
+    def _track(self, sp: Setpoint) -> np.ndarray:
+        lim = self.profile.limits
+        y = self._C @ self.x
+        v_ff = sp.vel_ne if sp.vel_ne is not None else np.zeros(2)
+        a_ff = sp.acc_ne if sp.acc_ne is not None else np.zeros(2)
+        if self._rel_degree == 1:
+            if sp.pos_ne is not None:
+                v_ref = v_ff + self._kp * (sp.pos_ne - y)
+            elif sp.vel_ne is not None:
+                v_ref = v_ff
+            else:
+                v_ref = self._CA @ self.x + self._CB @ self.u + a_ff * self.dt
+            return self._inv @ (_clip_norm(v_ref, lim.speed_m_s) - self._CA @ self.x)
+        v = self._CA @ self.x
+        if sp.pos_ne is not None:
+            v_ref = _clip_norm(v_ff + self._kp * (sp.pos_ne - y), lim.speed_m_s)
+            a = a_ff + self._kv * (v_ref - v)
+        elif sp.vel_ne is not None:
+            a = a_ff + self._kv * (_clip_norm(v_ff, lim.speed_m_s) - v)
+        else:
+            a = a_ff
+        return self._inv @ (a - self._CAA @ self.x)
+
+    def _clamp_u(self, u: np.ndarray) -> np.ndarray:
+        lim = self.profile.limits
+        kind = self.profile.input
+        if kind == "velocity":
+            return _clip_norm(u, lim.speed_m_s)
+        if kind == "acceleration":
+            return _clip_norm(u, lim.accel_m_s2)
+        return np.clip(u, -lim.tilt_rad, lim.tilt_rad)
+
+    # actions the flavour calls -----------------------------------------------------------
+    def set_mode(self, name: str, takeoff_alt_m: float | None = None) -> None:
+        self.mode = name
+        self.behaviour = self.flavour.behaviours[name]
+        self.hold_ne = self.position_ne_m
+        if self.behaviour is Behaviour.TAKEOFF:
+            self.takeoff_alt_m = (takeoff_alt_m if takeoff_alt_m is not None
+                                  else self.params.get("MIS_TAKEOFF_ALT", 2.5))
+
+    def failsafe(self, mode: str, text: str) -> None:
+        self.counters.failsafes += 1
+        self.set_mode(mode)
+        self.statustext(text, ml.MAV_SEVERITY_WARNING, key="failsafe", min_interval=0.0)
+
+    def stop_here(self, text: str) -> None:
+        self.counters.failsafes += 1
+        self.target = Setpoint(t=self.t, pos_ne=self.position_ne_m, vel_ne=np.zeros(2),
+                               alt_m=self.alt_target_m)
+        self.statustext(text, ml.MAV_SEVERITY_INFO, key="failsafe", min_interval=0.0)
+
+    def guided_takeoff(self, alt_m: float) -> None:
+        self.target = Setpoint(t=self.t, pos_ne=self.position_ne_m, vel_ne=np.zeros(2),
+                               alt_m=float(alt_m))
+
+    def arm(self) -> None:
+        self.armed = True
+        self.has_flown = False
+        self.ground_since = self.t
+        self.hold_ne = self.position_ne_m
+
+    def disarm(self) -> None:
+        self.armed = False
+        self.alt_target_m = 0.0
+
+    def set_stream(self, msg_id: int, interval_s: float) -> None:
+        """Stream ``msg_id`` every ``interval_s`` simulated seconds (0: stop)."""
+        if interval_s > 0:
+            self.streams[msg_id] = max(float(interval_s), self.dt)
+            self._next_due[msg_id] = self.t
+        else:
+            self.streams.pop(msg_id, None)
+            self._next_due.pop(msg_id, None)
+
+    def statustext(self, text: str, severity: int = ml.MAV_SEVERITY_INFO, key: str | None = None,
+                   min_interval: float = _STATUSTEXT_MIN_INTERVAL_S) -> None:
+        """Queue a STATUSTEXT; with ``key``, at most one per ``min_interval`` s of that key."""
+        if key is not None:
+            last = self._last_text_t.get(key)
+            if last is not None and self.t - last < min_interval:
+                self.counters.statustexts_suppressed += 1
+                return
+            self._last_text_t[key] = self.t
+        self.counters.statustexts += 1
+        self.outbox.append(ml.MAVLink_statustext_message(
+            severity, text.encode("ascii", "replace")[:50]))
+
+    # incoming ----------------------------------------------------------------------------
+    def handle(self, msg) -> None:
+        """Act on one decoded message and queue the replies."""
+        self.counters.rx_messages += 1
+        handler = self._HANDLERS.get(msg.get_msgId())
+        if handler is None:
+            self.counters.rx_ignored += 1
+            return
+        target_system = getattr(msg, "target_system", 0)
+        target_component = getattr(msg, "target_component", 0)
+        if target_system not in (0, self.system_id) or target_component not in (0, 1):
+            self.counters.rx_other_target += 1
+            return
+        try:
+            handler(self, msg)
+        except (ValueError, OverflowError, TypeError):
+            # A value the handlers did not foresee (e.g. an absurd float in an int field).
+            self.counters.rx_invalid += 1
+
+    def _on_command_long(self, msg) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                  msg.param7)
+        self._command(msg.command, params, msg)
+
+    def _on_command_int(self, msg) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y),
+                  msg.z)
+        self._command(msg.command, params, msg)
+
+    def _command(self, command: int, params: tuple, msg) -> None:
+        self.counters.commands += 1
+        self._after_ack: list = []
+        handler = self._COMMANDS.get(command)
+        if handler is None:
+            result, text = _UNSUPPORTED, None
+        else:
+            result, text = handler(self, tuple(float(p) for p in params))
+        if result == _UNSUPPORTED:
+            self.counters.commands_unsupported += 1
+        elif result != _ACK:
+            self.counters.commands_denied += 1
+        self.outbox.append(ml.MAVLink_command_ack_message(
+            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        if text:
+            self.statustext(text, ml.MAV_SEVERITY_CRITICAL if result != _ACK
+                            else ml.MAV_SEVERITY_INFO)
+        self.outbox.extend(self._after_ack)
+
+    def _on_set_mode(self, msg) -> None:
+        self.counters.commands += 1
+        if not msg.base_mode & 1:
+            result, text = _DENIED, "Mode denied: custom mode flag not set"
+        else:
+            result, text = self._enter_mode(int(msg.custom_mode))
+        if result != _ACK:
+            self.counters.commands_denied += 1
+        self.outbox.append(ml.MAVLink_command_ack_message(
+            ml.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        if text:
+            self.statustext(text, ml.MAV_SEVERITY_CRITICAL)
+
+    def _enter_mode(self, custom_mode: int) -> tuple[int, str | None]:
+        name = self.flavour.modes.name_of(custom_mode)
+        if name is None:
+            return _DENIED, f"Mode denied: unknown mode {custom_mode:#x}"
+        if name == self.mode:
+            return _ACK, None
+        if name not in self.flavour.behaviours:
+            return _DENIED, f"Mode denied: {name} not simulated"
+        why = self.flavour.mode_refusal(self, name)
+        if why is not None:
+            return _DENIED, why
+        self.set_mode(name)
+        return _ACK, None
+
+    def _on_position_target(self, msg) -> None:
+        if msg.coordinate_frame != ml.MAV_FRAME_LOCAL_NED:
+            return self._reject_setpoint(f"Setpoint refused: frame {msg.coordinate_frame} "
+                                         f"(use LOCAL_NED)", "frame")
+        pt = position_target_fields(msg)
+        if pt.force:
+            return self._reject_setpoint("Setpoint refused: force not supported", "force")
+        if not all(math.isfinite(v) for v in pt.used_values()):
+            return self._reject_setpoint("Setpoint refused: non-finite value", "nan")
+        lim = self.profile.limits
+        clamped = False
+        vel = acc = pos = None
+        if pt.vel_ne is not None:
+            vel, c = _clip_norm_flag(np.array(pt.vel_ne), lim.speed_m_s)
+            clamped |= c
+        if pt.acc_ne is not None:
+            acc, c = _clip_norm_flag(np.array(pt.acc_ne), lim.accel_m_s2)
+            clamped |= c
+        climb = None
+        alt = None
+        if pt.pos_d is not None:
+            alt = -pt.pos_d
+        elif pt.vel_d is not None:
+            climb = -pt.vel_d
+            if abs(climb) > lim.climb_m_s:
+                climb = math.copysign(lim.climb_m_s, climb)
+                clamped = True
+        u = None
+        if pt.pos_ne is not None:
+            pos = np.array(pt.pos_ne) + self.home_ne
+        elif self.profile.input == "velocity" and vel is not None:
+            u = vel
+        elif self.profile.input == "acceleration" and acc is not None:
+            u = acc
+        elif vel is None and acc is None:
+            pos = self.position_ne_m
+        sp = Setpoint(t=self.t, pos_ne=pos, vel_ne=vel, acc_ne=acc, u=u, alt_m=alt,
+                      climb_m_s=climb, yaw_rad=pt.yaw_rad,
+                      times_out=pt.pos_ne is None and (vel is not None or acc is not None))
+        self._take_setpoint(sp, clamped)
+
+    def _on_attitude_target(self, msg) -> None:
+        if msg.type_mask & AttitudeTargetMask.ATTITUDE_IGNORE:
+            return self._reject_setpoint("Setpoint refused: rate-only attitude", "rates")
+        try:
+            tilt = np.array(tilt_from_quaternion(msg.q))
+            _, _, yaw = euler_from_quaternion(msg.q)
+        except ValueError:
+            return self._reject_setpoint("Setpoint refused: non-finite quaternion", "nan")
+        lim = self.profile.limits.tilt_rad
+        clamped = bool(np.any(np.abs(tilt) > lim))
+        tilt = np.clip(tilt, -lim, lim)
+        if self.profile.input == "attitude":
+            sp = Setpoint(t=self.t, u=tilt, yaw_rad=yaw, times_out=True)
+        else:
+            sp = Setpoint(t=self.t, acc_ne=GRAVITY_M_S2 * np.tan(tilt), yaw_rad=yaw,
+                          times_out=True)
+        self._take_setpoint(sp, clamped)
+
+    def _reject_setpoint(self, text: str, key: str) -> None:
+        self.counters.setpoints_rejected += 1
+        self.counters.rx_invalid += 1
+        self.statustext(text, ml.MAV_SEVERITY_WARNING, key="sp-" + key)
+
+    def _take_setpoint(self, sp: Setpoint, clamped: bool) -> None:
+        if not self.flavour.accepts_setpoints(self):
+            self.counters.setpoints_ignored += 1
+            return
+        if clamped:
+            self.counters.setpoints_clamped += 1
+            self.statustext(f"Setpoint clamped to limits "
+                            f"({self.counters.setpoints_clamped} so far)",
+                            ml.MAV_SEVERITY_WARNING, key="clamp")
+        self.counters.setpoints += 1
+        if self.last_setpoint_t is None or self.t - self.last_setpoint_t > 0.5:
+            self.stream_start_t = self.t
+        self.last_setpoint_t = self.t
+        previous = self.target
+        if sp.climb_m_s is not None and (previous is None or previous.climb_m_s is None):
+            self.alt_target_m = self.alt_m
+        if sp.yaw_rad is not None:
+            self.yaw_rad = sp.yaw_rad
+        self.target = sp
+
+    def _on_param_request_list(self, msg) -> None:
+        for i in range(len(self.params)):
+            self.outbox.append(self._param_value(i))
+
+    def _on_param_request_read(self, msg) -> None:
+        names = list(self.params)
+        if 0 <= msg.param_index < len(names):
+            self.outbox.append(self._param_value(msg.param_index))
+        elif msg.param_id in self.params:
+            self.outbox.append(self._param_value(names.index(msg.param_id)))
+        else:
+            self.counters.rx_invalid += 1
+
+    def _on_param_set(self, msg) -> None:
+        spec = self._param_specs.get(msg.param_id)
+        if spec is None:
+            self.counters.rx_invalid += 1
+            self.statustext(f"Parameter {msg.param_id[:16]} unknown", ml.MAV_SEVERITY_WARNING,
+                            key="param")
+            return
+        try:
+            value = float(param_from_wire(msg.param_value, spec.param_type,
+                                          self.flavour.param_bytewise))
+            why = spec.check(value)
+        except (ValueError, OverflowError):
+            why = f"{spec.name}: not a number"
+        if why is None:
+            self.params[spec.name] = value
+        else:
+            self.counters.rx_invalid += 1
+            self.statustext(f"Parameter refused: {why}", ml.MAV_SEVERITY_WARNING)
+        self.outbox.append(self._param_value(list(self.params).index(spec.name)))
+
+    def _param_value(self, index: int):
+        name = list(self.params)[index]
+        spec = self._param_specs[name]
+        wire = param_to_wire(self.params[name], spec.param_type, self.flavour.param_bytewise)
+        return ml.MAVLink_param_value_message(name.encode("ascii"), wire, spec.param_type,
+                                              len(self.params), index)
+
+    def _on_timesync(self, msg) -> None:
+        if msg.tc1 == 0:
+            self.outbox.append(ml.MAVLink_timesync_message(int(self.t * 1e9), msg.ts1))
+
+    def _on_request_data_stream(self, msg) -> None:
+        if not self.flavour.request_data_stream(self, msg.req_stream_id,
+                                                float(msg.req_message_rate), bool(msg.start_stop)):
+            self.counters.rx_ignored += 1
+
+    def _on_mission_request_list(self, msg) -> None:
+        self.outbox.append(ml.MAVLink_mission_count_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
+
+    def _on_heartbeat(self, msg) -> None:
+        pass
+
+    _HANDLERS = {
+        ml.MAVLINK_MSG_ID_HEARTBEAT: _on_heartbeat,
+        ml.MAVLINK_MSG_ID_COMMAND_LONG: _on_command_long,
+        ml.MAVLINK_MSG_ID_COMMAND_INT: _on_command_int,
+        ml.MAVLINK_MSG_ID_SET_MODE: _on_set_mode,
+        ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _on_position_target,
+        ml.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: _on_attitude_target,
+        ml.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: _on_param_request_list,
+        ml.MAVLINK_MSG_ID_PARAM_REQUEST_READ: _on_param_request_read,
+        ml.MAVLINK_MSG_ID_PARAM_SET: _on_param_set,
+        ml.MAVLINK_MSG_ID_TIMESYNC: _on_timesync,
+        ml.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: _on_request_data_stream,
+        ml.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _on_mission_request_list,
+    }
+
+    # commands ----------------------------------------------------------------------------
+    def _cmd_arm_disarm(self, p):
+        force = p[1] == FORCE_MAGIC
+        if p[0] == 1.0:
+            if self.armed:
+                return _ACK, None
+            why = None if force else self.flavour.arm_refusal(self)
+            if why is not None:
+                return _DENIED, why
+            self.arm()
+            return _ACK, None
+        if p[0] == 0.0:
+            if not self.armed:
+                return _ACK, None
+            why = None if force else self.flavour.disarm_refusal(self)
+            if why is not None:
+                return _DENIED, why
+            self.disarm()
+            return _ACK, None
+        return _DENIED, "Arm denied: param1 must be 0 or 1"
+
+    def _cmd_set_mode(self, p):
+        custom = self.flavour.mode_from_command(p[0], p[1], p[2])
+        if custom is None:
+            return _DENIED, "Mode change denied: malformed DO_SET_MODE"
+        return self._enter_mode(custom)
+
+    def _cmd_takeoff(self, p):
+        why = self.flavour.takeoff(self, p)
+        return (_DENIED, why) if why else (_ACK, None)
+
+    def _cmd_land(self, p):
+        why = self.flavour.land(self)
+        return (_DENIED, why) if why else (_ACK, None)
+
+    def _cmd_set_message_interval(self, p):
+        mid, interval_us = p[0], p[1]
+        if not (math.isfinite(mid) and math.isfinite(interval_us)) or int(mid) not in STREAMABLE:
+            return _DENIED, None
+        mid = int(mid)
+        if interval_us < 0:
+            if mid == ml.MAVLINK_MSG_ID_HEARTBEAT:
+                return _DENIED, "Heartbeat cannot be disabled"
+            self.set_stream(mid, 0.0)
+        elif interval_us == 0:
+            default = self.flavour.streams_at_start(10.0).get(mid, 0.0)
+            self.set_stream(mid, 1.0 if mid == ml.MAVLINK_MSG_ID_HEARTBEAT else default)
+        else:
+            self.set_stream(mid, interval_us * 1e-6)
+        return _ACK, None
+
+    def _cmd_get_message_interval(self, p):
+        if not math.isfinite(p[0]):
+            return _DENIED, None
+        mid = int(p[0])
+        interval = self.streams.get(mid)
+        us = -1 if interval is None else int(round(interval * 1e6))
+        self._after_ack.append(ml.MAVLink_message_interval_message(mid, us))
+        return _ACK, None
+
+    def _cmd_request_message(self, p):
+        if not math.isfinite(p[0]):
+            return _DENIED, None
+        mid = int(p[0])
+        build = self._BUILDERS.get(mid)
+        if build is None:
+            return _DENIED, None
+        self._after_ack.append(build(self))
+        return _ACK, None
+
+    def _cmd_autopilot_capabilities(self, p):
+        self._after_ack.append(self._msg_autopilot_version())
+        return _ACK, None
+
+    def _cmd_get_home(self, p):
+        self._after_ack.append(self._msg_home_position())
+        return _ACK, None
+
+    _COMMANDS = {
+        ml.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm_disarm,
+        ml.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
+        ml.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
+        ml.MAV_CMD_NAV_LAND: _cmd_land,
+        ml.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_message_interval,
+        ml.MAV_CMD_GET_MESSAGE_INTERVAL: _cmd_get_message_interval,
+        ml.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
+        ml.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_autopilot_capabilities,
+        ml.MAV_CMD_GET_HOME_POSITION: _cmd_get_home,
+    }
+
+    # telemetry ---------------------------------------------------------------------------
+    def _emit_due(self) -> None:
+        t = self.t + 1e-9
+        for mid, due in self._next_due.items():
+            if due <= t:
+                interval = self.streams[mid]
+                nxt = due + interval
+                self._next_due[mid] = nxt if nxt > self.t - interval else self.t + interval
+                self.outbox.append(self._BUILDERS[mid](self))
+
+    def _time_boot_ms(self) -> int:
+        return int(self.t * 1000) & 0xFFFFFFFF
+
+    def _msg_heartbeat(self):
+        if self.booting:
+            status = ml.MAV_STATE_BOOT
+        else:
+            status = ml.MAV_STATE_ACTIVE if self.armed else ml.MAV_STATE_STANDBY
+        return ml.MAVLink_heartbeat_message(
+            self.flavour.mav_type(), self.flavour.autopilot_type, self.flavour.base_mode(self),
+            self.flavour.modes.custom_mode(self.mode), status, 3)
+
+    def _msg_sys_status(self):
+        sensors = (ml.MAV_SYS_STATUS_SENSOR_3D_GYRO | ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | ml.MAV_SYS_STATUS_SENSOR_3D_MAG | ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                   | ml.MAV_SYS_STATUS_SENSOR_GPS | ml.MAV_SYS_STATUS_AHRS
+                   | ml.MAV_SYS_STATUS_PREARM_CHECK)
+        health = sensors & ~ml.MAV_SYS_STATUS_PREARM_CHECK if self.booting else sensors
+        return ml.MAVLink_sys_status_message(sensors, sensors, health, 0, 16000, -1, 100,
+                                             0, 0, 0, 0, 0, 0)
+
+    def _landed_state(self) -> int:
+        if not self.in_air:
+            if self.armed and self.behaviour is Behaviour.TAKEOFF:
+                return ml.MAV_LANDED_STATE_TAKEOFF
+            return ml.MAV_LANDED_STATE_ON_GROUND
+        if self.behaviour is Behaviour.LAND:
+            return ml.MAV_LANDED_STATE_LANDING
+        if self.behaviour is Behaviour.TAKEOFF:
+            return ml.MAV_LANDED_STATE_TAKEOFF
+        return ml.MAV_LANDED_STATE_IN_AIR
+
+    def _msg_extended_sys_state(self):
+        return ml.MAVLink_extended_sys_state_message(ml.MAV_VTOL_STATE_UNDEFINED,
+                                                     self._landed_state())
+
+    def _msg_local_position_ned(self):
+        p = self.local_position_ne_m
+        v = self.velocity_ne_m_s
+        return ml.MAVLink_local_position_ned_message(
+            self._time_boot_ms(), float(p[0]), float(p[1]), -self.alt_m,
+            float(v[0]), float(v[1]), -self.alt_rate_m_s)
+
+    def _msg_global_position_int(self):
+        p = self.position_ne_m
+        v = self.velocity_ne_m_s
+        lat, lon, alt = self.plane.to_geodetic(p[0], p[1], -self.alt_m)
+        hdg = int(round(math.degrees(self.yaw_rad) * 100)) % 36000
+        return ml.MAVLink_global_position_int_message(
+            self._time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1000)), int(round(self.alt_m * 1000)),
+            _i16(v[0] * 100), _i16(v[1] * 100), _i16(-self.alt_rate_m_s * 100), hdg)
+
+    def _tilt(self) -> np.ndarray:
+        if not self.moving or self._is_rover:
+            return np.zeros(2)
+        if self.profile.input == "attitude":
+            return self.u
+        acc = self._CA @ (self._A @ self.x + self._B @ self.u)
+        return np.arctan(acc / GRAVITY_M_S2)
+
+    def _msg_attitude(self):
+        tilt_n, tilt_e = self._tilt()
+        return ml.MAVLink_attitude_message(self._time_boot_ms(), float(tilt_e), float(-tilt_n),
+                                           _wrap_pi(self.yaw_rad), 0.0, 0.0, 0.0)
+
+    def _msg_home_position(self):
+        return ml.MAVLink_home_position_message(
+            int(round(self.home.lat_deg * 1e7)), int(round(self.home.lon_deg * 1e7)),
+            int(round(self.home.alt_m * 1000)), 0.0, 0.0, 0.0,
+            quaternion_from_euler(0.0, 0.0, 0.0), 0.0, 0.0, 0.0, int(self.t * 1e6))
+
+    def _msg_autopilot_version(self):
+        vendor = 0x6766 if self.flavour.name == "stub" else 0
+        return ml.MAVLink_autopilot_version_message(
+            self.flavour.capabilities(), self.flavour.flight_sw_version, 0, 0, 0,
+            [0] * 8, [0] * 8, [0] * 8, vendor, 0, 0x67666D6176000000 + self.system_id)
+
+    _BUILDERS = {
+        ml.MAVLINK_MSG_ID_HEARTBEAT: _msg_heartbeat,
+        ml.MAVLINK_MSG_ID_SYS_STATUS: _msg_sys_status,
+        ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _msg_extended_sys_state,
+        ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _msg_local_position_ned,
+        ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _msg_global_position_int,
+        ml.MAVLINK_MSG_ID_ATTITUDE: _msg_attitude,
+        ml.MAVLINK_MSG_ID_HOME_POSITION: _msg_home_position,
+        ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _msg_autopilot_version,
+    }
+
+
+def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    n = float(np.hypot(v[0], v[1]))
+    return v * (limit / n) if n > limit else v
+
+
+def _clip_norm_flag(v: np.ndarray, limit: float) -> tuple[np.ndarray, bool]:
+    n = float(np.hypot(v[0], v[1]))
+    return (v * (limit / n), True) if n > limit else (v, False)
+
+
+def _i16(x: float) -> int:
+    return max(-32768, min(32767, int(round(x))))
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
