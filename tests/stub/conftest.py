@@ -28,7 +28,7 @@ def udp_port_free(port: int) -> bool:
 
 
 def free_ports(count: int = 1, stride: int = 1, span: int = 1) -> int:
-    """A base port in 20000-40000 such that ``base + stride*i + j`` (i < count, j < span) are free."""
+    """A base port in 20000-40000 with ``base + stride*i + j`` free (i < count, j < span)."""
     rng = random.Random()
     for _ in range(200):
         base = rng.randrange(20000, 40000 - stride * count - span)

@@ -10,18 +10,30 @@ import pytest
 from pymavlink import mavutil
 
 from gfmav.mavlink.codec import (
-    Codec, mavlink2, param_from_wire, param_to_wire, position_target_fields,
-    position_target_type_mask, quaternion_from_tilt, tilt_from_quaternion,
+    Codec,
+    mavlink2,
+    param_from_wire,
+    param_to_wire,
+    position_target_fields,
+    position_target_type_mask,
+    quaternion_from_tilt,
+    tilt_from_quaternion,
 )
 from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
 from gfmav.mavlink.modes import (
-    ARDUCOPTER, ARDUROVER, PX4_MULTIROTOR, CopterMode, RoverMode, mode_table,
-    px4_custom_mode, px4_split,
+    ARDUCOPTER,
+    ARDUROVER,
+    PX4_MULTIROTOR,
+    CopterMode,
+    RoverMode,
+    mode_table,
+    px4_custom_mode,
+    px4_split,
 )
 
 
 def test_px4_custom_mode_packs_main_and_sub_mode_like_pymavlink():
-    for name, (_, main, sub) in mavutil.px4_map.items():
+    for _, main, sub in mavutil.px4_map.values():
         assert px4_split(px4_custom_mode(main, sub)) == (main, sub)
     assert PX4_MULTIROTOR.custom_mode("OFFBOARD") == 6 << 16
     assert PX4_MULTIROTOR.custom_mode("HOLD") == (4 << 16) | (3 << 24)
