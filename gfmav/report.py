@@ -8,7 +8,9 @@ of every metric, so a live run can be held against its offline twin.
 
 from __future__ import annotations
 
+import json
 import math
+import sys
 from pathlib import Path
 
 from gfmav.metrics import FINAL_WINDOW_S, metrics
@@ -16,11 +18,20 @@ from gfmav.plots import draw_figures
 from gfmav.record import RUN_FILE, Recording, find_recording, read_recording
 
 __all__ = ["report", "compare_metrics", "flatten_metrics", "format_summary",
-           "format_comparison", "COUNTERPART_FILE"]
+           "format_comparison", "find_counterpart", "COUNTERPART_GLOB", "add_subcommands"]
 
-COUNTERPART_FILE = "counterpart.mcap"
-"""A run folder may hold, beside ``run.mcap``, the same mission under the other law; the
-distance figures then show it dashed, as the paper's Figs. 4 and 5 do."""
+COUNTERPART_GLOB = "counterpart*.mcap"
+"""A run folder may hold, beside ``run.mcap``, the same mission under the other law
+(``gfmav simulate`` writes ``counterpart-no-safety.mcap`` or ``counterpart-safety.mcap``);
+the distance figures then show it dashed, as the paper's Figs. 4 and 5 do."""
+
+
+def find_counterpart(recording: Path) -> Path | None:
+    """The one ``counterpart*.mcap`` beside a ``run.mcap``, or None (none, or several)."""
+    if recording.name != RUN_FILE:
+        return None
+    found = sorted(recording.parent.glob(COUNTERPART_GLOB))
+    return found[0] if len(found) == 1 else None
 
 
 def flatten_metrics(m: dict, prefix: str = "") -> dict[str, object]:
@@ -73,7 +84,7 @@ def report(run_path: str | Path, out_dir: str | Path | None = None,
         and tracking errors, and differenced metric by metric.
     counterpart_path : path, optional
         The same mission under the other law, drawn dashed on the distance figures.
-        Default: ``counterpart.mcap`` beside the recording, if there is one.
+        Default: the one ``counterpart*.mcap`` beside a ``run.mcap``, if there is one.
 
     Returns
     -------
@@ -91,9 +102,8 @@ def report(run_path: str | Path, out_dir: str | Path | None = None,
     rec = read_recording(run_path)
     folder = rec.path.parent
     out = Path(out_dir) if out_dir is not None else folder
-    if counterpart_path is None and (folder / COUNTERPART_FILE).is_file() \
-            and rec.path.name == RUN_FILE:
-        counterpart_path = folder / COUNTERPART_FILE
+    if counterpart_path is None:
+        counterpart_path = find_counterpart(rec.path)
     cp = read_recording(find_recording(counterpart_path)) if counterpart_path else None
     cmp = read_recording(compare_path) if compare_path is not None else None
     warn = [r.warning() for r in (rec, cp, cmp) if r is not None and not r.complete]
@@ -170,3 +180,34 @@ def format_comparison(diff: dict[str, dict], a_name: str = "run",
     w = [max(len(r[c]) for r in rows) for c in range(4)]
     return "\n".join(f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}"
                      for r in rows)
+
+
+def _cmd_report(args) -> int:
+    r = report(args.run, out_dir=args.out, compare_path=args.compare,
+               counterpart_path=args.counterpart)
+    for w in r["warnings"]:
+        print(f"gfmav: warning: {w}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    print(f"run {r['run']['path']} ({r['run']['samples']} samples)")
+    print(format_summary(r["metrics"]))
+    if "compare" in r:
+        print(f"\ncompared with {r['compare']['run']['path']} "
+              f"({r['compare']['run']['samples']} samples):")
+        print(format_comparison(r["compare"]["diff"]))
+    print(f"{len(r['figures'])} figures written to {r['out_dir']}/")
+    return 0
+
+
+def add_subcommands(sub) -> None:
+    """Register ``gfmav report`` on the CLI's subparsers."""
+    p = sub.add_parser("report", help="figures and metrics of a recorded run (offline or live)")
+    p.add_argument("run", help="run folder (holding run.mcap) or recording file")
+    p.add_argument("--out", metavar="DIR", help="where the figures go (default: the run folder)")
+    p.add_argument("--compare", metavar="RUN", help="a second run to compare, metric by metric")
+    p.add_argument("--counterpart", metavar="RUN",
+                   help="the run under the other law, dashed on the distance figures "
+                        "(default: counterpart*.mcap beside run.mcap)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.set_defaults(func=_cmd_report)

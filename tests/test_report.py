@@ -4,7 +4,6 @@ from gfmav.errors import RecordingError
 from gfmav.metrics import metrics
 from gfmav.record import RUN_FILE, write_run
 from gfmav.report import (
-    COUNTERPART_FILE,
     compare_metrics,
     flatten_metrics,
     format_comparison,
@@ -34,7 +33,8 @@ def folders(runs, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def safe_report(folders):
+def safe_report(runs, folders):
+    write_run(runs[1], folders["safe"] / "counterpart-no-safety.mcap")
     return report(folders["safe"], compare_path=folders["safe"] / RUN_FILE)
 
 
@@ -74,21 +74,9 @@ def test_safety_against_no_safety_gives_the_papers_differences(runs):
     assert d["diff"] == d["b"] - d["a"]
 
 
-def test_report_uses_a_counterpart_beside_the_recording(runs, folders, tmp_path):
-    write_run(runs[0], tmp_path / RUN_FILE)
-    write_run(runs[1], tmp_path / COUNTERPART_FILE)
-    r = report(tmp_path, out_dir=tmp_path / "figs", compare_path=folders["unsafe"])
-    assert r["counterpart"]["metrics"] == metrics(runs[1])
-    assert r["compare"]["diff"]["safety_violations"]["diff"] > 0
-    assert (tmp_path / "figs" / "fig4_distances_group2.png").is_file()
-
-
-def test_report_of_a_cut_off_recording_warns_in_its_result(folders, tmp_path):
-    data = (folders["safe"] / RUN_FILE).read_bytes()
-    (tmp_path / RUN_FILE).write_bytes(data[: len(data) * 2 // 3])
-    r = report(tmp_path)
-    assert not r["run"]["complete"]
-    assert len(r["warnings"]) == 1 and "incomplete" in r["warnings"][0]
+def test_report_uses_the_counterpart_beside_the_recording(runs, safe_report):
+    assert safe_report["counterpart"]["run"]["path"].endswith("counterpart-no-safety.mcap")
+    assert safe_report["counterpart"]["metrics"] == metrics(runs[1])
 
 
 def test_report_of_a_folder_without_recording_is_a_recording_error(tmp_path):
@@ -124,3 +112,21 @@ def test_comparison_table_has_one_line_per_metric(runs):
     diff = compare_metrics(metrics(runs[0]), metrics(runs[1]))
     table = format_comparison(diff, "law 21", "law 5").splitlines()
     assert table[0].split()[0] == "metric" and len(table) == len(diff) + 1
+
+
+def test_gfmav_report_command_on_a_cut_off_run_warns_and_compares(folders, tmp_path,
+                                                                  capsys):
+    from gfmav.cli import main
+
+    data = (folders["safe"] / RUN_FILE).read_bytes()
+    (tmp_path / RUN_FILE).write_bytes(data[: len(data) * 2 // 3])
+    assert main(["report", str(tmp_path), "--compare", str(folders["unsafe"]),
+                 "--out", str(tmp_path / "figs")]) == 0
+    out, err = capsys.readouterr()
+    assert err.count("\n") == 1 and err.startswith("gfmav: warning: ")
+    assert "recording is incomplete" in err and "read the first" in err
+    assert "group 2: same-group pair distance" in out
+    assert "groups.2.min_distance" in out and "figures written to" in out
+    assert (tmp_path / "figs" / "fig8_tracking_errors.png").is_file()
+    assert main(["report", str(folders["safe"] / "missing")]) == 2
+    assert "no such recording" in capsys.readouterr().err
