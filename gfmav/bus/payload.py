@@ -73,6 +73,7 @@ _TELEMETRY_LEN = struct.Struct("<H")
 
 _FLAG_DEGRADED = 0x01
 _FLAG_LEADER = 0x02
+_FLAG_EXTENDED = 0x04
 
 
 class PayloadError(GfmavError, ValueError):
@@ -168,6 +169,15 @@ class StateMsg:
     27+n+8p    8p     ``yhat``, p × f64
     =========  =====  ====================================================
 
+    With flag bit 2 (``extended``) set, the output rate and the full leader-observer
+    state follow, so a receiver can predict both to its own tick time:
+
+    ==========  =====  ===================================================
+    27+n+16p    8p     ``vel``, p × f64 (``y'``, m/s)
+    27+n+24p    1      ``n0``, u8, 1 to :data:`MAX_DIM`
+    28+n+24p    8 n0   ``eta``, n0 × f64 (``η̂_i``; a leader sends ``x_0``)
+    ==========  =====  ===================================================
+
     Sequences (lists, tuples, 1-D arrays) given for `y` and `yhat` are stored as
     tuples of float.
     """
@@ -188,9 +198,20 @@ class StateMsg:
     """True while the agent runs on stale or missing inputs."""
     leader: bool = False
     """True for a leader agent."""
+    vel: tuple[float, ...] | None = None
+    """Optional ``y'_i`` at ``stamp_s`` (m/s); sent together with ``eta``."""
+    eta: tuple[float, ...] | None = None
+    """Optional ``η̂_i`` (a leader: its state ``x_0``) at ``stamp_s``."""
 
     def __post_init__(self) -> None:
         _set(self, "agent", _agent(self.agent))
+        if (self.vel is None) != (self.eta is None):
+            raise PayloadError("vel and eta are sent together or not at all")
+        if self.vel is not None:
+            _set(self, "vel", _floats("vel", self.vel))
+            _set(self, "eta", _floats("eta", self.eta))
+            if len(self.vel) != len(self.y):
+                raise PayloadError(f"vel has {len(self.vel)} values but y has {len(self.y)}")
         _set(self, "seq", _int("seq", self.seq, _U32_MAX))
         _set(self, "stamp_s", _float("stamp_s", self.stamp_s))
         _set(self, "wall_s", _float("wall_s", self.wall_s))
@@ -325,12 +346,18 @@ def _encode_state(msg: StateMsg) -> bytes:
     name = msg.agent.encode("ascii")
     flags = (_FLAG_DEGRADED if msg.degraded else 0) | (_FLAG_LEADER if msg.leader else 0)
     p = len(msg.y)
+    ext = b""
+    if msg.vel is not None:
+        flags |= _FLAG_EXTENDED
+        n0 = len(msg.eta)
+        ext = struct.pack(f"<{p}dB{n0}d", *msg.vel, n0, *msg.eta)
     return b"".join(
         (
             _header(_KIND_STATE),
             _STATE_FIXED.pack(msg.seq, msg.stamp_s, msg.wall_s, flags, p, len(name)),
             name,
             struct.pack(f"<{2 * p}d", *msg.y, *msg.yhat),
+            ext,
         )
     )
 
@@ -402,15 +429,28 @@ def _decode_state(data: bytes) -> StateMsg:
     start = _HEADER.size + _STATE_FIXED.size
     _need(data, start, "state")
     seq, stamp_s, wall_s, flags, p, n = _STATE_FIXED.unpack_from(data, _HEADER.size)
-    if flags & ~(_FLAG_DEGRADED | _FLAG_LEADER):
+    if flags & ~(_FLAG_DEGRADED | _FLAG_LEADER | _FLAG_EXTENDED):
         raise PayloadError(f"state payload has unknown flag bits 0x{flags:02x}")
     if not 1 <= p <= MAX_DIM:
         raise PayloadError(f"state payload dimension {p} is outside 1..{MAX_DIM}")
     if not 1 <= n <= MAX_NAME_LEN:
         raise PayloadError(f"state payload name length {n} is outside 1..{MAX_NAME_LEN}")
-    _exact(data, start + n + 16 * p, "state")
+    vel = eta = None
+    if flags & _FLAG_EXTENDED:
+        base = start + n + 24 * p
+        _need(data, base + 1, "state")
+        n0 = data[base]
+        if not 1 <= n0 <= MAX_DIM:
+            raise PayloadError(f"state payload eta dimension {n0} is outside 1..{MAX_DIM}")
+        _exact(data, base + 1 + 8 * n0, "state")
+        vel = struct.unpack_from(f"<{p}d", data, start + n + 16 * p)
+        eta = struct.unpack_from(f"<{n0}d", data, base + 1)
+    else:
+        _exact(data, start + n + 16 * p, "state")
     values = struct.unpack_from(f"<{2 * p}d", data, start + n)
     return StateMsg(
+        vel=vel,
+        eta=eta,
         agent=_name(data[start : start + n]),
         seq=seq,
         stamp_s=stamp_s,

@@ -106,3 +106,20 @@ def is_stabilizable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> bool:
 def is_detectable(C: np.ndarray, A: np.ndarray, tol: float = 1e-9) -> bool:
     """``(C, A)`` detectable, i.e. ``(Aᵀ, Cᵀ)`` stabilizable."""
     return is_stabilizable(A.T, C.T, tol)
+
+
+def foh(F: np.ndarray, G: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact first-order-hold discretisation of ``x' = F x + G w`` with ``w`` linear in time
+    between ``w0`` (at the start of the step) and ``w1`` (at its end).
+
+    Returns ``(Fd, G0, G1)`` with ``x[k+1] = Fd x[k] + G0 w0 + G1 w1``, from one matrix
+    exponential of ``[[F dt, G dt, 0], [0, 0, I], [0, 0, 0]]``.
+    """
+    n, k = G.shape
+    aug = np.zeros((n + 2 * k, n + 2 * k))
+    aug[:n, :n] = F * dt
+    aug[:n, n:n + k] = G * dt
+    aug[n:n + k, n + k:] = np.eye(k)
+    e = sla.expm(aug)
+    Fd, Ga, Gb = e[:n, :n], e[:n, n:n + k], e[:n, n + k:]
+    return Fd, Ga - Gb, Gb

@@ -1,0 +1,123 @@
+"""The offline twin of a live run: every agent's sampled-data controller
+(:mod:`gfmav.core.sampled`) at the mission's tick rate, against exact zero-order-hold
+vehicles, with neighbour data one tick old (what a live loop sees at best).
+
+``gfmav simulate --sampled`` runs it; tests compare it with the continuous simulator.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg as sla
+
+from gfmav.core.design import Design
+from gfmav.core.dynamics import zoh
+from gfmav.core.potential import pair_indices
+from gfmav.core.sampled import Bound, Peer, SampledFollower
+from gfmav.mission import Mission
+from gfmav.run import RunData
+from gfmav.vehicle import VehicleProfile
+
+__all__ = ["bound_for", "follower_controllers", "simulate_sampled"]
+
+
+def bound_for(profile: VehicleProfile) -> Bound:
+    """The bound of a profile's input kind: speed, acceleration (norms) or tilt (per axis)."""
+    lim = profile.limits
+    return {"velocity": Bound("norm", lim.speed_m_s), "acceleration": Bound("norm", lim.accel_m_s2),
+            "attitude": Bound("box", lim.tilt_rad)}[profile.input]
+
+
+def follower_controllers(mission: Mission, d: Design, period_s: float, safety: bool
+                         ) -> list[SampledFollower]:
+    params = mission.safety.params if safety else None
+    return [SampledFollower(g, d, a.formation, float(d.topology.pinning[k]), period_s,
+                            bound_for(a.vehicle), params)
+            for k, (a, g) in enumerate(zip(mission.followers, d.followers, strict=True))]
+
+
+def field_partners(mission: Mission, d: Design) -> list[list[int]]:
+    """For every follower, the followers it shares a potential field with."""
+    I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
+    out: list[list[int]] = [[] for _ in mission.followers]
+    for i, j in zip(I, J, strict=True):
+        out[int(i)].append(int(j))
+        out[int(j)].append(int(i))
+    return out
+
+
+def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: float | None = None,
+                     rate_hz: float | None = None, progress=None) -> RunData:
+    t_end = mission.horizon_s if t_end is None else float(t_end)
+    rate = mission.rate_hz if rate_hz is None else float(rate_hz)
+    dt = 1.0 / rate
+    K = int(round(t_end * rate))
+    fol, lead = mission.followers, mission.leaders
+    M, N, n0, p = len(fol), len(lead), d.A0.shape[0], d.C0.shape[0]
+    ctl = follower_controllers(mission, d, dt, safety)
+    partners = field_partners(mission, d)
+    adj = d.topology.adjacency
+    groups = [g.id for g in mission.groups]
+    leader_of = [groups.index(a.group) for a in fol]
+    plant = [zoh(a.vehicle.model.A, a.vehicle.model.B, dt) for a in fol]
+    x = [a.x0.astype(float).copy() for a in fol]
+    x0 = np.array([a.x0 for a in lead], float)
+    EA = sla.expm(d.A0 * dt)
+    nmax = max(a.vehicle.model.n for a in fol)
+    mmax = max(a.vehicle.model.m for a in fol)
+    T = K + 1
+    rec = {k: np.full(s, np.nan) for k, s in dict(
+        y=(T, M, p), h=(T, M, n0), x0=(T, N, n0), eta=(T, M, n0), x=(T, M, nmax),
+        xhat=(T, M, nmax), u=(T, M, mmax), F=(T, M, p)).items()}
+    # before the start every agent has published its state once (as live agents do while
+    # they wait at the start barrier)
+    published: list[Peer | None] = [
+        Peer(y=a.vehicle.model.C @ x[i], vel=a.vehicle.model.C @ a.vehicle.model.A @ x[i],
+             eta=np.zeros(n0), yhat=np.zeros(p), stamp_s=0.0) for i, a in enumerate(fol)]
+    wall = time.perf_counter()
+    for k in range(T):
+        t = k * dt
+        leaders_now = [Peer(y=d.C0 @ x0[g], vel=d.C0 @ d.A0 @ x0[g], eta=x0[g].copy(),
+                            yhat=d.C0 @ x0[g], stamp_s=t) for g in range(N)]
+        ys = [a.vehicle.model.C @ x[i] for i, a in enumerate(fol)]
+        vs = [a.vehicle.model.C @ a.vehicle.model.A @ x[i] for i, a in enumerate(fol)]
+        new_pub: list[Peer] = []
+        us = []
+        for i, c in enumerate(ctl):
+            peers = [(adj[i, j], published[j]) for j in np.flatnonzero(adj[i])
+                     if published[j] is not None]
+            others = [published[j] for j in partners[i] if published[j] is not None]
+            res = c.tick(t, ys[i], vs[i], peers, leaders_now[leader_of[i]], others)
+            us.append(res.u)
+            rec["u"][k, i, :len(res.u_law)] = res.u_law
+            rec["F"][k, i] = res.F
+            rec["eta"][k, i] = c.eta
+            rec["xhat"][k, i, :len(c.xhat)] = c.xhat
+            new_pub.append(Peer(y=ys[i], vel=vs[i], eta=c.eta.copy(), yhat=d.C0 @ c.eta, stamp_s=t))
+        for i, a in enumerate(fol):
+            rec["y"][k, i] = ys[i]
+            rec["x"][k, i, :len(x[i])] = x[i]
+            rec["h"][k, i] = a.formation.h(t)
+        rec["x0"][k] = x0
+        published = new_pub
+        for i in range(M):
+            x[i] = plant[i][0] @ x[i] + plant[i][1] @ us[i]
+        x0 = x0 @ EA.T
+        if progress is not None:
+            progress(t)
+    wall = time.perf_counter() - wall
+    I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
+    return RunData(
+        mission=mission.name, source="simulate-sampled", safety=safety,
+        follower_ids=[a.id for a in fol], leader_ids=[a.id for a in lead],
+        follower_group=[a.group for a in fol], leader_group=[a.group for a in lead],
+        t=np.arange(T) * dt, y=rec["y"], h_y=rec["h"] @ d.C0.T, x0=rec["x0"],
+        y0=rec["x0"] @ d.C0.T, eta=rec["eta"], x=rec["x"], xhat=rec["xhat"], u=rec["u"], F=rec["F"],
+        follower_alt_m=np.tile([a.altitude_m for a in fol], (T, 1)),
+        leader_alt_m=np.tile([a.altitude_m for a in lead], (T, 1)),
+        pairs=np.stack([I, J], axis=1), D_CA_min=mission.safety.params.D_CA_min,
+        D_CM_max=mission.safety.params.D_CM_max, wall_time_s=wall,
+        extra={"rate_hz": rate, "latency_ticks": 1},
+    )

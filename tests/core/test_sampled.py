@@ -1,0 +1,55 @@
+"""The sampled-data law (what a live agent runs) against the continuous closed loop."""
+
+import numpy as np
+import pytest
+
+from gfmav.core.potential import force_magnitude
+from gfmav.core.sampled import predicted_forces
+from gfmav.metrics import metrics
+from gfmav.sampled_sim import simulate_sampled
+
+
+@pytest.fixture(scope="module")
+def sampled(mission, paper_design):
+    return {rate: metrics(simulate_sampled(mission, paper_design, safety=True, rate_hz=rate))
+            for rate in (25.0, 50.0)}
+
+
+def test_at_50_hz_the_paper_limits_hold_and_tracking_converges(sampled):
+    m = sampled[50.0]
+    assert m["groups"]["1"]["max_distance"] < 55.0
+    assert m["groups"]["2"]["min_distance"] > 0.65
+    assert m["safety_violations"] == 0
+    assert m["final_tracking_error_max"] < 0.1
+
+
+def test_discretisation_error_is_second_order(sampled):
+    ratio = sampled[25.0]["final_tracking_error_max"] / sampled[50.0]["final_tracking_error_max"]
+    assert 3.0 < ratio < 5.5, ratio
+
+
+def test_without_safety_the_sampled_loop_crosses_both_limits(mission, paper_design):
+    m = metrics(simulate_sampled(mission, paper_design, safety=False, t_end=12.0))
+    assert m["groups"]["1"]["max_distance"] > 55.0
+    assert m["groups"]["2"]["min_distance"] < 0.65
+
+
+def test_predicted_forces_equal_the_field_for_a_pair_at_rest(mission):
+    s = mission.safety.params
+    y = np.array([0.0, 0.0])
+    other = np.array([[0.8, 0.0]])
+    F = predicted_forces(y, np.zeros(2), other, np.zeros((1, 2)), s, 0.01, 0.03)
+    np.testing.assert_allclose(F, [-force_magnitude(np.array([0.8]), s)[0], 0.0])
+
+
+def test_a_closing_pair_feels_the_force_at_its_predicted_distance(mission):
+    s = mission.safety.params
+    y = np.array([0.0, 0.0])
+    other = np.array([[0.70, 0.0]])
+    v_rel = np.array([[-1.0, 0.0]])  # the other approaches at 1 m/s
+    F = predicted_forces(y, np.zeros(2), other, v_rel, s, 0.01, 0.03)
+    expect = force_magnitude(np.array([0.67]), s)[0]
+    assert -F[0] == pytest.approx(expect)
+    # a pair predicted to cross the limit gets the force at the margin, not zero
+    F = predicted_forces(y, np.zeros(2), np.array([[0.66, 0.0]]), v_rel, s, 0.01, 0.03)
+    assert -F[0] > 1e6
