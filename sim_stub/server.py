@@ -91,7 +91,10 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             if len(self._peers) > _MAX_PEERS:
                 del self._peers[min(self._peers, key=self._peers.get)]
         for msg in decoded.messages:
-            self.vehicle.handle(msg)
+            try:
+                self.vehicle.handle(msg)
+            except Exception:  # a bug must cost one message, not the endpoint
+                c.internal_errors += 1
         self.flush()
 
     def error_received(self, exc) -> None:

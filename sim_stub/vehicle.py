@@ -107,6 +107,8 @@ class Counters:
     physics_steps: int = 0
     nonfinite_state: int = 0
     """Physics steps discarded because the state would have become NaN/inf."""
+    internal_errors: int = 0
+    """Messages whose handling failed unexpectedly (dropped; the stub keeps running)."""
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

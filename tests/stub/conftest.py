@@ -110,6 +110,14 @@ class Client:
             if m.get_type() in types and (cond is None or cond(m)):
                 return m
 
+    def drain(self) -> int:
+        """Read whatever has arrived, without waiting."""
+        n = 0
+        while (m := self.conn.recv_match(blocking=False)) is not None:
+            self.seen.append(m)
+            n += 1
+        return n
+
     def command(self, command: int, *params, target: int = 1, timeout: float = 5.0):
         p = list(params) + [0.0] * (7 - len(params))
         self.mav.command_long_send(target, 1, command, 0, *p)

@@ -73,14 +73,18 @@ def test_px4_stub_streams_answers_and_honours_message_intervals(profile, client,
 def test_lockstep_flight_over_udp_arm_takeoff_offboard_failsafe(profile, client, stub_thread):
     base = free_ports(1, span=41)
     prof = profile("paper_follower_b")
-    server, vehicle = one_stub(prof, base, clock=ManualClock())
+    # Low telemetry rates: the client reads only between bursts of simulated time, and a
+    # UDP receive buffer holds a few hundred datagrams.
+    server, vehicle = one_stub(prof, base, clock=ManualClock(), telemetry_rate_hz=2)
     stub = stub_thread(server)
     c = client(base)
     stub.step(1)
     c.recv("HEARTBEAT")
     assert c.command(400, 1).result == 0
     assert c.command(ml.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7).result == 0
-    stub.step(800)
+    for _ in range(8):
+        stub.step(100)
+        c.drain()
     assert stub.call(lambda: vehicle.mode) == "AUTO.LOITER"
     mask = position_target_type_mask(acc_ne=True)
 
