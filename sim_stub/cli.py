@@ -31,8 +31,11 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
                 system_id: int | None = None, base_port: int | None = None,
                 host: str = "127.0.0.1", bind: str = "127.0.0.1",
                 boot_delay_s: float | None = None, telemetry_rate_hz: float = 10.0,
-                physics_rate_hz: float = 100.0) -> StubVehicle:
-    """Create a vehicle at the flavour's port layout for ``instance`` and register it."""
+                physics_rate_hz: float = 100.0, link=None) -> StubVehicle:
+    """Create a vehicle at the flavour's port layout for ``instance`` and register it.
+
+    ``link`` optionally wraps its endpoint (e.g. ``sim_stub.faults.LossyLink(...).wrap``).
+    """
     if instance < 0:
         raise ConfigError(f"instance must be >= 0, got {instance}")
     flavour = flavour_for(profile.autopilot, profile.frame)
@@ -45,7 +48,7 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
                           origin=origin, x0=x0, flavour=flavour, boot_delay_s=boot_delay_s,
                           telemetry_rate_hz=telemetry_rate_hz, physics_rate_hz=physics_rate_hz,
                           name=name)
-    server.add(vehicle, remote=(host, remote), local=(bind, local))
+    server.add(vehicle, remote=(host, remote), local=(bind, local), link=link)
     return vehicle
 
 

@@ -202,6 +202,8 @@ class StubVehicle:
         self.hold_ne = self.home_ne.copy()
         self.target: Setpoint | None = None
         self.last_setpoint_t: float | None = None
+        self.failsafe_t: float | None = None
+        """Simulated time of the last setpoint-loss failsafe."""
         self.stream_start_t = 0.0
         self.mode = self.flavour.initial_mode
         self.behaviour = self.flavour.behaviours[self.mode]
@@ -411,11 +413,13 @@ class StubVehicle:
 
     def failsafe(self, mode: str, text: str) -> None:
         self.counters.failsafes += 1
+        self.failsafe_t = self.t
         self.set_mode(mode)
         self.statustext(text, ml.MAV_SEVERITY_WARNING, key="failsafe", min_interval=0.0)
 
     def stop_here(self, text: str) -> None:
         self.counters.failsafes += 1
+        self.failsafe_t = self.t
         self.target = Setpoint(t=self.t, pos_ne=self.position_ne_m, vel_ne=np.zeros(2),
                                alt_m=self.alt_target_m)
         self.statustext(text, ml.MAV_SEVERITY_INFO, key="failsafe", min_interval=0.0)
