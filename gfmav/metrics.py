@@ -18,7 +18,8 @@ def safety_events(run: RunData) -> list[dict]:
     D = run.pair_distances()
     out = []
     for k, (i, j) in enumerate(run.pairs):
-        bad = (D[:, k] <= run.D_CA_min) | (D[:, k] >= run.D_CM_max)
+        with np.errstate(invalid="ignore"):
+            bad = (D[:, k] <= run.D_CA_min) | (D[:, k] >= run.D_CM_max)
         starts = np.flatnonzero(bad & ~np.concatenate([[False], bad[:-1]]))
         for s in starts:
             e = s
@@ -31,6 +32,12 @@ def safety_events(run: RunData) -> list[dict]:
                         "kind": "collision" if worst <= run.D_CA_min else "connectivity",
                         "distance_m": worst})
     return out
+
+
+def _nanmax(a: np.ndarray) -> float | None:
+    """Maximum over the finite entries (a live run has gaps where a vehicle was silent)."""
+    a = a[np.isfinite(a)]
+    return float(a.max()) if a.size else None
 
 
 def metrics(run: RunData) -> dict:
@@ -46,11 +53,11 @@ def metrics(run: RunData) -> dict:
             groups[g] = {"min_distance": None, "max_distance": None}
             continue
         D = np.linalg.norm(run.y[:, gp[:, 0]] - run.y[:, gp[:, 1]], axis=2)
-        groups[g] = {"min_distance": float(D.min()), "max_distance": float(D.max())}
+        groups[g] = {"min_distance": float(np.nanmin(D)), "max_distance": float(np.nanmax(D))}
     return {
-        "final_tracking_error_max": float(run.tracking_error()[last].max()),
-        "leader_observer_error_final_max": float(run.leader_observer_error()[last].max()),
-        "state_observer_error_final_max": float(run.state_observer_error()[last].max()),
+        "final_tracking_error_max": _nanmax(run.tracking_error()[last]),
+        "leader_observer_error_final_max": _nanmax(run.leader_observer_error()[last]),
+        "state_observer_error_final_max": _nanmax(run.state_observer_error()[last]),
         "groups": groups,
         "safety_violations": len(safety_events(run)),
         "wall_time_s": float(run.wall_time_s),

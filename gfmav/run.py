@@ -84,7 +84,10 @@ class RunData:
 
     def state_observer_error(self) -> np.ndarray:
         """(T, M) ``‖x̂_i − x_i‖``."""
-        return np.sqrt(np.nansum((self.xhat - self.x) ** 2, axis=2))
+        diff = self.xhat - self.x
+        known = ~np.isnan(diff)
+        sq = np.where(known, diff, 0.0) ** 2
+        return np.where(known.any(axis=2), np.sqrt(sq.sum(axis=2)), np.nan)
 
     def pair_distances(self) -> np.ndarray:
         """(T, P) distances of the safety pairs."""

@@ -261,3 +261,26 @@ def design(problem: Problem) -> Design:
     followers = [_design_follower(f, A0, C0, problem.horizon_s) for f in problem.followers]
     return Design(A0=A0, C0=C0, Q=Q, lambda_min=lam_min, mu=mu, P0=P0, K0=K0,
                   followers=followers, topology=problem.topology, L_F=problem.topology.laplacian())
+
+
+def design_tracker(vehicle_id: str, model: LinearModel, A0: np.ndarray, C0: np.ndarray,
+                   K1: np.ndarray | None = None, L0: np.ndarray | None = None,
+                   lqr_Q: np.ndarray | None = None, lqr_R: np.ndarray | None = None
+                   ) -> FollowerGains:
+    """Gains that make a leader's vehicle track its own reference ``x_0(t)``: Steps 1, 2 and 5
+    of Algorithm 1 for one vehicle with no formation (``u = K1 x̂ + K2 x_0``).
+
+    Raises
+    ------
+    DesignError
+        As for a follower, naming the leader.
+    """
+    from gfmav.core.formation import ExpressionFormation
+
+    spec = FollowerSpec(id=vehicle_id, model=model,
+                        formation=ExpressionFormation.parse(["0"] * A0.shape[0]),
+                        K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R)
+    try:
+        return _design_follower(spec, np.asarray(A0, float), np.asarray(C0, float), 1.0)
+    except DesignError as e:
+        raise DesignError(str(e).replace(f"follower {vehicle_id}", f"leader {vehicle_id}", 1)) from None

@@ -123,3 +123,78 @@ def foh(F: np.ndarray, G: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     e = sla.expm(aug)
     Fd, Ga, Gb = e[:n, :n], e[:n, n:n + k], e[:n, n + k:]
     return Fd, Ga - Gb, Gb
+
+
+def _phis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``e^z``, ``φ1 = (e^z − 1)/z`` and ``φ2 = (e^z − 1 − z)/z²``, with series near 0."""
+    ez = np.exp(z)
+    if np.abs(z).min() > 1e-2:
+        em1 = ez - 1.0
+        return ez, em1 / z, (em1 - z) / (z * z)
+    small = np.abs(z) < 1e-2
+    zs = np.where(small, 1.0, z)
+    em1 = np.expm1(zs)
+    p1 = np.where(small, 1 + z / 2 + z * z / 6 + z ** 3 / 24, em1 / zs)
+    p2 = np.where(small, 0.5 + z / 6 + z * z / 24 + z ** 3 / 120, (em1 - zs) / (zs * zs))
+    return ez, p1, p2
+
+
+class LinearPropagator:
+    """``e^{F t}`` and the hold integrals of ``x' = F x + G w`` for any ``t``, fast.
+
+    With ``F = V Λ V⁻¹`` diagonalisable and well conditioned, every quantity is a diagonal
+    function of ``Λ t`` (microseconds for the small matrices of a vehicle, exact for any
+    measured interval); otherwise it falls back to :func:`scipy.linalg.expm` of the
+    augmented matrices (:func:`zoh`, :func:`foh`).
+    """
+
+    COND_LIMIT = 1e6
+
+    def __init__(self, F: np.ndarray):
+        self.F = np.asarray(F, dtype=float)
+        lam, V = np.linalg.eig(self.F)
+        self.ok = bool(np.isfinite(lam).all()) and np.linalg.cond(V) < self.COND_LIMIT
+        if self.ok:
+            self.lam, self.V, self.Vi = lam, V, np.linalg.inv(V)
+        self._g: dict[int, tuple] = {}
+
+    def _VG(self, G: np.ndarray):
+        key = id(G)
+        if key not in self._g:
+            self._g[key] = (G, self.Vi @ G)
+        return self._g[key][1]
+
+    def expm(self, t: float) -> np.ndarray:
+        """``e^{F t}``."""
+        if not self.ok:
+            return sla.expm(self.F * t)
+        return ((self.V * np.exp(self.lam * t)) @ self.Vi).real
+
+    def zoh(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(e^{Ft}, ∫_0^t e^{Fs} ds G)``: as :func:`zoh` ``(F, G, t)``."""
+        if not self.ok:
+            return zoh(self.F, G, t)
+        ez, p1, _ = _phis(self.lam * t)
+        return ((self.V * ez) @ self.Vi).real, ((self.V * (t * p1)) @ self._VG(G)).real
+
+    def foh(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :func:`foh` ``(F, G, t)``: ``x1 = Fd x0 + G0 w0 + G1 w1``."""
+        if not self.ok:
+            return foh(self.F, G, t)
+        ez, p1, p2 = _phis(self.lam * t)
+        VG = self._VG(G)
+        # w(s) = w0 + (w1 − w0) s/t: G1 = ∫_0^t e^{F(t−s)} (s/t) ds G = t φ2(Ft) G
+        g1 = (self.V * (t * p2)) @ VG
+        return ((self.V * ez) @ self.Vi).real, ((self.V * (t * (p1 - p2))) @ VG).real, g1.real
+
+    def holds(self, Gu: np.ndarray, Gy: np.ndarray, t: float):
+        """One step of ``x' = F x + Gu u + Gy y`` with ``u`` held and ``y`` linear:
+        ``(Fd, Bu, Y0, Y1)`` with ``x1 = Fd x0 + Bu u + Y0 y0 + Y1 y1``."""
+        if not self.ok:
+            Fd, Bu = zoh(self.F, Gu, t)
+            _, Y0, Y1 = foh(self.F, Gy, t)
+            return Fd, Bu, Y0, Y1
+        ez, p1, p2 = _phis(self.lam * t)
+        VGy = self._VG(Gy)
+        return (((self.V * ez) @ self.Vi).real, ((self.V * (t * p1)) @ self._VG(Gu)).real,
+                ((self.V * (t * (p1 - p2))) @ VGy).real, ((self.V * (t * p2)) @ VGy).real)

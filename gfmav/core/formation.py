@@ -237,23 +237,48 @@ class FormationSet:
         self.n0 = formations[0].n0 if formations else 0
         poly = [k for k, f in enumerate(formations) if isinstance(f, RotatingPolygon)]
         self._poly = np.array(poly, dtype=int)
+        self._all_poly = poly == list(range(self.M)) and self.M > 0
         self._r = np.array([formations[k].radius_m for k in poly])
         self._w = np.array([formations[k].rate_rad_s for k in poly])
         self._ph = np.array([formations[k].phase_rad for k in poly])
+        self._nw = -self._w
+        self._nww = self._nw * self._w
         self._other = [k for k in range(self.M) if k not in set(poly)]
 
-    def both(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(h, h')`` at time ``t``, each ``(M, n0)``."""
-        h = np.empty((self.M, self.n0))
-        hd = np.empty((self.M, self.n0))
+    def _polygons(self, t: np.ndarray) -> np.ndarray:
+        """``[h, h']`` of the rotating polygons, ``t.shape + (len(poly), 8)``."""
+        out = np.empty(t.shape + (self._poly.size, 8))
+        phi = self._w * t[..., None] + self._ph
+        s, c = np.sin(phi), np.cos(phi)
+        rs = np.multiply(self._r, s, out=out[..., 0])
+        rc = np.multiply(self._r, c, out=out[..., 2])
+        out[..., 4] = np.multiply(self._w, rc, out=out[..., 1])  # w r cos φ
+        out[..., 6] = np.multiply(self._nw, rs, out=out[..., 3])  # −w r sin φ
+        np.multiply(self._nww, rs, out=out[..., 5])
+        np.multiply(self._nww, rc, out=out[..., 7])
+        return out
+
+    def both(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """``(h, h')`` at time ``t``, each ``(M, n0)``; for a 1-D array of times, each
+        ``(len(t), M, n0)`` (row ``k`` is the value at ``t[k]``)."""
+        t = np.asarray(t, dtype=float)
+        if t.ndim > 1:
+            raise ValueError(f"t must be a scalar or a 1-D array, got shape {t.shape}")
+        if self._all_poly:
+            out = self._polygons(t)
+            return out[..., :4], out[..., 4:]
+        lead = t.shape  # () or (T,)
+        h = np.empty(lead + (self.M, self.n0))
+        hd = np.empty(lead + (self.M, self.n0))
         if self._poly.size:
-            r, w = self._r, self._w
-            phi = w * t + self._ph
-            s, c = np.sin(phi), np.cos(phi)
-            rs, rc = r * s, r * c
-            h[self._poly] = np.stack([rs, w * rc, rc, -w * rs], axis=1)
-            hd[self._poly] = np.stack([w * rc, -w * w * rs, -w * rs, -w * w * rc], axis=1)
+            out = self._polygons(t)
+            h[..., self._poly, :] = out[..., :4]
+            hd[..., self._poly, :] = out[..., 4:]
         for k in self._other:
-            h[k] = self.formations[k].h(t)
-            hd[k] = self.formations[k].hdot(t)
+            f = self.formations[k]
+            if t.ndim == 0:
+                h[k], hd[k] = f.h(t), f.hdot(t)
+            else:
+                h[:, k] = np.asarray(f.h(t), dtype=float).reshape(self.n0, -1).T
+                hd[:, k] = np.asarray(f.hdot(t), dtype=float).reshape(self.n0, -1).T
         return h, hd

@@ -78,21 +78,78 @@ def force_magnitude(D: np.ndarray, s: SafetyParams) -> np.ndarray:
     including ``D <= D_CA,min`` and ``D > D_CM,max`` (the definition; leaving the safe band
     is reported by the caller, never hidden here)."""
     D = np.asarray(D, dtype=float)
+    if D.size > _FEW_DISTANCES:
+        return _force_magnitude_masks(D, s)
+    bands = _bands(s)
+    if bands is None or D.size == 0:
+        return _force_magnitude_masks(D, s)
+    # For a few distances the cost is the number of array operations: one search finds every
+    # distance's band (bp[k-1], bp[k]] and only the bands that hold one are evaluated. NaN
+    # sorts last, into the band without force.
+    Df = D.reshape(-1)
+    band = np.searchsorted(bands, Df, side="left")
+    count = np.bincount(band, minlength=7).tolist()
+    f = np.zeros_like(Df)
+    if count[1]:
+        i = band == 1
+        d = Df[i]
+        f[i] = s.k_CA * d / np.abs(d - s.D_CA_min) ** s.v_CA
+    if count[2]:
+        i = band == 2
+        f[i] = s.f_bar_CA * (np.cos(s.omega_CA * (Df[i] - s.D_CA_max)) + 1.0)
+    if count[4]:
+        i = band == 4
+        f[i] = s.f_bar_CM * (1.0 - np.cos(s.omega_CM * (Df[i] - s.D_CM_min_exp)))
+    if count[5]:
+        i = band == 5
+        d = Df[i]
+        f[i] = -s.k_CM * d / np.abs(d - s.D_CM_max) ** s.v_CM
+    return f.reshape(D.shape)
+
+
+_FEW_DISTANCES = 256
+_BANDS: dict[int, tuple[SafetyParams, np.ndarray | None]] = {}
+
+
+def _bands(s: SafetyParams) -> np.ndarray | None:
+    """The six breakpoints as an array when they are strictly increasing (as
+    :meth:`SafetyParams.problems` requires; the bands are then disjoint), else None."""
+    hit = _BANDS.get(id(s))
+    if hit is not None and hit[0] is s:
+        return hit[1]
+    bp = s.breakpoints
+    out = np.array(bp) if all(a < b for a, b in zip(bp, bp[1:], strict=False)) else None
+    if len(_BANDS) > 64:
+        _BANDS.clear()
+    _BANDS[id(s)] = (s, out)
+    return out
+
+
+def _force_magnitude_masks(D: np.ndarray, s: SafetyParams) -> np.ndarray:
+    """:func:`force_magnitude` term by term, for any ordering of the distances."""
     f = np.zeros_like(D)
-    ca = (D > s.D_CA_min) & (D <= s.D_CA_max)
-    if ca.any():
-        d = D[ca]
-        f[ca] += s.k_CA * d / np.abs(d - s.D_CA_min) ** s.v_CA
-    cax = (D > s.D_CA_max) & (D <= s.D_CA_max_exp)
-    if cax.any():
-        f[cax] += s.f_bar_CA * (np.cos(s.omega_CA * (D[cax] - s.D_CA_max)) + 1.0)
-    cm = (D > s.D_CM_min) & (D <= s.D_CM_max)
-    if cm.any():
-        d = D[cm]
-        f[cm] += -s.k_CM * d / np.abs(d - s.D_CM_max) ** s.v_CM
-    cmx = (D > s.D_CM_min_exp) & (D <= s.D_CM_min)
-    if cmx.any():
-        f[cmx] += s.f_bar_CM * (1.0 - np.cos(s.omega_CM * (D[cmx] - s.D_CM_min_exp)))
+    if D.size == 0:
+        return f
+    # Most pairs sit between the two fields most of the time: a field whose support
+    # (CA: (D_CA,min, D_CA,max,exp], CM: (D_CM,min,exp, D_CM,max]) holds no distance is
+    # skipped without building its masks (NaN fails both tests and takes the masks).
+    lo, hi = D.min(), D.max()
+    if not lo > max(s.D_CA_max, s.D_CA_max_exp):
+        ca = (D > s.D_CA_min) & (D <= s.D_CA_max)
+        if ca.any():
+            d = D[ca]
+            f[ca] += s.k_CA * d / np.abs(d - s.D_CA_min) ** s.v_CA
+        cax = (D > s.D_CA_max) & (D <= s.D_CA_max_exp)
+        if cax.any():
+            f[cax] += s.f_bar_CA * (np.cos(s.omega_CA * (D[cax] - s.D_CA_max)) + 1.0)
+    if not (hi <= min(s.D_CM_min, s.D_CM_min_exp) or lo > max(s.D_CM_max, s.D_CM_min)):
+        cm = (D > s.D_CM_min) & (D <= s.D_CM_max)
+        if cm.any():
+            d = D[cm]
+            f[cm] += -s.k_CM * d / np.abs(d - s.D_CM_max) ** s.v_CM
+        cmx = (D > s.D_CM_min_exp) & (D <= s.D_CM_min)
+        if cmx.any():
+            f[cmx] += s.f_bar_CM * (1.0 - np.cos(s.omega_CM * (D[cmx] - s.D_CM_min_exp)))
     return f
 
 
@@ -179,9 +236,14 @@ def pair_forces(Y: np.ndarray, I: np.ndarray, J: np.ndarray, s: SafetyParams
     d = Y[I] - Y[J]
     D = np.sqrt(np.einsum("ij,ij->i", d, d))
     f = force_magnitude(D, s)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fe = np.where(D[:, None] > 0, d * (f / D)[:, None], 0.0)
-    F = np.empty((M, p))
+    F = np.zeros((M, p))
+    if not f.any():  # no pair in a field: every term of the sums is zero
+        return F, D
+    if D.min() > 0:
+        fe = d * (f / D)[:, None]
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fe = np.where(D[:, None] > 0, d * (f / D)[:, None], 0.0)
     for k in range(p):
         F[:, k] = np.bincount(I, fe[:, k], M) - np.bincount(J, fe[:, k], M)
     return F, D

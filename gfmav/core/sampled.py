@@ -27,10 +27,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 
 from gfmav.core.design import Design, FollowerGains
-from gfmav.core.dynamics import foh, zoh
+from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.formation import Formation
 from gfmav.core.law import bound_box, bound_norm, compensation, control
 from gfmav.core.potential import SafetyParams, force_magnitude
@@ -138,29 +137,29 @@ class SampledFollower:
         self.g, self.d, self.formation = gains, d, formation
         self.w0, self.period, self.bound, self.safety = float(pinning), float(period_s), bound, safety
         A, B, C, L0 = gains.model.A, gains.model.B, gains.model.C, gains.L0
-        self._Fx = A + L0 @ C
-        self._B, self._L0 = B, L0
+        self._Px = LinearPropagator(A + L0 @ C)
+        self._B, self._mL0 = B, -L0
+        self._P0 = LinearPropagator(d.A0)
+        self._Pe: dict[float, LinearPropagator] = {}
+        self._muK0 = d.mu * d.K0
+        self._K3Ct = gains.K3 @ gains.model.C.T
         self.xhat = np.zeros(gains.model.n)
         self.eta = np.zeros(d.A0.shape[0])
         self.u = np.zeros(gains.model.m)
         self.t: float | None = None
         self.y: np.ndarray | None = None
         self.s: np.ndarray | None = None
-        self._cache: dict = {}
 
-    # -- exact discretisations, cached per (rounded) interval
-    def _get(self, key, make):
-        if key not in self._cache:
-            if len(self._cache) > 512:
-                self._cache.clear()
-            self._cache[key] = make()
-        return self._cache[key]
-
-    def _expA0(self, tau: float) -> np.ndarray:
-        return self._get(("A0", round(tau, 6)), lambda: sla.expm(self.d.A0 * round(tau, 6)))
+    def _leader_propagator(self, degree: float) -> LinearPropagator:
+        """Of ``A0 − μ d K0 C0``, for the degree ``d`` of the neighbours present now."""
+        key = round(float(degree), 9)
+        if key not in self._Pe:
+            d = self.d
+            self._Pe[key] = LinearPropagator(d.A0 - d.mu * key * d.K0 @ d.C0)
+        return self._Pe[key]
 
     def _eta_of(self, p: Peer, t: float) -> np.ndarray | None:
-        return None if p.eta is None else self._expA0(t - p.stamp_s) @ p.eta
+        return None if p.eta is None else self._P0.expm(t - p.stamp_s) @ p.eta
 
     def _yhat_of(self, p: Peer, t: float) -> np.ndarray:
         e = self._eta_of(p, t)
@@ -197,24 +196,21 @@ class SampledFollower:
         d = self.d
         y = np.asarray(y, float)
         s_now, deg = self._weighted(peers, leader, t)
+        Pe = self._leader_propagator(deg)
         if self.t is not None and t > self.t:
             dt = t - self.t
-            key = round(dt, 6)
-            Fd, Bd = self._get(("xz", key), lambda: zoh(self._Fx, self._B, key))
-            _, Y0, Y1 = self._get(("xf", key), lambda: foh(self._Fx, -self._L0, key))
+            Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, dt)
             self.xhat = Fd @ self.xhat + Bd @ self.u + Y0 @ self.y + Y1 @ y
             # the neighbours' data at both ends of the interval, for the same neighbour set
             s_prev, _ = self._weighted(peers, leader, self.t)
-            dk = round(deg, 9)
-            Fe, S0, S1 = self._get(("ef", key, dk), lambda: foh(
-                d.A0 - d.mu * dk * d.K0 @ d.C0, d.mu * d.K0, key))
+            Fe, S0, S1 = Pe.foh(self._muK0, dt)
             self.eta = Fe @ self.eta + S0 @ s_prev + S1 @ s_now
         self.t, self.y, self.s = t, y, s_now
         # evaluate the law at the middle of the coming hold interval
         tau = self.period / 2
-        xhat_m = self._predict_xhat(tau, y)
-        Fe, Se = self._get(("ez", round(tau, 6), round(deg, 9)), lambda: zoh(
-            d.A0 - d.mu * deg * d.K0 @ d.C0, d.mu * d.K0, round(tau, 6)))
+        Fm, Bm, Y0m, Y1m = self._Px.holds(self._B, self._mL0, tau)
+        xhat_m = Fm @ self.xhat + Bm @ self.u + (Y0m + Y1m) @ y  # output held at its latest value
+        Fe, Se = Pe.zoh(self._muK0, tau)
         eta_m = Fe @ self.eta + Se @ s_now
         h = self.formation.h(t + tau)
         r = compensation(self.g.R, d.A0, h, self.formation.hdot(t + tau))
@@ -224,18 +220,11 @@ class SampledFollower:
             ov = np.array([np.zeros_like(y) if p.vel is None else p.vel for p in others])
             F = predicted_forces(y, np.asarray(v, float), oy, ov, self.safety, tau,
                                  self.period + tau)
-        u_law = control(self.g.K1, self.g.K2, self.g.K3 @ self.g.model.C.T, xhat_m, eta_m + h, r,
+        u_law = control(self.g.K1, self.g.K2, self._K3Ct, xhat_m, eta_m + h, r,
                         F if self.safety is not None else None)
         u, clipped = self.bound.apply(u_law)
         self.u = u
         return TickResult(u=u, u_law=u_law, clipped=clipped, F=F, yhat=d.C0 @ self.eta)
-
-    def _predict_xhat(self, tau: float, y: np.ndarray) -> np.ndarray:
-        """``x̂`` at ``t + τ`` with the held command and the output held at its latest value."""
-        key = round(tau, 6)
-        Fd, Bd = self._get(("xz", key), lambda: zoh(self._Fx, self._B, key))
-        _, Gy = self._get(("xy", key), lambda: zoh(self._Fx, -self._L0, key))
-        return Fd @ self.xhat + Bd @ self.u + Gy @ y
 
 
 class SampledLeader:
@@ -252,7 +241,9 @@ class SampledLeader:
         self.x0 = np.asarray(x0, float)
         self.period, self.bound = float(period_s), bound
         A, B, C, L0 = gains.model.A, gains.model.B, gains.model.C, gains.L0
-        self._Fx, self._B, self._L0 = A + L0 @ C, B, L0
+        self._Px = LinearPropagator(A + L0 @ C)
+        self._P0 = LinearPropagator(A0)
+        self._B, self._mL0 = B, -L0
         self.xhat: np.ndarray | None = None
         self.u = np.zeros(gains.model.m)
         self.t: float | None = None
@@ -260,7 +251,7 @@ class SampledLeader:
 
     def reference(self, t: float) -> np.ndarray:
         """``x_0(t)``."""
-        return sla.expm(self.A0 * t) @ self.x0
+        return self._P0.expm(t) @ self.x0
 
     def tick(self, t: float, y: np.ndarray, initial_state: np.ndarray | None = None) -> TickResult:
         y = np.asarray(y, float)
@@ -268,15 +259,12 @@ class SampledLeader:
             self.xhat = (np.zeros(self.g.model.n) if initial_state is None
                          else np.asarray(initial_state, float))
         elif t > self.t:
-            dt = t - self.t
-            Fd, Bd = zoh(self._Fx, self._B, dt)
-            _, Y0, Y1 = foh(self._Fx, -self._L0, dt)
+            Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, t - self.t)
             self.xhat = Fd @ self.xhat + Bd @ self.u + Y0 @ self.y + Y1 @ y
         self.t, self.y = t, y
         tau = self.period / 2
-        Fd, Bd = zoh(self._Fx, self._B, tau)
-        _, Gy = zoh(self._Fx, -self._L0, tau)
-        xhat_m = Fd @ self.xhat + Bd @ self.u + Gy @ y
+        Fd, Bd, Y0m, Y1m = self._Px.holds(self._B, self._mL0, tau)
+        xhat_m = Fd @ self.xhat + Bd @ self.u + (Y0m + Y1m) @ y
         ref = self.reference(t + tau)
         u_law = control(self.g.K1, self.g.K2, 0.0, xhat_m, ref, 0.0)
         u, clipped = self.bound.apply(u_law)

@@ -1,0 +1,552 @@
+"""One agent of a mission as its own process: a follower running law (21) (or a leader flying
+its reference) against one vehicle over MAVLink, with its neighbours over Zenoh.
+
+Sequence: heartbeat (expected system id and autopilot) → telemetry streams requested →
+ready (position estimate, arming accepted; the autopilot's refusals shown) → armed → take
+off to the group altitude → hold setpoints streaming → start barrier over Zenoh (every agent
+agrees on the start epoch) → external mode (OFFBOARD/GUIDED) confirmed from the heartbeat →
+the mission's ticks → HOLD/LOITER (or land) at the end, on Ctrl-C or SIGTERM.
+
+Each tick (default 50 Hz): the latest vehicle sample propagated to the tick time is ``y_i``;
+the neighbours' latest state (stale ones, older than ``max_neighbour_age_s``, left out and
+reported) feeds the observers; :class:`gfmav.core.sampled.SampledFollower` gives the
+command; it is sent as the profile's setpoint kind; the own state goes out for the
+neighbours, telemetry for the monitor, and a line to the agent's log.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gfmav.bus.barrier import StartBarrier
+from gfmav.bus.neighbours import NeighbourTable, StatePublisher
+from gfmav.bus.payload import StateMsg, TelemetryMsg
+from gfmav.bus.presence import declare_presence
+from gfmav.bus.session import open_session
+from gfmav.bus.telemetry import TelemetryPublisher
+from gfmav.core.design import Design, design, design_tracker
+from gfmav.core.potential import pair_indices
+from gfmav.core.sampled import Peer, SampledFollower, SampledLeader
+from gfmav.errors import GfmavError, LinkError
+from gfmav.mavlink.codec import mavlink2 as ml
+from gfmav.mavlink.geo import GeoPoint
+from gfmav.mission import Agent as AgentSpec
+from gfmav.mission import Mission
+from gfmav.runtime.autopilot import strategy_for
+from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
+from gfmav.sampled_sim import bound_for
+
+__all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_S"]
+
+SAMPLE_STALE_S = 0.5
+"""Vehicle telemetry older than this makes the agent degraded."""
+TELEMETRY_EVERY = 5
+"""Telemetry goes out every 5th tick (10 Hz at 50 Hz)."""
+
+
+def default_mavlink_url(agent: AgentSpec) -> str:
+    """The PX4-SITL port layout of the stub: instance i streams to udp 14540+i
+    (ArduPilot profiles: 14550+10 i)."""
+    if agent.vehicle.autopilot == "ardupilot":
+        return f"udpin:127.0.0.1:{14550 + 10 * agent.instance}"
+    return f"udpin:127.0.0.1:{14540 + agent.instance}"
+
+
+@dataclass
+class AgentOptions:
+    mavlink_url: str | None = None
+    system_id: int | None = None
+    """Expected system id (default: instance + 1)."""
+    zenoh_connect: tuple[str, ...] = ()
+    zenoh_listen: tuple[str, ...] = ()
+    zenoh_config: str | None = None
+    safety: bool = True
+    on_exit: str = "hold"
+    """``hold`` or ``land``."""
+    log_path: Path | None = None
+    """JSON lines, one per tick."""
+    t_end: float | None = None
+    max_neighbour_age_s: float = 0.5
+    start_timeout_s: float = 180.0
+    barrier_lead_s: float = 3.0
+    telemetry_rate_hz: float = 100.0
+    """Rate requested for LOCAL_POSITION_NED."""
+
+
+@dataclass
+class LoopStats:
+    periods_ms: list = field(default_factory=list)
+    setpoint_gaps_ms: list = field(default_factory=list)
+    neighbour_ages_ms: list = field(default_factory=list)
+    late_ms: list = field(default_factory=list)
+    compute_ms: list = field(default_factory=list)
+    ticks: int = 0
+    clipped: int = 0
+    degraded_ticks: int = 0
+    t_first: float | None = None
+    t_last: float | None = None
+
+    def summary(self) -> dict:
+        def p(a, q):
+            return float(np.percentile(a, q)) if len(a) else None
+        dur = (self.t_last - self.t_first) if self.ticks > 1 else None
+        return {
+            "ticks": self.ticks,
+            "rate_hz": (self.ticks - 1) / dur if dur else None,
+            "period_p99_ms": p(self.periods_ms, 99),
+            "period_max_ms": max(self.periods_ms) if self.periods_ms else None,
+            "setpoint_gap_max_ms": max(self.setpoint_gaps_ms) if self.setpoint_gaps_ms else None,
+            "neighbour_age_p99_ms": p(self.neighbour_ages_ms, 99),
+            "late_p99_ms": p(self.late_ms, 99),
+            "compute_p50_ms": p(self.compute_ms, 50),
+            "compute_p99_ms": p(self.compute_ms, 99),
+            "clipped_ticks": self.clipped,
+            "degraded_ticks": self.degraded_ticks,
+        }
+
+
+class AgentProcess:
+    """Everything one agent does, from the vehicle's boot to letting it go."""
+
+    def __init__(self, mission: Mission, agent_id: str, options: AgentOptions, log=print,
+                 d: Design | None = None):
+        self.mission = mission
+        self.spec = mission.agent(agent_id)
+        self.opt = options
+        self.log = lambda s: log(f"[{agent_id}] {s}")
+        self.d = d if d is not None else design(mission.problem())
+        self.period = 1.0 / mission.rate_hz
+        self.t_end = mission.horizon_s if options.t_end is None else options.t_end
+        self.profile = self.spec.vehicle
+        self.strategy = strategy_for(self.profile.autopilot, self.profile.frame, self.log)
+        self.stats = LoopStats()
+        self.degraded = False
+        self.safety_events = 0
+        self._in_violation: set[str] = set()
+        self._stop = asyncio.Event()
+        self._last_setpoint_wall: float | None = None
+        self._seq = 0
+        self._tseq = 0
+        self.epoch: float | None = None
+        self.vehicle: VehicleClient | None = None
+        self._reengaging = False
+        self._table = None
+        self.exit_code = 0
+        self._build_controller()
+
+    # ------------------------------------------------------------------ setup
+    def _build_controller(self) -> None:
+        m, d, a = self.mission, self.d, self.spec
+        fids = [f.id for f in m.followers]
+        groups = [g.id for g in m.groups]
+        self.leader_id = m.leader_of(a.group).id
+        if a.is_leader:
+            g = design_tracker(a.id, a.vehicle.model, d.A0, d.C0, a.vehicle.K1, a.vehicle.L0,
+                               a.vehicle.lqr_Q, a.vehicle.lqr_R)
+            self.controller = SampledLeader(g, d.A0, d.C0, a.x0, self.period, bound_for(a.vehicle))
+            self.comm: list[tuple[float, str]] = []
+            self.partners: list[str] = []
+            self.watch = []
+            self.index = None
+            return
+        i = fids.index(a.id)
+        self.index = i
+        gains = d.followers[i]
+        params = m.safety.params if self.opt.safety else None
+        self.controller = SampledFollower(gains, d, a.formation, float(d.topology.pinning[i]),
+                                          self.period, bound_for(a.vehicle), params)
+        adj = d.topology.adjacency
+        self.comm = [(float(adj[i, j]), fids[j]) for j in np.flatnonzero(adj[i])]
+        I, J = pair_indices(d.topology.group, m.safety.pairs, adj)
+        self.partners = sorted({fids[int(j)] for ii, j in zip(I, J, strict=True) if ii == i}
+                               | {fids[int(ii)] for ii, j in zip(I, J, strict=True) if j == i})
+        self.pinned = float(d.topology.pinning[i]) > 0
+        self.watch = sorted({n for _, n in self.comm} | set(self.partners) | {self.leader_id})
+        self.group_index = groups.index(a.group)
+
+    # ------------------------------------------------------------------ run
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self._stop.set)
+        m, a = self.mission, self.spec
+        url = self.opt.mavlink_url or default_mavlink_url(a)
+        sysid = self.opt.system_id or a.instance + 1
+        o = m.origin
+        self.vehicle = v = VehicleClient(url, GeoPoint(o.lat_deg, o.lon_deg, o.alt_m), sysid)
+        await v.open()
+        self.log(f"{a.role} of group {a.group} on {url} (system id {sysid}, {self.strategy.name})")
+        gcs = asyncio.create_task(self._gcs_heartbeat())
+        logf = open(self.opt.log_path, "w") if self.opt.log_path else None
+        try:
+            session = open_session(self.opt.zenoh_connect, self.opt.zenoh_listen,
+                                   self.opt.zenoh_config)
+            try:
+                token = declare_presence(session, m.name, a.id)
+                try:
+                    await self._fly(session, logf)
+                finally:
+                    token.undeclare()
+            finally:
+                # closing a session blocks for a while: not on the loop other agents share
+                if self._table is not None:
+                    self._table.close()
+                await asyncio.to_thread(session.close)
+        except _Stopped:
+            self.log("stopped")
+        except GfmavError as e:
+            self.log(f"error: {e}")
+            self.exit_code = 2
+        finally:
+            gcs.cancel()
+            if logf:
+                logf.close()
+            await self._release()
+            v.close()
+        return self.exit_code
+
+    async def _gcs_heartbeat(self) -> None:
+        v = self.vehicle
+        while True:
+            v.send(v.link.mav.heartbeat_encode(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0,
+                                               ml.MAV_STATE_ACTIVE))
+            await asyncio.sleep(1.0)
+
+    async def _fly(self, session, logf) -> None:
+        m, a, v = self.mission, self.spec, self.vehicle
+        state_pub = StatePublisher(session, m.name, a.id)
+        tele_pub = TelemetryPublisher(session, m.name, a.id)
+        table = NeighbourTable(session, m.name, self.watch, self.opt.max_neighbour_age_s) \
+            if self.watch else None
+        self._state_pub, self._tele_pub, self._table = state_pub, tele_pub, table
+        hb = await self._until(v.wait_heartbeat(60.0))
+        expected = {"px4": ml.MAV_AUTOPILOT_PX4, "stub": ml.MAV_AUTOPILOT_PX4,
+                    "ardupilot": ml.MAV_AUTOPILOT_ARDUPILOTMEGA}[self.profile.autopilot]
+        if hb.autopilot != expected:
+            raise LinkError(f"vehicle {v.sysid} on {v.link.url} reports autopilot {hb.autopilot}, "
+                            f"the profile {self.profile.name} expects {self.profile.autopilot}")
+        await self._request_streams()
+        self.log(f"heartbeat from system {v.sysid}; preparing (arm, climb to {a.altitude_m:g} m)")
+        await self._until(self.strategy.prepare(v, a.altitude_m))
+        self.log(f"ready at {v.sample.alt_m:.1f} m; waiting at the start barrier")
+        hold = self._hold_point()
+        streamer = asyncio.create_task(self._stream_hold(hold))
+        try:
+            barrier = StartBarrier(session, m.name, a.id, [x.id for x in m.agents],
+                                   lead_s=self.opt.barrier_lead_s)
+            try:
+                self.epoch = await self._until(asyncio.to_thread(
+                    barrier.wait, self.opt.start_timeout_s))
+            finally:
+                # keep answering until everybody has agreed, then let the thread go
+                asyncio.get_running_loop().call_later(5.0, barrier.close)
+            lead = self.epoch - time.time()
+            self.log(f"mission starts in {lead:.2f} s")
+            await self._until(self._sleep_until(self.epoch - min(1.0, max(lead - 0.2, 0.0))))
+            await self._until(self.strategy.engage(v))
+            self.log(f"{self.strategy.mode_name(v)} confirmed")
+        finally:
+            streamer.cancel()
+        await self._ticks(logf)
+
+    async def _until(self, aw):
+        """Await ``aw`` unless a stop is requested first."""
+        task = asyncio.ensure_future(aw)
+        stop = asyncio.ensure_future(self._stop.wait())
+        done, _ = await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+        if task in done:
+            stop.cancel()
+            return task.result()
+        task.cancel()
+        raise _Stopped()
+
+    async def _sleep_until(self, wall: float) -> None:
+        delay = wall - time.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+
+    async def _request_streams(self) -> None:
+        v = self.vehicle
+        for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.opt.telemetry_rate_hz),
+                        (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20.0),
+                        (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+                        (ml.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+                        (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)):
+            try:
+                await v.set_message_interval(mid, hz)
+            except LinkError as e:
+                self.log(f"warning: {e}")
+
+    def _hold_point(self) -> np.ndarray:
+        return self.vehicle.sample.pos_ne.copy()
+
+    def _hold_command(self, hold_ne: np.ndarray) -> np.ndarray:
+        """A command of the profile's input kind that keeps the vehicle near ``hold_ne``:
+        the equilibrium input of the model at the measured state plus a damping term."""
+        s = self.vehicle.sample
+        model = self.profile.model
+        x = _state_from_output(model, s.pos_ne, s.vel_ne)
+        target = _state_from_output(model, hold_ne, np.zeros(2))
+        if x is None or target is None:
+            return np.zeros(2)
+        Bp = np.linalg.pinv(model.B)
+        K = self.controller.g.K1
+        u = -Bp @ model.A @ target + K @ (x - target)
+        return bound_for(self.profile).apply(u)[0]
+
+    async def _stream_hold(self, hold_ne: np.ndarray) -> None:
+        v, a = self.vehicle, self.spec
+        while True:
+            if v.sample is not None:
+                self._send(self._hold_command(hold_ne))
+                self._publish_state(None, time.time(), pre_start=True)
+            await asyncio.sleep(self.period)
+
+    def _send(self, u: np.ndarray) -> None:
+        v = self.vehicle
+        now = time.time()
+        if self._last_setpoint_wall is not None and self.epoch is not None and now > self.epoch:
+            self.stats.setpoint_gaps_ms.append((now - self._last_setpoint_wall) * 1e3)
+        self._last_setpoint_wall = now
+        v.send(self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m))
+
+    # ------------------------------------------------------------------ the loop
+    def _measured(self, wall: float):
+        """Own position and velocity at ``wall``, propagated from the latest sample."""
+        s = self.vehicle.sample
+        tau = wall - s.t_wall
+        acc = np.zeros(2)
+        ctl = self.controller
+        if getattr(ctl, "xhat", None) is not None and tau > 0:
+            model = self.profile.model
+            acc = model.C @ model.A @ (model.A @ ctl.xhat + model.B @ ctl.u)
+        return s.pos_ne + s.vel_ne * tau + 0.5 * acc * tau * tau, s.vel_ne + acc * tau, tau
+
+    def _peers(self, now_mono: float):
+        snap = self._table.snapshot(now_mono) if self._table is not None else {}
+        out = {}
+        for name, n in snap.items():
+            msg = n.msg
+            out[name] = Peer(y=np.array(msg.y), vel=None if msg.vel is None else np.array(msg.vel),
+                             eta=None if msg.eta is None else np.array(msg.eta),
+                             yhat=np.array(msg.yhat), stamp_s=msg.stamp_s)
+        return out
+
+    async def _ticks(self, logf) -> None:
+        a, v = self.spec, self.vehicle
+        K = int(round(self.t_end * self.mission.rate_hz))
+        t_prev_wall = None
+        for k in range(K + 1):
+            if self._stop.is_set():
+                break
+            t = k * self.period
+            await self._sleep_until(self.epoch + t)
+            wall = time.time()
+            t0 = time.perf_counter()
+            late = wall - (self.epoch + t)
+            self.stats.late_ms.append(late * 1e3)
+            if t_prev_wall is not None:
+                self.stats.periods_ms.append((wall - t_prev_wall) * 1e3)
+            t_prev_wall = wall
+            tm = wall - self.epoch  # the tick's mission time, as measured
+            self._check_link(wall)
+            rec = self._tick(tm, wall, k)
+            self.stats.compute_ms.append((time.perf_counter() - t0) * 1e3)
+            self.stats.ticks += 1
+            self.stats.t_first = self.stats.t_first or wall
+            self.stats.t_last = wall
+            if logf is not None and rec is not None:
+                logf.write(json.dumps(rec) + "\n")
+            if k % TELEMETRY_EVERY == 0:
+                self._publish_telemetry(tm, wall, rec)
+        if logf is not None:
+            logf.write(json.dumps({"summary": self.stats.summary(), "agent": a.id,
+                                   "safety_events": self.safety_events}) + "\n")
+        self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
+
+    def _check_link(self, wall: float) -> None:
+        v = self.vehicle
+        s = v.sample
+        lost = (not v.alive) or s is None or wall - s.t_wall > SAMPLE_STALE_S
+        if lost and not self.degraded:
+            self.log(f"vehicle {v.sysid} lost (heartbeat age {v.heartbeat_age():.1f} s); degraded")
+        elif not lost and self.degraded:
+            self.log(f"vehicle {v.sysid} back")
+        self.degraded = lost
+        if not lost and not self.strategy.in_mode(v, self.strategy.external) and not self._reengaging:
+            self._reengaging = True
+            asyncio.ensure_future(self._reengage())
+
+    async def _reengage(self) -> None:
+        try:
+            self.log(f"vehicle in {self.strategy.mode_name(self.vehicle)}; re-engaging "
+                     f"{self.strategy.external}")
+            await asyncio.sleep(1.0)  # setpoints are streaming again by now
+            await self.strategy.engage(self.vehicle)
+        except GfmavError as e:
+            self.log(f"re-engage failed: {e}")
+        finally:
+            self._reengaging = False
+
+    def _tick(self, t: float, wall: float, k: int) -> dict | None:
+        a = self.spec
+        if self.degraded:
+            self.stats.degraded_ticks += 1
+            self._publish_state(None, wall, pre_start=False, t=t)
+            return {"k": k, "t": t, "degraded": True}
+        y, vel, age = self._measured(wall)
+        peers = self._peers(time.monotonic())
+        if a.is_leader:
+            res = self.controller.tick(t, y, None if self.controller.xhat is not None else
+                                       _state_from_output(self.profile.model, y, vel))
+            self._send(res.u)
+            self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
+            return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(),
+                    "x0": self.controller.reference(t).tolist(), "u": res.u.tolist(),
+                    "alt": self.vehicle.sample.alt_m, "sample_age_ms": age * 1e3}
+        comm = [(w, peers[n]) for w, n in self.comm if n in peers]
+        leader = peers.get(self.leader_id)
+        others = [peers[n] for n in self.partners if n in peers]
+        for n in list(peers):
+            self.stats.neighbour_ages_ms.append((t - peers[n].stamp_s) * 1e3)
+        res = self.controller.tick(t, y, vel, comm, leader if self.pinned else None, others)
+        if res.clipped:
+            self.stats.clipped += 1
+        self._send(res.u)
+        self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
+        self._count_events(y, others, t)
+        ctl = self.controller
+        x_meas = _state_from_output(self.profile.model, y, vel)
+        return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(), "xhat": ctl.xhat.tolist(),
+                "eta": ctl.eta.tolist(), "u": res.u_law.tolist(), "u_sent": res.u.tolist(),
+                "F": res.F.tolist(), "h": a.formation.h(t).tolist(),
+                "x": None if x_meas is None else x_meas.tolist(), "alt": self.vehicle.sample.alt_m,
+                "x0_leader": None if leader is None or leader.eta is None else
+                (_expm(self.d.A0, t - leader.stamp_s) @ leader.eta).tolist(),
+                "clipped": res.clipped, "sample_age_ms": age * 1e3,
+                "missing": [n for n in self.watch if n not in peers]}
+
+    def _count_events(self, y, others: list[Peer], t: float) -> None:
+        s = self.mission.safety.params
+        for name, p in zip(self.partners, others, strict=False):
+            D = float(np.linalg.norm(y - p.position_at(t)))
+            bad = D <= s.D_CA_min or D >= s.D_CM_max
+            if bad and name not in self._in_violation:
+                self._in_violation.add(name)
+                self.safety_events += 1
+                self.log(f"safety event: distance to {name} {D:.3f} m outside "
+                         f"({s.D_CA_min:g}, {s.D_CM_max:g})")
+            elif not bad:
+                self._in_violation.discard(name)
+
+    # ------------------------------------------------------------------ publishing
+    def _publish_state(self, res, wall: float, pre_start: bool, t: float | None = None,
+                       y=None, vel=None) -> None:
+        v = self.vehicle
+        if v.sample is None:
+            return
+        if t is None:
+            t = wall - self.epoch if self.epoch is not None else 0.0
+        if y is None:
+            y, vel = v.sample.pos_ne, v.sample.vel_ne
+        ctl = self.controller
+        if self.spec.is_leader:
+            eta = ctl.reference(t)
+        else:
+            eta = ctl.eta
+        yhat = self.d.C0 @ eta
+        self._seq += 1
+        try:
+            self._state_pub.publish(StateMsg(
+                agent=self.spec.id, seq=self._seq % 2**32, stamp_s=float(t), wall_s=wall,
+                y=tuple(map(float, y)), yhat=tuple(map(float, yhat)), degraded=self.degraded,
+                leader=self.spec.is_leader, vel=tuple(map(float, vel)),
+                eta=tuple(map(float, eta))))
+        except GfmavError as e:
+            self.log(f"state not published: {e}")
+
+    def _publish_telemetry(self, t: float, wall: float, rec: dict | None) -> None:
+        v = self.vehicle
+        ages = self._table.ages(time.monotonic()) if self._table is not None else {}
+        te = lo = so = near = None
+        if rec and not self.spec.is_leader and "y" in rec:
+            if rec.get("x0_leader") is not None:
+                x0 = np.array(rec["x0_leader"])
+                te = float(np.linalg.norm(np.array(rec["y"]) - self.d.C0 @ np.array(rec["h"])
+                                          - self.d.C0 @ x0))
+                lo = float(np.linalg.norm(np.array(rec["eta"]) - x0))
+            if rec.get("x") is not None:
+                so = float(np.linalg.norm(np.array(rec["xhat"]) - np.array(rec["x"])))
+        if rec and "y" in rec and self._table is not None and self.partners:
+            snap = self._peers(time.monotonic())
+            ds = [float(np.linalg.norm(np.array(rec["y"]) - snap[n].position_at(t)))
+                  for n in self.partners if n in snap]
+            near = min(ds) if ds else None
+        s = self.stats.summary()
+        self._tseq += 1
+        try:
+            self._tele_pub.publish(TelemetryMsg(
+                agent=self.spec.id, seq=self._tseq % 2**32, stamp_s=float(t), wall_s=wall,
+                role=self.spec.role, group=self.spec.group,
+                mode=self.strategy.mode_name(v), armed=v.armed, degraded=self.degraded,
+                heartbeat_age_s=_finite_or_none(v.heartbeat_age()),
+                neighbour_ages_s={k: float(x) for k, x in ages.items() if math.isfinite(x)},
+                loop_rate_hz=s["rate_hz"], tracking_error_m=te, leader_observer_error=lo,
+                state_observer_error=so, nearest_distance_m=near, safety_events=self.safety_events,
+                alt_m=None if v.sample is None else float(v.sample.alt_m),
+                y=tuple(map(float, rec["y"])) if rec and "y" in rec else
+                (tuple(map(float, v.sample.pos_ne)) if v.sample is not None else (0.0, 0.0))))
+        except GfmavError as e:
+            self.log(f"telemetry not published: {e}")
+
+    # ------------------------------------------------------------------ the end
+    async def _release(self) -> None:
+        v = self.vehicle
+        if v is None or v.heartbeat is None or not v.alive:
+            return
+        try:
+            await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit), 8.0)
+            self.log(f"released in {self.strategy.mode_name(v)}")
+        except (GfmavError, asyncio.TimeoutError) as e:
+            self.log(f"warning: could not switch to {self.opt.on_exit}: {e}")
+
+
+class _Stopped(GfmavError):
+    """Raised inside the agent when Ctrl-C/SIGTERM asks it to stop."""
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+_EXPM_CACHE: dict = {}
+
+
+def _expm(A0: np.ndarray, tau: float) -> np.ndarray:
+    import scipy.linalg as sla
+
+    key = (id(A0), round(tau, 6))
+    if key not in _EXPM_CACHE:
+        if len(_EXPM_CACHE) > 256:
+            _EXPM_CACHE.clear()
+        _EXPM_CACHE[key] = sla.expm(A0 * key[1])
+    return _EXPM_CACHE[key]
+
+
+def _state_from_output(model, y, vel) -> np.ndarray | None:
+    """The state with output ``y`` and output rate ``vel`` (``[C; C A] x = [y; y']``), when
+    that determines it (position-velocity models); None otherwise."""
+    O = np.vstack([model.C, model.C @ model.A])
+    if np.linalg.matrix_rank(O) < model.n:
+        return None
+    return np.linalg.lstsq(O, np.concatenate([y, vel]), rcond=None)[0]

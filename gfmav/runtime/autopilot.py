@@ -1,0 +1,192 @@
+"""Autopilot strategies: how a pilot brings each kind of vehicle under external control,
+what its setpoints look like, and how it is let go. One class per autopilot; the agent's
+loop never asks which autopilot it talks to.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+
+from gfmav.errors import LinkError
+from gfmav.mavlink.codec import mavlink2 as ml
+from gfmav.mavlink.codec import position_target_type_mask, quaternion_from_tilt
+from gfmav.mavlink.modes import ModeTable, mode_table
+from gfmav.runtime.vehicle import VehicleClient
+
+__all__ = ["Autopilot", "Px4", "ArduCopter", "ArduRover", "strategy_for", "READY_TIMEOUT_S"]
+
+READY_TIMEOUT_S = 120.0
+"""How long a vehicle may take to become armable (a real SITL needs 40-60 s after boot)."""
+
+_VEL_MASK = position_target_type_mask(vel_ne=True, pos_d=True, yaw=True)
+_ACC_MASK = position_target_type_mask(acc_ne=True, pos_d=True, yaw=True)
+_POS_MASK = position_target_type_mask(pos_ne=True, vel_ne=True, pos_d=True, yaw=True)
+
+
+class Autopilot:
+    """Common sequence: wait for a position estimate, arm (retrying while the autopilot
+    refuses, showing its pre-arm messages), take off to the altitude, stream setpoints, then
+    switch to the external-control mode and confirm it from the heartbeat."""
+
+    name = "generic"
+    takes_off = True
+
+    def __init__(self, table: ModeTable, log=print):
+        self.table = table
+        self.log = log
+
+    # ---------------------------------------------------------------- modes
+    def mode_name(self, v: VehicleClient) -> str:
+        if v.heartbeat is None:
+            return "?"
+        return self.table.name_of(v.heartbeat.custom_mode) or f"custom {v.heartbeat.custom_mode}"
+
+    def in_mode(self, v: VehicleClient, name: str) -> bool:
+        return v.heartbeat is not None and v.heartbeat.custom_mode == self.table.custom_mode(name)
+
+    async def set_mode(self, v: VehicleClient, name: str, timeout_s: float = 3.0) -> None:
+        p1, p2, p3 = self.table.command_params(name)
+        res = await v.command(ml.MAV_CMD_DO_SET_MODE, p1, p2, p3)
+        if res != ml.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"vehicle {v.sysid}: mode {name} refused (result {res}): "
+                            + "; ".join(v.texts_since(time.time() - 2)[-2:]))
+        await v.wait_for(lambda: self.in_mode(v, name), timeout_s, f"mode {name} in the heartbeat")
+
+    @property
+    def external(self) -> str:
+        return self.table.external
+
+    # ---------------------------------------------------------------- sequence
+    async def wait_ready(self, v: VehicleClient, timeout_s: float = READY_TIMEOUT_S) -> None:
+        await v.wait_for(lambda: v.sample is not None, timeout_s, "a position estimate")
+
+    async def arm(self, v: VehicleClient, timeout_s: float = READY_TIMEOUT_S) -> None:
+        deadline = time.time() + timeout_s
+        shown = 0.0
+        while True:
+            t0 = time.time()
+            res = await v.command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            if res == ml.MAV_RESULT_ACCEPTED:
+                await v.wait_for(lambda: v.armed, 3.0, "armed state in the heartbeat")
+                return
+            texts = v.texts_since(t0 - 0.5)
+            if time.time() - shown > 5.0:
+                shown = time.time()
+                self.log(f"vehicle {v.sysid}: arming refused"
+                         + (f" ({texts[-1]})" if texts else f" (result {res})") + ", retrying")
+            if time.time() > deadline:
+                raise LinkError(f"vehicle {v.sysid}: arming refused for {timeout_s:g} s"
+                                + (f": {texts[-1]}" if texts else ""))
+            await asyncio.sleep(1.0)
+
+    async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
+        raise NotImplementedError
+
+    async def prepare(self, v: VehicleClient, alt_m: float) -> None:
+        """From boot to hovering (or standing) at ``alt_m`` above the mission origin."""
+        await self.wait_ready(v)
+        await self.before_arm(v)
+        await self.arm(v)
+        if self.takes_off:
+            await self.takeoff(v, alt_m)
+            await v.wait_for(lambda: v.sample is not None and abs(v.sample.alt_m - alt_m) < 0.5,
+                             60.0, f"altitude {alt_m:g} m")
+
+    async def before_arm(self, v: VehicleClient) -> None:
+        """Mode to be in when arming (ArduPilot takes off from GUIDED)."""
+
+    async def engage(self, v: VehicleClient) -> None:
+        """Switch to external control (setpoints must already be streaming)."""
+        if not self.in_mode(v, self.external):
+            await self.set_mode(v, self.external)
+
+    async def release(self, v: VehicleClient, action: str) -> None:
+        """At the end: ``hold`` or ``land``."""
+        name = self.table.land if action == "land" and self.table.land else self.table.hold
+        await self.set_mode(v, name)
+
+    # ---------------------------------------------------------------- setpoints
+    def setpoint(self, v: VehicleClient, kind: str, u: np.ndarray, alt_m: float,
+                 time_boot_ms: int = 0):
+        """The message that streams ``u`` (the law's input kind) holding ``alt_m``."""
+        z = v.local_down_for(alt_m)
+        mav = v.link.mav
+        target = v.sysid or 1
+        if kind == "velocity":
+            return mav.set_position_target_local_ned_encode(
+                time_boot_ms, target, 1, ml.MAV_FRAME_LOCAL_NED, _VEL_MASK,
+                0, 0, z, float(u[0]), float(u[1]), 0, 0, 0, 0, 0.0, 0.0)
+        if kind == "acceleration":
+            return mav.set_position_target_local_ned_encode(
+                time_boot_ms, target, 1, ml.MAV_FRAME_LOCAL_NED, _ACC_MASK,
+                0, 0, z, 0, 0, 0, float(u[0]), float(u[1]), 0, 0.0, 0.0)
+        if kind == "attitude":
+            q = quaternion_from_tilt(float(u[0]), float(u[1]), 0.0)
+            err = alt_m - (v.sample.alt_m if v.sample is not None else alt_m)
+            thrust = float(np.clip(0.5 + 0.05 * err, 0.2, 0.8))
+            return mav.set_attitude_target_encode(time_boot_ms, target, 1, 0b00000111, q, 0, 0, 0,
+                                                  thrust)
+        raise ValueError(f"unknown input kind {kind!r}")
+
+    def position_setpoint(self, v: VehicleClient, pos_ne, vel_ne, alt_m: float):
+        """A position + velocity feed-forward setpoint (local frame)."""
+        local = v.local_ne_for(pos_ne)
+        return v.link.mav.set_position_target_local_ned_encode(
+            0, v.sysid or 1, 1, ml.MAV_FRAME_LOCAL_NED, _POS_MASK, float(local[0]), float(local[1]),
+            v.local_down_for(alt_m), float(vel_ne[0]), float(vel_ne[1]), 0, 0, 0, 0, 0.0, 0.0)
+
+
+class Px4(Autopilot):
+    """PX4: arm, AUTO.TAKEOFF to an AMSL altitude, stream, OFFBOARD (after >= 1 s of
+    setpoints), AUTO.LOITER or AUTO.LAND at the end."""
+
+    name = "px4"
+
+    async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
+        amsl = v.origin.alt_m + alt_m
+        res = await v.command(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"),
+                              float("nan"), amsl)
+        if res != ml.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res})")
+
+
+class ArduCopter(Autopilot):
+    """ArduPilot Copter: GUIDED, arm, NAV_TAKEOFF to a height above home at once (it
+    disarms when armed and idle for 10 s), setpoints in GUIDED, LOITER or LAND at the end."""
+
+    name = "ardupilot-copter"
+
+    async def before_arm(self, v: VehicleClient) -> None:
+        await self.set_mode(v, "GUIDED")
+
+    async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
+        rel = alt_m - ((v.home.alt_m - v.origin.alt_m) if v.home is not None else 0.0)
+        res = await v.command(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, rel)
+        if res != ml.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res})")
+
+
+class ArduRover(Autopilot):
+    """ArduPilot Rover: GUIDED, arm, drive; HOLD at the end. No takeoff."""
+
+    name = "ardupilot-rover"
+    takes_off = False
+
+    async def before_arm(self, v: VehicleClient) -> None:
+        await self.set_mode(v, "GUIDED")
+
+
+class Px4Rover(Px4):
+    name = "px4-rover"
+    takes_off = False
+
+
+def strategy_for(autopilot: str, frame: str, log=print) -> Autopilot:
+    """The strategy of a profile's ``autopilot`` (``stub`` behaves as PX4) and ``frame``."""
+    table = mode_table(autopilot, frame)
+    if autopilot == "ardupilot":
+        return (ArduRover if frame == "rover" else ArduCopter)(table, log)
+    return (Px4Rover if frame == "rover" else Px4)(table, log)

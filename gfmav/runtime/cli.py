@@ -1,0 +1,234 @@
+"""Subcommands of the live system: ``gfmav stub``, ``gfmav agent``, ``gfmav run``, ``gfmav demo``."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from gfmav.errors import GfmavError
+
+__all__ = ["add_subcommands"]
+
+
+def _mission_and_design(path):
+    from gfmav.cli import _load
+
+    return _load(path)
+
+
+def cmd_stub(args) -> int:
+    from sim_stub.cli import run_mission_stubs
+
+    from gfmav.mission import load_mission
+
+    m = load_mission(args.mission)
+    run_mission_stubs(m, base_port=args.base_port, speedup=args.speedup,
+                      boot_delay_s=args.boot_delay, duration_s=args.duration)
+    return 0
+
+
+def cmd_agent(args) -> int:
+    from gfmav.runtime.agent import AgentOptions, AgentProcess
+
+    m, d = _mission_and_design(args.mission)
+    m.agent(args.id)  # a one-line error for an unknown id
+    opt = AgentOptions(
+        mavlink_url=args.mavlink, system_id=args.sysid, zenoh_connect=tuple(args.zenoh_connect),
+        zenoh_listen=tuple(args.zenoh_listen), zenoh_config=args.zenoh_config,
+        safety=not args.no_safety, on_exit=args.on_exit,
+        log_path=Path(args.log) if args.log else None, t_end=args.t_end)
+    agent = AgentProcess(m, args.id, opt, log=lambda s: print(s, flush=True), d=d)
+    return asyncio.run(agent.run())
+
+
+def _finish(m, d, result, args, offline=None) -> dict:
+    """Record, draw and summarise a live run; returns the metrics object."""
+    from gfmav.metrics import metrics
+    from gfmav.plots import draw_figures
+    from gfmav.record import write_run
+
+    out = result.out_dir
+    run = result.run
+    run.extra["loop"] = result.loop
+    run.wall_time_s = float(result.loop.get("wall_time_s") or 0.0)
+    write_run(run, out / "run.mcap")
+    summary = metrics(run)
+    summary["loop"] = {k: result.loop.get(k) for k in
+                       ("rate_hz", "period_p99_ms", "setpoint_gap_max_ms", "neighbour_age_p99_ms")}
+    if offline is not None:
+        write_run(offline, out / "offline.mcap")
+        summary["offline"] = metrics(offline)
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "loop.json").write_text(json.dumps(result.loop, indent=2) + "\n")
+    draw_figures(run, out, compare=offline)
+    return summary
+
+
+def _progress_bar(total: float, enabled: bool):
+    from gfmav.cli import _progress
+
+    return _progress(total, "mission", enabled)
+
+
+def cmd_run(args) -> int:
+    from gfmav.cli import default_out
+    from gfmav.runtime.supervisor import run_mission
+
+    m, d = _mission_and_design(args.mission)
+    out = Path(args.out) if args.out else default_out("run", m.name)
+    t_end = args.t_end if args.t_end is not None else m.horizon_s
+    quiet = args.json
+    log = (lambda s: None) if quiet and not args.verbose else (lambda s: print(s, file=sys.stderr))
+    show = sys.stderr.isatty() and not args.verbose
+    t0 = time.time()
+    with _progress_bar(t_end, show) as bar:
+        result = asyncio.run(run_mission(
+            m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
+            zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t),
+            log=log if not show else (lambda s: None)))
+    result.loop["wall_time_s"] = time.time() - t0
+    summary = _finish(m, d, result, args)
+    _report(summary, result, out, args.json)
+    return 0 if all(c == 0 for c in result.exit_codes.values()) else 1
+
+
+def _report(summary, result, out, as_json) -> None:
+    from gfmav.report import format_summary
+
+    if as_json:
+        print(json.dumps({k: v for k, v in summary.items() if k != "offline"}))
+        return
+    print(format_summary(summary))
+    lp = summary["loop"]
+    print(f"loop: {lp['rate_hz'] or 0:.1f} Hz, period p99 {lp['period_p99_ms'] or 0:.1f} ms, "
+          f"setpoint gap max {lp['setpoint_gap_max_ms'] or 0:.1f} ms, "
+          f"neighbour age p99 {lp['neighbour_age_p99_ms'] or 0:.1f} ms")
+    bad = {k: c for k, c in result.exit_codes.items() if c != 0}
+    if bad:
+        print(f"agents that failed: {', '.join(f'{k} (exit {c})' for k, c in bad.items())}")
+    print(f"run written to {out}/ (run.mcap, metrics.json, loop.json, figures, agents/*.jsonl)")
+
+
+FIDELITY = {
+    "final_tracking_error_max": 0.1,
+}
+
+
+def fidelity(summary: dict, mission) -> list[str]:
+    """The demo's fidelity criteria; returns what failed."""
+    fails = []
+    s = mission.safety.params
+    te = summary.get("final_tracking_error_max")
+    if te is None or te > 0.1:
+        fails.append(f"final tracking error {te} m > 0.1 m")
+    for g, v in summary["groups"].items():
+        if v["max_distance"] is not None and v["max_distance"] >= s.D_CM_max:
+            fails.append(f"group {g} max distance {v['max_distance']:.3f} m >= {s.D_CM_max:g} m")
+        if v["min_distance"] is not None and v["min_distance"] <= s.D_CA_min:
+            fails.append(f"group {g} min distance {v['min_distance']:.3f} m <= {s.D_CA_min:g} m")
+    if summary.get("safety_violations"):
+        fails.append(f"{summary['safety_violations']} safety violations")
+    lo = summary.get("leader_observer_error_final_max")
+    if lo is None or lo > 0.2:
+        fails.append(f"leader observers not converged ({lo})")
+    so = summary.get("state_observer_error_final_max")
+    if so is None or so > 0.2:
+        fails.append(f"state observers not converged ({so})")
+    return fails
+
+
+def cmd_demo(args) -> int:
+    from gfmav.cli import default_out
+    from gfmav.runtime.supervisor import run_mission, wait_for_ports
+    from gfmav.sampled_sim import simulate_sampled
+
+    m, d = _mission_and_design(args.mission)
+    out = Path(args.out) if args.out else default_out("demo", m.name)
+    out.mkdir(parents=True, exist_ok=True)
+    t_end = args.t_end if args.t_end is not None else m.horizon_s
+    say = (lambda s: print(s, file=sys.stderr)) if not args.json else (lambda s: None)
+    say(f"demo: {len(m.agents)} stub vehicles and {len(m.agents)} agents for mission {m.name}, "
+        f"{t_end:g} s in real time; run folder {out}/")
+    stub_log = open(out / "stubs.log", "w")
+    argv = [sys.executable, "-m", "gfmav", "stub"] + ([args.mission] if args.mission else [])
+    stubs = subprocess.Popen(argv, stdout=stub_log, stderr=subprocess.STDOUT)
+    try:
+        wait_for_ports([14580 + a.instance for a in m.agents], 30.0)
+        if stubs.poll() is not None:
+            raise GfmavError(f"the stub vehicles exited (see {out / 'stubs.log'})")
+        t0 = time.time()
+        show = sys.stderr.isatty() and not args.json and not args.verbose
+        agent_log = open(out / "agents.log", "w")
+
+        def log(s):
+            agent_log.write(s + "\n")
+            if args.verbose:
+                print(s, file=sys.stderr)
+
+        with _progress_bar(t_end, show) as bar:
+            result = asyncio.run(run_mission(
+                m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
+                zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log))
+        agent_log.close()
+        result.loop["wall_time_s"] = time.time() - t0
+        offline = simulate_sampled(m, d, safety=not args.no_safety, t_end=t_end)
+        summary = _finish(m, d, result, args, offline=offline)
+    finally:
+        stubs.terminate()
+        try:
+            stubs.wait(10)
+        except subprocess.TimeoutExpired:
+            stubs.kill()
+        stub_log.close()
+    _report(summary, result, out, args.json)
+    fails = fidelity(summary, m) if not args.no_safety else []
+    if not args.json:
+        print("fidelity: " + ("all criteria hold" if not fails else "; ".join(fails)))
+    failed_agents = [k for k, c in result.exit_codes.items() if c != 0]
+    return 1 if fails or failed_agents else 0
+
+
+def add_subcommands(sub) -> None:
+    from gfmav.runtime.supervisor import DEFAULT_ZENOH_LISTEN
+
+    s = sub.add_parser("stub", help="start one stub MAVLink vehicle per agent of a mission")
+    s.add_argument("mission", nargs="?", help="mission file (default: the embedded default)")
+    s.add_argument("--base-port", type=int, default=None, help="first stream port (default 14540)")
+    s.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per real second")
+    s.add_argument("--boot-delay", type=float, default=None, metavar="S",
+                   help="seconds before the vehicles are armable")
+    s.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
+    s.set_defaults(func=cmd_stub)
+
+    s = sub.add_parser("agent", help="run one agent (follower or leader) against its vehicle")
+    s.add_argument("mission", help="mission file")
+    s.add_argument("--id", required=True, help="agent id in the mission")
+    s.add_argument("--mavlink", metavar="URL",
+                   help="pymavlink connection string (default: udpin:127.0.0.1:14540+instance)")
+    s.add_argument("--sysid", type=int, default=None, help="expected system id (default instance+1)")
+    s.add_argument("--zenoh-connect", action="append", default=[], metavar="EP")
+    s.add_argument("--zenoh-listen", action="append", default=[], metavar="EP")
+    s.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
+    s.add_argument("--no-safety", action="store_true", help="law (5)")
+    s.add_argument("--on-exit", choices=("hold", "land"), default="hold")
+    s.add_argument("--log", metavar="FILE", help="tick log (JSON lines)")
+    s.add_argument("--t-end", type=float, default=None, metavar="S")
+    s.set_defaults(func=cmd_agent)
+
+    for name, func, helptext in (
+            ("run", cmd_run, "run every agent of a mission against the vehicles that answer"),
+            ("demo", cmd_demo, "stub vehicles + every agent of the default mission, recorded")):
+        s = sub.add_parser(name, help=helptext)
+        s.add_argument("mission", nargs="?", help="mission file (default: the embedded default)")
+        s.add_argument("--out", metavar="DIR", help="run folder (default: a new timestamped one)")
+        s.add_argument("--no-safety", action="store_true", help="law (5)")
+        s.add_argument("--t-end", type=float, default=None, metavar="S")
+        s.add_argument("--in-process", action="store_true", help="all agents in one process")
+        s.add_argument("--zenoh-listen", default=DEFAULT_ZENOH_LISTEN, metavar="EP")
+        s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+        s.add_argument("--verbose", action="store_true", help="print every agent's log lines")
+        s.set_defaults(func=func)

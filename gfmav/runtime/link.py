@@ -1,0 +1,210 @@
+"""An asyncio MAVLink endpoint on the ground-station side, with pymavlink connection strings.
+
+``udpin:HOST:PORT`` listens (replies go to the last sender: the PX4-SITL layout, where the
+vehicle streams to the port), ``udpout:HOST:PORT`` sends first, ``tcp:HOST:PORT`` connects,
+and a device path (``/dev/ttyACM0[,BAUD]``) opens a serial port. The codec is
+:class:`gfmav.mavlink.codec.Codec` (sans-I/O); this module only moves bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import termios
+import time
+import tty
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from gfmav.errors import LinkError
+from gfmav.mavlink.codec import Codec
+
+__all__ = ["LinkAddress", "parse_url", "MavlinkLink"]
+
+GCS_SYSTEM_ID = 255
+GCS_COMPONENT_ID = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
+
+
+@dataclass(frozen=True)
+class LinkAddress:
+    kind: str
+    """``udpin``, ``udpout``, ``tcp`` or ``serial``."""
+    host: str
+    port: int
+    device: str = ""
+    baud: int = 57600
+
+
+def parse_url(url: str) -> LinkAddress:
+    """Parse a pymavlink connection string; one-line :class:`LinkError` when malformed."""
+    u = url.strip()
+    if u.startswith("/dev/") or u.startswith("COM"):
+        dev, _, baud = u.partition(",")
+        try:
+            return LinkAddress("serial", "", 0, device=dev, baud=int(baud) if baud else 57600)
+        except ValueError:
+            raise LinkError(f"MAVLink link {url!r}: baud rate {baud!r} is not a number") from None
+    kind, _, rest = u.partition(":")
+    if kind == "udp":
+        kind = "udpin"
+    if kind not in ("udpin", "udpout", "tcp") or not rest:
+        raise LinkError(f"MAVLink link {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
+                        "tcp:HOST:PORT or a serial device")
+    host, _, port = rest.rpartition(":")
+    try:
+        p = int(port)
+    except ValueError:
+        raise LinkError(f"MAVLink link {url!r}: port {port!r} is not a number") from None
+    if not 0 < p < 65536:
+        raise LinkError(f"MAVLink link {url!r}: port {p} out of range")
+    return LinkAddress(kind, host or "0.0.0.0", p)
+
+
+class _Datagram(asyncio.DatagramProtocol):
+    def __init__(self, link: MavlinkLink):
+        self.link = link
+
+    def datagram_received(self, data, addr):
+        self.link._received(data, addr, datagram=True)
+
+    def error_received(self, exc):
+        self.link.errors += 1
+
+
+class _Stream(asyncio.Protocol):
+    def __init__(self, link: MavlinkLink):
+        self.link = link
+
+    def data_received(self, data):
+        self.link._received(data, None, datagram=False)
+
+    def connection_lost(self, exc):
+        self.link.connected = False
+
+
+class MavlinkLink:
+    """Bytes to and from one vehicle; messages are handed to ``on_message``.
+
+    Parameters
+    ----------
+    url : str
+        pymavlink connection string.
+    on_message : callable(msg, t_rx)
+        Called for each decoded message with its arrival time (``time.time()``).
+    """
+
+    def __init__(self, url: str, on_message: Callable):
+        self.address = parse_url(url)
+        self.url = url
+        self.on_message = on_message
+        self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+        self.transport = None
+        self.peer = None
+        self.connected = False
+        self.errors = 0
+        self.bad_frames = 0
+        self.unknown = 0
+        self.rx_bytes = 0
+        self.tx_messages = 0
+        self._fd: int | None = None
+
+    async def open(self) -> MavlinkLink:
+        loop = asyncio.get_running_loop()
+        a = self.address
+        try:
+            if a.kind == "udpin":
+                self.transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Datagram(self), local_addr=(a.host, a.port))
+            elif a.kind == "udpout":
+                self.transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Datagram(self), family=socket.AF_INET)
+                self.peer = (a.host, a.port)
+            elif a.kind == "tcp":
+                self.transport, _ = await asyncio.wait_for(loop.create_connection(
+                    lambda: _Stream(self), a.host, a.port), 5.0)
+                self.connected = True
+            else:
+                self._open_serial(loop)
+        except OSError as e:
+            raise LinkError(f"MAVLink link {self.url}: {e.strerror or e}") from None
+        except asyncio.TimeoutError:
+            raise LinkError(f"MAVLink link {self.url}: connection timed out") from None
+        return self
+
+    def _open_serial(self, loop) -> None:
+        a = self.address
+        fd = os.open(a.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(fd)
+        attrs = termios.tcgetattr(fd)
+        speed = getattr(termios, f"B{a.baud}", None)
+        if speed is None:
+            os.close(fd)
+            raise LinkError(f"MAVLink link {self.url}: unsupported baud rate {a.baud}")
+        attrs[4] = attrs[5] = speed
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        self._fd = fd
+
+        def readable():
+            try:
+                data = os.read(fd, 4096)
+            except BlockingIOError:
+                return
+            except OSError:
+                self.errors += 1
+                return
+            self._received(data, None, datagram=False)
+
+        loop.add_reader(fd, readable)
+        self.connected = True
+
+    def _received(self, data: bytes, addr, datagram: bool) -> None:
+        t = time.time()
+        self.rx_bytes += len(data)
+        if addr is not None and self.address.kind == "udpin":
+            self.peer = addr
+        dec = self.codec.decode(data, datagram=datagram)
+        self.bad_frames += dec.bad_frames
+        self.unknown += len(dec.unknown)
+        for m in dec.messages:
+            try:
+                self.on_message(m, t)
+            except Exception:  # a handler bug must not stop the link
+                self.errors += 1
+
+    def send(self, msg) -> bool:
+        """Encode and send; False when there is nobody to send to yet."""
+        data = self.codec.encode(msg)
+        try:
+            if self._fd is not None:
+                os.write(self._fd, data)
+            elif self.address.kind in ("udpin", "udpout"):
+                if self.peer is None or self.transport is None:
+                    return False
+                self.transport.sendto(data, self.peer)
+            else:
+                if self.transport is None or self.transport.is_closing():
+                    return False
+                self.transport.write(data)
+        except OSError:
+            self.errors += 1
+            return False
+        self.tx_messages += 1
+        return True
+
+    @property
+    def mav(self):
+        """The dialect's message constructors (``link.mav.heartbeat_encode(...)``)."""
+        return self.codec.mav
+
+    def close(self) -> None:
+        if self._fd is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._fd)
+            except RuntimeError:
+                pass
+            os.close(self._fd)
+            self._fd = None
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None

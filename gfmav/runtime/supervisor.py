@@ -1,0 +1,250 @@
+"""``gfmav run``: every agent of a mission on this machine, and what it leaves behind.
+
+Agents run as separate processes by default (``--in-process``: one asyncio loop). The run
+listens on ``tcp/127.0.0.1:7447`` (Zenoh's usual port), every agent connects there and
+listens on a port of its own, so the agents form a full mesh and ``gfmav monitor`` (or any
+Zenoh client) connects to 7447 with no options. No multicast is used. At the end the agents'
+tick logs are merged into one run (:class:`gfmav.run.RunData`), recorded as MCAP, and the
+metrics, loop statistics and figures are written beside it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gfmav.core.design import Design
+from gfmav.core.potential import pair_indices
+from gfmav.errors import GfmavError
+from gfmav.mission import Mission
+from gfmav.run import RunData
+
+__all__ = ["free_port", "RunResult", "run_mission", "merge_logs", "loop_summary",
+           "DEFAULT_ZENOH_LISTEN"]
+
+DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class RunResult:
+    run: RunData
+    loop: dict
+    exit_codes: dict[str, int]
+    out_dir: Path
+
+
+def _agent_argv(mission_path: str, agent_id: str, connect: str, listen: str, log: Path,
+                safety: bool, t_end: float | None, extra: list[str]) -> list[str]:
+    argv = [sys.executable, "-m", "gfmav", "agent", mission_path, "--id", agent_id,
+            "--zenoh-connect", connect, "--zenoh-listen", listen, "--log", str(log)]
+    if not safety:
+        argv.append("--no-safety")
+    if t_end is not None:
+        argv += ["--t-end", repr(float(t_end))]
+    return argv + extra
+
+
+async def _watch_progress(session, mission: Mission, t_end: float, update, done: asyncio.Event):
+    from gfmav.bus.telemetry import TelemetryTable
+
+    with TelemetryTable(session, mission.name) as table:
+        while not done.is_set():
+            snap = table.snapshot()
+            ts = [e.msg.stamp_s for e in snap.values() if getattr(e, "msg", None) is not None]
+            if ts:
+                update(max(0.0, min(ts)), len(snap))
+            await asyncio.sleep(0.2)
+
+
+async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: bool = True,
+                      t_end: float | None = None, in_process: bool = False,
+                      zenoh_listen: str = DEFAULT_ZENOH_LISTEN, mavlink_urls: dict | None = None,
+                      progress=None, log=print, agent_extra: list[str] | None = None) -> RunResult:
+    """Run every agent of ``mission`` against the vehicles that answer at their links."""
+    from gfmav.bus.session import open_session
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    logs = out_dir / "agents"
+    logs.mkdir(exist_ok=True)
+    horizon = mission.horizon_s if t_end is None else float(t_end)
+    codes: dict[str, int] = {}
+    with open_session(listen=(zenoh_listen,)) as session:
+        done = asyncio.Event()
+        watcher = None
+        if progress is not None:
+            watcher = asyncio.create_task(_watch_progress(session, mission, horizon, progress, done))
+        try:
+            if in_process:
+                codes = await _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
+                                              mavlink_urls or {}, log)
+            else:
+                codes = await _run_processes(mission, logs, safety, t_end, zenoh_listen,
+                                             mavlink_urls or {}, log, agent_extra or [])
+        finally:
+            done.set()
+            if watcher is not None:
+                await asyncio.gather(watcher, return_exceptions=True)
+    run = merge_logs(mission, d, logs, horizon, safety)
+    loop = loop_summary(logs)
+    return RunResult(run=run, loop=loop, exit_codes=codes, out_dir=out_dir)
+
+
+async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra) -> dict[str, int]:
+    procs = {}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for a in mission.agents:
+        argv = _agent_argv(mission.path, a.id, connect, f"tcp/127.0.0.1:{free_port()}",
+                           logs / f"{a.id}.jsonl", safety, t_end, extra)
+        if a.id in urls:
+            argv += ["--mavlink", urls[a.id]]
+        procs[a.id] = await asyncio.create_subprocess_exec(
+            *argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, env=env)
+
+    async def pump(name, p):
+        async for line in p.stdout:
+            log(line.decode(errors="replace").rstrip())
+        return await p.wait()
+
+    tasks = {n: asyncio.create_task(pump(n, p)) for n, p in procs.items()}
+    try:
+        await asyncio.gather(*tasks.values())
+    except asyncio.CancelledError:
+        for p in procs.values():
+            if p.returncode is None:
+                p.send_signal(signal.SIGTERM)
+        await asyncio.gather(*(p.wait() for p in procs.values()), return_exceptions=True)
+        raise
+    return {n: procs[n].returncode for n in procs}
+
+
+async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log) -> dict[str, int]:
+    from gfmav.runtime.agent import AgentOptions, AgentProcess
+
+    agents = {}
+    for a in mission.agents:
+        opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
+                           zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), safety=safety,
+                           log_path=logs / f"{a.id}.jsonl", t_end=t_end)
+        agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
+    codes = await asyncio.gather(*(ag.run() for ag in agents.values()))
+    return dict(zip(agents, codes, strict=True))
+
+
+def _read_log(path: Path) -> tuple[list[dict], dict | None]:
+    rows, summary = [], None
+    if not path.is_file():
+        return rows, summary
+    with open(path) as f:
+        for line in f:
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a killed process
+            if "summary" in r:
+                summary = r
+            else:
+                rows.append(r)
+    return rows, summary
+
+
+def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bool) -> RunData:
+    """The agents' tick logs as one run on the common tick grid (gaps are NaN)."""
+    K = int(round(t_end * mission.rate_hz)) + 1
+    t = np.arange(K) / mission.rate_hz
+    fol, lead = mission.followers, mission.leaders
+    M, N, n0, p = len(fol), len(lead), d.A0.shape[0], d.C0.shape[0]
+    nmax = max(a.vehicle.model.n for a in fol)
+    mmax = max(a.vehicle.model.m for a in fol)
+    nan = lambda *s: np.full(s, np.nan)  # noqa: E731
+    y, h, eta, x, xhat, u, F = (nan(K, M, p), nan(K, M, n0), nan(K, M, n0), nan(K, M, nmax),
+                                nan(K, M, nmax), nan(K, M, mmax), nan(K, M, p))
+    falt, x0, lalt = nan(K, M), nan(K, N, n0), nan(K, N)
+    for i, a in enumerate(fol):
+        for r in _read_log(logs / f"{a.id}.jsonl")[0]:
+            k = r.get("k")
+            if k is None or not 0 <= k < K or "y" not in r:
+                continue
+            y[k, i] = r["y"]
+            h[k, i] = r["h"]
+            eta[k, i] = r["eta"]
+            xhat[k, i, :len(r["xhat"])] = r["xhat"]
+            if r.get("x") is not None:
+                x[k, i, :len(r["x"])] = r["x"]
+            u[k, i, :len(r["u"])] = r["u"]
+            F[k, i] = r["F"]
+            falt[k, i] = r["alt"]
+    for g, a in enumerate(lead):
+        for r in _read_log(logs / f"{a.id}.jsonl")[0]:
+            k = r.get("k")
+            if k is None or not 0 <= k < K or "x0" not in r:
+                continue
+            x0[k, g] = r["x0"]
+            lalt[k, g] = r["alt"]
+    # the leaders' reference is known in closed form: fill what a silent leader left out
+    from scipy.linalg import expm
+
+    for g, a in enumerate(lead):
+        gap = np.isnan(x0[:, g, 0])
+        for k in np.flatnonzero(gap):
+            x0[k, g] = expm(d.A0 * t[k]) @ a.x0
+    I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
+    return RunData(
+        mission=mission.name, source="run", safety=safety,
+        follower_ids=[a.id for a in fol], leader_ids=[a.id for a in lead],
+        follower_group=[a.group for a in fol], leader_group=[a.group for a in lead],
+        t=t, y=y, h_y=h @ d.C0.T, x0=x0, y0=x0 @ d.C0.T, eta=eta, x=x, xhat=xhat, u=u, F=F,
+        follower_alt_m=falt, leader_alt_m=lalt, pairs=np.stack([I, J], axis=1),
+        D_CA_min=mission.safety.params.D_CA_min, D_CM_max=mission.safety.params.D_CM_max,
+        extra={"rate_hz": mission.rate_hz},
+    )
+
+
+def loop_summary(logs: Path) -> dict:
+    """``rate_hz`` (slowest agent), ``period_p99_ms``, ``setpoint_gap_max_ms`` and
+    ``neighbour_age_p99_ms`` (worst agent), plus per-agent figures."""
+    per = {}
+    for path in sorted(logs.glob("*.jsonl")):
+        _, s = _read_log(path)
+        if s is not None:
+            per[path.stem] = s["summary"]
+
+    def worst(key, fn):
+        vals = [v[key] for v in per.values() if v.get(key) is not None]
+        return fn(vals) if vals else None
+
+    return {"rate_hz": worst("rate_hz", min), "period_p99_ms": worst("period_p99_ms", max),
+            "setpoint_gap_max_ms": worst("setpoint_gap_max_ms", max),
+            "neighbour_age_p99_ms": worst("neighbour_age_p99_ms", max),
+            "compute_p99_ms": worst("compute_p99_ms", max), "agents": per}
+
+
+def wait_for_ports(ports: list[int], timeout_s: float) -> None:
+    """Wait until something listens on each UDP port (stubs send from them)."""
+    deadline = time.time() + timeout_s
+    for port in ports:
+        while True:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    break  # taken: the stub is up
+            if time.time() > deadline:
+                raise GfmavError(f"no stub vehicle listening on udp 127.0.0.1:{port} "
+                                 f"after {timeout_s:g} s")
+            time.sleep(0.1)

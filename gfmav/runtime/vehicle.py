@@ -1,0 +1,251 @@
+"""What an agent knows of its vehicle: the latest telemetry in the mission frame, link
+health, and request/acknowledge of commands over a :class:`~gfmav.runtime.link.MavlinkLink`.
+
+Positions are converted into the mission frame, never assuming a shared local origin: the
+offset between the vehicle's LOCAL_POSITION_NED origin and the mission origin is measured
+from GLOBAL_POSITION_INT (absolute) against LOCAL_POSITION_NED (precise), averaged over
+samples. Sample times are the vehicle's ``time_boot_ms`` mapped to wall time through the
+smallest observed delay.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gfmav.errors import LinkError
+from gfmav.mavlink.codec import mavlink2 as ml
+from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
+from gfmav.runtime.link import MavlinkLink
+
+__all__ = ["VehicleClient", "Sample", "HEARTBEAT_TIMEOUT_S"]
+
+HEARTBEAT_TIMEOUT_S = 2.0
+"""A vehicle silent for longer than this is reported lost (issue: detected within 2 s)."""
+
+
+@dataclass
+class Sample:
+    """One LOCAL_POSITION_NED sample, in the mission frame."""
+
+    t_wall: float
+    """Wall-clock time the sample refers to (vehicle time mapped to ours), s."""
+    pos_ne: np.ndarray
+    vel_ne: np.ndarray
+    alt_m: float
+    """Altitude above the mission origin, m."""
+
+
+@dataclass
+class Heartbeat:
+    t_rx: float
+    autopilot: int
+    type: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+@dataclass
+class _Offset:
+    """Running estimate of ``local origin − mission origin`` (north, east, up)."""
+
+    sum_ne: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    sum_up: float = 0.0
+    n: int = 0
+
+    def add(self, ne: np.ndarray, up: float) -> None:
+        if self.n < 200:
+            self.sum_ne += ne
+            self.sum_up += up
+            self.n += 1
+
+    @property
+    def ne(self) -> np.ndarray | None:
+        return None if self.n == 0 else self.sum_ne / self.n
+
+    @property
+    def up(self) -> float | None:
+        return None if self.n == 0 else self.sum_up / self.n
+
+
+class VehicleClient:
+    """The agent's view of one vehicle.
+
+    Parameters
+    ----------
+    url : str
+        MAVLink connection string.
+    origin : GeoPoint
+        Mission origin.
+    system_id : int or None
+        Expected system id (None: the first autopilot heard).
+    """
+
+    def __init__(self, url: str, origin: GeoPoint, system_id: int | None = None,
+                 clock=time.time):
+        self.link = MavlinkLink(url, self._on_message)
+        self.plane = LocalTangentPlane(origin)
+        self.origin = origin
+        self.expected_sysid = system_id
+        self.sysid: int | None = None
+        self.clock = clock
+        self.heartbeat: Heartbeat | None = None
+        self.sample: Sample | None = None
+        self.landed_state: int | None = None
+        self.home: GeoPoint | None = None
+        self._offset = _Offset()
+        self._last_global = None
+        self._boot_offsets: deque = deque(maxlen=200)  # a 2 s window at 100 Hz follows drift
+        self._acks: dict[int, asyncio.Future] = {}
+        self.statustexts: deque = deque(maxlen=50)
+        self.new_text = asyncio.Event()
+        self.foreign = 0
+        self.samples = 0
+
+    async def open(self) -> VehicleClient:
+        await self.link.open()
+        return self
+
+    def close(self) -> None:
+        self.link.close()
+
+    # ------------------------------------------------------------------ incoming
+    def _on_message(self, m, t_rx: float) -> None:
+        src = m.get_srcSystem()
+        mid = m.get_msgId()
+        if mid == ml.MAVLINK_MSG_ID_HEARTBEAT:
+            if m.type == ml.MAV_TYPE_GCS or m.autopilot == ml.MAV_AUTOPILOT_INVALID:
+                return  # another ground station
+            if self.sysid is None and (self.expected_sysid in (None, src)):
+                self.sysid = src
+            if src != self.sysid:
+                self.foreign += 1
+                return
+            self.heartbeat = Heartbeat(t_rx, m.autopilot, m.type, m.base_mode, m.custom_mode,
+                                       m.system_status)
+            return
+        if self.sysid is None or src != self.sysid:
+            self.foreign += 1
+            return
+        if mid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            self._on_local(m, t_rx)
+        elif mid == ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            self._last_global = (m.time_boot_ms, m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
+        elif mid == ml.MAVLINK_MSG_ID_COMMAND_ACK:
+            fut = self._acks.get(m.command)
+            if fut is not None and not fut.done():
+                if m.result == ml.MAV_RESULT_IN_PROGRESS:
+                    return
+                fut.set_result(m.result)
+        elif mid == ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self.landed_state = m.landed_state
+        elif mid == ml.MAVLINK_MSG_ID_HOME_POSITION:
+            try:
+                self.home = GeoPoint(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+            except ValueError:
+                pass
+        elif mid == ml.MAVLINK_MSG_ID_STATUSTEXT:
+            text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+            self.statustexts.append((t_rx, m.severity, text.rstrip("\x00")))
+            self.new_text.set()
+
+    def _vehicle_time(self, time_boot_ms: int, t_rx: float) -> float:
+        """Wall time of a vehicle timestamp: ``t_boot + min(t_rx − t_boot)``."""
+        tb = time_boot_ms * 1e-3
+        self._boot_offsets.append(t_rx - tb)
+        return tb + min(self._boot_offsets)
+
+    def _on_local(self, m, t_rx: float) -> None:
+        vals = (m.x, m.y, m.z, m.vx, m.vy)
+        if not all(math.isfinite(v) for v in vals):
+            return
+        local_ne = np.array([m.x, m.y])
+        vel = np.array([m.vx, m.vy])
+        g = self._last_global
+        if g is not None and abs(g[0] - m.time_boot_ms) <= 50:
+            n, e, d = self.plane.to_ned(g[1], g[2], g[3])
+            dt = (g[0] - m.time_boot_ms) * 1e-3
+            self._offset.add(np.array([n, e]) - (local_ne + vel * dt), -d - (-m.z))
+        off_ne, off_up = self._offset.ne, self._offset.up
+        if off_ne is None:
+            return  # no absolute fix yet: the mission frame is unknown
+        t = self._vehicle_time(m.time_boot_ms, t_rx)
+        self.sample = Sample(t_wall=t, pos_ne=local_ne + off_ne, vel_ne=vel, alt_m=-m.z + off_up)
+        self.samples += 1
+
+    # ------------------------------------------------------------------ state
+    def heartbeat_age(self, now: float | None = None) -> float:
+        if self.heartbeat is None:
+            return math.inf
+        return (self.clock() if now is None else now) - self.heartbeat.t_rx
+
+    @property
+    def alive(self) -> bool:
+        return self.heartbeat_age() <= HEARTBEAT_TIMEOUT_S
+
+    @property
+    def armed(self) -> bool:
+        return self.heartbeat is not None and self.heartbeat.armed
+
+    def local_down_for(self, alt_m: float) -> float:
+        """LOCAL_NED ``z`` of an altitude above the mission origin."""
+        up = self._offset.up or 0.0
+        return -(alt_m - up)
+
+    def local_ne_for(self, pos_ne) -> np.ndarray:
+        """LOCAL_NED north/east of a mission-frame position."""
+        off = self._offset.ne
+        return np.asarray(pos_ne, float) - (0.0 if off is None else off)
+
+    def texts_since(self, t: float) -> list[str]:
+        return [txt for (tt, _, txt) in self.statustexts if tt >= t]
+
+    # ------------------------------------------------------------------ outgoing
+    def send(self, msg) -> bool:
+        return self.link.send(msg)
+
+    async def command(self, command: int, *params: float, timeout_s: float = 1.5,
+                      retries: int = 3) -> int:
+        """COMMAND_LONG with retransmission; returns the MAV_RESULT (LinkError when unanswered)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        for attempt in range(retries):
+            fut = asyncio.get_running_loop().create_future()
+            self._acks[command] = fut
+            self.send(self.link.mav.command_long_encode(self.sysid or 1, 1, command, attempt, *p))
+            try:
+                return await asyncio.wait_for(fut, timeout_s)
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                self._acks.pop(command, None)
+        raise LinkError(f"vehicle {self.sysid}: no COMMAND_ACK for command {command} "
+                        f"after {retries} tries")
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
+        return await self.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz)
+
+    async def wait_heartbeat(self, timeout_s: float) -> Heartbeat:
+        deadline = self.clock() + timeout_s
+        while self.heartbeat is None:
+            if self.clock() > deadline:
+                who = f"system id {self.expected_sysid}" if self.expected_sysid else "any vehicle"
+                raise LinkError(f"no heartbeat from {who} on {self.link.url} within {timeout_s:g} s")
+            await asyncio.sleep(0.05)
+        return self.heartbeat
+
+    async def wait_for(self, predicate, timeout_s: float, what: str) -> None:
+        deadline = self.clock() + timeout_s
+        while not predicate():
+            if self.clock() > deadline:
+                raise LinkError(f"vehicle {self.sysid}: {what} not reached within {timeout_s:g} s")
+            await asyncio.sleep(0.05)

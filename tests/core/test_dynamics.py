@@ -1,0 +1,35 @@
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from gfmav.core.dynamics import LinearPropagator, foh, zoh
+
+RNG = np.random.default_rng(3)
+MATRICES = {
+    "observer": np.kron(np.eye(2), [[0, 1], [-2, -3]]),
+    "oscillator": np.kron(np.eye(2), [[0, 1], [-1, 0]]),
+    "random": RNG.normal(size=(4, 4)),
+    "defective": np.array([[0.0, 1.0], [0.0, 0.0]]),  # not diagonalisable: expm fallback
+}
+
+
+@pytest.mark.parametrize("name", sorted(MATRICES))
+@pytest.mark.parametrize("t", [1e-7, 0.004, 0.0201, 0.7])
+def test_propagator_matches_augmented_exponentials(name, t):
+    F = MATRICES[name]
+    G = RNG.normal(size=(F.shape[0], 2))
+    P = LinearPropagator(F)
+    for a, b in zip(zoh(F, G, t), P.zoh(G, t), strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-12)
+    for a, b in zip(foh(F, G, t), P.foh(G, t), strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-12)
+
+
+def test_foh_is_exact_for_a_linear_input():
+    F = MATRICES["random"]
+    G = RNG.normal(size=(4, 2))
+    w0, w1, x0, t = np.array([1.0, -2.0]), np.array([0.5, 3.0]), RNG.normal(size=4), 0.3
+    ref = solve_ivp(lambda s, x: F @ x + G @ (w0 + (w1 - w0) * s / t), (0, t), x0,
+                    rtol=1e-12, atol=1e-14).y[:, -1]
+    Fd, G0, G1 = foh(F, G, t)
+    np.testing.assert_allclose(Fd @ x0 + G0 @ w0 + G1 @ w1, ref, atol=1e-9)
