@@ -89,7 +89,7 @@ def force_magnitude(D: np.ndarray, s: SafetyParams) -> np.ndarray:
     Df = D.reshape(-1)
     band = np.searchsorted(bands, Df, side="left")
     count = np.bincount(band, minlength=7).tolist()
-    f = np.zeros_like(Df)
+    f = np.zeros(Df.shape[0])
     if count[1]:
         i = band == 1
         d = Df[i]
