@@ -185,6 +185,8 @@ class StubVehicle:
         self.u = np.zeros(2)
         self.home_ne = self._C @ x
         self.plane = LocalTangentPlane(origin)
+        self._deg_per_m = (math.degrees(1.0 / self.plane.meridian_radius_m),
+                           math.degrees(1.0 / self.plane.parallel_radius_m))
         lat, lon, _ = self.plane.to_geodetic(self.home_ne[0], self.home_ne[1], 0.0)
         self.home = GeoPoint(float(lat), float(lon), origin.alt_m)
 
@@ -212,6 +214,7 @@ class StubVehicle:
         self._param_specs = {p.name: p for p in self.flavour.params}
         self.streams: dict[int, float] = {}
         self._next_due: dict[int, float] = {}
+        self._earliest_due = math.inf
         self.set_stream(ml.MAVLINK_MSG_ID_HEARTBEAT, 1.0)
         for mid, interval in self.flavour.streams_at_start(telemetry_rate_hz).items():
             self.set_stream(mid, interval)
@@ -305,7 +308,7 @@ class StubVehicle:
         if self.moving:
             u = self._clamp_u(self._control())
             x = self._Ad @ self.x + self._Bd @ u
-            if np.all(np.isfinite(x)):
+            if math.isfinite(x @ x):      # one dot product: NaN, inf and overflow alike
                 self.x, self.u = x, u
             else:
                 self.counters.nonfinite_state += 1
@@ -446,6 +449,7 @@ class StubVehicle:
         else:
             self.streams.pop(msg_id, None)
             self._next_due.pop(msg_id, None)
+        self._earliest_due = min(self._next_due.values(), default=math.inf)
 
     def statustext(self, text: str, severity: int = ml.MAV_SEVERITY_INFO, key: str | None = None,
                    min_interval: float = _STATUSTEXT_MIN_INTERVAL_S) -> None:
@@ -783,12 +787,15 @@ class StubVehicle:
     # telemetry ---------------------------------------------------------------------------
     def _emit_due(self) -> None:
         t = self.t + 1e-9
+        if t < self._earliest_due:
+            return
         for mid, due in self._next_due.items():
             if due <= t:
                 interval = self.streams[mid]
                 nxt = due + interval
                 self._next_due[mid] = nxt if nxt > self.t - interval else self.t + interval
                 self.outbox.append(self._BUILDERS[mid](self))
+        self._earliest_due = min(self._next_due.values())
 
     def _time_boot_ms(self) -> int:
         return int(self.t * 1000) & 0xFFFFFFFF
@@ -836,12 +843,19 @@ class StubVehicle:
     def _msg_global_position_int(self):
         p = self.position_ne_m
         v = self.velocity_ne_m_s
-        lat, lon, alt = self.plane.to_geodetic(p[0], p[1], -self.alt_m)
+        lat, lon = self._geodetic(p[0], p[1])
+        alt = self.plane.origin.alt_m + self.alt_m
         hdg = int(round(math.degrees(self.yaw_rad) * 100)) % 36000
         return ml.MAVLink_global_position_int_message(
             self._time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round(alt * 1000)), int(round(self.alt_m * 1000)),
             _i16(v[0] * 100), _i16(v[1] * 100), _i16(-self.alt_rate_m_s * 100), hdg)
+
+    def _geodetic(self, north_m: float, east_m: float) -> tuple[float, float]:
+        # LocalTangentPlane.to_geodetic on scalars, without numpy (it runs at every report)
+        o = self.plane.origin
+        lon = o.lon_deg + float(east_m) * self._deg_per_m[1]
+        return o.lat_deg + float(north_m) * self._deg_per_m[0], (lon + 180.0) % 360.0 - 180.0
 
     def _tilt(self) -> np.ndarray:
         if not self.moving or self._is_rover:

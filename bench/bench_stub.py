@@ -1,0 +1,202 @@
+"""How many stub vehicles one process holds at 50 Hz telemetry with setpoints streaming.
+
+For each fleet size N, one process runs N stub vehicles (one asyncio loop, real time,
+100 Hz physics) streaming LOCAL_POSITION_NED, GLOBAL_POSITION_INT and ATTITUDE at 50 Hz
+each (plus HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION), every vehicle armed
+and flying in OFFBOARD; a separate client process streams a velocity setpoint to every
+vehicle at 50 Hz and counts what arrives from a sample of 10 vehicles. Printed per N: the
+LOCAL_POSITION_NED rate received per sampled vehicle (mean, min), all messages per second
+(extrapolated from the sample), setpoints sent per second and the share the vehicles took, the
+stub process's CPU (``time.process_time``, % of one core), and how far simulated time
+lagged behind real time. N = 1 is the baseline measured in the same run. A fleet size
+"holds" when the sampled vehicles receive >= 95 % of the 50 Hz stream, >= 99 % of the
+setpoints are taken, no vehicle falls into the offboard-loss failsafe and the stub keeps
+real time.
+
+    .venv/bin/python bench/bench_stub.py [--sizes 1,25,50,100,150] [--seconds 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing as mp
+import os
+import selectors
+import socket
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from gfmav.mavlink.codec import Codec, mavlink2, position_target_type_mask  # noqa: E402
+from gfmav.vehicle import load_vehicle  # noqa: E402
+from sim_stub.server import StubServer, StubThread  # noqa: E402
+from sim_stub.vehicle import StubVehicle  # noqa: E402
+
+RATE_HZ = 50.0
+LOCAL_OFFSET = 500
+LPN = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+SAMPLE = 10
+"""Vehicles whose telemetry the client counts."""
+
+
+def _ports_free(base: int, n: int) -> bool:
+    for port in [base + i for i in range(n)] + [base + LOCAL_OFFSET + i for i in range(n)]:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        finally:
+            s.close()
+    return True
+
+
+def _client(base: int, n: int, warmup_s: float, seconds: float, ready, go, results) -> None:
+    """Stream setpoints to every vehicle at RATE_HZ; count LOCAL_POSITION_NED per vehicle."""
+    sel = selectors.DefaultSelector()
+    socks = []
+    # Every vehicle gets setpoints from the port it streams to (so that it has no second
+    # peer), but only a sample of streams is read: reading them all would make this
+    # process, not the stub, the bottleneck. Unread sockets just drop what overflows.
+    sampled = set(range(0, n, max(1, n // SAMPLE)))
+    for i in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", base + i))
+        s.setblocking(False)
+        if i in sampled:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            sel.register(s, selectors.EVENT_READ, i)
+        socks.append(s)
+    mask = position_target_type_mask(vel_ne=True, vel_d=True)
+    frames = []
+    for i in range(n):
+        gcs = Codec(255, 190)
+        frames.append([gcs.encode(mavlink2.MAVLink_set_position_target_local_ned_message(
+            0, i + 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0,
+            2.0 * math.cos(k / 8), 2.0 * math.sin(k / 8), 0, 0, 0, 0, 0, 0)) for k in range(50)])
+    ready.set()
+    go.wait(60)
+    counts = [0] * n
+    received = 0
+    t0 = time.monotonic()
+    t_count, t_end = t0 + warmup_s, t0 + warmup_s + seconds
+    period = 1.0 / RATE_HZ
+    next_send = t0
+    k = 0
+    round_times = []
+    while True:
+        now = time.monotonic()
+        if now >= t_end:
+            break
+        if now >= next_send:
+            for i, s in enumerate(socks):
+                s.sendto(frames[i][k % 50], ("127.0.0.1", base + LOCAL_OFFSET + i))
+            k += 1
+            round_times.append(now)
+            next_send += period
+        for key, _ in sel.select(timeout=max(0.0, min(next_send, t_end) - time.monotonic())):
+            s, i = key.fileobj, key.data
+            while True:
+                try:
+                    data = s.recv(2048)
+                except BlockingIOError:
+                    break
+                if now >= t_count and len(data) > 10 and data[0] == 0xFD:
+                    received += 1
+                    if int.from_bytes(data[7:10], "little") == LPN:
+                        counts[i] += 1
+    for s in socks:
+        s.close()
+    results.put(([counts[i] for i in sorted(sampled)], received, round_times))
+
+
+def run_fleet(n: int, seconds: float, warmup_s: float = 1.5) -> dict:
+    prof = load_vehicle(Path(__file__).resolve().parent.parent / "vehicles"
+                        / "multirotor_velocity.toml")
+    import random
+    rng = random.Random(n)
+    base = rng.randrange(20000, 39000 - LOCAL_OFFSET - n)
+    while not _ports_free(base, n):
+        base = rng.randrange(20000, 39000 - LOCAL_OFFSET - n)
+    ctx = mp.get_context("spawn")
+    ready, go, results = ctx.Event(), ctx.Event(), ctx.Queue()
+    client = ctx.Process(target=_client, args=(base, n, warmup_s, seconds, ready, go, results),
+                         daemon=True)
+    client.start()
+    ready.wait(30)
+    server = StubServer(speedup=1.0)
+    vehicles = []
+    for i in range(n):
+        v = StubVehicle(prof, system_id=i + 1, telemetry_rate_hz=RATE_HZ)
+        # Flying in OFFBOARD from the start, so that every step runs the full model.
+        v.arm()
+        v.alt_m = v.alt_target_m = 10.0
+        v.set_mode("OFFBOARD")
+        v.last_setpoint_t = 0.0
+        server.add(v, remote=("127.0.0.1", base + i), local=("127.0.0.1", base + LOCAL_OFFSET + i))
+        vehicles.append(v)
+    with StubThread(server) as stub:
+        go.set()
+        time.sleep(warmup_s)        # benchmark pacing, not synchronisation
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        time.sleep(seconds)
+        cpu1, wall1 = time.process_time(), time.monotonic()
+        lag = stub.call(lambda: server.clock.now() - min(v.t for v in vehicles))
+        counts, received, round_times = results.get(timeout=30)
+        taken, before = -1, 0
+        while taken != before:       # let the loop handle what is still queued
+            before = taken
+            time.sleep(0.1)
+            taken = stub.call(lambda: sum(v.counters.setpoints for v in vehicles))
+        failsafes = sum(v.counters.failsafes for v in vehicles)
+        overruns = server.overruns
+    client.join(10)
+    wall = wall1 - wall0
+    # monotonic time is shared by the processes: count the rounds inside the stub's window
+    sent_per_s = sum(wall0 <= t < wall1 for t in round_times) * n / wall
+    rates = sorted(c / seconds for c in counts)
+    return {
+        "n": n, "cpu_pct": 100.0 * (cpu1 - cpu0) / wall,
+        "lpn_hz_mean": sum(rates) / len(rates), "lpn_hz_min": rates[0],
+        "msgs_per_s": received / seconds * n / len(rates),
+        "taken_pct": 100.0 * taken / (len(round_times) * n),
+        "sent_per_s": sent_per_s, "lag_s": lag, "failsafes": failsafes, "overruns": overruns,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", default="1,25,50,100,150")
+    p.add_argument("--seconds", type=float, default=5.0)
+    args = p.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    if sizes[0] != 1:
+        sizes.insert(0, 1)
+    print(f"stub fleet benchmark: {os.cpu_count()} CPUs, telemetry {RATE_HZ:g} Hz x 3 streams, "
+          f"setpoints {RATE_HZ:g} Hz, physics 100 Hz, {args.seconds:g} s per size")
+    print(f"{'N':>5} {'CPU %':>7} {'LPN Hz mean':>12} {'LPN Hz min':>11} {'msgs/s':>8} "
+          f"{'sent/s':>7} {'taken %':>8} {'lag s':>6} {'fs':>3} holds")
+    base = None
+    held = 0
+    for n in sizes:
+        r = run_fleet(n, args.seconds)
+        ok = (r["lpn_hz_min"] >= 0.95 * RATE_HZ and r["lag_s"] < 0.5 and r["failsafes"] == 0
+              and r["taken_pct"] >= 99.0)
+        if ok:
+            held = max(held, n)
+        print(f"{r['n']:>5} {r['cpu_pct']:>7.1f} {r['lpn_hz_mean']:>12.1f} "
+              f"{r['lpn_hz_min']:>11.1f} "
+              f"{r['msgs_per_s']:>8.0f} {r['sent_per_s']:>7.0f} {r['taken_pct']:>8.1f} "
+              f"{r['lag_s']:>6.2f} "
+              f"{r['failsafes']:>3} {'yes' if ok else 'no'}", flush=True)
+        if base is None:
+            base = r
+    print(f"baseline (N=1): {base['cpu_pct']:.1f} % CPU; largest fleet holding 50 Hz: {held}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
