@@ -119,3 +119,34 @@ def test_mavsdk_arms_takes_off_flies_offboard_trips_failsafe_and_lands(profile, 
     err = np.linalg.norm(observed - predicted, axis=1)
     assert err.max() < 0.15, err.max()
     assert vehicle.counters.rx_bad_frames == 0 and vehicle.counters.internal_errors == 0
+
+
+def test_mavsdk_drives_the_ardupilot_copter_flavour_through_guided(profile, stub_thread):
+    import dataclasses
+
+    prof = dataclasses.replace(profile("multirotor_velocity"), autopilot="ardupilot")
+    base = free_ports(1, span=6)
+    server = StubServer(speedup=SPEEDUP)
+    vehicle = add_vehicle(server, prof, 0, base_port=base)
+    stub_thread(server)
+
+    async def run():
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(cfg) as m:
+            await m.add_any_connection(f"udpin://127.0.0.1:{base}")
+            system = await m.first_autopilot(timeout_s=10.0)
+            tel, action, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            await tel.set_rate_position_velocity_ned(10.0)     # ArduPilot streams on request
+            await until(tel.position_velocity_ned,
+                        lambda pv: pv.position.north_m == pv.position.north_m, 10, "position")
+            await action.arm()
+            await action.takeoff()
+            await until(tel.in_air, bool, 10, "in air")
+            assert vehicle.mode == "GUIDED"
+            await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 0.0))
+            await off.start()
+            await until(tel.position_velocity_ned, lambda pv: pv.velocity.north_m_s > 0.9, 10,
+                        "moving north")
+
+    asyncio.run(run())
+    assert vehicle.counters.commands_denied == 0
