@@ -31,13 +31,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from reference_sim import reference_simulate  # noqa: E402
+from reference_sim import ReferenceLoop, reference_simulate  # noqa: E402
 
 from gfmav.core.design import Design, Problem, design  # noqa: E402
 from gfmav.core.graph import Topology, check_topology  # noqa: E402
 from gfmav.metrics import metrics  # noqa: E402
 from gfmav.mission import load_mission  # noqa: E402
-from gfmav.sim import simulate  # noqa: E402
+from gfmav.sim import ClosedLoop, SimOptions, simulate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 AGREE_REL = 0.01
@@ -88,11 +88,17 @@ def bench_default(repeats: int, ref_repeats: int) -> bool:
                 t_r, t_ri = min(t_r, tr), min(t_ri, run_r.extra["integrate_s"])
         mg, mr = _flat(metrics(run_g)), _flat(metrics(run_r))
         agree = {k: _agree(mg[k], mr[k], k) for k in mg}
+        # for the record: DOP853 at the reference's tolerances (not part of the verdict)
+        loose = simulate(mission, d, safety=safety, options=SimOptions(rtol=1e-8, atol=1e-10))
+        ml = _flat(metrics(loose))
+        off = [f"{k} {ml[k]:.3g} vs {mr[k]:.3g}" for k in ml if not _agree(ml[k], mr[k], k)]
+        loose_note = ("gfmav at rtol 1e-8, atol 1e-10 (" f"{loose.extra['nfev']} RHS): "
+                      + ("; ".join(off) if off else "agrees too"))
         ok &= all(agree.values())
         law = "law (21), safety" if safety else "law (5), no safety"
         rows.append((law, t_g, run_g.extra["nfev"], t_r, run_r.extra["nfev"], t_r / t_g,
                      t_ri / t_g, all(agree.values())))
-        details.append((law, mg, mr, agree))
+        details.append((law, mg, mr, agree, loose_note))
     print(f"{'':20} {'gfmav s':>9} {'RHS':>6} {'reference s':>12} {'RHS':>6} {'ratio':>7} "
           f"{'ratio*':>7}  metrics")
     for law, tg, ng, tr, nr, ratio, ratio_i, agree in rows:
@@ -102,13 +108,16 @@ def bench_default(repeats: int, ref_repeats: int) -> bool:
           "against the whole gfmav call")
     print("gfmav: DOP853 rtol 1e-9 atol 1e-11 (SimOptions defaults); reference: RK45 rtol 1e-8 "
           "atol 1e-10")
-    for law, mg, mr, agree in details:
+    for law, mg, mr, agree, loose_note in details:
         print(f"\n{law}: {'metric':34} {'gfmav':>22} {'reference':>22}  rel. diff")
         for k in mg:
             a, b = mg[k], mr[k]
             rel = 0.0 if a == b else abs(a - b) / max(abs(a), abs(b))
             mark = "" if agree[k] else "  <-- more than 1 %"
+            if agree[k] and a != b and isinstance(a, float) and max(abs(a), abs(b)) < ROUNDOFF:
+                mark = "  (both at round-off)"
             print(f"{'':20} {k:34} {a!s:>22} {b!s:>22}  {rel:.1e}{mark}")
+        print(f"{'':20} {loose_note}")
     return ok
 
 
@@ -240,6 +249,14 @@ def bench_scaling(groups: int, per_group: int, horizon_s: float) -> None:
     print(f"  memory: {hwm_text}; tracemalloc peak of the call {peak / 2**20:.0f} MiB")
     print(f"  pair distances over the run: min {dmin:.3f} m, max {dmax:.3f} m; "
           f"{m['safety_violations']} safety violations")
+    # one right-hand side at the initial state, against the per-agent reference
+    loop, ref = ClosedLoop(mission, d, True), ReferenceLoop(mission, d, True)
+    z0 = loop.initial_state()
+    np.testing.assert_allclose(loop(0.0, z0), ref(0.0, z0), rtol=1e-9, atol=1e-9)
+    t_g, _ = _best(lambda: loop(0.0, z0), 20)
+    t_r, _ = _best(lambda: ref(0.0, z0), 3)
+    print(f"  one RHS evaluation at t = 0 (outside the stepper): gfmav {t_g * 1e3:.3f} ms, "
+          f"reference {t_r * 1e3:.1f} ms ({t_r / t_g:.0f}x)")
 
 
 def main(argv=None) -> int:

@@ -20,7 +20,7 @@ from scipy.integrate import solve_ivp
 
 from gfmav.run import RunData
 
-__all__ = ["reference_simulate"]
+__all__ = ["reference_simulate", "ReferenceLoop"]
 
 
 def _force(D: float, s) -> float:
@@ -53,7 +53,10 @@ def _h(formation, t: float):
     return np.asarray(formation.h(t), float), np.asarray(formation.hdot(t), float)
 
 
-class _Loop:
+class ReferenceLoop:
+    """``z' = f(t, z)`` with ``z = [x, x̂, η̂, x_0]`` laid out as in ``gfmav.sim``, one agent at a
+    time."""
+
     def __init__(self, mission, d, safety: bool):
         self.safety = safety
         self.s = mission.safety.params
@@ -147,7 +150,7 @@ def reference_simulate(mission, d, safety: bool = True, t_end: float | None = No
     and sampling); ``extra["integrate_s"]`` the integration alone."""
     t_end = mission.horizon_s if t_end is None else float(t_end)
     t0 = time.perf_counter()
-    loop = _Loop(mission, d, safety)
+    loop = ReferenceLoop(mission, d, safety)
     ts = np.linspace(0.0, t_end, int(round(t_end * sample_hz)) + 1)
     sol = solve_ivp(loop, (0.0, t_end), loop.z0, method=method, t_eval=ts, rtol=rtol, atol=atol)
     t_int = time.perf_counter() - t0

@@ -8,15 +8,16 @@ explicit 8th-order Dormand-Prince method DOP853 with its 7th-order dense output 
 sample grid, at tight tolerances.
 
 Apart from the potential field and the formation reference ``h(t)``, the closed loop is
-linear in ``z = [x, x̂, η̂, x_0]``: ``z' = A z + G_h h(t) + G_ḣ ḣ(t) + G_F F(y)``. For swarms of
-moderate size its matrices are obtained once by applying the core functions (law (21) via
-:func:`~gfmav.core.law.control`, the observers via :mod:`gfmav.core.observers`) to the
-columns of the identity, which gives them exactly: there is still one implementation of the
-law, and :meth:`ClosedLoop.evaluate` computes the same rates by calling the core functions
-directly. Larger swarms call the core functions on the sparse stacked matrices at every
-evaluation. The integrator is a lean DOP853 loop (:func:`dop853`) with the step control of
-``scipy.integrate.solve_ivp``, which lets the formation reference be evaluated once per step
-for all its stages and keeps the per-step overhead small.
+linear in ``z = [x, x̂, η̂, x_0]``: ``z' = A z + G_h h(t) + G_ḣ ḣ(t) + G_F F(y)``. For small
+swarms (state size up to :data:`FUSED_MAX`) these matrices are obtained once by applying the
+core functions (law (21) via :func:`~gfmav.core.law.control`, the observers via
+:mod:`gfmav.core.observers`) to the columns of the identity, which gives them exactly: there
+is still one implementation of the law, and :meth:`ClosedLoop.evaluate` computes the same
+rates by calling the core functions directly. Larger swarms call the core functions on the
+sparse stacked matrices at every evaluation, and with many safety pairs evaluate only those
+that can carry a force (:class:`_PairList`, exact). The integrator is a lean DOP853 loop
+(:func:`dop853`) with the step control of ``scipy.integrate.solve_ivp``: it evaluates the
+formation reference once per step for all its stages, and samples in batches.
 """
 
 from __future__ import annotations
@@ -41,8 +42,9 @@ from gfmav.run import RunData
 
 __all__ = ["ClosedLoop", "simulate", "SimOptions", "dop853"]
 
-FUSED_MAX = 1200
-"""Largest state size for which the linear part is one dense matrix (above: sparse core calls)."""
+FUSED_MAX = 256
+"""Largest state size for which the linear part is one dense matrix: above it a dense product
+reads more memory than the sparse core calls cost."""
 DENSE_PAIRS_MAX = 64
 """Up to this many safety pairs, pair differences and force sums are dense matrix products."""
 PAIR_LIST_MIN = 2000
@@ -65,7 +67,11 @@ class SimOptions:
 # ---------------------------------------------------------------------------- the closed loop
 
 class ClosedLoop:
-    """``z' = f(t, z)`` for ``z = [x, x̂, η̂, x_0]`` of the whole mission."""
+    """``z' = f(t, z)`` for ``z = [x, x̂, η̂, x_0]`` of the whole mission.
+
+    ``fused`` chooses the dense affine right-hand side (default: for state sizes up to
+    :data:`FUSED_MAX`); both give the rates of :meth:`evaluate` to rounding.
+    """
 
     def __init__(self, mission: Mission, d: Design, safety: bool = True,
                  fused: bool | None = None):
@@ -74,8 +80,7 @@ class ClosedLoop:
         st = self.st
         self.M, self.N, self.n0, self.p = st.M, len(mission.leaders), st.n0, st.p
         self.formations = FormationSet([a.formation for a in mission.followers])
-        self.has_r = bool(np.any(np.abs(np.asarray(
-            st.R.toarray() if hasattr(st.R, "toarray") else st.R)) > 0))
+        self.has_r = bool(np.any(np.abs(st.R.data if sp.issparse(st.R) else st.R) > 0))
         self.I, self.J = pair_indices(st.group, mission.safety.pairs, d.topology.adjacency)
         self.params = mission.safety.params
         self.L_F = sp.csr_matrix(d.L_F) if self.M > 64 else np.asarray(d.L_F)
@@ -186,7 +191,10 @@ class ClosedLoop:
         dz, y, u = self.rates(Z, H, HD, F)
         self._A = np.ascontiguousarray(dz[:, :size])
         self._U = np.ascontiguousarray(u.T)  # u = [z, h, h', F] @ _U, for the samples
-        self._G_hh = np.ascontiguousarray(dz[:, size:size + 2 * nh].T)  # rows: [h, h'] entries
+        # rows in the order of FormationSet.stacked: [h_i, h_i'] follower by follower
+        G_h = dz[:, size:size + nh].T.reshape(M, n0, size)
+        G_hd = dz[:, size + nh:size + 2 * nh].T.reshape(M, n0, size)
+        self._G_hh = np.ascontiguousarray(np.concatenate([G_h, G_hd], axis=1).reshape(-1, size))
         G_F = dz[:, size + 2 * nh:]
         self._Cz = np.ascontiguousarray(y[:, :size])
         self._G_F = np.ascontiguousarray(G_F)
@@ -203,6 +211,7 @@ class ClosedLoop:
             lo = max(self.params.D_CA_max, self.params.D_CA_max_exp)
             hi = min(self.params.D_CM_min, self.params.D_CM_min_exp)
             self._lo2, self._hi2 = lo * lo * (1 + 1e-12), hi * hi * (1 - 1e-12)
+            self._A_Dz = np.vstack([self._A, self._Dz])  # one product for both
 
     def inputs(self, Z: np.ndarray, h: np.ndarray, hd: np.ndarray, F: np.ndarray | None
                ) -> np.ndarray:
@@ -218,7 +227,7 @@ class ClosedLoop:
                 U += F.reshape(T, -1) @ self._U[size + 2 * nh:]
             return U
         U = np.empty((T, self.st.nu))
-        chunk = max(1, (1 << 22) // max(self.size, 1))
+        chunk = max(1, (1 << 20) // max(self.size, 1))  # samples per batch: ~8 MB arrays
         for a in range(0, T, chunk):
             b = min(T, a + chunk)
             U[a:b] = self.rates(np.ascontiguousarray(Z[a:b].T), h[a:b], hd[a:b],
@@ -227,23 +236,24 @@ class ClosedLoop:
 
     def prepare(self, ts: np.ndarray) -> None:
         """Evaluate the formation reference at the stage times ``ts`` of the coming step."""
-        h, hd = self.formations.both(ts)
+        ts = np.asarray(ts, dtype=float)
         if self.fused:
-            K = len(ts)
-            g = np.concatenate([h.reshape(K, -1), hd.reshape(K, -1)], axis=1) @ self._G_hh
-            self._stage = {t: g[k] for k, t in enumerate(ts.tolist())}
+            g = self.formations.stacked(ts).reshape(len(ts), -1) @ self._G_hh
+            self._stage = dict(zip(ts.tolist(), g, strict=True))
         else:
-            self._stage = {t: (h[k], hd[k]) for k, t in enumerate(ts.tolist())}
+            h, hd = self.formations.both(ts)
+            self._stage = dict(zip(ts.tolist(), zip(h, hd, strict=True), strict=True))
 
     def _staged(self, t: float):
         v = self._stage.get(t)
         if v is None:
-            h, hd = self.formations.both(t)
-            v = np.concatenate([h.reshape(-1), hd.reshape(-1)]) @ self._G_hh if self.fused \
-                else (h, hd)
+            v = self.formations.stacked(t).reshape(-1) @ self._G_hh if self.fused \
+                else self.formations.both(t)
         return v
 
     def __call__(self, t: float, z: np.ndarray) -> np.ndarray:
+        """``dz`` at ``(t, z)``; ``h(t)`` comes from :meth:`prepare` when ``t`` is a stage time
+        of the current step."""
         self.nfev += 1
         v = self._staged(t)
         if not self.fused:
@@ -251,12 +261,11 @@ class ClosedLoop:
             if self.safety:
                 F = self.forces((self.st.C @ z[self.sx]).reshape(self.M, self.p))
             return self.rates(z, v[0], v[1], F)[0]
-        dz = self._A @ z
-        dz += v
-        if not self.safety:
-            return dz
         if self._Dz is not None:
-            d = (self._Dz @ z).reshape(self.p, -1)
+            w = self._A_Dz @ z
+            dz = w[:self.size]
+            dz += v
+            d = w[self.size:].reshape(self.p, -1)
             q = d * d
             D2 = q[0] + q[1] if self.p == 2 else q.sum(axis=0)
             lo2 = D2.min()
@@ -269,6 +278,10 @@ class ClosedLoop:
             else:
                 with np.errstate(invalid="ignore", divide="ignore"):
                     dz += self._G_fe @ np.where(D > 0, d * (f / D), 0.0).reshape(-1)
+            return dz
+        dz = self._A @ z
+        dz += v
+        if not self.safety:
             return dz
         F = self.forces((self._Cz @ z).reshape(self.M, self.p))
         dz += self._G_F @ F.reshape(-1)
@@ -290,7 +303,10 @@ class _PairList:
 
     def __init__(self, I, J, params, group, mode):
         self.I, self.J, self.params = I, J, params
-        self.lo, self.hi = params.D_CA_max_exp, params.D_CM_min_exp
+        # both fields vanish on (lo, hi] (for the ordered distances of SPEC §1,
+        # (D_CA,max,exp, D_CM,min,exp])
+        self.lo = max(params.D_CA_max, params.D_CA_max_exp)
+        self.hi = min(params.D_CM_min, params.D_CM_min_exp)
         self.skin = (self.hi - self.lo) / 20.0
         # half the skin, less a margin for the rounding of distances in floating point
         self.tol2 = (0.5 * self.skin * (1 - 1e-9)) ** 2
@@ -321,6 +337,9 @@ class _PairList:
         return float(np.einsum("ij,ij->i", e, e).max())
 
     def forces(self, Y: np.ndarray) -> np.ndarray:
+        """``F`` ``(M, p)`` at outputs ``Y``, equal to the sums over all pairs."""
+        if not self.skin > 0:  # the fields leave no gap between them: every pair counts
+            return pair_forces(Y, self.I, self.J, self.params)[0]
         if self.Y_ref is None or not self._off_rigid(Y) < self.tol2:
             d = Y[self.I] - Y[self.J]
             D = np.sqrt(np.einsum("ij,ij->i", d, d))
@@ -484,6 +503,8 @@ def _einsum_vm(a, K, out=None):
 
 @dataclass
 class Dop853Result:
+    """What :func:`dop853` returns."""
+
     y: np.ndarray
     """(T, n) solution at the requested times."""
     nfev: int

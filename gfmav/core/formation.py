@@ -258,6 +258,14 @@ class FormationSet:
         np.multiply(self._nww, rc, out=out[..., 7])
         return out
 
+    def stacked(self, t) -> np.ndarray:
+        """``[h, h']`` side by side, ``(M, 2 n0)`` at time ``t`` or ``(len(t), M, 2 n0)``."""
+        t = np.asarray(t, dtype=float)
+        if self._all_poly:
+            return self._polygons(t)
+        h, hd = self.both(t)
+        return np.concatenate([h, hd], axis=-1)
+
     def both(self, t) -> tuple[np.ndarray, np.ndarray]:
         """``(h, h')`` at time ``t``, each ``(M, n0)``; for a 1-D array of times, each
         ``(len(t), M, n0)`` (row ``k`` is the value at ``t[k]``)."""

@@ -87,7 +87,7 @@ def force_magnitude(D: np.ndarray, s: SafetyParams) -> np.ndarray:
     # distance's band (bp[k-1], bp[k]] and only the bands that hold one are evaluated. NaN
     # sorts last, into the band without force.
     Df = D.reshape(-1)
-    band = np.searchsorted(bands, Df, side="left")
+    band = bands.searchsorted(Df)  # side="left": band k is (bp[k-1], bp[k]]
     count = np.bincount(band, minlength=7).tolist()
     f = np.zeros(Df.shape[0])
     if count[1]:
