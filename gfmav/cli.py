@@ -129,6 +129,11 @@ def cmd_simulate(args) -> int:
         raise GfmavError(f"--t-end must be > 0, got {t_end:g}")
     show = not args.json and sys.stderr.isatty()
     safety = not args.no_safety
+    if args.sampled:
+        from gfmav.sampled_sim import simulate_sampled
+
+        def simulate(m, d, safety, t_end, progress=None):  # noqa: F811 - the sampled twin
+            return simulate_sampled(m, d, safety=safety, t_end=t_end, progress=progress)
     with _progress(t_end, f"simulate {m.name} ({'law 21' if safety else 'law 5'})", show) as upd:
         run = simulate(m, d, safety=safety, t_end=t_end, progress=upd)
     counterpart = simulate(m, d, safety=not safety, t_end=t_end)
@@ -138,14 +143,12 @@ def cmd_simulate(args) -> int:
     write_run(counterpart, out / f"counterpart-{'no-safety' if safety else 'safety'}.mcap")
     summary = metrics(run)
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
-    safe_run, other = (run, counterpart) if safety else (counterpart, run)
     figures = draw_figures(run, out, counterpart=counterpart)
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
         print(f"run written to {out}/ (run.mcap, metrics.json, {len(figures)} figures)")
-    del safe_run, other
     return 0
 
 
@@ -164,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-safety", action="store_true", help="law (5): no potential fields")
     s.add_argument("--t-end", type=float, default=None, metavar="S", help="horizon in s (default: the mission's)")
     s.add_argument("--out", metavar="DIR", help="run folder (default: runs/<time>-simulate-<mission>)")
+    s.add_argument("--sampled", action="store_true",
+                   help="the sampled-data loop a live run flies (mission rate, one tick of latency)")
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s.set_defaults(func=cmd_simulate)
 

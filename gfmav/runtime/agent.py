@@ -78,8 +78,8 @@ class AgentOptions:
     max_neighbour_age_s: float = 0.5
     start_timeout_s: float = 180.0
     barrier_lead_s: float = 3.0
-    telemetry_rate_hz: float = 100.0
-    """Rate requested for LOCAL_POSITION_NED."""
+    telemetry_rate_hz: float | None = None
+    """Rate requested for LOCAL_POSITION_NED (default: the mission's tick rate)."""
 
 
 @dataclass
@@ -277,8 +277,9 @@ class AgentProcess:
 
     async def _request_streams(self) -> None:
         v = self.vehicle
-        for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.opt.telemetry_rate_hz),
-                        (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20.0),
+        for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                         self.opt.telemetry_rate_hz or self.mission.rate_hz),
+                        (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
                         (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
                         (ml.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
                         (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)):
@@ -432,7 +433,7 @@ class AgentProcess:
                 "F": res.F.tolist(), "h": a.formation.h(t).tolist(),
                 "x": None if x_meas is None else x_meas.tolist(), "alt": self.vehicle.sample.alt_m,
                 "x0_leader": None if leader is None or leader.eta is None else
-                (_expm(self.d.A0, t - leader.stamp_s) @ leader.eta).tolist(),
+                (ctl._P0.expm(t - leader.stamp_s) @ leader.eta).tolist(),
                 "clipped": res.clipped, "sample_age_ms": age * 1e3,
                 "missing": [n for n in self.watch if n not in peers]}
 
@@ -492,7 +493,9 @@ class AgentProcess:
             ds = [float(np.linalg.norm(np.array(rec["y"]) - snap[n].position_at(t)))
                   for n in self.partners if n in snap]
             near = min(ds) if ds else None
-        s = self.stats.summary()
+        st = self.stats
+        rate = (st.ticks - 1) / (st.t_last - st.t_first) if st.ticks > 1 and st.t_last > st.t_first \
+            else None
         self._tseq += 1
         try:
             self._tele_pub.publish(TelemetryMsg(
@@ -501,7 +504,7 @@ class AgentProcess:
                 mode=self.strategy.mode_name(v), armed=v.armed, degraded=self.degraded,
                 heartbeat_age_s=_finite_or_none(v.heartbeat_age()),
                 neighbour_ages_s={k: float(x) for k, x in ages.items() if math.isfinite(x)},
-                loop_rate_hz=s["rate_hz"], tracking_error_m=te, leader_observer_error=lo,
+                loop_rate_hz=rate, tracking_error_m=te, leader_observer_error=lo,
                 state_observer_error=so, nearest_distance_m=near, safety_events=self.safety_events,
                 alt_m=None if v.sample is None else float(v.sample.alt_m),
                 y=tuple(map(float, rec["y"])) if rec and "y" in rec else
@@ -529,24 +532,15 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-_EXPM_CACHE: dict = {}
-
-
-def _expm(A0: np.ndarray, tau: float) -> np.ndarray:
-    import scipy.linalg as sla
-
-    key = (id(A0), round(tau, 6))
-    if key not in _EXPM_CACHE:
-        if len(_EXPM_CACHE) > 256:
-            _EXPM_CACHE.clear()
-        _EXPM_CACHE[key] = sla.expm(A0 * key[1])
-    return _EXPM_CACHE[key]
+_RECONSTRUCT: dict[int, np.ndarray | None] = {}
 
 
 def _state_from_output(model, y, vel) -> np.ndarray | None:
     """The state with output ``y`` and output rate ``vel`` (``[C; C A] x = [y; y']``), when
     that determines it (position-velocity models); None otherwise."""
-    O = np.vstack([model.C, model.C @ model.A])
-    if np.linalg.matrix_rank(O) < model.n:
-        return None
-    return np.linalg.lstsq(O, np.concatenate([y, vel]), rcond=None)[0]
+    key = id(model)
+    if key not in _RECONSTRUCT:
+        O = np.vstack([model.C, model.C @ model.A])
+        _RECONSTRUCT[key] = np.linalg.pinv(O) if np.linalg.matrix_rank(O) == model.n else None
+    P = _RECONSTRUCT[key]
+    return None if P is None else P @ np.concatenate([y, vel])
