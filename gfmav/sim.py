@@ -307,7 +307,7 @@ class _PairList:
         # (D_CA,max,exp, D_CM,min,exp])
         self.lo = max(params.D_CA_max, params.D_CA_max_exp)
         self.hi = min(params.D_CM_min, params.D_CM_min_exp)
-        self.skin = (self.hi - self.lo) / 20.0
+        self.skin = (self.hi - self.lo) / 10.0  # ≈3.9 m with the paper's values
         # half the skin, less a margin for the rounding of distances in floating point
         self.tol2 = (0.5 * self.skin * (1 - 1e-9)) ** 2
         self.cls = np.asarray(group) if mode == "group" else np.zeros(len(group), dtype=int)

@@ -181,3 +181,45 @@ def test_force_magnitude_is_the_term_by_term_definition(params):
         np.testing.assert_array_equal(force_magnitude(D, params), whole)
         assert force_magnitude(np.float64(0.7), params) == _force_magnitude_masks(
             np.asarray(0.7), params)
+
+
+CHAIN3 = """name = "chain3"
+description = "test: third order per axis, the input is a jerk"
+autopilot = "stub"
+frame = "multirotor"
+input = "acceleration"
+[model]
+A = { kron_eye = 2, block = [[0, 1, 0], [0, 0, 1], [-1, -3, -3]] }
+B = { kron_eye = 2, block = [[0], [0], [1]] }
+C = { kron_eye = 2, block = [[1, 0, 0]] }
+[limits]
+speed_m_s = 30.0
+climb_m_s = 10.0
+accel_m_s2 = 1000.0
+"""
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_followers_of_different_sizes(mission_copy, fused):
+    from gfmav.core.design import design
+    from gfmav.mission import load_mission
+
+    path = mission_copy(
+        replace={'vehicle = "paper_follower_b"\nx0 = [7.639, -0.202, 23.348, 0.420]':
+                 'vehicle = "chain3"\nx0 = [7.639, -0.202, 0.0, 23.348, 0.420, 0.0]'},
+        vehicles={"chain3": CHAIN3})
+    m = load_mission(path)
+    d = design(m.problem())
+    loop = ClosedLoop(m, d, True, fused=fused)
+    z = loop.initial_state() + np.random.default_rng(2).normal(scale=3.0, size=loop.size)
+    ref = loop.evaluate(0.4, z)[0]
+    np.testing.assert_allclose(loop(0.4, z), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    run = simulate(m, d, safety=True, t_end=2.0)
+    assert run.x.shape[2] == 6 and np.isnan(run.x[:, 0, 4:]).all()
+    assert np.isfinite(run.x[:, 2]).all()
+    k = 40
+    z = np.concatenate([run.x[k][~np.isnan(run.x[k])], run.xhat[k][~np.isnan(run.xhat[k])],
+                        run.eta[k].reshape(-1), run.x0[k].reshape(-1)])
+    _, Y, u, F, _ = loop.evaluate(run.t[k], z)
+    np.testing.assert_allclose(run.y[k], Y, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(run.u[k].reshape(-1), u, rtol=1e-12, atol=1e-9)

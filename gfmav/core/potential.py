@@ -202,10 +202,20 @@ def pair_indices(group: np.ndarray, mode: str = "group",
     """
     group = np.asarray(group)
     M = group.shape[0]
-    I, J = np.triu_indices(M, k=1)
     if mode == "group":
-        keep = group[I] == group[J]
-    elif mode == "all":
+        # group by group, so that memory grows with the pairs kept, not with M²
+        I, J = [], []
+        for g in np.unique(group):
+            idx = np.flatnonzero(group == g)
+            a, b = np.triu_indices(idx.size, k=1)
+            I.append(idx[a])
+            J.append(idx[b])
+        I = np.concatenate(I) if I else np.zeros(0, dtype=np.intp)
+        J = np.concatenate(J) if J else np.zeros(0, dtype=np.intp)
+        order = np.lexsort((J, I))  # the order of the upper triangle, row by row
+        return I[order].astype(np.intp), J[order].astype(np.intp)
+    I, J = np.triu_indices(M, k=1)
+    if mode == "all":
         keep = np.ones(I.shape, dtype=bool)
     elif mode == "edges":
         if adjacency is None:
