@@ -109,15 +109,20 @@ def test_mavsdk_arms_takes_off_flies_offboard_trips_failsafe_and_lands(profile, 
 
     A, B, C = prof.model.A, prof.model.B, prof.model.C
     times = np.array([s[0] for s in samples])
-    sol = solve_ivp(lambda t, x: A @ x + B @ np.array(u), (t1, times[-1]), x1,
+    sol = solve_ivp(lambda t, x: A @ x + B @ np.array(u), (t1, times[-1] + 0.1), x1,
                     dense_output=True, rtol=1e-10, atol=1e-10)
-    predicted = (C @ sol.sol(times)).T - vehicle.home_ne
     observed = np.array([[s[1], s[2]] for s in samples])
-    moved = np.linalg.norm(observed[-1] - observed[0])
-    assert moved > 0.3
-    # telemetry at 50 Hz (simulated) and thread hand-over: a few hundredths of a second of lag
-    err = np.linalg.norm(observed - predicted, axis=1)
-    assert err.max() < 0.15, err.max()
+    assert np.linalg.norm(observed[-1] - observed[0]) > 0.3
+    # A sample is stamped with the stub's time when MAVSDK hands it over, which is later
+    # than when it was measured (telemetry period, MAVSDK's queue, a loaded machine). So
+    # each sample must lie on the predicted trajectory at most 0.5 s (simulated) earlier.
+    lags = np.linspace(0.0, 0.5, 101)
+    err = []
+    for t, obs in zip(times, observed, strict=True):
+        taus = np.clip(t - lags, t1, None)
+        predicted = (C @ sol.sol(taus)).T - vehicle.home_ne
+        err.append(np.linalg.norm(predicted - obs, axis=1).min())
+    assert max(err) < 0.03, max(err)
     assert vehicle.counters.rx_bad_frames == 0 and vehicle.counters.internal_errors == 0
 
 
