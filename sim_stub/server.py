@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -174,6 +175,13 @@ class StubServer:
         for ep in self.endpoints:
             if ep.transport is not None:
                 continue
+            try:
+                # once, so that sendto never resolves a name and peers compare by address
+                ep.remote = (socket.gethostbyname(ep.remote[0]), ep.remote[1])
+            except OSError as e:
+                await self.close()
+                raise LinkError(f"cannot resolve stream host {ep.remote[0]!r} for "
+                                f"{ep.vehicle.name!r}: {e.strerror or e}") from None
             wrap = self._wrappers.get(id(ep))
             factory = (lambda ep=ep, wrap=wrap: wrap(ep)) if wrap else (lambda ep=ep: ep)
             try:

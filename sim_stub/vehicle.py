@@ -172,6 +172,7 @@ class StubVehicle:
         self.system_id = int(system_id)
         self.flavour = flavour or flavour_for(profile.autopilot, profile.frame)
         self.dt = 1.0 / float(physics_rate_hz)
+        self.telemetry_rate_hz = float(telemetry_rate_hz)
         self.boot_delay_s = (profile.stub.boot_delay_s if boot_delay_s is None
                              else float(boot_delay_s))
         self.counters = Counters()
@@ -739,7 +740,7 @@ class StubVehicle:
                 return _DENIED, "Heartbeat cannot be disabled"
             self.set_stream(mid, 0.0)
         elif interval_us == 0:
-            default = self.flavour.streams_at_start(10.0).get(mid, 0.0)
+            default = self.flavour.streams_at_start(self.telemetry_rate_hz).get(mid, 0.0)
             self.set_stream(mid, 1.0 if mid == ml.MAVLINK_MSG_ID_HEARTBEAT else default)
         else:
             self.set_stream(mid, interval_us * 1e-6)
