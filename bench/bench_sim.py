@@ -7,10 +7,11 @@
    interleaved. Their metrics must agree to within 1 % (final errors, per-group minimum and
    maximum distances; errors at round-off level, below 1e-9, count as equal), and the number
    of safety violations exactly; otherwise the script exits with status 1.
-2. Scaling: a generated mission of 1,000 followers (10 groups of 100 on rotating rings, the
-   paper's two follower models alternating, ring topologies pinned at every 5th follower,
-   same-group potential fields: 49,500 pairs), a short horizon; wall time per simulated
-   second and per right-hand-side evaluation, and memory.
+2. Scaling: generated missions up to 1,000 followers (10 groups of 100 on rotating rings,
+   the paper's two follower models alternating, ring topologies pinned at every 5th
+   follower, same-group potential fields: 49,500 pairs), a short horizon; wall time per
+   simulated second and per right-hand-side evaluation, and memory; one right-hand side of
+   the 1,000-follower mission against the per-agent reference.
 
 Run: ``.venv/bin/python bench/bench_sim.py`` (about a minute).
 """
@@ -207,28 +208,40 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def bench_scaling(groups: int, per_group: int, horizon_s: float) -> None:
+def _scaling_mission(groups: int, per_group: int, horizon_s: float):
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         shutil.copytree(ROOT / "vehicles", tmp / "vehicles")
         path = tmp / "scaling.toml"
         path.write_text(scaling_mission_toml(groups, per_group, horizon_s=horizon_s))
-        t = time.perf_counter()
         mission = load_mission(path)
-        t_load = time.perf_counter() - t
-    t = time.perf_counter()
-    d = replicated_design(mission)
-    t_design = time.perf_counter() - t
-    M = len(mission.followers)
-    print(f"\nScaling: {M} followers in {groups} groups of {per_group}, {horizon_s:g} s, law (21) "
-          f"(mission load {t_load:.1f} s, design {t_design:.1f} s, not timed)")
-    simulate(mission, d, safety=True, t_end=0.05)  # warm-up
-    rss0 = _vm_kb("VmRSS")
-    reset = _reset_peak_rss()
-    t = time.perf_counter()
-    run = simulate(mission, d, safety=True)
-    wall = time.perf_counter() - t
-    hwm = _vm_kb("VmHWM")
+    return mission, replicated_design(mission)
+
+
+def bench_scaling(groups: int, sizes: list[int], horizon_s: float) -> None:
+    print(f"\nScaling: {groups} groups of n followers on rotating rings (radius 20 m, "
+          f"0.5 rad/s), {horizon_s:g} s, law (21), samples at 50 Hz")
+    print(f"{'followers':>9} {'states':>7} {'pairs':>7} {'steps':>5} {'RHS':>5} {'call s':>7} "
+          f"{'s/sim s':>8} {'ms/RHS':>7} {'rebuilds':>8} {'peak RSS MiB':>13}")
+    for per_group in sizes:
+        mission, d = _scaling_mission(groups, per_group, horizon_s)
+        M = len(mission.followers)
+        simulate(mission, d, safety=True, t_end=0.05)  # warm-up
+        rss0 = _vm_kb("VmRSS")
+        reset = _reset_peak_rss()
+        t = time.perf_counter()
+        run = simulate(mission, d, safety=True)
+        wall = time.perf_counter() - t
+        hwm = _vm_kb("VmHWM")
+        e = run.extra
+        rss = f"{hwm / 1024:.0f} (+{(hwm - rss0) / 1024:.0f})" if reset else f"{hwm / 1024:.0f}"
+        print(f"{M:9d} {12 * M + 4 * groups:7d} {len(run.pairs):7d} {e['steps']:5d} "
+              f"{e['nfev']:5d} {wall:7.3f} {wall / horizon_s:8.3f} "
+              f"{run.wall_time_s / e['nfev'] * 1e3:7.3f} {e.get('pair_list_rebuilds', 0):8d} "
+              f"{rss:>13}")
+    print("call s: the whole simulate() call; s/sim s: call s per simulated second; ms/RHS: "
+          "integration time per right-hand-side evaluation, stepper included; peak RSS: of the "
+          "process during the call (+ above its size before)")
     tracemalloc.start()
     simulate(mission, d, safety=True)
     _, peak = tracemalloc.get_traced_memory()
@@ -236,18 +249,8 @@ def bench_scaling(groups: int, per_group: int, horizon_s: float) -> None:
     m = metrics(run)
     dmin = min(g["min_distance"] for g in m["groups"].values())
     dmax = max(g["max_distance"] for g in m["groups"].values())
-    e = run.extra
-    print(f"  state size {8 * M + 4 * M + 4 * groups}, {len(run.pairs)} safety pairs, "
-          f"{e['steps']} steps, {e['nfev']} RHS evaluations, "
-          f"{e.get('pair_list_rebuilds', 0)} pair-list rebuilds")
-    print(f"  whole call {wall:.3f} s (integration {run.wall_time_s:.3f} s): "
-          f"{wall / horizon_s:.3f} s per simulated second, "
-          f"{run.wall_time_s / e['nfev'] * 1e3:.3f} ms per RHS evaluation (integration / RHS "
-          "evaluations, stepper included)")
-    hwm_text = (f"peak RSS {hwm / 1024:.0f} MiB (process, {rss0 / 1024:.0f} MiB before the call)"
-                if reset else f"peak RSS {hwm / 1024:.0f} MiB (process lifetime)")
-    print(f"  memory: {hwm_text}; tracemalloc peak of the call {peak / 2**20:.0f} MiB")
-    print(f"  pair distances over the run: min {dmin:.3f} m, max {dmax:.3f} m; "
+    print(f"{M} followers: tracemalloc peak of the call {peak / 2**20:.0f} MiB; pair distances "
+          f"over the run: min {dmin:.3f} m, max {dmax:.3f} m; "
           f"{m['safety_violations']} safety violations")
     # one right-hand side at the initial state, against the per-agent reference
     loop, ref = ClosedLoop(mission, d, True), ReferenceLoop(mission, d, True)
@@ -255,8 +258,8 @@ def bench_scaling(groups: int, per_group: int, horizon_s: float) -> None:
     np.testing.assert_allclose(loop(0.0, z0), ref(0.0, z0), rtol=1e-9, atol=1e-9)
     t_g, _ = _best(lambda: loop(0.0, z0), 20)
     t_r, _ = _best(lambda: ref(0.0, z0), 3)
-    print(f"  one RHS evaluation at t = 0 (outside the stepper): gfmav {t_g * 1e3:.3f} ms, "
-          f"reference {t_r * 1e3:.1f} ms ({t_r / t_g:.0f}x)")
+    print(f"{M} followers, one RHS evaluation at t = 0 (outside the stepper): gfmav "
+          f"{t_g * 1e3:.3f} ms, reference {t_r * 1e3:.1f} ms ({t_r / t_g:.0f}x)")
 
 
 def main(argv=None) -> int:
@@ -264,13 +267,14 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7, help="gfmav runs per law (best is kept)")
     ap.add_argument("--ref-repeats", type=int, default=3, help="reference runs per law")
     ap.add_argument("--groups", type=int, default=10)
-    ap.add_argument("--per-group", type=int, default=100)
+    ap.add_argument("--per-group", type=str, default="10,30,100",
+                    help="followers per group, a comma-separated sweep (default 10,30,100)")
     ap.add_argument("--horizon", type=float, default=2.0, help="scaling horizon, s")
     ap.add_argument("--no-scaling", action="store_true")
     args = ap.parse_args(argv)
     ok = bench_default(args.repeats, args.ref_repeats)
     if not args.no_scaling:
-        bench_scaling(args.groups, args.per_group, args.horizon)
+        bench_scaling(args.groups, [int(v) for v in args.per_group.split(",")], args.horizon)
     if not ok:
         print("\nFAIL: gfmav and the reference disagree by more than 1 %", file=sys.stderr)
         return 1

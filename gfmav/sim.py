@@ -100,6 +100,8 @@ class ClosedLoop:
             if safety and len(self.I) >= PAIR_LIST_MIN else None
         if self.fused:
             self._build_fused()
+        self.rhs = self._make_rhs()
+        """``dz = rhs(t, z)``: :meth:`__call__` without the count of evaluations."""
 
     def initial_state(self) -> np.ndarray:
         z = np.zeros(self.size)
@@ -237,12 +239,13 @@ class ClosedLoop:
     def prepare(self, ts: np.ndarray) -> None:
         """Evaluate the formation reference at the stage times ``ts`` of the coming step."""
         ts = np.asarray(ts, dtype=float)
+        self._stage.clear()  # in place: the right-hand side holds this dict
         if self.fused:
             g = self.formations.stacked(ts).reshape(len(ts), -1) @ self._G_hh
-            self._stage = dict(zip(ts.tolist(), g, strict=True))
+            self._stage.update(zip(ts.tolist(), g, strict=True))
         else:
             h, hd = self.formations.both(ts)
-            self._stage = dict(zip(ts.tolist(), zip(h, hd, strict=True), strict=True))
+            self._stage.update(zip(ts.tolist(), zip(h, hd, strict=True), strict=True))
 
     def _staged(self, t: float):
         v = self._stage.get(t)
@@ -255,37 +258,55 @@ class ClosedLoop:
         """``dz`` at ``(t, z)``; ``h(t)`` comes from :meth:`prepare` when ``t`` is a stage time
         of the current step."""
         self.nfev += 1
-        v = self._staged(t)
+        return self.rhs(t, z)
+
+    def _make_rhs(self):
+        """The right-hand side as a closure over its arrays (a few µs per evaluation on a
+        small swarm, where attribute look-ups count)."""
+        stage, staged, safety = self._stage, self._staged, self.safety
         if not self.fused:
-            F = None
-            if self.safety:
-                F = self.forces((self.st.C @ z[self.sx]).reshape(self.M, self.p))
-            return self.rates(z, v[0], v[1], F)[0]
-        if self._Dz is not None:
-            w = self._A_Dz @ z
-            dz = w[:self.size]
-            dz += v
-            d = w[self.size:].reshape(self.p, -1)
+            C, sx, M, p, rates, forces = self.st.C, self.sx, self.M, self.p, self.rates, \
+                self.forces
+
+            def rhs(t, z):
+                h, hd = staged(t)
+                F = forces((C @ z[sx]).reshape(M, p)) if safety else None
+                return rates(z, h, hd, F)[0]
+            return rhs
+        if self._Dz is None:
+            A, Cz, G_F, M, p, forces = self._A, self._Cz, self._G_F, self.M, self.p, self.forces
+
+            def rhs(t, z):
+                v = stage.get(t)
+                dz = A @ z
+                dz += staged(t) if v is None else v
+                if safety:
+                    dz += G_F @ forces((Cz @ z).reshape(M, p)).reshape(-1)
+                return dz
+            return rhs
+        A_Dz, G_fe, size, p, params = self._A_Dz, self._G_fe, self.size, self.p, self.params
+        lo2_in, hi2_in = self._lo2, self._hi2
+
+        def rhs(t, z):
+            v = stage.get(t)
+            w = A_Dz @ z
+            dz = w[:size]
+            dz += staged(t) if v is None else v
+            d = w[size:].reshape(p, -1)
             q = d * d
-            D2 = q[0] + q[1] if self.p == 2 else q.sum(axis=0)
+            D2 = q[0] + q[1] if p == 2 else q.sum(axis=0)
             lo2 = D2.min()
-            if lo2 > self._lo2 and D2.max() < self._hi2:  # no pair in a field
+            if lo2 > lo2_in and D2.max() < hi2_in:  # no pair in a field
                 return dz
             D = np.sqrt(D2)
-            f = force_magnitude(D, self.params)
+            f = force_magnitude(D, params)
             if lo2 > 0:
-                dz += self._G_fe @ (d * (f / D)).reshape(-1)
+                dz += G_fe @ (d * (f / D)).reshape(-1)
             else:
                 with np.errstate(invalid="ignore", divide="ignore"):
-                    dz += self._G_fe @ np.where(D > 0, d * (f / D), 0.0).reshape(-1)
+                    dz += G_fe @ np.where(D > 0, d * (f / D), 0.0).reshape(-1)
             return dz
-        dz = self._A @ z
-        dz += v
-        if not self.safety:
-            return dz
-        F = self.forces((self._Cz @ z).reshape(self.M, self.p))
-        dz += self._G_F @ F.reshape(-1)
-        return dz
+        return rhs
 
 
 class _PairList:
@@ -660,8 +681,8 @@ def simulate(mission: Mission, d: Design, safety: bool = True, t_end: float | No
     t_eval = np.linspace(0.0, t_end, n_samples)
     t_wall = time.perf_counter()
     if options.method == "DOP853":
-        res = dop853(loop, 0.0, z0, t_eval, options.rtol, options.atol, prepare=loop.prepare,
-                     progress=progress)
+        res = dop853(loop.rhs, 0.0, z0, t_eval, options.rtol, options.atol,
+                     prepare=loop.prepare, progress=progress)
         Z, extra = res.y, {"nfev": res.nfev, "steps": res.nsteps, "rejected": res.nrejected}
     else:
         fun = loop
