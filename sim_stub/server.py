@@ -66,6 +66,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         self.transport = None
         self._peers: dict[tuple, float] = {}
         self._time = None
+        self.clock: Clock | None = None
+        """The server's clock; setpoints are applied at their arrival time on it."""
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -91,6 +93,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             self._peers[addr] = self._time()
             if len(self._peers) > _MAX_PEERS:
                 del self._peers[min(self._peers, key=self._peers.get)]
+        if decoded.messages and self.clock is not None:
+            self.vehicle.sync_to(self.clock.now())
         for msg in decoded.messages:
             try:
                 self.vehicle.handle(msg)
@@ -160,6 +164,7 @@ class StubServer:
         """Register a vehicle; ``link`` wraps its protocol (e.g. a
         :class:`sim_stub.faults.LossyLink`)."""
         ep = VehicleEndpoint(vehicle, remote, local)
+        ep.clock = self.clock
         self.endpoints.append(ep)
         if link is not None:
             self._wrappers[id(ep)] = link

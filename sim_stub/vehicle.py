@@ -44,7 +44,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from gfmav.core.dynamics import zoh
+from gfmav.core.dynamics import LinearPropagator, zoh
 from gfmav.errors import ConfigError
 from gfmav.mavlink.codec import (
     AttitudeTargetMask,
@@ -193,6 +193,8 @@ class StubVehicle:
 
         self.steps = 0
         self.t = 0.0
+        self._x_t = 0.0
+        """Time the horizontal state ``x`` refers to (a setpoint may split a physics step)."""
         self._t_requested = 0.0
         self.alt_m = 0.0
         self.alt_target_m = 0.0
@@ -228,6 +230,7 @@ class StubVehicle:
         A, B, C = profile.model.A, profile.model.B, profile.model.C
         self._A, self._B, self._C = A, B, C
         self._Ad, self._Bd = zoh(A, B, self.dt)
+        self._prop = LinearPropagator(A)
         self._CA = C @ A
         self._CB = C @ B
         self._CAA = C @ A @ A
@@ -302,13 +305,37 @@ class StubVehicle:
         while self.steps < target_steps:
             self._step()
 
+    def sync_to(self, t: float) -> None:
+        """Bring the horizontal state to exactly ``t`` with the command in force.
+
+        Called when a datagram arrives, before it is handled, so that a setpoint takes effect
+        at its arrival and not at the next physics-step boundary: the zero-order hold the
+        vehicle applies then starts when the setpoint came, as on a real autopilot.
+        """
+        self.advance_to(t)
+        t = min(float(t), (self.steps + 1) * self.dt)
+        h = t - self._x_t
+        if h <= 1e-9 or not self.moving:
+            return
+        u = self._clamp_u(self._control())
+        Ad, Bd = self._prop.zoh(self._B, h)
+        x = Ad @ self.x + Bd @ u
+        if math.isfinite(x @ x):
+            self.x, self.u = x, u
+            self._x_t = t
+
     def _step(self) -> None:
         self.flavour.check_setpoint_loss(self)
         h = self.dt
         self._step_altitude(h)
         if self.moving:
             u = self._clamp_u(self._control())
-            x = self._Ad @ self.x + self._Bd @ u
+            h_x = (self.steps + 1) * h - self._x_t  # the part of the step not yet integrated
+            if abs(h_x - h) < 1e-12:
+                Ad, Bd = self._Ad, self._Bd
+            else:
+                Ad, Bd = self._prop.zoh(self._B, max(h_x, 0.0))
+            x = Ad @ self.x + Bd @ u
             if math.isfinite(x @ x):      # one dot product: NaN, inf and overflow alike
                 self.x, self.u = x, u
             else:
@@ -317,6 +344,7 @@ class StubVehicle:
             self.u = np.zeros(2)
         self.steps += 1
         self.t = self.steps * h
+        self._x_t = self.t
         self.counters.physics_steps += 1
         self._after_step()
         self._emit_due()

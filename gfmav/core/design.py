@@ -166,14 +166,13 @@ def feasibility(B_hat: np.ndarray, X: np.ndarray, A0: np.ndarray, formation: For
     if B_hat.shape[0] == 0:
         return 0.0, 0.0
     ts = np.linspace(0.0, horizon_s, samples)
-    worst, worst_t, scale = 0.0, 0.0, 1.0
-    for t in ts:
-        d = X @ (A0 @ formation.h(t) - formation.hdot(t))
-        scale = max(scale, float(np.abs(d).max()))
-        r = float(np.abs(B_hat @ d).max())
-        if r > worst:
-            worst, worst_t = r, float(t)
-    return worst / scale, worst_t
+    H = np.asarray(formation.h(ts), dtype=float).reshape(A0.shape[0], -1)
+    Hd = np.asarray(formation.hdot(ts), dtype=float).reshape(A0.shape[0], -1)
+    D = X @ (A0 @ H - Hd)  # (n, T): every sample at once
+    R = np.abs(B_hat @ D).max(axis=0)
+    k = int(np.argmax(R))
+    scale = max(1.0, float(np.abs(D).max()))
+    return float(R[k]) / scale, float(ts[k])
 
 
 def _design_follower(f: FollowerSpec, A0, C0, horizon_s) -> FollowerGains:

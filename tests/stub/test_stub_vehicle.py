@@ -342,3 +342,26 @@ def test_parameter_protocol_lists_reads_and_refuses(profile, feeder):
     f.send(ml.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 1e9, 9))
     f.send(ml.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, 9))
     assert v.param("COM_OF_LOSS_T") == 1.0 and v.counters.rx_invalid == 3
+
+
+def test_a_setpoint_takes_effect_at_its_arrival_not_at_the_next_physics_step(profile, feeder):
+    prof = profile("paper_follower_a")
+    v = StubVehicle(prof, x0=[1.0, 0.0, -2.0, 0.0])
+    f = feeder(v)
+    px4_airborne(f)
+    enter_offboard(f, setpoint(ACC, acc=(0.0, 0.0, 0.0)))
+    x_start, t_start = v.x.copy(), v.t
+    # switch the input 3.7 ms into a 10 ms physics step, and again 6.1 ms into the next one
+    switches = [(t_start + 0.0037, np.array([2.0, -1.0])), (t_start + 0.0161, np.array([-0.5, 3.0]))]
+    for t, u in switches:
+        v.sync_to(t)
+        f.send(setpoint(ACC, acc=(u[0], u[1], 0.0)))
+    v.advance_to(t_start + 0.05)
+    A, B = prof.model.A, prof.model.B
+    edges = [t_start, switches[0][0], switches[1][0], t_start + 0.05]
+    inputs = [np.zeros(2), switches[0][1], switches[1][1]]
+    x_ref = x_start
+    for (a, b), u in zip(zip(edges[:-1], edges[1:], strict=True), inputs, strict=True):
+        x_ref = solve_ivp(lambda t, x, u=u: A @ x + B @ u, (a, b), x_ref,
+                          rtol=1e-12, atol=1e-13).y[:, -1]
+    np.testing.assert_allclose(v.x, x_ref, atol=1e-9)
