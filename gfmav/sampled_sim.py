@@ -30,11 +30,11 @@ def bound_for(profile: VehicleProfile) -> Bound:
             "attitude": Bound("box", lim.tilt_rad)}[profile.input]
 
 
-def follower_controllers(mission: Mission, d: Design, period_s: float, safety: bool
-                         ) -> list[SampledFollower]:
+def follower_controllers(mission: Mission, d: Design, period_s: float, safety: bool,
+                         lead_s: float = 0.0) -> list[SampledFollower]:
     params = mission.safety.params if safety else None
     return [SampledFollower(g, d, a.formation, float(d.topology.pinning[k]), period_s,
-                            bound_for(a.vehicle), params)
+                            bound_for(a.vehicle), params, lead_s=lead_s)
             for k, (a, g) in enumerate(zip(mission.followers, d.followers, strict=True))]
 
 
@@ -49,20 +49,34 @@ def field_partners(mission: Mission, d: Design) -> list[list[int]]:
 
 
 def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: float | None = None,
-                     rate_hz: float | None = None, progress=None) -> RunData:
+                     rate_hz: float | None = None, progress=None,
+                     initial_states: list[np.ndarray] | None = None,
+                     actuation_delay_s: float = 0.0, lead_s: float | None = None) -> RunData:
+    """Simulate the sampled-data loop; ``initial_states`` (one per follower) replaces the
+    mission's ``x0``, e.g. with the states a live run actually started from;
+    ``actuation_delay_s`` makes every command reach its vehicle that much after its tick
+    (the previous command holds meanwhile), to see what a link's latency costs; the
+    controllers compensate ``lead_s`` of it (default: all of it)."""
     t_end = mission.horizon_s if t_end is None else float(t_end)
     rate = mission.rate_hz if rate_hz is None else float(rate_hz)
     dt = 1.0 / rate
     K = int(round(t_end * rate))
     fol, lead = mission.followers, mission.leaders
     M, N, n0, p = len(fol), len(lead), d.A0.shape[0], d.C0.shape[0]
-    ctl = follower_controllers(mission, d, dt, safety)
+    ctl = follower_controllers(mission, d, dt, safety,
+                               lead_s=actuation_delay_s if lead_s is None else lead_s)
     partners = field_partners(mission, d)
     adj = d.topology.adjacency
     groups = [g.id for g in mission.groups]
     leader_of = [groups.index(a.group) for a in fol]
-    plant = [zoh(a.vehicle.model.A, a.vehicle.model.B, dt) for a in fol]
-    x = [a.x0.astype(float).copy() for a in fol]
+    delay = float(actuation_delay_s)
+    if not 0.0 <= delay < dt:
+        raise ValueError(f"actuation delay must be in [0, {dt:g}) s, got {delay:g}")
+    plant = [zoh(a.vehicle.model.A, a.vehicle.model.B, dt - delay) for a in fol]
+    plant_delay = [zoh(a.vehicle.model.A, a.vehicle.model.B, delay) for a in fol]
+    u_prev = [np.zeros(a.vehicle.model.m) for a in fol]
+    x = [np.asarray(s0 if initial_states is not None else a.x0, float).copy()
+         for s0, a in zip(initial_states or [None] * len(fol), fol, strict=True)]
     x0 = np.array([a.x0 for a in lead], float)
     EA = sla.expm(d.A0 * dt)
     nmax = max(a.vehicle.model.n for a in fol)
@@ -103,7 +117,10 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         rec["x0"][k] = x0
         published = new_pub
         for i in range(M):
+            if delay > 0:
+                x[i] = plant_delay[i][0] @ x[i] + plant_delay[i][1] @ u_prev[i]
             x[i] = plant[i][0] @ x[i] + plant[i][1] @ us[i]
+            u_prev[i] = us[i]
         x0 = x0 @ EA.T
         if progress is not None:
             progress(t)

@@ -195,6 +195,8 @@ class StubVehicle:
         self.t = 0.0
         self._x_t = 0.0
         """Time the horizontal state ``x`` refers to (a setpoint may split a physics step)."""
+        self._t_clock = 0.0
+        """The clock's time when the last datagram was handled (TIMESYNC answers with it)."""
         self._t_requested = 0.0
         self.alt_m = 0.0
         self.alt_target_m = 0.0
@@ -313,6 +315,7 @@ class StubVehicle:
         vehicle applies then starts when the setpoint came, as on a real autopilot.
         """
         self.advance_to(t)
+        self._t_clock = max(self._t_clock, float(t))
         t = min(float(t), (self.steps + 1) * self.dt)
         h = t - self._x_t
         if h <= 1e-9 or not self.moving:
@@ -694,7 +697,8 @@ class StubVehicle:
 
     def _on_timesync(self, msg) -> None:
         if msg.tc1 == 0:
-            self.outbox.append(ml.MAVLink_timesync_message(int(self.t * 1e9), msg.ts1))
+            now = max(self.t, self._t_clock)
+            self.outbox.append(ml.MAVLink_timesync_message(int(now * 1e9), msg.ts1))
 
     def _on_request_data_stream(self, msg) -> None:
         if not self.flavour.request_data_stream(self, msg.req_stream_id,

@@ -133,7 +133,12 @@ class SampledFollower:
     """
 
     def __init__(self, gains: FollowerGains, d: Design, formation: Formation, pinning: float,
-                 period_s: float, bound: Bound, safety: SafetyParams | None):
+                 period_s: float, bound: Bound, safety: SafetyParams | None,
+                 lead_s: float = 0.0):
+        self.lead_s = float(lead_s)
+        """Expected time from a tick to its command acting on the vehicle (compute, link and
+        autopilot latency); the law is evaluated for the interval the command will act in."""
+        self.u_old = np.zeros(gains.model.m)
         self.g, self.d, self.formation = gains, d, formation
         self.w0, self.period, self.bound, self.safety = float(pinning), float(period_s), bound, safety
         A, B, C, L0 = gains.model.A, gains.model.B, gains.model.C, gains.L0
@@ -199,15 +204,24 @@ class SampledFollower:
         Pe = self._leader_propagator(deg)
         if self.t is not None and t > self.t:
             dt = t - self.t
-            Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, dt)
-            self.xhat = Fd @ self.xhat + Bd @ self.u + Y0 @ self.y + Y1 @ y
+            lead = min(self.lead_s, 0.5 * dt)
+            if lead > 0:
+                # the previous command held until the new one reached the vehicle
+                y_mid = self.y + (y - self.y) * (lead / dt)
+                Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, lead)
+                xh = Fd @ self.xhat + Bd @ self.u_old + Y0 @ self.y + Y1 @ y_mid
+                Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, dt - lead)
+                self.xhat = Fd @ xh + Bd @ self.u + Y0 @ y_mid + Y1 @ y
+            else:
+                Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, dt)
+                self.xhat = Fd @ self.xhat + Bd @ self.u + Y0 @ self.y + Y1 @ y
             # the neighbours' data at both ends of the interval, for the same neighbour set
             s_prev, _ = self._weighted(peers, leader, self.t)
             Fe, S0, S1 = Pe.foh(self._muK0, dt)
             self.eta = Fe @ self.eta + S0 @ s_prev + S1 @ s_now
         self.t, self.y, self.s = t, y, s_now
-        # evaluate the law at the middle of the coming hold interval
-        tau = self.period / 2
+        # evaluate the law at the middle of the interval the command will act in
+        tau = self.lead_s + self.period / 2
         Fm, Bm, Y0m, Y1m = self._Px.holds(self._B, self._mL0, tau)
         xhat_m = Fm @ self.xhat + Bm @ self.u + (Y0m + Y1m) @ y  # output held at its latest value
         Fe, Se = Pe.zoh(self._muK0, tau)
@@ -223,7 +237,7 @@ class SampledFollower:
         u_law = control(self.g.K1, self.g.K2, self._K3Ct, xhat_m, eta_m + h, r,
                         F if self.safety is not None else None)
         u, clipped = self.bound.apply(u_law)
-        self.u = u
+        self.u_old, self.u = self.u, u
         return TickResult(u=u, u_law=u_law, clipped=clipped, F=F, yhat=d.C0 @ self.eta)
 
 

@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +36,7 @@ from gfmav.bus.presence import declare_presence
 from gfmav.bus.session import open_session
 from gfmav.bus.telemetry import TelemetryPublisher
 from gfmav.core.design import Design, design, design_tracker
+from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Peer, SampledFollower, SampledLeader
 from gfmav.errors import GfmavError, LinkError
@@ -42,6 +45,7 @@ from gfmav.mavlink.geo import GeoPoint
 from gfmav.mission import Agent as AgentSpec
 from gfmav.mission import Mission
 from gfmav.runtime.autopilot import strategy_for
+from gfmav.runtime.priority import raise_priority
 from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
 from gfmav.sampled_sim import bound_for
 
@@ -78,6 +82,12 @@ class AgentOptions:
     max_neighbour_age_s: float = 0.5
     start_timeout_s: float = 180.0
     barrier_lead_s: float = 3.0
+    lead_s: float | None = None
+    """Actuation latency the law compensates (default: measured, :meth:`AgentProcess._lead`)."""
+    phase_s: float | None = None
+    """Offset of this agent's ticks within a period (default: spread by instance)."""
+    priority: bool = True
+    """Ask for a higher CPU priority (:mod:`gfmav.runtime.priority`)."""
     telemetry_rate_hz: float | None = None
     """Rate requested for LOCAL_POSITION_NED (default: the mission's tick rate)."""
 
@@ -92,6 +102,7 @@ class LoopStats:
     ticks: int = 0
     clipped: int = 0
     degraded_ticks: int = 0
+    skipped: int = 0
     t_first: float | None = None
     t_last: float | None = None
 
@@ -111,6 +122,8 @@ class LoopStats:
             "compute_p99_ms": p(self.compute_ms, 99),
             "clipped_ticks": self.clipped,
             "degraded_ticks": self.degraded_ticks,
+            "skipped_ticks": self.skipped,
+            "cpu_s": time.process_time(),
         }
 
 
@@ -125,6 +138,8 @@ class AgentProcess:
         self.log = lambda s: log(f"[{agent_id}] {s}")
         self.d = d if d is not None else design(mission.problem())
         self.period = 1.0 / mission.rate_hz
+        self.phase_s = (self.period * self.spec_index(mission, agent_id) / len(mission.agents)
+                        if options.phase_s is None else options.phase_s)
         self.t_end = mission.horizon_s if options.t_end is None else options.t_end
         self.profile = self.spec.vehicle
         self.strategy = strategy_for(self.profile.autopilot, self.profile.frame, self.log)
@@ -140,8 +155,16 @@ class AgentProcess:
         self.vehicle: VehicleClient | None = None
         self._reengaging = False
         self._table = None
+        self._send_delays: deque = deque(maxlen=50)
+        self._cmd_hist: deque = deque(maxlen=32)
+        """(wall time sent, command): to propagate the latest vehicle sample to a tick."""
+        self._plant = LinearPropagator(self.profile.model.A)
         self.exit_code = 0
         self._build_controller()
+
+    @staticmethod
+    def spec_index(mission: Mission, agent_id: str) -> int:
+        return [a.id for a in mission.agents].index(agent_id)
 
     # ------------------------------------------------------------------ setup
     def _build_controller(self) -> None:
@@ -180,6 +203,8 @@ class AgentProcess:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, self._stop.set)
         m, a = self.mission, self.spec
+        if self.opt.priority:
+            raise_priority(self.log)
         url = self.opt.mavlink_url or default_mavlink_url(a)
         sysid = self.opt.system_id or a.instance + 1
         o = m.origin
@@ -216,11 +241,25 @@ class AgentProcess:
         return self.exit_code
 
     async def _gcs_heartbeat(self) -> None:
+        """HEARTBEAT at 1 Hz (a ground station's), TIMESYNC at 4 Hz (the link's delay)."""
         v = self.vehicle
+        k = 0
         while True:
-            v.send(v.link.mav.heartbeat_encode(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0,
-                                               ml.MAV_STATE_ACTIVE))
-            await asyncio.sleep(1.0)
+            if k % 4 == 0:
+                v.send(v.link.mav.heartbeat_encode(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID,
+                                                   0, 0, ml.MAV_STATE_ACTIVE))
+            v.send_timesync()
+            k += 1
+            await asyncio.sleep(0.25)
+
+    def _lead(self) -> float:
+        """Expected time from a tick to its command acting: our compute until the send plus
+        the link's one-way delay (TIMESYNC); bounded by half a period."""
+        if self.opt.lead_s is not None:
+            return self.opt.lead_s
+        send = float(np.median(self._send_delays)) if self._send_delays else 0.0
+        link = self.vehicle.link_delay_s or 0.0
+        return float(np.clip(send + link, 0.0, self.period / 2))
 
     async def _fly(self, session, logf) -> None:
         m, a, v = self.mission, self.spec, self.vehicle
@@ -241,6 +280,7 @@ class AgentProcess:
         self.log(f"ready at {v.sample.alt_m:.1f} m; waiting at the start barrier")
         hold = self._hold_point()
         streamer = asyncio.create_task(self._stream_hold(hold))
+        ok = False
         try:
             barrier = StartBarrier(session, m.name, a.id, [x.id for x in m.agents],
                                    lead_s=self.opt.barrier_lead_s)
@@ -255,9 +295,12 @@ class AgentProcess:
             await self._until(self._sleep_until(self.epoch - min(1.0, max(lead - 0.2, 0.0))))
             await self._until(self.strategy.engage(v))
             self.log(f"{self.strategy.mode_name(v)} confirmed")
+            ok = True
         finally:
-            streamer.cancel()
-        await self._ticks(logf)
+            if not ok:
+                streamer.cancel()
+        # the hold stream goes on until the first tick: no gap in the setpoints
+        await self._ticks(logf, streamer)
 
     async def _until(self, aw):
         """Await ``aw`` unless a stop is requested first."""
@@ -278,7 +321,7 @@ class AgentProcess:
     async def _request_streams(self) -> None:
         v = self.vehicle
         for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                         self.opt.telemetry_rate_hz or self.mission.rate_hz),
+                         self.opt.telemetry_rate_hz or 2 * self.mission.rate_hz),
                         (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
                         (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
                         (ml.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
@@ -319,19 +362,39 @@ class AgentProcess:
         if self._last_setpoint_wall is not None and self.epoch is not None and now > self.epoch:
             self.stats.setpoint_gaps_ms.append((now - self._last_setpoint_wall) * 1e3)
         self._last_setpoint_wall = now
+        self._cmd_hist.append((now, np.asarray(u, float).copy()))
         v.send(self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m))
 
     # ------------------------------------------------------------------ the loop
     def _measured(self, wall: float):
-        """Own position and velocity at ``wall``, propagated from the latest sample."""
+        """Own position and velocity at ``wall``, propagated from the latest sample.
+
+        For a model whose state is fixed by position and velocity (``[C; C A]`` of full rank)
+        the sample's state is propagated through the model with the commands that were in
+        force since the sample (the agent knows what it sent); otherwise the position is
+        extrapolated with the sampled velocity.
+        """
         s = self.vehicle.sample
         tau = wall - s.t_wall
-        acc = np.zeros(2)
-        ctl = self.controller
-        if getattr(ctl, "xhat", None) is not None and tau > 0:
-            model = self.profile.model
-            acc = model.C @ model.A @ (model.A @ ctl.xhat + model.B @ ctl.u)
-        return s.pos_ne + s.vel_ne * tau + 0.5 * acc * tau * tau, s.vel_ne + acc * tau, tau
+        model = self.profile.model
+        x = _state_from_output(model, s.pos_ne, s.vel_ne)
+        if x is None or tau <= 0 or not self._cmd_hist:
+            return s.pos_ne + s.vel_ne * max(tau, 0.0), s.vel_ne, tau
+        hist = list(self._cmd_hist)
+        # the command in force at the sample, then each later one
+        u = np.zeros(model.m)
+        for t_cmd, u_cmd in hist:
+            if t_cmd <= s.t_wall:
+                u = u_cmd
+        t = s.t_wall
+        for t_cmd, u_cmd in hist:
+            if t < t_cmd < wall:
+                Ad, Bd = self._plant.zoh(model.B, t_cmd - t)
+                x = Ad @ x + Bd @ u
+                t, u = t_cmd, u_cmd
+        Ad, Bd = self._plant.zoh(model.B, wall - t)
+        x = Ad @ x + Bd @ u
+        return model.C @ x, model.output_rate(x, u), tau
 
     def _peers(self, now_mono: float):
         snap = self._table.snapshot(now_mono) if self._table is not None else {}
@@ -343,16 +406,30 @@ class AgentProcess:
                              yhat=np.array(msg.yhat), stamp_s=msg.stamp_s)
         return out
 
-    async def _ticks(self, logf) -> None:
+    async def _ticks(self, logf, streamer: asyncio.Task) -> None:
         a, v = self.spec, self.vehicle
         K = int(round(self.t_end * self.mission.rate_hz))
         t_prev_wall = None
-        for k in range(K + 1):
+        gc.collect()
+        gc.freeze()  # what exists now lives for the whole run: keep it out of collections
+        # agents tick at staggered phases so that they do not all wake at once; every tick
+        # uses its measured time, so the law does not care
+        phase = self.phase_s
+        k = 0
+        while k <= K:
             if self._stop.is_set():
                 break
-            t = k * self.period
+            t = k * self.period + phase
             await self._sleep_until(self.epoch + t)
+            if k == 0:
+                streamer.cancel()
             wall = time.time()
+            behind = int((wall - self.epoch - t) / self.period)
+            if behind >= 1 and k + behind <= K:
+                # a stalled loop skips the ticks it missed instead of running them back to back
+                self.stats.skipped += behind
+                k += behind
+                t = k * self.period + phase
             t0 = time.perf_counter()
             late = wall - (self.epoch + t)
             self.stats.late_ms.append(late * 1e3)
@@ -363,6 +440,9 @@ class AgentProcess:
             self._check_link(wall)
             rec = self._tick(tm, wall, k)
             self.stats.compute_ms.append((time.perf_counter() - t0) * 1e3)
+            if rec is not None:
+                rec["compute_ms"] = self.stats.compute_ms[-1]
+                rec["late_ms"] = late * 1e3
             self.stats.ticks += 1
             self.stats.t_first = self.stats.t_first or wall
             self.stats.t_last = wall
@@ -370,6 +450,7 @@ class AgentProcess:
                 logf.write(json.dumps(rec) + "\n")
             if k % TELEMETRY_EVERY == 0:
                 self._publish_telemetry(tm, wall, rec)
+            k += 1
         if logf is not None:
             logf.write(json.dumps({"summary": self.stats.summary(), "agent": a.id,
                                    "safety_events": self.safety_events}) + "\n")
@@ -420,10 +501,12 @@ class AgentProcess:
         others = [peers[n] for n in self.partners if n in peers]
         for n in list(peers):
             self.stats.neighbour_ages_ms.append((t - peers[n].stamp_s) * 1e3)
+        self.controller.lead_s = lead = self._lead()
         res = self.controller.tick(t, y, vel, comm, leader if self.pinned else None, others)
         if res.clipped:
             self.stats.clipped += 1
         self._send(res.u)
+        self._send_delays.append(time.time() - wall)
         self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
         self._count_events(y, others, t)
         ctl = self.controller
@@ -434,7 +517,7 @@ class AgentProcess:
                 "x": None if x_meas is None else x_meas.tolist(), "alt": self.vehicle.sample.alt_m,
                 "x0_leader": None if leader is None or leader.eta is None else
                 (ctl._P0.expm(t - leader.stamp_s) @ leader.eta).tolist(),
-                "clipped": res.clipped, "sample_age_ms": age * 1e3,
+                "clipped": res.clipped, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
                 "missing": [n for n in self.watch if n not in peers]}
 
     def _count_events(self, y, others: list[Peer], t: float) -> None:
@@ -506,7 +589,7 @@ class AgentProcess:
                 neighbour_ages_s={k: float(x) for k, x in ages.items() if math.isfinite(x)},
                 loop_rate_hz=rate, tracking_error_m=te, leader_observer_error=lo,
                 state_observer_error=so, nearest_distance_m=near, safety_events=self.safety_events,
-                alt_m=None if v.sample is None else float(v.sample.alt_m),
+                alt_m=0.0 if v.sample is None else float(v.sample.alt_m),
                 y=tuple(map(float, rec["y"])) if rec and "y" in rec else
                 (tuple(map(float, v.sample.pos_ne)) if v.sample is not None else (0.0, 0.0))))
         except GfmavError as e:

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from gfmav.errors import GfmavError
 
 __all__ = ["add_subcommands"]
@@ -25,7 +27,10 @@ def cmd_stub(args) -> int:
 
     from gfmav.mission import load_mission
 
+    from gfmav.runtime.priority import raise_priority
+
     m = load_mission(args.mission)
+    raise_priority(lambda s: print(s, flush=True))
     run_mission_stubs(m, base_port=args.base_port, speedup=args.speedup,
                       boot_delay_s=args.boot_delay, duration_s=args.duration)
     return 0
@@ -141,6 +146,18 @@ def fidelity(summary: dict, mission) -> list[str]:
     return fails
 
 
+def initial_states(mission, run) -> list | None:
+    """The followers' measured states at the first tick of a live run (for its offline twin),
+    or None when a follower has none."""
+    out = []
+    for i, a in enumerate(mission.followers):
+        x = run.x[0, i, :a.vehicle.model.n]
+        if not np.all(np.isfinite(x)):
+            return None
+        out.append(x)
+    return out
+
+
 def cmd_demo(args) -> int:
     from gfmav.cli import default_out
     from gfmav.runtime.supervisor import run_mission, wait_for_ports
@@ -175,7 +192,8 @@ def cmd_demo(args) -> int:
                 zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log))
         agent_log.close()
         result.loop["wall_time_s"] = time.time() - t0
-        offline = simulate_sampled(m, d, safety=not args.no_safety, t_end=t_end)
+        offline = simulate_sampled(m, d, safety=not args.no_safety, t_end=t_end,
+                                   initial_states=initial_states(m, result.run))
         summary = _finish(m, d, result, args, offline=offline)
     finally:
         stubs.terminate()

@@ -176,33 +176,35 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
                                 nan(K, M, nmax), nan(K, M, mmax), nan(K, M, p))
     falt, x0, lalt = nan(K, M), nan(K, N, n0), nan(K, N)
     for i, a in enumerate(fol):
-        for r in _read_log(logs / f"{a.id}.jsonl")[0]:
-            k = r.get("k")
-            if k is None or not 0 <= k < K or "y" not in r:
-                continue
-            y[k, i] = r["y"]
-            h[k, i] = r["h"]
-            eta[k, i] = r["eta"]
-            xhat[k, i, :len(r["xhat"])] = r["xhat"]
-            if r.get("x") is not None:
-                x[k, i, :len(r["x"])] = r["x"]
-            u[k, i, :len(r["u"])] = r["u"]
-            F[k, i] = r["F"]
-            falt[k, i] = r["alt"]
+        rows = [r for r in _read_log(logs / f"{a.id}.jsonl")[0] if "y" in r]
+        if not rows:
+            continue
+        # each agent ticks at its own phase and with jitter: put its samples on the grid by
+        # interpolating in its measured times, never across a gap of more than two ticks
+        tr = np.array([r["t"] for r in rows])
+        cols = {"y": y, "h": h, "eta": eta, "xhat": xhat, "x": x, "u": u, "F": F}
+        for name, arr in cols.items():
+            width = arr.shape[2]
+            vals = np.full((len(rows), width), np.nan)
+            for j, r in enumerate(rows):
+                v = r.get(name)
+                if v is not None:
+                    vals[j, :len(v)] = v
+            arr[:, i, :] = _on_grid(t, tr, vals, 2.0 / mission.rate_hz)
+        falt[:, i] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 2.0 / mission.rate_hz)[:, 0]
     for g, a in enumerate(lead):
-        for r in _read_log(logs / f"{a.id}.jsonl")[0]:
-            k = r.get("k")
-            if k is None or not 0 <= k < K or "x0" not in r:
-                continue
-            x0[k, g] = r["x0"]
-            lalt[k, g] = r["alt"]
-    # the leaders' reference is known in closed form: fill what a silent leader left out
-    from scipy.linalg import expm
+        rows = [r for r in _read_log(logs / f"{a.id}.jsonl")[0] if "x0" in r]
+        if not rows:
+            continue
+        tr = np.array([r["t"] for r in rows])
+        lalt[:, g] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 2.0 / mission.rate_hz)[:, 0]
+    # the leaders' reference is known in closed form: x_0(t) = e^{A0 t} x_0(0) on the grid
+    from gfmav.core.dynamics import LinearPropagator
 
+    P0 = LinearPropagator(d.A0)
     for g, a in enumerate(lead):
-        gap = np.isnan(x0[:, g, 0])
-        for k in np.flatnonzero(gap):
-            x0[k, g] = expm(d.A0 * t[k]) @ a.x0
+        for k in range(K):
+            x0[k, g] = P0.expm(t[k]) @ a.x0
     I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
     return RunData(
         mission=mission.name, source="run", safety=safety,
@@ -213,6 +215,28 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
         D_CA_min=mission.safety.params.D_CA_min, D_CM_max=mission.safety.params.D_CM_max,
         extra={"rate_hz": mission.rate_hz},
     )
+
+
+def _on_grid(grid: np.ndarray, t: np.ndarray, vals: np.ndarray, max_gap: float) -> np.ndarray:
+    """Linear interpolation of ``vals`` (rows at times ``t``) onto ``grid``; NaN where the
+    nearest samples are more than ``max_gap`` apart or the grid is outside them."""
+    out = np.full((len(grid), vals.shape[1]), np.nan)
+    if len(t) == 0:
+        return out
+    order = np.argsort(t)
+    t, vals = t[order], vals[order]
+    j = np.searchsorted(t, grid)
+    ok = (j > 0) & (j < len(t))
+    jj = np.clip(j, 1, len(t) - 1)
+    t0, t1 = t[jj - 1], t[jj]
+    ok &= (t1 - t0) <= max_gap
+    w = np.where(t1 > t0, (grid - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)[:, None]
+    interp = vals[jj - 1] * (1 - w) + vals[jj] * w
+    out[ok] = interp[ok]
+    # the first grid point may precede an agent's first tick by its phase: take that tick
+    first = (grid < t[0]) & (t[0] - grid <= max_gap)
+    out[first] = vals[0]
+    return out
 
 
 def loop_summary(logs: Path) -> dict:

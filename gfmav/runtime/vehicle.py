@@ -111,6 +111,8 @@ class VehicleClient:
         self.new_text = asyncio.Event()
         self.foreign = 0
         self.samples = 0
+        self.link_delays: deque = deque(maxlen=21)
+        """One-way delays (s) of our messages to the vehicle, from TIMESYNC."""
 
     async def open(self) -> VehicleClient:
         await self.link.open()
@@ -147,6 +149,14 @@ class VehicleClient:
                 if m.result == ml.MAV_RESULT_IN_PROGRESS:
                     return
                 fut.set_result(m.result)
+        elif mid == ml.MAVLINK_MSG_ID_TIMESYNC:
+            if m.tc1 != 0 and m.ts1 > 0 and self._boot_offsets:
+                # the vehicle handled our request at tc1 (its clock): the one-way delay of a
+                # message from us, setpoints included, is that time minus when we sent it
+                handled = m.tc1 * 1e-9 + min(self._boot_offsets)
+                delay = handled - m.ts1 * 1e-9
+                if -0.005 < delay < 0.5:
+                    self.link_delays.append(max(delay, 0.0))
         elif mid == ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self.landed_state = m.landed_state
         elif mid == ml.MAVLINK_MSG_ID_HOME_POSITION:
@@ -201,6 +211,14 @@ class VehicleClient:
         """LOCAL_NED ``z`` of an altitude above the mission origin."""
         up = self._offset.up or 0.0
         return -(alt_m - up)
+
+    @property
+    def link_delay_s(self) -> float | None:
+        """Median one-way delay from us to the vehicle's handling of a message."""
+        return float(np.median(self.link_delays)) if self.link_delays else None
+
+    def send_timesync(self) -> None:
+        self.send(self.link.mav.timesync_encode(0, time.time_ns()))
 
     def local_ne_for(self, pos_ne) -> np.ndarray:
         """LOCAL_NED north/east of a mission-frame position."""

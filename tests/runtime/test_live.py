@@ -1,0 +1,112 @@
+"""The whole live chain on stub vehicles over real UDP and real Zenoh: every agent of the
+default mission as its own process, compared with the offline twin of the same run."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import random
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gfmav.metrics import metrics
+from gfmav.runtime.cli import initial_states
+from gfmav.runtime.supervisor import free_port, run_mission, wait_for_ports
+from gfmav.sampled_sim import simulate_sampled
+
+pytestmark = [pytest.mark.timeout(240)]
+
+T_END = 15.0
+
+
+def _free_udp_base(count: int, listen_offset: int = 40) -> int:
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(21000, 39000)
+        ports = [base + i for i in range(count)] + [base + listen_offset + i for i in range(count)]
+        ok = True
+        for p in ports:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                try:
+                    s.bind(("127.0.0.1", p))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free UDP port range")
+
+
+@pytest.fixture(scope="module")
+def live(mission, paper_design, tmp_path_factory):
+    """``gfmav stub`` in a process of its own and every agent in a process of its own."""
+    base = _free_udp_base(len(mission.agents))
+    out = tmp_path_factory.mktemp("live")
+    stub = subprocess.Popen([sys.executable, "-m", "gfmav", "stub", "--base-port", str(base)],
+                            stdout=open(out / "stubs.log", "w"), stderr=subprocess.STDOUT)
+    lines: list[str] = []
+    try:
+        wait_for_ports([base + 40 + a.instance for a in mission.agents], 30.0)
+        urls = {a.id: f"udpin:127.0.0.1:{base + a.instance}" for a in mission.agents}
+        result = asyncio.run(run_mission(
+            mission, paper_design, out, t_end=T_END, zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+            mavlink_urls=urls, log=lines.append))
+    finally:
+        stub.terminate()
+        stub.wait(10)
+    return result, lines
+
+
+def test_every_agent_flew_and_exited_cleanly(live):
+    result, lines = live
+    assert result.exit_codes and all(c == 0 for c in result.exit_codes.values()), "\n".join(lines)
+    assert any("released in AUTO.LOITER" in s for s in lines)
+    assert result.loop["rate_hz"] > 45.0
+
+
+def test_live_run_keeps_the_safety_band(live, mission):
+    result, _ = live
+    m = metrics(result.run)
+    s = mission.safety.params
+    assert m["groups"]["2"]["min_distance"] > s.D_CA_min
+    assert m["groups"]["1"]["max_distance"] < s.D_CM_max
+    assert m["safety_violations"] == 0
+
+
+def test_live_run_follows_its_offline_twin(live, mission, paper_design):
+    """Against the sampled twin started from the same measured states: the distributed
+    leader observers agree, the state observers converge, and the tracking error near the
+    end is the twin's. Positions early on are not compared point by point: group 2 starts
+    1 cm from the collision barrier and the kick that separates it depends on timing."""
+    result, _ = live
+    run = result.run
+    twin = simulate_sampled(mission, paper_design, t_end=T_END,
+                            initial_states=initial_states(mission, run))
+    assert np.isfinite(run.y).all(axis=2).mean() > 0.95  # at most a few ticks missing
+    eta_scale = np.nanmax(np.linalg.norm(twin.eta, axis=2))
+    eta_dev = np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2))
+    assert eta_dev < 0.06 * eta_scale, (eta_dev, eta_scale)
+    so = run.state_observer_error()
+    assert np.nanmax(so[run.t >= T_END - 3]) < 0.1 * np.nanmax(so[run.t <= 2.0])
+    last = run.t >= T_END - 3
+    te_live = np.nanmedian(np.nanmax(run.tracking_error()[last], axis=1))
+    te_twin = np.nanmedian(np.nanmax(twin.tracking_error()[last], axis=1))
+    assert abs(te_live - te_twin) < 0.25, (te_live, te_twin)
+
+
+def test_the_run_is_recorded_and_reported(live, tmp_path):
+    from gfmav.record import read_run, write_run
+    from gfmav.report import report
+
+    result, _ = live
+    path = write_run(result.run, tmp_path / "run.mcap")
+    back = read_run(path)
+    np.testing.assert_array_equal(back.y, result.run.y)
+    rep = report(path, out_dir=tmp_path / "fig")
+    assert rep["metrics"]["groups"] == metrics(result.run)["groups"]
+    assert len(rep["figures"]) == 7
+    json.dumps(rep["metrics"])
