@@ -1,0 +1,136 @@
+"""Faults at run time on the live chain: a vehicle that stops answering and comes back, and
+a neighbour's process that dies. Real UDP, real Zenoh, one process per agent."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+from gfmav.runtime.supervisor import free_port, run_mission
+from tests.runtime.test_live import _free_udp_base
+
+pytestmark = [pytest.mark.timeout(240)]
+
+T_END = 14.0
+SILENT_FROM, SILENT_FOR = 4.0, 3.0
+KILL_AT = 6.0
+
+
+def _ticks(path: Path) -> list[dict]:
+    out = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if "k" in r:
+                out.append(r)
+    return out
+
+
+def _pid_of(agent_id: str, log: Path) -> int | None:
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"agent" in cmd and agent_id.encode() in cmd and str(log).encode() in cmd:
+            return int(d.name)
+    return None
+
+
+@pytest.fixture(scope="module")
+def faulty(mission, paper_design, tmp_path_factory):
+    from sim_stub.cli import mission_server
+    from sim_stub.faults import LossyLink
+    from sim_stub.server import StubThread
+
+    base = _free_udp_base(len(mission.agents))
+    server = mission_server(mission, base_port=base)
+    link = LossyLink(seed=1)
+    target = next(ep for ep in server.endpoints if ep.vehicle.name == "7")
+    server._wrappers[id(target)] = link.wrap
+    out = tmp_path_factory.mktemp("faults")
+    logs = out / "agents"
+    events: dict[str, float] = {}
+
+    async def inject():
+        # follow the mission time in agent 5's log, then act
+        while True:
+            ticks = _ticks(logs / "5.jsonl")
+            t = ticks[-1]["t"] if ticks else -1.0
+            if "silenced" not in events and t >= SILENT_FROM:
+                link.loss_in = link.loss_out = 1.0
+                events["silenced"] = t
+            if "restored" not in events and t >= SILENT_FROM + SILENT_FOR:
+                link.loss_in = link.loss_out = 0.0
+                events["restored"] = t
+            if "killed" not in events and t >= KILL_AT:
+                pid = _pid_of("6", logs / "6.jsonl")
+                if pid is not None:
+                    os.kill(pid, signal.SIGKILL)
+                    events["killed"] = t
+            if len(events) == 3 or t >= T_END:
+                return
+            await asyncio.sleep(0.05)
+
+    async def main():
+        urls = {a.id: f"udpin:127.0.0.1:{base + a.instance}" for a in mission.agents}
+        task = asyncio.create_task(inject())
+        result = await run_mission(mission, paper_design, out, t_end=T_END,
+                                   zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+                                   mavlink_urls=urls, log=lines.append)
+        await task
+        return result
+
+    lines: list[str] = []
+    with StubThread(server):
+        result = asyncio.run(main())
+    return result, lines, events, logs
+
+
+def test_a_silent_vehicle_is_detected_within_2_s_and_its_agent_resumes(faulty):
+    result, lines, events, logs = faulty
+    assert "silenced" in events and "restored" in events
+    ticks = _ticks(logs / "7.jsonl")
+    degraded = [r["t"] for r in ticks if r.get("degraded")]
+    assert degraded, "agent 7 never reported its vehicle lost"
+    assert degraded[0] - events["silenced"] <= 2.0
+    assert all(events["silenced"] <= t <= events["restored"] + 1.0 for t in degraded)
+    after = [r for r in ticks if r["t"] > events["restored"] + 1.5]
+    assert after and not any(r.get("degraded") for r in after)
+    assert any("[7] vehicle 9 lost" in s for s in lines)
+    assert any("[7] vehicle 9 back" in s for s in lines)
+    # the offboard-loss failsafe put the vehicle in HOLD; the agent took it back
+    assert any(s.startswith("[7] vehicle in") and "re-engaging" in s for s in lines)
+    assert result.exit_codes["7"] == 0
+
+
+def test_a_dead_neighbour_does_not_stop_the_others(faulty):
+    result, lines, events, logs = faulty
+    assert "killed" in events
+    assert result.exit_codes["6"] != 0
+    for agent in ("5", "7", "1", "L2"):
+        assert result.exit_codes[agent] == 0, agent
+        ticks = _ticks(logs / f"{agent}.jsonl")
+        assert ticks[-1]["t"] >= T_END - 0.1
+    # agent 5 saw its neighbour 6 go missing and carried on without it
+    late = [r for r in _ticks(logs / "5.jsonl") if r["t"] > events["killed"] + 1.0]
+    assert late and all("6" in r["missing"] for r in late)
+
+
+def test_degraded_state_reaches_the_neighbours(faulty):
+    _, _, events, logs = faulty
+    # while its vehicle was silent, agent 7 still published (degraded) and stayed present:
+    # agent 5 never listed it as missing then
+    during = [r for r in _ticks(logs / "5.jsonl")
+              if events["silenced"] + 0.5 < r["t"] < events["restored"]]
+    assert during and not any("7" in r.get("missing", []) for r in during)
