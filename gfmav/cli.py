@@ -172,8 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s.set_defaults(func=cmd_simulate)
 
-    for name, target in _EXTRA:
-        target(sub)
+    for _module, add in _EXTRA:
+        add(sub)
     return p
 
 

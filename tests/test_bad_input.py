@@ -40,7 +40,8 @@ CASES = {
     "not_detectable": (dict(replace=use_vehicle("nodet"), vehicles={"nodet": vehicle(
         "{ kron_eye = 2, block = [[-1, 0], [0, 1]] }")}), ["follower 1", "not detectable"]),
     "regulator_unsolvable": (dict(replace={FOLLOWER_1: FOLLOWER_1.replace("paper_follower_a", "zeros").replace(
-        "x0 = [-16.053, 0.140, -1.637, -0.129]", "x0 = [-16.053, 0.140, 0, -1.637, -0.129, 0]")}, vehicles={"zeros": vehicle(
+        "x0 = [-16.053, 0.140, -1.637, -0.129]", "x0 = [-16.053, 0.140, 0, -1.637, -0.129, 0]")},
+        vehicles={"zeros": vehicle(
         # y = x1 + x3 on a triple integrator: transmission zeros at ±i, the leader's modes
         "{ kron_eye = 2, block = [[0, 1, 0], [0, 0, 1], [0, 0, 0]] }",
         B="{ kron_eye = 2, block = [[0], [0], [1]] }", C="{ kron_eye = 2, block = [[1, 0, 1]] }")}),

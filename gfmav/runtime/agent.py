@@ -46,7 +46,7 @@ from gfmav.mission import Agent as AgentSpec
 from gfmav.mission import Mission
 from gfmav.runtime.autopilot import strategy_for
 from gfmav.runtime.priority import raise_priority
-from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
+from gfmav.runtime.vehicle import VehicleClient
 from gfmav.sampled_sim import bound_for
 
 __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_S"]
@@ -349,7 +349,7 @@ class AgentProcess:
         return bound_for(self.profile).apply(u)[0]
 
     async def _stream_hold(self, hold_ne: np.ndarray) -> None:
-        v, a = self.vehicle, self.spec
+        v = self.vehicle
         while True:
             if v.sample is not None:
                 self._send(self._hold_command(hold_ne))
@@ -407,7 +407,7 @@ class AgentProcess:
         return out
 
     async def _ticks(self, logf, streamer: asyncio.Task) -> None:
-        a, v = self.spec, self.vehicle
+        a = self.spec
         K = int(round(self.t_end * self.mission.rate_hz))
         t_prev_wall = None
         gc.collect()
@@ -603,7 +603,7 @@ class AgentProcess:
         try:
             await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit), 8.0)
             self.log(f"released in {self.strategy.mode_name(v)}")
-        except (GfmavError, asyncio.TimeoutError) as e:
+        except (TimeoutError, GfmavError) as e:
             self.log(f"warning: could not switch to {self.opt.on_exit}: {e}")
 
 

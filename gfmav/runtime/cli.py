@@ -23,11 +23,9 @@ def _mission_and_design(path):
 
 
 def cmd_stub(args) -> int:
-    from sim_stub.cli import run_mission_stubs
-
     from gfmav.mission import load_mission
-
     from gfmav.runtime.priority import raise_priority
+    from sim_stub.cli import run_mission_stubs
 
     m = load_mission(args.mission)
     raise_priority(lambda s: print(s, flush=True))

@@ -128,7 +128,7 @@ class MavlinkLink:
                 self._open_serial(loop)
         except OSError as e:
             raise LinkError(f"MAVLink link {self.url}: {e.strerror or e}") from None
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise LinkError(f"MAVLink link {self.url}: connection timed out") from None
         return self
 

@@ -15,7 +15,6 @@ import json
 import os
 import signal
 import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -180,7 +179,7 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
         if not rows:
             continue
         # each agent ticks at its own phase and with jitter: put its samples on the grid by
-        # interpolating in its measured times, never across a gap of more than two ticks
+        # interpolating in its measured times, never across a gap of more than three ticks
         tr = np.array([r["t"] for r in rows])
         cols = {"y": y, "h": h, "eta": eta, "xhat": xhat, "x": x, "u": u, "F": F}
         for name, arr in cols.items():
@@ -190,14 +189,14 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
                 v = r.get(name)
                 if v is not None:
                     vals[j, :len(v)] = v
-            arr[:, i, :] = _on_grid(t, tr, vals, 2.0 / mission.rate_hz)
-        falt[:, i] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 2.0 / mission.rate_hz)[:, 0]
+            arr[:, i, :] = _on_grid(t, tr, vals, 3.0 / mission.rate_hz)
+        falt[:, i] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 3.0 / mission.rate_hz)[:, 0]
     for g, a in enumerate(lead):
         rows = [r for r in _read_log(logs / f"{a.id}.jsonl")[0] if "x0" in r]
         if not rows:
             continue
         tr = np.array([r["t"] for r in rows])
-        lalt[:, g] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 2.0 / mission.rate_hz)[:, 0]
+        lalt[:, g] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 3.0 / mission.rate_hz)[:, 0]
     # the leaders' reference is known in closed form: x_0(t) = e^{A0 t} x_0(0) on the grid
     from gfmav.core.dynamics import LinearPropagator
 

@@ -242,7 +242,7 @@ class VehicleClient:
             self.send(self.link.mav.command_long_encode(self.sysid or 1, 1, command, attempt, *p))
             try:
                 return await asyncio.wait_for(fut, timeout_s)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             finally:
                 self._acks.pop(command, None)

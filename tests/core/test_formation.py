@@ -2,7 +2,11 @@ import numpy as np
 import pytest
 
 from gfmav.core.formation import (
-    ExpressionError, ExpressionFormation, FormationSet, RotatingPolygon, parse_expression,
+    ExpressionError,
+    ExpressionFormation,
+    FormationSet,
+    RotatingPolygon,
+    parse_expression,
 )
 
 

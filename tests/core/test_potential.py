@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 
 from gfmav.core.potential import (
-    SafetyParams, force_magnitude, pair_forces, pair_indices, potential,
+    SafetyParams,
+    force_magnitude,
+    pair_forces,
+    pair_indices,
+    potential,
 )
 
 PAPER = SafetyParams(D_CA_min=0.65, D_CA_max=1.0, D_CA_max_exp=1.1, k_CA=3e-6, v_CA=5.0,
