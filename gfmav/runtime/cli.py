@@ -203,9 +203,12 @@ def cmd_demo(args) -> int:
     _report(summary, result, out, args.json)
     fails = fidelity(summary, m) if not args.no_safety else []
     if not args.json:
-        print("fidelity: " + ("all criteria hold" if not fails else "; ".join(fails)))
+        print("fidelity: " + ("all criteria hold" if not fails else "not met: " + "; ".join(fails)))
     failed_agents = [k for k, c in result.exit_codes.items() if c != 0]
-    return 1 if fails or failed_agents else 0
+    unsafe = summary.get("safety_violations", 0) > 0 and not args.no_safety
+    if failed_agents or unsafe or (args.strict and fails):
+        return 1
+    return 0
 
 
 def add_subcommands(sub) -> None:
@@ -247,4 +250,8 @@ def add_subcommands(sub) -> None:
         s.add_argument("--zenoh-listen", default=DEFAULT_ZENOH_LISTEN, metavar="EP")
         s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
         s.add_argument("--verbose", action="store_true", help="print every agent's log lines")
+        if name == "demo":
+            s.add_argument("--strict", action="store_true",
+                           help="exit 1 when any fidelity criterion is not met (default: only "
+                                "when an agent failed or the safety band was left)")
         s.set_defaults(func=func)
