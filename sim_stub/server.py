@@ -19,8 +19,12 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import socket
+import struct
+import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -68,6 +72,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         self._time = None
         self.clock: Clock | None = None
         """The server's clock; setpoints are applied at their arrival time on it."""
+        self.rx_wall_s: float | None = None
+        """Kernel receive time (unix s) of the datagram being handled, when known."""
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -94,7 +100,7 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             if len(self._peers) > _MAX_PEERS:
                 del self._peers[min(self._peers, key=self._peers.get)]
         if decoded.messages and self.clock is not None:
-            self.vehicle.sync_to(self.clock.now())
+            self.vehicle.sync_to(self._arrival_time())
         for msg in decoded.messages:
             try:
                 self.vehicle.handle(msg)
@@ -104,6 +110,20 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
 
     def error_received(self, exc) -> None:
         self.vehicle.counters.tx_errors += 1
+
+    def _arrival_time(self) -> float:
+        """Simulated time at which the datagram being handled arrived.
+
+        With a real-time clock this is the kernel's receive time stamp mapped onto the
+        clock, so a stub that was busy (or descheduled) when a setpoint came still applies
+        it from when it came, as an autopilot would; otherwise the clock's time now.
+        """
+        now = self.clock.now()
+        rx, self.rx_wall_s = self.rx_wall_s, None
+        speedup = getattr(self.clock, "speedup", None)
+        if rx is None or speedup is None or isinstance(self.clock, ManualClock):
+            return now
+        return now - max(0.0, time.time() - rx) * speedup
 
     def flush(self) -> None:
         """Encode and send everything the vehicle queued."""
@@ -190,7 +210,7 @@ class StubServer:
             wrap = self._wrappers.get(id(ep))
             factory = (lambda ep=ep, wrap=wrap: wrap(ep)) if wrap else (lambda ep=ep: ep)
             try:
-                await loop.create_datagram_endpoint(factory, local_addr=ep.local)
+                _TimestampedUDP.open(loop, factory(), ep.local)
             except OSError as e:
                 await self.close()
                 host, port = ep.local
@@ -251,6 +271,90 @@ class StubServer:
             if ep.transport is not None:
                 ep.transport.close()
         await asyncio.sleep(0)
+
+
+# Linux's SO_TIMESTAMPNS (the control message it produces is SCM_TIMESTAMPNS, the same number);
+# Python's socket module does not name it.
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+
+
+class _TimestampedUDP(asyncio.DatagramTransport):
+    """A UDP transport that hands the kernel's receive time stamp (``SO_TIMESTAMPNS``) to its
+    protocol as ``rx_wall_s`` before each datagram (asyncio's own transport drops it)."""
+
+    _TS = struct.Struct("qq")
+
+    def __init__(self, loop, sock: socket.socket, protocol):
+        super().__init__()
+        self._loop, self._sock, self._protocol = loop, sock, protocol
+        self._closing = False
+        # the innermost protocol (under fault-injection wrappers) takes the time stamp only
+        # when it gets the datagram at once
+        self._stamped = protocol if isinstance(protocol, VehicleEndpoint) else None
+        loop.add_reader(sock.fileno(), self._read)
+        protocol.connection_made(self)
+
+    @classmethod
+    def open(cls, loop, protocol, local: tuple[str, int]) -> _TimestampedUDP:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            if _SO_TIMESTAMPNS is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            sock.bind(local)
+        except OSError:
+            sock.close()
+            raise
+        return cls(loop, sock, protocol)
+
+    def _read(self) -> None:
+        for _ in range(256):
+            try:
+                data, anc, _flags, addr = self._sock.recvmsg(65536, 64)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                self._protocol.error_received(exc)
+                return
+            if self._stamped is not None:
+                for level, kind, payload in anc:
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS \
+                            and len(payload) >= self._TS.size:
+                        sec, nsec = self._TS.unpack_from(payload)
+                        self._stamped.rx_wall_s = sec + nsec * 1e-9
+            self._protocol.datagram_received(data, addr)
+
+    def sendto(self, data, addr=None) -> None:
+        if self._closing:
+            return
+        try:
+            self._sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            pass  # a full send buffer drops the datagram, as UDP may
+        except OSError as exc:
+            self._protocol.error_received(exc)
+
+    def get_extra_info(self, name, default=None):
+        if name == "sockname":
+            return self._sock.getsockname()
+        if name == "socket":
+            return self._sock
+        return default
+
+    def is_closing(self) -> bool:
+        return self._closing
+
+    def close(self) -> None:
+        if self._closing:
+            return
+        self._closing = True
+        self._loop.remove_reader(self._sock.fileno())
+        self._sock.close()
+        self._loop.call_soon(self._protocol.connection_lost, None)
+
+    def abort(self) -> None:
+        self.close()
 
 
 class StubThread:
