@@ -28,16 +28,40 @@ from gfmav.errors import GfmavError
 from gfmav.mission import Mission
 from gfmav.run import RunData
 
-__all__ = ["free_port", "RunResult", "run_mission", "merge_logs", "loop_summary",
+__all__ = ["free_port", "free_udp_base", "RunResult", "run_mission", "merge_logs", "loop_summary",
            "DEFAULT_ZENOH_LISTEN"]
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def free_port() -> int:
+    """A free TCP port on loopback (for a Zenoh endpoint)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_udp_base(count: int, listen_offset: int = 40, low: int = 21000, high: int = 39000) -> int:
+    """A base port ``B`` with ``B+i`` and ``B+listen_offset+i`` free for ``i < count``: room
+    for ``count`` stub vehicles in the PX4 layout (``gfmav stub --base-port B``)."""
+    import random
+
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(low, high)
+        ports = [base + i for i in range(count)] + [base + listen_offset + i for i in range(count)]
+        if all(_udp_free(p) for p in ports):
+            return base
+    raise GfmavError(f"no free range of {count} UDP ports found in {low}..{high}")
+
+
+def _udp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
 
 @dataclass

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from gfmav.runtime.supervisor import free_port, run_mission
-from tests.runtime.test_live import _free_udp_base
+from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
 
 pytestmark = [pytest.mark.timeout(240)]
 
@@ -53,7 +52,7 @@ def faulty(mission, paper_design, tmp_path_factory):
     from sim_stub.faults import LossyLink
     from sim_stub.server import StubThread
 
-    base = _free_udp_base(len(mission.agents))
+    base = free_udp_base(len(mission.agents))
     server = mission_server(mission, base_port=base)
     link = LossyLink(seed=1)
     target = next(ep for ep in server.endpoints if ep.vehicle.name == "7")

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import random
-import socket
 import subprocess
 import sys
 
@@ -15,7 +13,7 @@ import pytest
 
 from gfmav.metrics import metrics
 from gfmav.runtime.cli import initial_states
-from gfmav.runtime.supervisor import free_port, run_mission, wait_for_ports
+from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission, wait_for_ports
 from gfmav.sampled_sim import simulate_sampled
 
 pytestmark = [pytest.mark.timeout(240)]
@@ -23,28 +21,10 @@ pytestmark = [pytest.mark.timeout(240)]
 T_END = 15.0
 
 
-def _free_udp_base(count: int, listen_offset: int = 40) -> int:
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(21000, 39000)
-        ports = [base + i for i in range(count)] + [base + listen_offset + i for i in range(count)]
-        ok = True
-        for p in ports:
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free UDP port range")
-
-
 @pytest.fixture(scope="module")
 def live(mission, paper_design, tmp_path_factory):
     """``gfmav stub`` in a process of its own and every agent in a process of its own."""
-    base = _free_udp_base(len(mission.agents))
+    base = free_udp_base(len(mission.agents))
     out = tmp_path_factory.mktemp("live")
     stub = subprocess.Popen([sys.executable, "-m", "gfmav", "stub", "--base-port", str(base)],
                             stdout=open(out / "stubs.log", "w"), stderr=subprocess.STDOUT)
