@@ -448,7 +448,7 @@ class AgentProcess:
             self.stats.t_last = wall
             if logf is not None and rec is not None:
                 logf.write(json.dumps(rec) + "\n")
-            if k % TELEMETRY_EVERY == 0:
+            if k % TELEMETRY_EVERY == TELEMETRY_EVERY - 1:  # from the 5th tick: a measured rate
                 self._publish_telemetry(tm, wall, rec)
             k += 1
         if logf is not None:
@@ -577,8 +577,9 @@ class AgentProcess:
                   for n in self.partners if n in snap]
             near = min(ds) if ds else None
         st = self.stats
+        # the payload's loop rate is a number: 0 until two ticks have been timed
         rate = (st.ticks - 1) / (st.t_last - st.t_first) if st.ticks > 1 and st.t_last > st.t_first \
-            else None
+            else 0.0
         self._tseq += 1
         try:
             self._tele_pub.publish(TelemetryMsg(
