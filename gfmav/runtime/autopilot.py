@@ -23,7 +23,6 @@ READY_TIMEOUT_S = 120.0
 
 _VEL_MASK = position_target_type_mask(vel_ne=True, pos_d=True, yaw=True)
 _ACC_MASK = position_target_type_mask(acc_ne=True, pos_d=True, yaw=True)
-_POS_MASK = position_target_type_mask(pos_ne=True, vel_ne=True, pos_d=True, yaw=True)
 
 
 class Autopilot:
@@ -130,14 +129,6 @@ class Autopilot:
             return mav.set_attitude_target_encode(time_boot_ms, target, 1, 0b00000111, q, 0, 0, 0,
                                                   thrust)
         raise ValueError(f"unknown input kind {kind!r}")
-
-    def position_setpoint(self, v: VehicleClient, pos_ne, vel_ne, alt_m: float):
-        """A position + velocity feed-forward setpoint (local frame)."""
-        local = v.local_ne_for(pos_ne)
-        return v.link.mav.set_position_target_local_ned_encode(
-            0, v.sysid or 1, 1, ml.MAV_FRAME_LOCAL_NED, _POS_MASK, float(local[0]), float(local[1]),
-            v.local_down_for(alt_m), float(vel_ne[0]), float(vel_ne[1]), 0, 0, 0, 0, 0.0, 0.0)
-
 
 class Px4(Autopilot):
     """PX4: arm, AUTO.TAKEOFF to an AMSL altitude, stream, OFFBOARD (after >= 1 s of

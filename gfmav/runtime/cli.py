@@ -116,11 +116,6 @@ def _report(summary, result, out, as_json) -> None:
     print(f"run written to {out}/ (run.mcap, metrics.json, loop.json, figures, agents/*.jsonl)")
 
 
-FIDELITY = {
-    "final_tracking_error_max": 0.1,
-}
-
-
 def fidelity(summary: dict, mission) -> list[str]:
     """The demo's fidelity criteria; returns what failed."""
     fails = []
