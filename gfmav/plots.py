@@ -241,7 +241,8 @@ def _error_figure(title: str, t_runs, norm_label: str, comp_names: list[str], co
     colours = _follower_colours(run)
     positive = False
     for r, t, E, ls in t_runs:
-        norm = np.sqrt(np.nansum(E ** 2, axis=2))
+        # a sample a live run does not have stays a gap (nansum alone would draw it as 0)
+        norm = np.where(np.isnan(E).all(axis=2), np.nan, np.sqrt(np.nansum(E ** 2, axis=2)))
         for i in range(min(r.M, run.M)):
             c = colours[i]
             ax_n.plot(t, norm[:, i], color=c, ls=ls, lw=1.1)
