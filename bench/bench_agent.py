@@ -45,7 +45,6 @@ import gc
 import json
 import math
 import os
-import random
 import socket
 import subprocess
 import sys
@@ -69,7 +68,7 @@ from gfmav.mavlink.geo import GeoPoint
 from gfmav.mission import load_mission
 from gfmav.runtime.agent import AgentOptions, AgentProcess
 from gfmav.runtime.autopilot import strategy_for
-from gfmav.runtime.supervisor import free_port, loop_summary, run_mission
+from gfmav.runtime.supervisor import free_port, free_udp_base, loop_summary, run_mission
 from gfmav.runtime.vehicle import VehicleClient
 from gfmav.sampled_sim import follower_controllers, simulate_sampled
 
@@ -435,24 +434,6 @@ def _neighbours_in(mission, d, a, b, data, n, warm, rows) -> None:
 
 
 
-def _free_udp_base(count: int) -> int:
-    """A base port B with B..B+count-1 and B+40..B+40+count-1 free (UDP)."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(21000, 39000)
-        ports = [base + i for i in range(count)] + \
-                [base + STUB_LISTEN_OFFSET + i for i in range(count)]
-        ok = True
-        for p in ports:
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free UDP port range")
 
 
 class _Stub:
@@ -462,7 +443,7 @@ class _Stub:
         n = len(mission.agents)
         if n > MAX_STUB_VEHICLES:
             raise ValueError(f"{n} vehicles: one gfmav stub serves at most {MAX_STUB_VEHICLES}")
-        self.base = _free_udp_base(n)
+        self.base = free_udp_base(n, STUB_LISTEN_OFFSET)
         self.log_path = out / "stub.log"
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(

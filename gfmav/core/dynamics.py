@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-__all__ = ["LinearModel", "zoh", "zoh_affine", "is_hurwitz", "is_stabilizable", "is_detectable"]
+__all__ = ["LinearModel", "zoh", "foh", "LinearPropagator", "is_hurwitz", "is_stabilizable",
+           "is_detectable"]
 
 
 def _as_matrix(name: str, value, rows: int | None = None, cols: int | None = None) -> np.ndarray:
@@ -79,12 +80,6 @@ def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     aug[:n, n:] = B
     e = sla.expm(aug * float(dt))
     return e[:n, :n], e[:n, n:]
-
-
-def zoh_affine(A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-    """One exact step of ``x' = A x + B u`` with ``u`` held constant over ``dt``."""
-    Ad, Bd = zoh(A, B, dt)
-    return Ad @ x + Bd @ u
 
 
 def is_hurwitz(A: np.ndarray, margin: float = 0.0) -> bool:

@@ -39,14 +39,6 @@ class Topology:
         """``L_F = D − A + diag(ω_i0)`` (Section 2.1)."""
         return follower_laplacian(self.adjacency, self.pinning)
 
-    def degree(self) -> np.ndarray:
-        """``d_i = Σ_j a_ij + ω_i0``: the diagonal of ``L_F``."""
-        return self.adjacency.sum(axis=1) + self.pinning
-
-    def neighbours(self, i: int) -> np.ndarray:
-        """Indices ``j`` with ``a_ij != 0``."""
-        return np.flatnonzero(self.adjacency[i])
-
 
 def follower_laplacian(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
     """``L_F = diag(A 1) − A + diag(ω_i0)``."""

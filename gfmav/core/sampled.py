@@ -153,7 +153,6 @@ class SampledFollower:
         self.u = np.zeros(gains.model.m)
         self.t: float | None = None
         self.y: np.ndarray | None = None
-        self.s: np.ndarray | None = None
 
     def _leader_propagator(self, degree: float) -> LinearPropagator:
         """Of ``A0 − μ d K0 C0``, for the degree ``d`` of the neighbours present now."""
@@ -219,7 +218,7 @@ class SampledFollower:
             s_prev, _ = self._weighted(peers, leader, self.t)
             Fe, S0, S1 = Pe.foh(self._muK0, dt)
             self.eta = Fe @ self.eta + S0 @ s_prev + S1 @ s_now
-        self.t, self.y, self.s = t, y, s_now
+        self.t, self.y = t, y
         # evaluate the law at the middle of the interval the command will act in
         tau = self.lead_s + self.period / 2
         Fm, Bm, Y0m, Y1m = self._Px.holds(self._B, self._mL0, tau)

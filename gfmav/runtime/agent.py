@@ -138,7 +138,7 @@ class AgentProcess:
         self.log = lambda s: log(f"[{agent_id}] {s}")
         self.d = d if d is not None else design(mission.problem())
         self.period = 1.0 / mission.rate_hz
-        self.phase_s = (self.period * self.spec_index(mission, agent_id) / len(mission.agents)
+        self.phase_s = (self.period * self.spec.instance / len(mission.agents)
                         if options.phase_s is None else options.phase_s)
         self.t_end = mission.horizon_s if options.t_end is None else options.t_end
         self.profile = self.spec.vehicle
@@ -155,16 +155,13 @@ class AgentProcess:
         self.vehicle: VehicleClient | None = None
         self._reengaging = False
         self._table = None
+        self._nearest: float | None = None
         self._send_delays: deque = deque(maxlen=50)
         self._cmd_hist: deque = deque(maxlen=32)
         """(wall time sent, command): to propagate the latest vehicle sample to a tick."""
         self._plant = LinearPropagator(self.profile.model.A)
         self.exit_code = 0
         self._build_controller()
-
-    @staticmethod
-    def spec_index(mission: Mission, agent_id: str) -> int:
-        return [a.id for a in mission.agents].index(agent_id)
 
     # ------------------------------------------------------------------ setup
     def _build_controller(self) -> None:
@@ -278,7 +275,7 @@ class AgentProcess:
         self.log(f"heartbeat from system {v.sysid}; preparing (arm, climb to {a.altitude_m:g} m)")
         await self._until(self.strategy.prepare(v, a.altitude_m))
         self.log(f"ready at {v.sample.alt_m:.1f} m; waiting at the start barrier")
-        hold = self._hold_point()
+        hold = v.sample.pos_ne.copy()
         streamer = asyncio.create_task(self._stream_hold(hold))
         ok = False
         try:
@@ -331,9 +328,6 @@ class AgentProcess:
             except LinkError as e:
                 self.log(f"warning: {e}")
 
-    def _hold_point(self) -> np.ndarray:
-        return self.vehicle.sample.pos_ne.copy()
-
     def _hold_command(self, hold_ne: np.ndarray) -> np.ndarray:
         """A command of the profile's input kind that keeps the vehicle near ``hold_ne``:
         the equilibrium input of the model at the measured state plus a damping term."""
@@ -379,7 +373,7 @@ class AgentProcess:
         model = self.profile.model
         x = _state_from_output(model, s.pos_ne, s.vel_ne)
         if x is None or tau <= 0 or not self._cmd_hist:
-            return s.pos_ne + s.vel_ne * max(tau, 0.0), s.vel_ne, tau
+            return s.pos_ne + s.vel_ne * max(tau, 0.0), s.vel_ne, tau, x
         hist = list(self._cmd_hist)
         # the command in force at the sample, then each later one
         u = np.zeros(model.m)
@@ -394,7 +388,7 @@ class AgentProcess:
                 t, u = t_cmd, u_cmd
         Ad, Bd = self._plant.zoh(model.B, wall - t)
         x = Ad @ x + Bd @ u
-        return model.C @ x, model.output_rate(x, u), tau
+        return model.C @ x, model.output_rate(x, u), tau, x
 
     def _peers(self, now_mono: float):
         snap = self._table.snapshot(now_mono) if self._table is not None else {}
@@ -486,7 +480,7 @@ class AgentProcess:
             self.stats.degraded_ticks += 1
             self._publish_state(None, wall, pre_start=False, t=t)
             return {"k": k, "t": t, "degraded": True}
-        y, vel, age = self._measured(wall)
+        y, vel, age, x_meas = self._measured(wall)
         peers = self._peers(time.monotonic())
         if a.is_leader:
             res = self.controller.tick(t, y, None if self.controller.xhat is not None else
@@ -498,7 +492,8 @@ class AgentProcess:
                     "alt": self.vehicle.sample.alt_m, "sample_age_ms": age * 1e3}
         comm = [(w, peers[n]) for w, n in self.comm if n in peers]
         leader = peers.get(self.leader_id)
-        others = [peers[n] for n in self.partners if n in peers]
+        named = [(n, peers[n]) for n in self.partners if n in peers]
+        others = [p for _, p in named]
         for n in list(peers):
             self.stats.neighbour_ages_ms.append((t - peers[n].stamp_s) * 1e3)
         self.controller.lead_s = lead = self._lead()
@@ -508,9 +503,8 @@ class AgentProcess:
         self._send(res.u)
         self._send_delays.append(time.time() - wall)
         self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
-        self._count_events(y, others, t)
+        self._count_events(y, named, t)
         ctl = self.controller
-        x_meas = _state_from_output(self.profile.model, y, vel)
         return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(), "xhat": ctl.xhat.tolist(),
                 "eta": ctl.eta.tolist(), "u": res.u_law.tolist(), "u_sent": res.u.tolist(),
                 "F": res.F.tolist(), "h": a.formation.h(t).tolist(),
@@ -520,10 +514,13 @@ class AgentProcess:
                 "clipped": res.clipped, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
                 "missing": [n for n in self.watch if n not in peers]}
 
-    def _count_events(self, y, others: list[Peer], t: float) -> None:
+    def _count_events(self, y, others: list[tuple[str, Peer]], t: float) -> None:
+        """Count pairs entering the violated region; keep the nearest distance for telemetry."""
         s = self.mission.safety.params
-        for name, p in zip(self.partners, others, strict=False):
+        self._nearest = None
+        for name, p in others:
             D = float(np.linalg.norm(y - p.position_at(t)))
+            self._nearest = D if self._nearest is None else min(self._nearest, D)
             bad = D <= s.D_CA_min or D >= s.D_CM_max
             if bad and name not in self._in_violation:
                 self._in_violation.add(name)
@@ -562,7 +559,8 @@ class AgentProcess:
     def _publish_telemetry(self, t: float, wall: float, rec: dict | None) -> None:
         v = self.vehicle
         ages = self._table.ages(time.monotonic()) if self._table is not None else {}
-        te = lo = so = near = None
+        te = lo = so = None
+        near = self._nearest if rec and "y" in rec else None
         if rec and not self.spec.is_leader and "y" in rec:
             if rec.get("x0_leader") is not None:
                 x0 = np.array(rec["x0_leader"])
@@ -571,11 +569,6 @@ class AgentProcess:
                 lo = float(np.linalg.norm(np.array(rec["eta"]) - x0))
             if rec.get("x") is not None:
                 so = float(np.linalg.norm(np.array(rec["xhat"]) - np.array(rec["x"])))
-        if rec and "y" in rec and self._table is not None and self.partners:
-            snap = self._peers(time.monotonic())
-            ds = [float(np.linalg.norm(np.array(rec["y"]) - snap[n].position_at(t)))
-                  for n in self.partners if n in snap]
-            near = min(ds) if ds else None
         st = self.stats
         # the payload's loop rate is a number: 0 until two ticks have been timed
         rate = (st.ticks - 1) / (st.t_last - st.t_first) if st.ticks > 1 and st.t_last > st.t_first \
