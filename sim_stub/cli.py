@@ -69,9 +69,11 @@ def mission_server(mission, *, base_port: int | None = None, host: str = "127.0.
     """A server with one stub per agent of ``mission`` (not started).
 
     Each agent is placed at the mission origin plus the output ``C x0`` of its initial
-    state; its system id is its instance + 1.
+    state; its system id is its instance + 1. With ``lockstep`` the clock waits for the
+    controllers' stamped setpoints, one per tick of the mission's rate.
     """
-    server = StubServer(clock, speedup=speedup, lockstep=lockstep)
+    hold = 1.0 / float(mission.rate_hz) if lockstep and hasattr(mission, "rate_hz") else None
+    server = StubServer(clock, speedup=speedup, lockstep=lockstep, hold_s=hold)
     origin = _origin(mission.origin)
     for index, agent in enumerate(mission.agents):
         instance = getattr(agent, "instance", index)
@@ -113,7 +115,8 @@ def _run(server: StubServer, duration_s: float | None, out: Callable[[str], None
         out(f"stub {v.name!r}: {c.rx_messages} messages in, {c.tx_messages} out, "
             f"{c.rx_bad_frames} bad frames, {c.setpoints} setpoints "
             f"({c.setpoints_clamped} clamped, {c.setpoints_rejected} refused), "
-            f"{c.failsafes} failsafes")
+            f"{c.failsafes} failsafes"
+            + (f", {c.lockstep_releases} lockstep releases" if server.hold_s else ""))
 
 
 def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127.0.0.1",
@@ -131,6 +134,9 @@ def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127
     server = mission_server(mission, base_port=base_port, host=host, bind=bind,
                             speedup=speedup, lockstep=lockstep, boot_delay_s=boot_delay_s,
                             telemetry_rate_hz=telemetry_rate_hz)
+    if lockstep:
+        out(f"lockstep: the clock waits for stamped setpoints every {server.hold_s:g} s "
+            f"(at most {server.gate_timeout_s:g} s per controller)")
     _run(server, duration_s, out)
 
 
@@ -161,7 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per real second")
     p.add_argument("--lockstep", action="store_true",
                    help="advance simulated time by fixed ticks, never skipping (slows down "
-                        "instead when the machine is busy)")
+                        "instead when the machine is busy); with --control-hz, also wait for "
+                        "the controller's stamped setpoints")
+    p.add_argument("--control-hz", type=float, default=None, metavar="HZ",
+                   help="with --lockstep: the controller's rate; a setpoint stamped with the "
+                        "vehicle's time_boot_ms holds the clock for 1/HZ s")
     p.add_argument("--home", type=lambda s: _floats(s, 3), default=None, metavar="LAT,LON,ALT",
                    help="geodetic origin; the vehicle's home is this shifted by C x0")
     p.add_argument("--x0", type=_floats, default=None, metavar="X1,X2,...",
@@ -185,7 +195,11 @@ def stub_main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--speedup must be > 0, got {args.speedup:g}")
         profile = load_vehicle(args.profile)
         origin = DEFAULT_ORIGIN if args.home is None else GeoPoint(*args.home)
-        server = StubServer(speedup=args.speedup, lockstep=args.lockstep)
+        if args.control_hz is not None and not (args.lockstep and args.control_hz > 0):
+            raise ConfigError(f"--control-hz needs --lockstep and must be > 0, "
+                              f"got {args.control_hz:g}")
+        server = StubServer(speedup=args.speedup, lockstep=args.lockstep,
+                            hold_s=None if args.control_hz is None else 1.0 / args.control_hz)
         add_vehicle(server, profile, args.instance, origin=origin, x0=args.x0,
                     system_id=args.sysid, base_port=args.base_port, host=args.host,
                     bind=args.bind, boot_delay_s=args.boot_delay,

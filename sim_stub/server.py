@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from gfmav.errors import LinkError
+from gfmav.errors import ConfigError, LinkError
 from gfmav.mavlink.codec import Codec
 from sim_stub.clock import Clock, ManualClock, RealTimeClock
 from sim_stub.vehicle import StubVehicle
@@ -74,6 +74,7 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         """The server's clock; setpoints are applied at their arrival time on it."""
         self.rx_wall_s: float | None = None
         """Kernel receive time (unix s) of the datagram being handled, when known."""
+        self.server: StubServer | None = None
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -107,6 +108,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             except Exception:  # a bug must cost one message, not the endpoint
                 c.internal_errors += 1
         self.flush()
+        if decoded.messages and self.server is not None:
+            self.server.arrived()
 
     def error_received(self, exc) -> None:
         self.vehicle.counters.tx_errors += 1
@@ -160,17 +163,29 @@ class StubServer:
         Simulated seconds per real second in :meth:`run`.
     lockstep : bool
         :meth:`run` advances simulated time by exactly one tick per tick (never skips).
+    hold_s : float, optional
+        With ``lockstep``: the controllers' period. A vehicle whose controller stamps its
+        setpoints holds the clock at its latest stamp plus ``hold_s`` until the next one
+        arrives (:meth:`StubVehicle.gate_t`), or for ``gate_timeout_s`` real seconds, after
+        which it is released (and counted) until it sends a newer stamp.
     """
 
     def __init__(self, clock: Clock | None = None, *, speedup: float = 1.0, lockstep: bool = False,
-                 tick_s: float = 0.01):
+                 tick_s: float = 0.01, hold_s: float | None = None, gate_timeout_s: float = 0.25):
         if clock is None:
             clock = ManualClock() if lockstep else RealTimeClock(speedup)
+        if hold_s is not None and not (lockstep and hold_s > 0):
+            raise ValueError(f"hold_s needs lockstep and must be > 0, got {hold_s!r}")
         self.clock = clock
         self.speedup = float(speedup)
         self.lockstep = lockstep
         self.tick_s = float(tick_s)
         """Real seconds between two ticks of :meth:`run`."""
+        self.hold_s = hold_s
+        self.gate_timeout_s = float(gate_timeout_s)
+        self.gate_waits = 0
+        """Ticks :meth:`run` waited for a controller's setpoint (lockstep)."""
+        self._arrived: asyncio.Event | None = None
         self.endpoints: list[VehicleEndpoint] = []
         self._wrappers: dict[int, Callable] = {}
         self.overruns = 0
@@ -185,6 +200,12 @@ class StubServer:
         :class:`sim_stub.faults.LossyLink`)."""
         ep = VehicleEndpoint(vehicle, remote, local)
         ep.clock = self.clock
+        ep.server = self
+        if self.hold_s is not None:
+            if abs(self.hold_s / vehicle.dt - round(self.hold_s / vehicle.dt)) > 1e-6:
+                raise ConfigError(f"{vehicle.name}: the lockstep hold {self.hold_s:g} s is not a "
+                                  f"whole number of physics steps ({vehicle.dt:g} s)")
+            vehicle.lockstep_hold_s = self.hold_s
         self.endpoints.append(ep)
         if link is not None:
             self._wrappers[id(ep)] = link
@@ -234,12 +255,40 @@ class StubServer:
         self.advance_to(t)
         return t
 
+    def arrived(self) -> None:
+        """A datagram was handled: a lockstep wait may be over."""
+        if self._arrived is not None:
+            self._arrived.set()
+
+    def _blocking(self, t_next: float) -> list[VehicleEndpoint]:
+        """Endpoints whose vehicle may not run to ``t_next`` yet (lockstep)."""
+        return [ep for ep in self.endpoints if ep.vehicle.gate_t() < t_next - 1e-9]
+
+    async def _wait_gates(self, t_next: float) -> None:
+        """Lockstep: wait until every vehicle may run to ``t_next``; a controller silent for
+        ``gate_timeout_s`` is released (its vehicle flies on what it last received)."""
+        loop = asyncio.get_running_loop()
+        since = loop.time()
+        while blocked := self._blocking(t_next):
+            left = self.gate_timeout_s - (loop.time() - since)
+            if left <= 0:
+                for ep in blocked:
+                    ep.vehicle.release_gate()
+                    ep.vehicle.counters.lockstep_releases += 1
+                return
+            self._arrived.clear()
+            try:
+                await asyncio.wait_for(self._arrived.wait(), left)
+            except TimeoutError:
+                pass
+
     async def run(self, duration_s: float | None = None) -> None:
         """Drive the vehicles from the clock until cancelled (or ``duration_s`` real seconds)."""
         loop = asyncio.get_running_loop()
         start = loop.time()
         deadline = start
         self._running = True
+        self._arrived = asyncio.Event()
         dt = self.endpoints[0].vehicle.dt if self.endpoints else 0.01
         try:
             while self._running:
@@ -247,7 +296,11 @@ class StubServer:
                     break
                 if self.lockstep:
                     if isinstance(self.clock, ManualClock):
-                        self.clock.advance(self.tick_s * self.speedup)
+                        step = self.tick_s * self.speedup
+                        if self.hold_s is not None and self._blocking(self.clock.now() + step):
+                            self.gate_waits += 1
+                            await self._wait_gates(self.clock.now() + step)
+                        self.clock.advance(step)
                 else:
                     behind = self.clock.now() - self.endpoints[0].vehicle.t if self.endpoints else 0
                     if behind > 1.0 and isinstance(self.clock, RealTimeClock):

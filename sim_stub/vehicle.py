@@ -67,6 +67,9 @@ DEFAULT_ORIGIN = GeoPoint(47.397742, 8.545594, 488.0)
 AIR_M = 0.1
 """Above this altitude a multirotor is in the air, m."""
 
+STAMP_WINDOW_S = 1.0
+"""A setpoint's ``time_boot_ms`` within this of the vehicle's clock is a lockstep stamp
+(a client stamping with its own boot time is almost never this close)."""
 _STATUSTEXT_MIN_INTERVAL_S = 2.0
 _ACK = ml.MAV_RESULT_ACCEPTED
 _DENIED = ml.MAV_RESULT_DENIED
@@ -105,6 +108,8 @@ class Counters:
     tx_messages: int = 0
     tx_errors: int = 0
     physics_steps: int = 0
+    lockstep_releases: int = 0
+    """Times lockstep stopped waiting for this vehicle's controller (it fell silent)."""
     nonfinite_state: int = 0
     """Physics steps discarded because the state would have become NaN/inf."""
     internal_errors: int = 0
@@ -209,6 +214,12 @@ class StubVehicle:
         self.hold_ne = self.home_ne.copy()
         self.target: Setpoint | None = None
         self.last_setpoint_t: float | None = None
+        self.stamp_t: float | None = None
+        """Latest controller time stamp (``time_boot_ms`` of a setpoint, on this vehicle's
+        clock) of a setpoint taken in an external mode; what lockstep waits for."""
+        self.lockstep_hold_s: float | None = None
+        """In lockstep (set by the server): how long one stamped setpoint holds, s."""
+        self._gate_released = False
         self.failsafe_t: float | None = None
         """Simulated time of the last setpoint-loss failsafe."""
         self.stream_start_t = 0.0
@@ -286,6 +297,24 @@ class StubVehicle:
 
     def param(self, name: str) -> float:
         return self.params[name]
+
+    # lockstep ----------------------------------------------------------------------------
+    def gate_t(self) -> float:
+        """Simulated time up to which this vehicle may run without a newer setpoint.
+
+        In lockstep, an armed vehicle in an external mode whose controller stamps its
+        setpoints (``time_boot_ms`` on this vehicle's clock) holds the clock at its latest
+        stamp plus the hold: the command for the next interval has to arrive first.
+        Otherwise (not in lockstep, another mode, unstamped setpoints, released): ``inf``.
+        """
+        if (self.lockstep_hold_s is None or self.stamp_t is None or self._gate_released
+                or not self.armed or self.behaviour is not Behaviour.EXTERNAL):
+            return math.inf
+        return self.stamp_t + self.lockstep_hold_s
+
+    def release_gate(self) -> None:
+        """Stop waiting for this vehicle's controller until it sends a newer stamp."""
+        self._gate_released = True
 
     def drain(self) -> list:
         """The queued outgoing messages (the queue is emptied)."""
@@ -610,7 +639,7 @@ class StubVehicle:
         sp = Setpoint(t=self.t, pos_ne=pos, vel_ne=vel, acc_ne=acc, u=u, alt_m=alt,
                       climb_m_s=climb, yaw_rad=pt.yaw_rad,
                       times_out=pt.pos_ne is None and (vel is not None or acc is not None))
-        self._take_setpoint(sp, clamped)
+        self._take_setpoint(sp, clamped, msg.time_boot_ms)
 
     def _on_attitude_target(self, msg) -> None:
         if msg.type_mask & AttitudeTargetMask.ATTITUDE_IGNORE:
@@ -628,17 +657,23 @@ class StubVehicle:
         else:
             sp = Setpoint(t=self.t, acc_ne=GRAVITY_M_S2 * np.tan(tilt), yaw_rad=yaw,
                           times_out=True)
-        self._take_setpoint(sp, clamped)
+        self._take_setpoint(sp, clamped, msg.time_boot_ms)
 
     def _reject_setpoint(self, text: str, key: str) -> None:
         self.counters.setpoints_rejected += 1
         self.counters.rx_invalid += 1
         self.statustext(text, ml.MAV_SEVERITY_WARNING, key="sp-" + key)
 
-    def _take_setpoint(self, sp: Setpoint, clamped: bool) -> None:
+    def _take_setpoint(self, sp: Setpoint, clamped: bool, time_boot_ms: int = 0) -> None:
         if not self.flavour.accepts_setpoints(self):
             self.counters.setpoints_ignored += 1
             return
+        stamp = time_boot_ms * 1e-3
+        if time_boot_ms > 0 and abs(stamp - self.t) <= STAMP_WINDOW_S \
+                and self.behaviour is Behaviour.EXTERNAL:
+            if self.stamp_t is None or stamp > self.stamp_t:
+                self._gate_released = False
+            self.stamp_t = stamp
         if clamped:
             self.counters.setpoints_clamped += 1
             self.statustext(f"Setpoint clamped to limits "
@@ -831,7 +866,7 @@ class StubVehicle:
         self._earliest_due = min(self._next_due.values())
 
     def _time_boot_ms(self) -> int:
-        return int(self.t * 1000) & 0xFFFFFFFF
+        return int(round(self.t * 1000)) & 0xFFFFFFFF
 
     def _msg_heartbeat(self):
         if self.booting:

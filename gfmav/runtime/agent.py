@@ -89,7 +89,12 @@ class AgentOptions:
     priority: bool = True
     """Ask for a higher CPU priority (:mod:`gfmav.runtime.priority`)."""
     telemetry_rate_hz: float | None = None
-    """Rate requested for LOCAL_POSITION_NED (default: the mission's tick rate)."""
+    """Rate requested for LOCAL_POSITION_NED (default: twice the mission's tick rate)."""
+    clock: str = "wall"
+    """``wall``: ticks on this computer's clock, the start epoch in unix time (real
+    vehicles). ``vehicle``: ticks on the vehicle's clock (``time_boot_ms``), one per
+    sample at a tick time, setpoints stamped with it, the epoch in vehicle time: for
+    simulated vehicles sharing one simulation clock (``gfmav stub --lockstep``)."""
 
 
 @dataclass
@@ -138,7 +143,12 @@ class AgentProcess:
         self.log = lambda s: log(f"[{agent_id}] {s}")
         self.d = d if d is not None else design(mission.problem())
         self.period = 1.0 / mission.rate_hz
-        self.phase_s = (self.period * self.spec.instance / len(mission.agents)
+        if options.clock not in ("wall", "vehicle"):
+            raise ValueError(f"clock must be 'wall' or 'vehicle', got {options.clock!r}")
+        self.vehicle_clock = options.clock == "vehicle"
+        # on the vehicle's clock every tick falls on a sample: no stagger
+        self.phase_s = (0.0 if self.vehicle_clock else
+                        self.period * self.spec.instance / len(mission.agents)
                         if options.phase_s is None else options.phase_s)
         self.t_end = mission.horizon_s if options.t_end is None else options.t_end
         self.profile = self.spec.vehicle
@@ -158,7 +168,8 @@ class AgentProcess:
         self._nearest: float | None = None
         self._send_delays: deque = deque(maxlen=50)
         self._cmd_hist: deque = deque(maxlen=32)
-        """(wall time sent, command): to propagate the latest vehicle sample to a tick."""
+        """(time sent on the agent's clock, command): to propagate the latest vehicle sample
+        to a tick."""
         self._plant = LinearPropagator(self.profile.model.A)
         self.exit_code = 0
         self._build_controller()
@@ -254,6 +265,8 @@ class AgentProcess:
         the link's one-way delay (TIMESYNC); bounded by half a period."""
         if self.opt.lead_s is not None:
             return self.opt.lead_s
+        if self.vehicle_clock:
+            return 0.0  # a stamped command acts from its stamp on (lockstep)
         send = float(np.median(self._send_delays)) if self._send_delays else 0.0
         link = self.vehicle.link_delay_s or 0.0
         return float(np.clip(send + link, 0.0, self.period / 2))
@@ -280,16 +293,17 @@ class AgentProcess:
         ok = False
         try:
             barrier = StartBarrier(session, m.name, a.id, [x.id for x in m.agents],
-                                   lead_s=self.opt.barrier_lead_s)
+                                   clock=self._barrier_clock, lead_s=self.opt.barrier_lead_s)
             try:
                 self.epoch = await self._until(asyncio.to_thread(
                     barrier.wait, self.opt.start_timeout_s))
             finally:
                 # keep answering until everybody has agreed, then let the thread go
                 asyncio.get_running_loop().call_later(5.0, barrier.close)
-            lead = self.epoch - time.time()
-            self.log(f"mission starts in {lead:.2f} s")
-            await self._until(self._sleep_until(self.epoch - min(1.0, max(lead - 0.2, 0.0))))
+            lead = self.epoch - self._now()
+            self.log(f"mission starts in {lead:.2f} s"
+                     + (" (vehicle time)" if self.vehicle_clock else ""))
+            await self._until(self._wait_clock(self.epoch - min(1.0, max(lead - 0.2, 0.0))))
             await self._until(self.strategy.engage(v))
             self.log(f"{self.strategy.mode_name(v)} confirmed")
             ok = True
@@ -314,6 +328,30 @@ class AgentProcess:
         delay = wall - time.time()
         if delay > 0:
             await asyncio.sleep(delay)
+
+    def _now(self) -> float:
+        """Now on the agent's clock: unix time, or the latest vehicle time stamp."""
+        if not self.vehicle_clock:
+            return time.time()
+        s = self.vehicle.sample
+        return 0.0 if s is None else s.t_vehicle
+
+    def _barrier_clock(self) -> float:
+        """The agent's clock for its start proposal; on the vehicle's clock, a whole number
+        of periods, so that every tick falls on a sample."""
+        if not self.vehicle_clock:
+            return time.time()
+        return math.ceil(self._now() / self.period) * self.period
+
+    async def _wait_clock(self, t: float) -> None:
+        """Until ``t`` on the agent's clock."""
+        if not self.vehicle_clock:
+            return await self._sleep_until(t)
+        while not await self.vehicle.wait_vehicle_time(t, SAMPLE_STALE_S):
+            self.log("waiting for the vehicle's clock (no telemetry)")
+
+    def _sample_time(self, s) -> float:
+        return s.t_vehicle if self.vehicle_clock else s.t_wall
 
     async def _request_streams(self) -> None:
         v = self.vehicle
@@ -350,18 +388,27 @@ class AgentProcess:
                 self._publish_state(None, time.time(), pre_start=True)
             await asyncio.sleep(self.period)
 
-    def _send(self, u: np.ndarray) -> None:
+    def _send(self, u: np.ndarray, stamp: float | None = None) -> None:
+        """Stream ``u``; ``stamp`` (vehicle time, s) marks it as the command from then on."""
         v = self.vehicle
         now = time.time()
-        if self._last_setpoint_wall is not None and self.epoch is not None and now > self.epoch:
+        if self._last_setpoint_wall is not None and self.started:
             self.stats.setpoint_gaps_ms.append((now - self._last_setpoint_wall) * 1e3)
         self._last_setpoint_wall = now
-        self._cmd_hist.append((now, np.asarray(u, float).copy()))
-        v.send(self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m))
+        self._cmd_hist.append((now if stamp is None and not self.vehicle_clock else
+                               stamp if stamp is not None else self._now(),
+                               np.asarray(u, float).copy()))
+        ms = 0 if stamp is None else int(round(stamp * 1e3)) & 0xFFFFFFFF
+        v.send(self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m, ms))
+
+    @property
+    def started(self) -> bool:
+        return self.epoch is not None and self._now() > self.epoch
 
     # ------------------------------------------------------------------ the loop
     def _measured(self, wall: float):
-        """Own position and velocity at ``wall``, propagated from the latest sample.
+        """Own position and velocity at ``wall`` (on the agent's clock), propagated from the
+        latest sample.
 
         For a model whose state is fixed by position and velocity (``[C; C A]`` of full rank)
         the sample's state is propagated through the model with the commands that were in
@@ -369,7 +416,8 @@ class AgentProcess:
         extrapolated with the sampled velocity.
         """
         s = self.vehicle.sample
-        tau = wall - s.t_wall
+        t_s = self._sample_time(s)
+        tau = wall - t_s
         model = self.profile.model
         x = _state_from_output(model, s.pos_ne, s.vel_ne)
         if x is None or tau <= 0 or not self._cmd_hist:
@@ -378,9 +426,9 @@ class AgentProcess:
         # the command in force at the sample, then each later one
         u = np.zeros(model.m)
         for t_cmd, u_cmd in hist:
-            if t_cmd <= s.t_wall:
+            if t_cmd <= t_s:
                 u = u_cmd
-        t = s.t_wall
+        t = t_s
         for t_cmd, u_cmd in hist:
             if t < t_cmd < wall:
                 Ad, Bd = self._plant.zoh(model.B, t_cmd - t)
@@ -409,30 +457,42 @@ class AgentProcess:
         # agents tick at staggered phases so that they do not all wake at once; every tick
         # uses its measured time, so the law does not care
         phase = self.phase_s
+        v = self.vehicle
         k = 0
         while k <= K:
             if self._stop.is_set():
                 break
             t = k * self.period + phase
-            await self._sleep_until(self.epoch + t)
+            if self.vehicle_clock:
+                # a tick is the sample at its time: wait for it (the vehicle may wait for us)
+                if not await self._until(v.wait_vehicle_time(self.epoch + t, SAMPLE_STALE_S)):
+                    wall = time.time()
+                    self._check_link(wall)
+                    if self.degraded:
+                        self.stats.degraded_ticks += 1
+                        self._publish_state(None, wall, pre_start=False)
+                    continue
+            else:
+                await self._sleep_until(self.epoch + t)
             if k == 0:
                 streamer.cancel()
             wall = time.time()
-            behind = int((wall - self.epoch - t) / self.period)
+            at = v.sample.t_vehicle if self.vehicle_clock else wall
+            behind = int((at - self.epoch - t) / self.period + 1e-6)
             if behind >= 1 and k + behind <= K:
                 # a stalled loop skips the ticks it missed instead of running them back to back
                 self.stats.skipped += behind
                 k += behind
                 t = k * self.period + phase
             t0 = time.perf_counter()
-            late = wall - (self.epoch + t)
+            late = wall - (v.sample.t_rx if self.vehicle_clock else self.epoch + t)
             self.stats.late_ms.append(late * 1e3)
             if t_prev_wall is not None:
                 self.stats.periods_ms.append((wall - t_prev_wall) * 1e3)
             t_prev_wall = wall
-            tm = wall - self.epoch  # the tick's mission time, as measured
+            tm = at - self.epoch  # the tick's mission time, as measured
             self._check_link(wall)
-            rec = self._tick(tm, wall, k)
+            rec = self._tick(tm, wall, k, at)
             self.stats.compute_ms.append((time.perf_counter() - t0) * 1e3)
             if rec is not None:
                 rec["compute_ms"] = self.stats.compute_ms[-1]
@@ -453,7 +513,8 @@ class AgentProcess:
     def _check_link(self, wall: float) -> None:
         v = self.vehicle
         s = v.sample
-        lost = (not v.alive) or s is None or wall - s.t_wall > SAMPLE_STALE_S
+        lost = (not v.alive) or s is None or \
+            wall - (s.t_rx if self.vehicle_clock else s.t_wall) > SAMPLE_STALE_S
         if lost and not self.degraded:
             self.log(f"vehicle {v.sysid} lost (heartbeat age {v.heartbeat_age():.1f} s); degraded")
         elif not lost and self.degraded:
@@ -474,18 +535,20 @@ class AgentProcess:
         finally:
             self._reengaging = False
 
-    def _tick(self, t: float, wall: float, k: int) -> dict | None:
+    def _tick(self, t: float, wall: float, k: int, at: float) -> dict | None:
+        """Tick ``k`` at mission time ``t`` (``at`` on the agent's clock)."""
         a = self.spec
         if self.degraded:
             self.stats.degraded_ticks += 1
             self._publish_state(None, wall, pre_start=False, t=t)
             return {"k": k, "t": t, "degraded": True}
-        y, vel, age, x_meas = self._measured(wall)
+        stamp = at if self.vehicle_clock else None
+        y, vel, age, x_meas = self._measured(at)
         peers = self._peers(time.monotonic())
         if a.is_leader:
             res = self.controller.tick(t, y, None if self.controller.xhat is not None else
                                        _state_from_output(self.profile.model, y, vel))
-            self._send(res.u)
+            self._send(res.u, stamp)
             self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
             return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(),
                     "x0": self.controller.reference(t).tolist(), "u": res.u.tolist(),
@@ -500,7 +563,7 @@ class AgentProcess:
         res = self.controller.tick(t, y, vel, comm, leader if self.pinned else None, others)
         if res.clipped:
             self.stats.clipped += 1
-        self._send(res.u)
+        self._send(res.u, stamp)
         self._send_delays.append(time.time() - wall)
         self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
         self._count_events(y, named, t)
@@ -537,7 +600,7 @@ class AgentProcess:
         if v.sample is None:
             return
         if t is None:
-            t = wall - self.epoch if self.epoch is not None else 0.0
+            t = self._now() - self.epoch if self.epoch is not None else 0.0
         if y is None:
             y, vel = v.sample.pos_ne, v.sample.vel_ne
         ctl = self.controller

@@ -29,7 +29,7 @@ def cmd_stub(args) -> int:
 
     m = load_mission(args.mission)
     raise_priority(lambda s: print(s, flush=True))
-    run_mission_stubs(m, base_port=args.base_port, speedup=args.speedup,
+    run_mission_stubs(m, base_port=args.base_port, speedup=args.speedup, lockstep=args.lockstep,
                       boot_delay_s=args.boot_delay, duration_s=args.duration)
     return 0
 
@@ -43,7 +43,7 @@ def cmd_agent(args) -> int:
         mavlink_url=args.mavlink, system_id=args.sysid, zenoh_connect=tuple(args.zenoh_connect),
         zenoh_listen=tuple(args.zenoh_listen), zenoh_config=args.zenoh_config,
         safety=not args.no_safety, on_exit=args.on_exit,
-        log_path=Path(args.log) if args.log else None, t_end=args.t_end)
+        log_path=Path(args.log) if args.log else None, t_end=args.t_end, clock=args.clock)
     agent = AgentProcess(m, args.id, opt, log=lambda s: print(s, flush=True), d=d)
     return asyncio.run(agent.run())
 
@@ -92,7 +92,7 @@ def cmd_run(args) -> int:
         result = asyncio.run(run_mission(
             m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
             zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t),
-            log=log if not show else (lambda s: None)))
+            log=log if not show else (lambda s: None), clock=args.clock))
     result.loop["wall_time_s"] = time.time() - t0
     summary = _finish(m, d, result, args)
     _report(summary, result, out, args.json)
@@ -161,10 +161,13 @@ def cmd_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t_end = args.t_end if args.t_end is not None else m.horizon_s
     say = (lambda s: print(s, file=sys.stderr)) if not args.json else (lambda s: None)
+    clock = "wall" if args.realtime else "vehicle"
     say(f"demo: {len(m.agents)} stub vehicles and {len(m.agents)} agents for mission {m.name}, "
-        f"{t_end:g} s in real time; run folder {out}/")
+        f"{t_end:g} s in real time ({'free-running' if args.realtime else 'lockstep'}); "
+        f"run folder {out}/")
     stub_log = open(out / "stubs.log", "w")
-    argv = [sys.executable, "-m", "gfmav", "stub"] + ([args.mission] if args.mission else [])
+    argv = [sys.executable, "-m", "gfmav", "stub"] + ([args.mission] if args.mission else []) \
+        + ([] if args.realtime else ["--lockstep"])
     stubs = subprocess.Popen(argv, stdout=stub_log, stderr=subprocess.STDOUT)
     try:
         wait_for_ports([14580 + a.instance for a in m.agents], 30.0)
@@ -182,7 +185,8 @@ def cmd_demo(args) -> int:
         with _progress_bar(t_end, show) as bar:
             result = asyncio.run(run_mission(
                 m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
-                zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log))
+                zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log,
+                clock=clock))
         agent_log.close()
         result.loop["wall_time_s"] = time.time() - t0
         offline = simulate_sampled(m, d, safety=not args.no_safety, t_end=t_end,
@@ -216,6 +220,10 @@ def add_subcommands(sub) -> None:
     s.add_argument("--boot-delay", type=float, default=None, metavar="S",
                    help="seconds before the vehicles are armable")
     s.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
+    s.add_argument("--lockstep", action="store_true",
+                   help="simulated time waits for every controller's stamped setpoint (one per "
+                        "tick of the mission's rate) and never runs ahead of real time; for "
+                        "agents with --clock vehicle")
     s.set_defaults(func=cmd_stub)
 
     s = sub.add_parser("agent", help="run one agent (follower or leader) against its vehicle")
@@ -231,6 +239,10 @@ def add_subcommands(sub) -> None:
     s.add_argument("--on-exit", choices=("hold", "land"), default="hold")
     s.add_argument("--log", metavar="FILE", help="tick log (JSON lines)")
     s.add_argument("--t-end", type=float, default=None, metavar="S")
+    s.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
+                   help="tick on this computer's clock (default; real vehicles) or on the "
+                        "vehicle's time stamps (simulated vehicles sharing one clock, "
+                        "gfmav stub --lockstep)")
     s.set_defaults(func=cmd_agent)
 
     for name, func, helptext in (
@@ -245,7 +257,13 @@ def add_subcommands(sub) -> None:
         s.add_argument("--zenoh-listen", default=DEFAULT_ZENOH_LISTEN, metavar="EP")
         s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
         s.add_argument("--verbose", action="store_true", help="print every agent's log lines")
+        if name == "run":
+            s.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
+                           help="the agents' clock (see gfmav agent --help)")
         if name == "demo":
+            s.add_argument("--realtime", action="store_true",
+                           help="free-running stubs and agents on the wall clock, as with real "
+                                "vehicles (default: lockstep on the stubs' clock)")
             s.add_argument("--strict", action="store_true",
                            help="exit 1 when any fidelity criterion is not met (default: only "
                                 "when an agent failed or the safety band was left)")

@@ -73,9 +73,10 @@ class RunResult:
 
 
 def _agent_argv(mission_path: str, agent_id: str, connect: str, listen: str, log: Path,
-                safety: bool, t_end: float | None, extra: list[str]) -> list[str]:
+                safety: bool, t_end: float | None, extra: list[str], clock: str) -> list[str]:
     argv = [sys.executable, "-m", "gfmav", "agent", mission_path, "--id", agent_id,
-            "--zenoh-connect", connect, "--zenoh-listen", listen, "--log", str(log)]
+            "--zenoh-connect", connect, "--zenoh-listen", listen, "--log", str(log),
+            "--clock", clock]
     if not safety:
         argv.append("--no-safety")
     if t_end is not None:
@@ -98,8 +99,10 @@ async def _watch_progress(session, mission: Mission, t_end: float, update, done:
 async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: bool = True,
                       t_end: float | None = None, in_process: bool = False,
                       zenoh_listen: str = DEFAULT_ZENOH_LISTEN, mavlink_urls: dict | None = None,
-                      progress=None, log=print, agent_extra: list[str] | None = None) -> RunResult:
-    """Run every agent of ``mission`` against the vehicles that answer at their links."""
+                      progress=None, log=print, agent_extra: list[str] | None = None,
+                      clock: str = "wall") -> RunResult:
+    """Run every agent of ``mission`` against the vehicles that answer at their links
+    (``clock``: :attr:`gfmav.runtime.agent.AgentOptions.clock`)."""
     from gfmav.bus.session import open_session
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -115,10 +118,10 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
         try:
             if in_process:
                 codes = await _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
-                                              mavlink_urls or {}, log)
+                                              mavlink_urls or {}, log, clock)
             else:
                 codes = await _run_processes(mission, logs, safety, t_end, zenoh_listen,
-                                             mavlink_urls or {}, log, agent_extra or [])
+                                             mavlink_urls or {}, log, agent_extra or [], clock)
         finally:
             done.set()
             if watcher is not None:
@@ -128,12 +131,13 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
     return RunResult(run=run, loop=loop, exit_codes=codes, out_dir=out_dir)
 
 
-async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra) -> dict[str, int]:
+async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra,
+                         clock) -> dict[str, int]:
     procs = {}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for a in mission.agents:
         argv = _agent_argv(mission.path, a.id, connect, f"tcp/127.0.0.1:{free_port()}",
-                           logs / f"{a.id}.jsonl", safety, t_end, extra)
+                           logs / f"{a.id}.jsonl", safety, t_end, extra, clock)
         if a.id in urls:
             argv += ["--mavlink", urls[a.id]]
         procs[a.id] = await asyncio.create_subprocess_exec(
@@ -156,14 +160,15 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
     return {n: procs[n].returncode for n in procs}
 
 
-async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log) -> dict[str, int]:
+async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
+                          clock) -> dict[str, int]:
     from gfmav.runtime.agent import AgentOptions, AgentProcess
 
     agents = {}
     for a in mission.agents:
         opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
                            zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), safety=safety,
-                           log_path=logs / f"{a.id}.jsonl", t_end=t_end)
+                           log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock)
         agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
     codes = await asyncio.gather(*(ag.run() for ag in agents.values()))
     return dict(zip(agents, codes, strict=True))

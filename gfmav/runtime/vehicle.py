@@ -35,6 +35,10 @@ class Sample:
 
     t_wall: float
     """Wall-clock time the sample refers to (vehicle time mapped to ours), s."""
+    t_vehicle: float
+    """The vehicle's own time stamp (``time_boot_ms``), s."""
+    t_rx: float
+    """Wall-clock time it was received, s."""
     pos_ne: np.ndarray
     vel_ne: np.ndarray
     alt_m: float
@@ -111,6 +115,7 @@ class VehicleClient:
         self.new_text = asyncio.Event()
         self.foreign = 0
         self.samples = 0
+        self.new_sample = asyncio.Event()
         self.link_delays: deque = deque(maxlen=21)
         """One-way delays (s) of our messages to the vehicle, from TIMESYNC."""
 
@@ -190,8 +195,10 @@ class VehicleClient:
         if off_ne is None:
             return  # no absolute fix yet: the mission frame is unknown
         t = self._vehicle_time(m.time_boot_ms, t_rx)
-        self.sample = Sample(t_wall=t, pos_ne=local_ne + off_ne, vel_ne=vel, alt_m=-m.z + off_up)
+        self.sample = Sample(t_wall=t, t_vehicle=m.time_boot_ms * 1e-3, t_rx=t_rx,
+                             pos_ne=local_ne + off_ne, vel_ne=vel, alt_m=-m.z + off_up)
         self.samples += 1
+        self.new_sample.set()
 
     # ------------------------------------------------------------------ state
     def heartbeat_age(self, now: float | None = None) -> float:
@@ -260,6 +267,22 @@ class VehicleClient:
                 raise LinkError(f"no heartbeat from {who} on {self.link.url} within {timeout_s:g} s")
             await asyncio.sleep(0.05)
         return self.heartbeat
+
+    async def wait_vehicle_time(self, t: float, timeout_s: float) -> bool:
+        """Wait for a sample stamped ``t`` or later on the vehicle's clock (within half a
+        millisecond, its resolution); False after ``timeout_s`` real seconds without one."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while self.sample is None or self.sample.t_vehicle < t - 5e-4:
+            left = deadline - loop.time()
+            if left <= 0:
+                return False
+            self.new_sample.clear()
+            try:
+                await asyncio.wait_for(self.new_sample.wait(), left)
+            except TimeoutError:
+                return False
+        return True
 
     async def wait_for(self, predicate, timeout_s: float, what: str) -> None:
         deadline = self.clock() + timeout_s
