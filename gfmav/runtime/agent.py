@@ -53,6 +53,9 @@ __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_
 
 SAMPLE_STALE_S = 0.5
 """Vehicle telemetry older than this makes the agent degraded."""
+HOLD_STAMP_AHEAD_S = 0.5
+"""A hold setpoint is stamped with the start when that is this close (the stub accepts
+stamps within 1 s of its clock)."""
 TELEMETRY_EVERY = 5
 """Telemetry goes out every 5th tick (10 Hz at 50 Hz)."""
 
@@ -384,9 +387,18 @@ class AgentProcess:
         v = self.vehicle
         while True:
             if v.sample is not None:
-                self._send(self._hold_command(hold_ne))
+                self._send(self._hold_command(hold_ne), self._hold_stamp())
                 self._publish_state(None, time.time(), pre_start=True)
             await asyncio.sleep(self.period)
+
+    def _hold_stamp(self) -> float | None:
+        """On the vehicle's clock, once the start is near: the hold holds until the start
+        (a lockstep vehicle's clock then waits there for the first tick's command, so that
+        every agent's first tick is at the start); otherwise unstamped."""
+        if not self.vehicle_clock or self.epoch is None:
+            return None
+        stamp = self.epoch - self.period
+        return stamp if stamp - self._now() < HOLD_STAMP_AHEAD_S else None
 
     def _send(self, u: np.ndarray, stamp: float | None = None) -> None:
         """Stream ``u``; ``stamp`` (vehicle time, s) marks it as the command from then on."""
@@ -548,8 +560,7 @@ class AgentProcess:
         if a.is_leader:
             res = self.controller.tick(t, y, None if self.controller.xhat is not None else
                                        _state_from_output(self.profile.model, y, vel))
-            self._send(res.u, stamp)
-            self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
+            self._emit(res, stamp, wall, t, y, vel)
             return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(),
                     "x0": self.controller.reference(t).tolist(), "u": res.u.tolist(),
                     "alt": self.vehicle.sample.alt_m, "sample_age_ms": age * 1e3}
@@ -563,9 +574,7 @@ class AgentProcess:
         res = self.controller.tick(t, y, vel, comm, leader if self.pinned else None, others)
         if res.clipped:
             self.stats.clipped += 1
-        self._send(res.u, stamp)
-        self._send_delays.append(time.time() - wall)
-        self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
+        self._emit(res, stamp, wall, t, y, vel)
         self._count_events(y, named, t)
         ctl = self.controller
         return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(), "xhat": ctl.xhat.tolist(),
@@ -576,6 +585,17 @@ class AgentProcess:
                 (ctl._P0.expm(t - leader.stamp_s) @ leader.eta).tolist(),
                 "clipped": res.clipped, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
                 "missing": [n for n in self.watch if n not in peers]}
+
+    def _emit(self, res, stamp: float | None, wall: float, t: float, y, vel) -> None:
+        """Send the tick's command and publish its state. The command goes first on the
+        wall clock (latency); on the vehicle's clock the state goes first: the clock moves on
+        only once the command is in, so neighbours find this tick's state, as in the twin."""
+        if self.vehicle_clock:
+            self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
+        self._send(res.u, stamp)
+        self._send_delays.append(time.time() - wall)
+        if not self.vehicle_clock:
+            self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
 
     def _count_events(self, y, others: list[tuple[str, Peer]], t: float) -> None:
         """Count pairs entering the violated region; keep the nearest distance for telemetry."""

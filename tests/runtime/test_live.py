@@ -1,5 +1,7 @@
 """The whole live chain on stub vehicles over real UDP and real Zenoh: every agent of the
-default mission as its own process, compared with the offline twin of the same run."""
+default mission as its own process, compared with the offline twin of the same run. Twice:
+in lockstep on the stubs' clock (what ``gfmav demo`` runs), and free-running on the wall
+clock (what runs against real vehicles)."""
 
 from __future__ import annotations
 
@@ -21,12 +23,14 @@ pytestmark = [pytest.mark.timeout(240)]
 T_END = 15.0
 
 
-@pytest.fixture(scope="module")
-def live(mission, paper_design, tmp_path_factory):
+@pytest.fixture(scope="module", params=["vehicle", "wall"])
+def live(request, mission, paper_design, tmp_path_factory):
     """``gfmav stub`` in a process of its own and every agent in a process of its own."""
+    clock = request.param
     base = free_udp_base(len(mission.agents))
-    out = tmp_path_factory.mktemp("live")
-    stub = subprocess.Popen([sys.executable, "-m", "gfmav", "stub", "--base-port", str(base)],
+    out = tmp_path_factory.mktemp(f"live-{clock}")
+    stub = subprocess.Popen([sys.executable, "-m", "gfmav", "stub", "--base-port", str(base)]
+                            + (["--lockstep"] if clock == "vehicle" else []),
                             stdout=open(out / "stubs.log", "w"), stderr=subprocess.STDOUT)
     lines: list[str] = []
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -46,7 +50,8 @@ def live(mission, paper_design, tmp_path_factory):
     async def main():
         task = asyncio.create_task(watch())
         result = await run_mission(mission, paper_design, out, t_end=T_END,
-                                   zenoh_listen=endpoint, mavlink_urls=urls, log=lines.append)
+                                   zenoh_listen=endpoint, mavlink_urls=urls, log=lines.append,
+                                   clock=clock)
         await asyncio.wait_for(task, 100)
         return result
 
@@ -57,6 +62,7 @@ def live(mission, paper_design, tmp_path_factory):
     finally:
         stub.terminate()
         stub.wait(10)
+    result.clock = clock
     return result, lines, snapshots
 
 
@@ -80,21 +86,28 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     """Against the sampled twin started from the same measured states: the distributed
     leader observers agree, the state observers converge, and the tracking error near the
     end is the twin's. Positions early on are not compared point by point: group 2 starts
-    1 cm from the collision barrier and the kick that separates it depends on timing."""
+    1 cm from the collision barrier and the kick that separates it depends on timing.
+
+    In lockstep the live run is the twin up to the first tick's timing and the neighbours'
+    data being 0 or 1 tick old (the twin: 1); free-running, the machine's stalls (tens of
+    milliseconds, several a second here) hold commands the twin does not hold."""
     result, _, _ = live
     run = result.run
     twin = simulate_sampled(mission, paper_design, t_end=T_END,
                             initial_states=initial_states(mission, run))
-    assert np.isfinite(run.y).all(axis=2).mean() > 0.9  # ticks skipped by a busy machine
+    lockstep = result.clock == "vehicle"
+    assert np.isfinite(run.y).all(axis=2).mean() > (0.99 if lockstep else 0.9)
     eta_scale = np.nanmax(np.linalg.norm(twin.eta, axis=2))
     eta_dev = np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2))
-    assert eta_dev < 0.06 * eta_scale, (eta_dev, eta_scale)
     so = run.state_observer_error()
-    assert np.nanmax(so[run.t >= T_END - 3]) < 0.1 * np.nanmax(so[run.t <= 2.0])
     last = (run.t >= T_END - 3) & np.isfinite(run.tracking_error()).any(axis=1)
     te_live = np.nanmedian(np.nanmax(run.tracking_error()[last], axis=1))
     te_twin = np.nanmedian(np.nanmax(twin.tracking_error()[last], axis=1))
-    assert abs(te_live - te_twin) < 0.5, (te_live, te_twin)
+    print(f"{result.clock}: eta {eta_dev / eta_scale:.4f} of scale, state observer "
+          f"{np.nanmax(so[run.t >= T_END - 3]):.4f}, tracking {te_live:.4f} (twin {te_twin:.4f})")
+    assert eta_dev < (0.005 if lockstep else 0.06) * eta_scale, (eta_dev, eta_scale)
+    assert np.nanmax(so[run.t >= T_END - 3]) < (0.01 if lockstep else 0.1) * np.nanmax(so[run.t <= 2.0])
+    assert abs(te_live - te_twin) < (0.1 * te_twin if lockstep else 0.5), (te_live, te_twin)
 
 
 def test_the_run_is_recorded_and_reported(live, tmp_path):
@@ -122,8 +135,9 @@ def test_monitor_snapshot_of_the_running_mission(live, mission):
         assert got["status"] == "live" and not got["silent"], (a.id, got)
         assert got["role"] == a.role and got["group"] == a.group
         assert got["mode"] == "OFFBOARD" and got["armed"]
-        # taken at the start, where the first ticks' start-up weighs in the rate
-        assert got["loop_rate_hz"] is not None and 5.0 < got["loop_rate_hz"] < 60.0
+        # taken at the start, over the first few ticks: a late first tick (then on time
+        # again) gives more than the nominal rate, a stall less
+        assert got["loop_rate_hz"] is not None and 5.0 < got["loop_rate_hz"] < 2 * mission.rate_hz
     for f in mission.followers:
         assert agents[f.id]["tracking_error_m"] is not None
     # all followers in range of each other: lambda2 of the 4-ring is 2, of the triangle 3

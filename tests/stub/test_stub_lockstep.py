@@ -1,0 +1,100 @@
+"""Lockstep with the controllers, over real UDP with pymavlink: a setpoint stamped with the
+vehicle's ``time_boot_ms`` holds the stub's clock until the next one, so a controller slower
+than its period still gets exactly the zero-order hold it computed; one that falls silent is
+released after ``gate_timeout_s``; unstamped setpoints never hold the clock."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from gfmav.core.dynamics import zoh
+from gfmav.errors import ConfigError
+from gfmav.mavlink.codec import mavlink2 as ml
+from gfmav.mavlink.codec import position_target_type_mask
+from sim_stub.cli import add_vehicle
+from sim_stub.server import StubServer
+
+from .conftest import free_ports, wait_for
+
+pytestmark = pytest.mark.timeout(60)
+
+HOLD = 0.02
+ACC = position_target_type_mask(acc_ne=True)
+
+
+def _accel(c, a, stamp_ms: int = 0) -> None:
+    c.mav.set_position_target_local_ned_send(stamp_ms, 1, 1, ml.MAV_FRAME_LOCAL_NED, ACC,
+                                             0, 0, 0, 0, 0, 0, float(a[0]), float(a[1]), 0, 0, 0)
+
+
+def test_a_slow_controller_gets_exactly_the_hold_it_computed(profile, client, stub_thread):
+    base = free_ports(1, span=41)
+    prof = profile("paper_follower_b")
+    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD)
+    vehicle = add_vehicle(server, prof, 0, base_port=base)
+    stub = stub_thread(server)
+    c = client(base)
+    c.recv("HEARTBEAT")
+    c.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10_000)
+    assert c.command(400, 1).result == 0
+    assert c.command(ml.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7).result == 0
+    wait_for(lambda: stub.call(lambda: vehicle.mode) == "AUTO.LOITER", timeout=15,
+             what="takeoff done")
+
+    # unstamped setpoints: the clock runs in real time
+    t_sim0, t_wall0 = stub.call(lambda: vehicle.t), time.monotonic()
+    while time.monotonic() - t_wall0 < 1.2:
+        _accel(c, (0.0, 0.0))
+        time.sleep(0.02)
+    assert c.command(ml.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == 0
+    ran = stub.call(lambda: vehicle.t) - t_sim0
+    assert ran == pytest.approx(time.monotonic() - t_wall0, abs=0.15)
+    assert stub.call(lambda: vehicle.mode) == "OFFBOARD"
+
+    # a controller that needs 3 periods per tick: every interval is still the exact hold
+    Ad, Bd = zoh(prof.model.A, prof.model.B, HOLD)
+    c.drain()
+    first = c.recv("LOCAL_POSITION_NED").time_boot_ms
+    t0_ms = first + 100 - first % 20   # ahead: the clock free-runs to it, then holds
+    _accel(c, (0.0, 0.0), t0_ms)
+    states, commands = [], []
+    wall = time.monotonic()
+    for k in range(1, 26):
+        t_ms = t0_ms + 20 * k
+        c.recv("LOCAL_POSITION_NED", cond=lambda m, t_ms=t_ms: m.time_boot_ms >= t_ms)
+        t, x = stub.call(lambda: (vehicle.t, vehicle.x.copy()))
+        states.append((t, x))
+        time.sleep(3 * HOLD)
+        u = np.array([2.0 * math.sin(0.7 * k), 1.5 * math.cos(0.4 * k)], np.float32).astype(float)
+        commands.append(u)
+        _accel(c, u, t_ms)
+    wall = time.monotonic() - wall
+    for k in range(24):
+        t, x = states[k]
+        t_next, x_next = states[k + 1]
+        assert t == pytest.approx((t0_ms + 20 * (k + 1)) * 1e-3, abs=1e-9)
+        assert t_next - t == pytest.approx(HOLD, abs=1e-9)
+        np.testing.assert_allclose(x_next, Ad @ x + Bd @ commands[k], rtol=0, atol=1e-12)
+    assert wall > 25 * 3 * HOLD  # the clock waited: 0.5 s simulated took > 1.5 s
+    assert server.gate_waits >= 20
+
+    # silence: the clock stays at the last stamp + hold for gate_timeout_s, then runs on
+    held = (t0_ms + 20 * 26) * 1e-3
+    wait_for(lambda: stub.call(lambda: vehicle.t) >= held - 1e-9, timeout=1.0, what="last hold")
+    time.sleep(0.1)
+    assert stub.call(lambda: vehicle.t) == pytest.approx(held, abs=1e-9)
+    assert vehicle.counters.lockstep_releases == 0
+    wait_for(lambda: vehicle.counters.lockstep_releases == 1, timeout=2.0, what="release")
+    wait_for(lambda: stub.call(lambda: vehicle.t) > held + 0.2, timeout=2.0, what="clock runs")
+
+
+def test_a_hold_that_is_not_a_whole_number_of_physics_steps_is_refused(profile):
+    server = StubServer(lockstep=True, hold_s=0.015)
+    with pytest.raises(ConfigError, match="whole number of physics steps"):
+        add_vehicle(server, profile("paper_follower_a"), 0, base_port=free_ports(1, span=41))
+    with pytest.raises(ValueError, match="needs lockstep"):
+        StubServer(hold_s=0.02)
