@@ -477,12 +477,19 @@ class AgentProcess:
             t = k * self.period + phase
             if self.vehicle_clock:
                 # a tick is the sample at its time: wait for it (the vehicle may wait for us)
-                if not await self._until(v.wait_vehicle_time(self.epoch + t, SAMPLE_STALE_S)):
+                # without samples: check the link (and publish degraded state) at 10 Hz
+                wait = self.period * TELEMETRY_EVERY
+                if not await self._until(v.wait_vehicle_time(self.epoch + t, wait)):
                     wall = time.time()
                     self._check_link(wall)
                     if self.degraded:
-                        self.stats.degraded_ticks += 1
-                        self._publish_state(None, wall, pre_start=False)
+                        # no vehicle time: the mission time is the last sample's plus the
+                        # real time since it came
+                        s = v.sample
+                        tm = t if s is None else s.t_vehicle - self.epoch + wall - s.t_rx
+                        rec = self._tick(tm, wall, k, wall)
+                        if logf is not None:
+                            logf.write(json.dumps(rec) + "\n")
                     continue
             else:
                 await self._sleep_until(self.epoch + t)

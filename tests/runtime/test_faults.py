@@ -1,5 +1,7 @@
 """Faults at run time on the live chain: a vehicle that stops answering and comes back, and
-a neighbour's process that dies. Real UDP, real Zenoh, one process per agent."""
+a neighbour's process that dies. Real UDP, real Zenoh, one process per agent; free-running
+on the wall clock, and in lockstep on the stubs' clock (where a silent controller must not
+stop the others' clock for more than the stub's gate timeout)."""
 
 from __future__ import annotations
 
@@ -46,18 +48,19 @@ def _pid_of(agent_id: str, log: Path) -> int | None:
     return None
 
 
-@pytest.fixture(scope="module")
-def faulty(mission, paper_design, tmp_path_factory):
+@pytest.fixture(scope="module", params=["wall", "vehicle"])
+def faulty(request, mission, paper_design, tmp_path_factory):
     from sim_stub.cli import mission_server
     from sim_stub.faults import LossyLink
     from sim_stub.server import StubThread
 
+    clock = request.param
     base = free_udp_base(len(mission.agents))
-    server = mission_server(mission, base_port=base)
+    server = mission_server(mission, base_port=base, lockstep=clock == "vehicle")
     link = LossyLink(seed=1)
     target = next(ep for ep in server.endpoints if ep.vehicle.name == "7")
     server._wrappers[id(target)] = link.wrap
-    out = tmp_path_factory.mktemp("faults")
+    out = tmp_path_factory.mktemp(f"faults-{clock}")
     logs = out / "agents"
     events: dict[str, float] = {}
 
@@ -86,13 +89,14 @@ def faulty(mission, paper_design, tmp_path_factory):
         task = asyncio.create_task(inject())
         result = await run_mission(mission, paper_design, out, t_end=T_END,
                                    zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
-                                   mavlink_urls=urls, log=lines.append)
+                                   mavlink_urls=urls, log=lines.append, clock=clock)
         await task
         return result
 
     lines: list[str] = []
     with StubThread(server):
         result = asyncio.run(main())
+    result.releases = {v.name: v.counters.lockstep_releases for v in server.vehicles}
     return result, lines, events, logs
 
 
@@ -124,6 +128,12 @@ def test_a_dead_neighbour_does_not_stop_the_others(faulty):
     # agent 5 saw its neighbour 6 go missing and carried on without it
     late = [r for r in _ticks(logs / "5.jsonl") if r["t"] > events["killed"] + 1.0]
     assert late and all("6" in r["missing"] for r in late)
+    # in lockstep the stub stopped waiting for the dead agent's (and the silent vehicle's)
+    # setpoints; nobody else's
+    if result.releases and any(result.releases.values()):
+        assert result.releases["6"] >= 1 and result.releases["7"] >= 1
+        assert all(n <= 2 for name, n in result.releases.items() if name not in ("6", "7")), \
+            result.releases
 
 
 def test_degraded_state_reaches_the_neighbours(faulty):
