@@ -262,7 +262,7 @@ def _on_grid(grid: np.ndarray, t: np.ndarray, vals: np.ndarray, max_gap: float) 
     interp = vals[jj - 1] * (1 - w) + vals[jj] * w
     out[ok] = interp[ok]
     # the first grid point may precede an agent's first tick by its phase: take that tick
-    first = (grid < t[0]) & (t[0] - grid <= max_gap)
+    first = (grid <= t[0]) & (t[0] - grid <= max_gap)
     out[first] = vals[0]
     return out
 
