@@ -30,9 +30,16 @@
    when its slowest agent ticks at >= 49 Hz, its worst p99 period is <= 30 ms and every
    agent exits cleanly.
 
+4. Lockstep against free-running: the default mission, ``--t-end-fidelity`` s (default its
+   40 s horizon), once with ``gfmav stub --lockstep`` and agents on the vehicles' clock (what
+   ``gfmav demo`` runs), once free-running on the wall clock (the baseline, same run): each
+   against its offline twin started from the run's measured states (the final tracking error
+   of the fidelity criterion, the largest ``η̂`` deviation), and the real-time factor (mission
+   seconds per wall second over the ticks, slowest agent).
+
 UDP ranges and TCP ports are picked free at run time (never 14540 or 7447), so a running demo
 is not disturbed. A part that fails is reported and the next one runs; the exit status is 0.
-About two minutes; ``--quick`` (500 calls, 3 s runs, part 3 with 20 agents) about one.
+About four minutes; ``--quick`` (500 calls, 3-5 s runs, part 3 with 20 agents) about two.
 
     .venv/bin/python bench/bench_agent.py [--quick] [--t-end 8] [--agents 9,20,38] [--out DIR]
 """
@@ -439,7 +446,7 @@ def _neighbours_in(mission, d, a, b, data, n, warm, rows) -> None:
 class _Stub:
     """``gfmav stub MISSION --base-port B`` in a process of its own."""
 
-    def __init__(self, mission, out: Path):
+    def __init__(self, mission, out: Path, lockstep: bool = False):
         n = len(mission.agents)
         if n > MAX_STUB_VEHICLES:
             raise ValueError(f"{n} vehicles: one gfmav stub serves at most {MAX_STUB_VEHICLES}")
@@ -447,7 +454,8 @@ class _Stub:
         self.log_path = out / "stub.log"
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "gfmav", "stub", str(mission.path), "--base-port", str(self.base)],
+            [sys.executable, "-m", "gfmav", "stub", str(mission.path), "--base-port", str(self.base)]
+            + (["--lockstep"] if lockstep else []),
             stdout=self._log, stderr=subprocess.STDOUT, cwd=ROOT)
         self.urls = {a.id: f"udpin:127.0.0.1:{self.base + a.instance}" for a in mission.agents}
         self._ports = [self.base + STUB_LISTEN_OFFSET + a.instance for a in mission.agents]
@@ -644,7 +652,7 @@ def _read_rows(path: Path) -> list[dict]:
 
 
 async def _run_live(mission, d, out: Path, t_end: float, in_process: bool, stub: _Stub,
-                    timeout_s: float, tap: bool, live: _Live) -> None:
+                    timeout_s: float, tap: bool, live: _Live, clock: str = "wall") -> None:
     listen = f"tcp/127.0.0.1:{free_port()}"
     t0 = time.time()
     the_tap = _StateTap(listen, mission.name) if tap else None
@@ -659,7 +667,7 @@ async def _run_live(mission, d, out: Path, t_end: float, in_process: bool, stub:
     try:
         result = await asyncio.wait_for(run_mission(
             mission, d, out, t_end=t_end, in_process=in_process, zenoh_listen=listen,
-            mavlink_urls=stub.urls, log=log), timeout_s)
+            mavlink_urls=stub.urls, log=log, clock=clock), timeout_s)
         live.loop, live.codes = result.loop, result.exit_codes
     except TimeoutError:
         live.error = f"run did not finish within {timeout_s:g} s"
@@ -672,17 +680,19 @@ async def _run_live(mission, d, out: Path, t_end: float, in_process: bool, stub:
 
 
 def live_run(mission, d, out: Path, t_end: float, in_process: bool, timeout_s: float,
-             tap: bool = False) -> _Live:
-    """One run of ``mission`` on stub vehicles; never raises (``error`` says what failed)."""
+             tap: bool = False, clock: str = "wall") -> _Live:
+    """One run of ``mission`` on stub vehicles (in lockstep with agents on the vehicles'
+    clock when ``clock`` is ``vehicle``); never raises (``error`` says what failed)."""
     out.mkdir(parents=True, exist_ok=True)
     live = _Live(mission=mission, t_end=t_end)
     stub = None
     sampler = _CpuSampler()
     try:
-        stub = _Stub(mission, out)
+        stub = _Stub(mission, out, lockstep=clock == "vehicle")
         stub.wait_ready()
         sampler.start()
-        asyncio.run(_run_live(mission, d, out, t_end, in_process, stub, timeout_s, tap, live))
+        asyncio.run(_run_live(mission, d, out, t_end, in_process, stub, timeout_s, tap, live,
+                              clock))
     except Exception as e:
         live.error = f"{type(e).__name__}: {e}"
     finally:
@@ -908,6 +918,40 @@ def bench_live(t_end: float, out: Path, timeout_s: float) -> None:
     print(f"  load average before the run {load0[0]:.2f}; run wall time {live.wall_s:.1f} s")
 
 
+def bench_fidelity(t_end: float, out: Path, timeout_s: float) -> None:
+    from gfmav.metrics import metrics
+    from gfmav.runtime.cli import initial_states
+    from gfmav.runtime.supervisor import merge_logs
+
+    mission = load_mission()
+    d = design(mission.problem())
+    print(f"\nPart 4: lockstep against free-running, the default mission, {t_end:g} s each, "
+          f"each against its offline twin")
+    print(f"  {'clock':22} {'tracking m (twin)':>18} {'max |eta - twin|':>16} {'rate Hz':>7} "
+          f"{'real-time factor':>16} {'skipped':>7}")
+    for clock, label in (("vehicle", "lockstep (gfmav demo)"), ("wall", "free-running")):
+        live = live_run(mission, d, out / clock, t_end, in_process=False, timeout_s=timeout_s,
+                        clock=clock)
+        if live.error or any(c != 0 for c in live.codes.values()):
+            print(f"  {label:22} failed: {live.error or live.codes}")
+            continue
+        run = merge_logs(mission, d, out / clock / "agents", t_end, True)
+        twin = simulate_sampled(mission, d, t_end=t_end, initial_states=initial_states(mission, run))
+        te = metrics(run)["final_tracking_error_max"]
+        te_twin = metrics(twin)["final_tracking_error_max"]
+        eta = float(np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2)))
+        spans = []
+        for rows in live.rows.values():
+            ticks = [r for r in rows if "wall" in r]
+            if len(ticks) > 1 and ticks[-1]["wall"] > ticks[0]["wall"]:
+                spans.append((ticks[-1]["t"] - ticks[0]["t"]) / (ticks[-1]["wall"] - ticks[0]["wall"]))
+        rates = [v["rate_hz"] for v in live.loop.get("agents", {}).values() if v.get("rate_hz")]
+        skipped = sum(v["skipped_ticks"] for v in live.loop.get("agents", {}).values())
+        print(f"  {label:22} {te:8.4f} ({te_twin:.4f}) {eta:16.4f} "
+              f"{_f(min(rates) if rates else None):>7} {_f(min(spans) if spans else None, '.3f'):>16} "
+              f"{skipped:7d}")
+
+
 def _prestart_s(live: _Live) -> float:
     firsts = [t for t, s in live.lines if " on udpin:" in s]
     return (live.epoch - min(firsts)) if firsts and live.epoch is not None else math.nan
@@ -1077,7 +1121,8 @@ def main(argv=None) -> int:
     ap.add_argument("--agents", default=None,
                     help="part 3: agents of the generated missions, comma-separated, each <= 40 "
                          "(default 9,20,38; --quick: 20)")
-    ap.add_argument("--parts", default="1,2,3", help="which parts to run")
+    ap.add_argument("--t-end-fidelity", type=float, default=40.0, help="part 4 mission time, s")
+    ap.add_argument("--parts", default="1,2,3,4", help="which parts to run")
     ap.add_argument("--timeout", type=float, default=None,
                     help="limit of one live run, s (default: its mission time + 40 s)")
     ap.add_argument("--out", default=None, help="keep the runs' logs in this folder")
@@ -1085,7 +1130,7 @@ def main(argv=None) -> int:
                     help="smoke run: 500 calls, 3 s horizons, part 3 with 20 agents")
     args = ap.parse_args(argv)
     if args.quick:
-        args.iterations, args.t_end, args.t_end_scale = 500, 3.0, 3.0
+        args.iterations, args.t_end, args.t_end_scale, args.t_end_fidelity = 500, 3.0, 3.0, 5.0
     if args.agents is None:
         args.agents = "20" if args.quick else "9,20,38"
     parts = {p.strip() for p in args.parts.split(",")}
@@ -1101,7 +1146,9 @@ def main(argv=None) -> int:
                 ("2", "part 2", lambda: bench_live(args.t_end, out / "live", args.timeout or args.t_end + 40)),
                 ("3", "part 3", lambda: bench_scale(
                     [int(v) for v in args.agents.split(",") if v.strip()], args.t_end_scale,
-                    out / "scale", args.timeout or args.t_end_scale + 40))):
+                    out / "scale", args.timeout or args.t_end_scale + 40)),
+                ("4", "part 4", lambda: bench_fidelity(
+                    args.t_end_fidelity, out / "fidelity", args.timeout or args.t_end_fidelity + 40))):
             if key not in parts:
                 continue
             try:

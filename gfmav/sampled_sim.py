@@ -51,12 +51,18 @@ def field_partners(mission: Mission, d: Design) -> list[list[int]]:
 def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: float | None = None,
                      rate_hz: float | None = None, progress=None,
                      initial_states: list[np.ndarray] | None = None,
-                     actuation_delay_s: float = 0.0, lead_s: float | None = None) -> RunData:
+                     actuation_delay_s: float = 0.0, lead_s: float | None = None,
+                     stall_rate_hz: float = 0.0, stall_s: float = 0.08, seed: int = 0) -> RunData:
     """Simulate the sampled-data loop; ``initial_states`` (one per follower) replaces the
     mission's ``x0``, e.g. with the states a live run actually started from;
     ``actuation_delay_s`` makes every command reach its vehicle that much after its tick
     (the previous command holds meanwhile), to see what a link's latency costs; the
-    controllers compensate ``lead_s`` of it (default: all of it)."""
+    controllers compensate ``lead_s`` of it (default: all of it).
+
+    ``stall_rate_hz`` stalls every controller at random (Poisson, ``seed``) for ``stall_s``
+    at a time, as a busy computer does: no tick runs, the vehicles fly on the last commands
+    and the next tick sees the longer interval — what a free-running live loop pays for its
+    host's scheduling."""
     t_end = mission.horizon_s if t_end is None else float(t_end)
     rate = mission.rate_hz if rate_hz is None else float(rate_hz)
     dt = 1.0 / rate
@@ -72,6 +78,12 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     delay = float(actuation_delay_s)
     if not 0.0 <= delay < dt:
         raise ValueError(f"actuation delay must be in [0, {dt:g}) s, got {delay:g}")
+    if not (stall_rate_hz >= 0 and stall_s >= 0):
+        raise ValueError(f"stalls need a rate and a length >= 0, got {stall_rate_hz:g} Hz, "
+                         f"{stall_s:g} s")
+    rng = np.random.default_rng(seed)
+    stall_left = 0
+    us = [np.zeros(a.vehicle.model.m) for a in fol]
     plant = [zoh(a.vehicle.model.A, a.vehicle.model.B, dt - delay) for a in fol]
     plant_delay = [zoh(a.vehicle.model.A, a.vehicle.model.B, delay) for a in fol]
     u_prev = [np.zeros(a.vehicle.model.m) for a in fol]
@@ -97,14 +109,20 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                             yhat=d.C0 @ x0[g], stamp_s=t) for g in range(N)]
         ys = [a.vehicle.model.C @ x[i] for i, a in enumerate(fol)]
         vs = [a.vehicle.model.C @ a.vehicle.model.A @ x[i] for i, a in enumerate(fol)]
-        new_pub: list[Peer] = []
-        us = []
+        if stall_left == 0 and k > 0 and rng.random() < stall_rate_hz * dt:
+            stall_left = int(round(stall_s / dt))
+        stalled = stall_left > 0
+        stall_left -= stalled
+        # a stalled computer runs no tick: the commands and the published states stay
+        new_pub: list[Peer] = list(published) if stalled else []
         for i, c in enumerate(ctl):
+            if stalled:
+                break
             peers = [(adj[i, j], published[j]) for j in np.flatnonzero(adj[i])
                      if published[j] is not None]
             others = [published[j] for j in partners[i] if published[j] is not None]
             res = c.tick(t, ys[i], vs[i], peers, leaders_now[leader_of[i]], others)
-            us.append(res.u)
+            us[i] = res.u
             rec["u"][k, i, :len(res.u_law)] = res.u_law
             rec["F"][k, i] = res.F
             rec["eta"][k, i] = c.eta

@@ -516,6 +516,7 @@ class AgentProcess:
             if rec is not None:
                 rec["compute_ms"] = self.stats.compute_ms[-1]
                 rec["late_ms"] = late * 1e3
+                rec["wall"] = wall
             self.stats.ticks += 1
             self.stats.t_first = self.stats.t_first or wall
             self.stats.t_last = wall

@@ -53,3 +53,18 @@ def test_a_closing_pair_feels_the_force_at_its_predicted_distance(mission):
     # a pair predicted to cross the limit gets the force at the margin, not zero
     F = predicted_forces(y, np.zeros(2), np.array([[0.66, 0.0]]), v_rel, s, 0.01, 0.03)
     assert -F[0] > 1e6
+
+
+def test_host_stalls_cost_tracking_not_safety(mission, paper_design, sampled):
+    """A free-running loop on a computer that stalls (here once a second for 80 ms, every
+    controller at once) flies the vehicles on held commands: at the followers' ~300 m/s^2
+    turning at 1 rad/s that leaves ~1 m/s of velocity error per stall, which the paper's
+    slow gains take seconds to remove. The band still holds."""
+    m = metrics(simulate_sampled(mission, paper_design, stall_rate_hz=1.0, stall_s=0.08, seed=1))
+    assert m["final_tracking_error_max"] > 3 * sampled[50.0]["final_tracking_error_max"]
+    assert m["safety_violations"] == 0
+    assert m["groups"]["2"]["min_distance"] > 0.65 and m["groups"]["1"]["max_distance"] < 55.0
+    # stalls of no length change nothing
+    a = simulate_sampled(mission, paper_design, t_end=2.0)
+    b = simulate_sampled(mission, paper_design, t_end=2.0, stall_rate_hz=5.0, stall_s=0.0)
+    np.testing.assert_array_equal(a.y, b.y)
