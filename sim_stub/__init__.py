@@ -15,8 +15,9 @@ Starting
 
 Each prints the line ``stub 'NAME' sysid S (FLAVOUR): listening on udp H:L, streaming to
 H:R``. Options: ``--base-port``, ``--host`` (where the stream goes), ``--bind`` (default
-127.0.0.1; 0.0.0.0 to serve another machine), ``--sysid``, ``--speedup K``, ``--lockstep``,
-``--home LAT,LON,ALT``, ``--x0 ...``, ``--boot-delay S``, ``--rate-hz``, ``--duration S``.
+127.0.0.1; 0.0.0.0 to serve another machine), ``--sysid``, ``--speedup K``, ``--lockstep``
+(``--control-hz HZ``), ``--home LAT,LON,ALT``, ``--x0 ...``, ``--boot-delay S``, ``--rate-hz``,
+``--duration S``.
 
 Ports
 -----
@@ -110,6 +111,16 @@ Python, ``StubVehicle.advance(dt)`` steps the pure model; ``StubServer(clock=Man
 with ``server.step(n)`` (or :class:`sim_stub.server.StubThread`) runs real UDP endpoints in
 lockstep. Fault injection: :class:`sim_stub.faults.LossyLink` wraps an endpoint (loss,
 delay, jitter, duplication) without touching the transport.
+
+Lockstep with the controllers (``gfmav stub MISSION --lockstep``, the mission's rate; or
+``--lockstep --control-hz HZ``): simulated time advances one physics step per real tick at
+most, and not past ``stamp + 1/HZ`` of any armed vehicle in OFFBOARD/GUIDED whose latest
+setpoint carried a stamp (its ``time_boot_ms`` within 1 s of the vehicle's clock; a
+controller on the vehicle's clock stamps each command with the sample time it was computed
+for). A busy machine then slows simulated time instead of flying vehicles on old commands.
+A controller that sends no newer stamp for ``gate_timeout_s`` (0.25 s) is released, counted
+in ``Counters.lockstep_releases``, until it stamps again. Unstamped setpoints never hold the
+clock.
 
 Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies),
 :mod:`sim_stub.server` (asyncio UDP), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`,

@@ -12,6 +12,11 @@ the neighbours' latest state (stale ones, older than ``max_neighbour_age_s``, le
 reported) feeds the observers; :class:`gfmav.core.sampled.SampledFollower` gives the
 command; it is sent as the profile's setpoint kind; the own state goes out for the
 neighbours, telemetry for the monitor, and a line to the agent's log.
+
+Two clocks (:attr:`AgentOptions.clock`): ``wall`` ticks on this computer's clock at
+staggered phases (real vehicles); ``vehicle`` ticks on each sample stamped at a tick time
+and stamps its command with that time, so that a lockstep stub (``gfmav stub --lockstep``)
+waits for it — the simulation then does not depend on how busy the computer is.
 """
 
 from __future__ import annotations
