@@ -44,7 +44,7 @@ from gfmav.core.design import Design, design, design_tracker
 from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Peer, SampledFollower, SampledLeader
-from gfmav.errors import GfmavError, LinkError
+from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint
 from gfmav.mission import Agent as AgentSpec
@@ -58,6 +58,9 @@ __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_
 
 SAMPLE_STALE_S = 0.5
 """Vehicle telemetry older than this makes the agent degraded."""
+CLOCK_SPREAD_S = 2.0
+"""On the vehicles' clock, a start this much later than this agent proposed means the
+vehicles' clocks differ (the barrier's wait is far shorter)."""
 HOLD_STAMP_AHEAD_S = 0.5
 """A hold setpoint is stamped with the start when that is this close (the stub accepts
 stamps within 1 s of its clock)."""
@@ -309,6 +312,11 @@ class AgentProcess:
                 # keep answering until everybody has agreed, then let the thread go
                 asyncio.get_running_loop().call_later(5.0, barrier.close)
             lead = self.epoch - self._now()
+            if self.vehicle_clock and lead > self.opt.barrier_lead_s + CLOCK_SPREAD_S:
+                raise ConfigError(
+                    f"agent {a.id}: the agreed start is {lead:.1f} s ahead on vehicle "
+                    f"{v.sysid}'s clock: --clock vehicle needs vehicles sharing one simulation "
+                    f"clock (one gfmav stub --lockstep), use --clock wall otherwise")
             self.log(f"mission starts in {lead:.2f} s"
                      + (" (vehicle time)" if self.vehicle_clock else ""))
             await self._until(self._wait_clock(self.epoch - min(1.0, max(lead - 0.2, 0.0))))
