@@ -40,6 +40,11 @@ PEER_TTL_S = 10.0
 _MAX_PEERS = 8
 
 
+CATCH_UP_S = 0.05
+"""A lockstep clock late by up to this catches up (a timer that woke late); beyond, it
+slows down instead: after a stall the vehicles do not run a burst of steps."""
+
+
 @dataclass(frozen=True)
 class EndpointInfo:
     """Where one stub vehicle listens and streams."""
@@ -309,9 +314,9 @@ class StubServer:
                 self.advance_to(self.clock.now())
                 deadline += self.tick_s
                 now = loop.time()
-                if deadline < now:
-                    deadline = now
-                await asyncio.sleep(deadline - now)
+                if deadline < now - CATCH_UP_S:
+                    deadline = now  # a long stall (or wait): slow down rather than rush
+                await asyncio.sleep(max(deadline - now, 0.0))
         finally:
             self._running = False
 

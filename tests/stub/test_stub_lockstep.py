@@ -50,6 +50,7 @@ def test_a_slow_controller_gets_exactly_the_hold_it_computed(profile, client, st
     while time.monotonic() - t_wall0 < 1.2:
         _accel(c, (0.0, 0.0))
         time.sleep(0.02)
+        c.drain()  # 100 Hz telemetry fills a UDP receive buffer in about a second
     assert c.command(ml.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == 0
     ran = stub.call(lambda: vehicle.t) - t_sim0
     assert ran == pytest.approx(time.monotonic() - t_wall0, abs=0.15)
