@@ -113,14 +113,17 @@ lockstep. Fault injection: :class:`sim_stub.faults.LossyLink` wraps an endpoint 
 delay, jitter, duplication) without touching the transport.
 
 Lockstep with the controllers (``gfmav stub MISSION --lockstep``, the mission's rate; or
-``--lockstep --control-hz HZ``): simulated time advances one physics step per real tick at
+``--lockstep --control-hz HZ``): simulated time advances ``--speedup`` times real time at
 most, and not past ``stamp + 1/HZ`` of any armed vehicle in OFFBOARD/GUIDED whose latest
 setpoint carried a stamp (its ``time_boot_ms`` within 1 s of the vehicle's clock; a
 controller on the vehicle's clock stamps each command with the sample time it was computed
 for). A busy machine then slows simulated time instead of flying vehicles on old commands.
-A controller that sends no newer stamp for ``gate_timeout_s`` (0.25 s) is released, counted
-in ``Counters.lockstep_releases``, until it stamps again. Unstamped setpoints never hold the
-clock.
+A controller that sends no newer stamp for ``gate_timeout_s`` (0.25 s) is released (a line
+on the stub's output, ``Counters.lockstep_releases``) until it stamps again; a stamp older
+than the one in force is not applied (``Counters.setpoints_stale``), one whose interval is
+over is applied but holds nothing, and a new OFFBOARD/GUIDED engagement forgets the old
+stamps. Unstamped setpoints never hold the clock. ``--control-hz`` must be the controller's
+rate (``gfmav stub MISSION --lockstep`` takes the mission's).
 
 Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies),
 :mod:`sim_stub.server` (asyncio UDP), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`,

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import replace
@@ -96,6 +98,11 @@ def _check_ports(server: StubServer) -> None:
 
 
 async def _serve(server: StubServer, duration_s: float | None, out: Callable[[str], None]) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):  # end cleanly, with the summary
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, server.stop)
+    server.log = out
     infos: list[EndpointInfo] = await server.start()
     for info in infos:
         out(info.describe())

@@ -47,6 +47,13 @@ class ManualClock:
     def now(self) -> float:
         return self._t
 
+    def advance_to(self, t: float) -> float:
+        """Set the time to ``t`` (not earlier than now)."""
+        if not t >= self._t:
+            raise ValueError(f"a clock cannot go back, from {self._t!r} to {t!r}")
+        self._t = float(t)
+        return self._t
+
     def advance(self, dt: float) -> float:
         if not dt >= 0:
             raise ValueError(f"a clock cannot go back, got dt = {dt!r}")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import math
 import socket
 import struct
 import sys
@@ -179,8 +180,8 @@ class StubServer:
                  tick_s: float = 0.01, hold_s: float | None = None, gate_timeout_s: float = 0.25):
         if clock is None:
             clock = ManualClock() if lockstep else RealTimeClock(speedup)
-        if hold_s is not None and not (lockstep and hold_s > 0):
-            raise ValueError(f"hold_s needs lockstep and must be > 0, got {hold_s!r}")
+        if hold_s is not None and not (lockstep and hold_s > 0 and isinstance(clock, ManualClock)):
+            raise ValueError(f"hold_s needs lockstep (a ManualClock) and must be > 0, got {hold_s!r}")
         self.clock = clock
         self.speedup = float(speedup)
         self.lockstep = lockstep
@@ -191,6 +192,9 @@ class StubServer:
         self.gate_waits = 0
         """Ticks :meth:`run` waited for a controller's setpoint (lockstep)."""
         self._arrived: asyncio.Event | None = None
+        self._t_ns = 0
+        self.log: Callable[[str], None] | None = None
+        """Where lockstep releases are reported (one line each)."""
         self.endpoints: list[VehicleEndpoint] = []
         self._wrappers: dict[int, Callable] = {}
         self.overruns = 0
@@ -265,21 +269,31 @@ class StubServer:
         if self._arrived is not None:
             self._arrived.set()
 
-    def _blocking(self, t_next: float) -> list[VehicleEndpoint]:
-        """Endpoints whose vehicle may not run to ``t_next`` yet (lockstep)."""
-        return [ep for ep in self.endpoints if ep.vehicle.gate_t() < t_next - 1e-9]
+    def _gate_ns(self) -> int | None:
+        """The earliest gate of any vehicle (lockstep), in integer nanoseconds; None: none."""
+        g = min((ep.vehicle.gate_t() for ep in self.endpoints), default=math.inf)
+        return None if g == math.inf else round(g * 1e9)
 
-    async def _wait_gates(self, t_next: float) -> None:
-        """Lockstep: wait until every vehicle may run to ``t_next``; a controller silent for
+    def _blocking(self, now_ns: int) -> list[VehicleEndpoint]:
+        """Endpoints whose vehicle may not run past ``now_ns`` yet (lockstep)."""
+        return [ep for ep in self.endpoints
+                if ep.vehicle.gate_t() != math.inf and round(ep.vehicle.gate_t() * 1e9) <= now_ns]
+
+    async def _wait_gates(self, now_ns: int) -> None:
+        """Lockstep: wait until every vehicle may run past ``now_ns``; a controller silent for
         ``gate_timeout_s`` is released (its vehicle flies on what it last received)."""
         loop = asyncio.get_running_loop()
         since = loop.time()
-        while blocked := self._blocking(t_next):
+        while blocked := self._blocking(now_ns):
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
                 for ep in blocked:
                     ep.vehicle.release_gate()
                     ep.vehicle.counters.lockstep_releases += 1
+                    if self.log is not None:
+                        self.log(f"lockstep: no setpoint from {ep.vehicle.name!r}'s controller "
+                                 f"for {self.gate_timeout_s:g} s at t = {now_ns * 1e-9:.2f} s; "
+                                 f"its clock runs on without it")
                 return
             self._arrived.clear()
             try:
@@ -295,17 +309,16 @@ class StubServer:
         self._running = True
         self._arrived = asyncio.Event()
         dt = self.endpoints[0].vehicle.dt if self.endpoints else 0.01
+        # lockstep time in integer nanoseconds: no drift over hours of 10 ms ticks
+        step_ns = round(self.tick_s * self.speedup * 1e9)
+        self._t_ns = round(self.clock.now() * 1e9)
         try:
             while self._running:
                 if duration_s is not None and loop.time() - start >= duration_s:
                     break
                 if self.lockstep:
                     if isinstance(self.clock, ManualClock):
-                        step = self.tick_s * self.speedup
-                        if self.hold_s is not None and self._blocking(self.clock.now() + step):
-                            self.gate_waits += 1
-                            await self._wait_gates(self.clock.now() + step)
-                        self.clock.advance(step)
+                        await self._lockstep_tick(step_ns)
                 else:
                     behind = self.clock.now() - self.endpoints[0].vehicle.t if self.endpoints else 0
                     if behind > 1.0 and isinstance(self.clock, RealTimeClock):
@@ -319,6 +332,21 @@ class StubServer:
                 await asyncio.sleep(max(deadline - now, 0.0))
         finally:
             self._running = False
+
+    async def _lockstep_tick(self, step_ns: int) -> None:
+        """Advance the ManualClock by one tick, or up to the earliest controller gate (with
+        ``hold_s``), waiting at a gate until its setpoint comes."""
+        target = self._t_ns + step_ns
+        if self.hold_s is not None:
+            gate = self._gate_ns()
+            if gate is not None and gate <= self._t_ns:
+                self.gate_waits += 1
+                await self._wait_gates(self._t_ns)
+                gate = self._gate_ns()
+            if gate is not None and self._t_ns < gate < target:
+                target = gate  # a tick longer than the hold (--speedup): stop at the gate
+        self._t_ns = target
+        self.clock.advance_to(target * 1e-9)
 
     def stop(self) -> None:
         self._running = False

@@ -108,6 +108,8 @@ class Counters:
     tx_messages: int = 0
     tx_errors: int = 0
     physics_steps: int = 0
+    setpoints_stale: int = 0
+    """Stamped setpoints older than one already taken (lockstep; not applied)."""
     lockstep_releases: int = 0
     """Times lockstep stopped waiting for this vehicle's controller (it fell silent)."""
     nonfinite_state: int = 0
@@ -332,7 +334,7 @@ class StubVehicle:
     def advance_to(self, t: float) -> None:
         """Run every physics step up to simulated time ``t``."""
         self._t_requested = max(self._t_requested, float(t))
-        target_steps = int(math.floor(self._t_requested / self.dt + 1e-9))
+        target_steps = int(math.floor(self._t_requested / self.dt + 1e-6))
         while self.steps < target_steps:
             self._step()
 
@@ -468,8 +470,11 @@ class StubVehicle:
 
     # actions the flavour calls -----------------------------------------------------------
     def set_mode(self, name: str, takeoff_alt_m: float | None = None) -> None:
+        behaviour = self.flavour.behaviours[name]
+        if behaviour is Behaviour.EXTERNAL and self.behaviour is not Behaviour.EXTERNAL:
+            self.stamp_t = None  # lockstep waits only for stamps taken in this engagement
         self.mode = name
-        self.behaviour = self.flavour.behaviours[name]
+        self.behaviour = behaviour
         self.hold_ne = self.position_ne_m
         if self.behaviour is Behaviour.TAKEOFF:
             self.takeoff_alt_m = (takeoff_alt_m if takeoff_alt_m is not None
@@ -505,8 +510,11 @@ class StubVehicle:
     def set_stream(self, msg_id: int, interval_s: float) -> None:
         """Stream ``msg_id`` every ``interval_s`` simulated seconds (0: stop)."""
         if interval_s > 0:
-            self.streams[msg_id] = max(float(interval_s), self.dt)
-            self._next_due[msg_id] = self.t
+            interval = self.streams[msg_id] = max(float(interval_s), self.dt)
+            # a whole number of physics steps: on multiples of the interval (a 50 Hz stream
+            # falls on a 50 Hz controller's tick times)
+            self._next_due[msg_id] = (self._on_grid(math.ceil(self.t / interval - 1e-6) * interval)
+                                      if self._whole_steps(interval) else self.t)
         else:
             self.streams.pop(msg_id, None)
             self._next_due.pop(msg_id, None)
@@ -671,9 +679,17 @@ class StubVehicle:
         stamp = time_boot_ms * 1e-3
         if time_boot_ms > 0 and abs(stamp - self.t) <= STAMP_WINDOW_S \
                 and self.behaviour is Behaviour.EXTERNAL:
-            if self.stamp_t is None or stamp > self.stamp_t:
-                self._gate_released = False
-            self.stamp_t = stamp
+            hold = self.lockstep_hold_s
+            if hold is not None and self.stamp_t is not None and stamp < self.stamp_t:
+                # older than a command already taken (reordered on the way): not applied
+                self.counters.setpoints_stale += 1
+                return
+            # a stamp whose interval is already over (a late controller) is applied but
+            # holds nothing
+            if hold is None or stamp + hold >= self.t - 1e-9:
+                if self.stamp_t is None or stamp > self.stamp_t:
+                    self._gate_released = False
+                self.stamp_t = stamp
         if clamped:
             self.counters.setpoints_clamped += 1
             self.statustext(f"Setpoint clamped to limits "
@@ -861,9 +877,18 @@ class StubVehicle:
             if due <= t:
                 interval = self.streams[mid]
                 nxt = due + interval
+                if self._whole_steps(interval):
+                    nxt = self._on_grid(nxt)  # no drift over hours of additions
                 self._next_due[mid] = nxt if nxt > self.t - interval else self.t + interval
                 self.outbox.append(self._BUILDERS[mid](self))
         self._earliest_due = min(self._next_due.values())
+
+    def _whole_steps(self, interval: float) -> bool:
+        k = interval / self.dt
+        return abs(k - round(k)) < 1e-6
+
+    def _on_grid(self, t: float) -> float:
+        return round(t / self.dt) * self.dt
 
     def _time_boot_ms(self) -> int:
         return int(round(self.t * 1000)) & 0xFFFFFFFF

@@ -58,6 +58,8 @@ __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_
 
 SAMPLE_STALE_S = 0.5
 """Vehicle telemetry older than this makes the agent degraded."""
+PRESTART_SILENCE_S = 10.0
+"""On the vehicle's clock, no telemetry this long before the start is an error."""
 CLOCK_SPREAD_S = 2.0
 """On the vehicles' clock, a start this much later than this agent proposed means the
 vehicles' clocks differ (the barrier's wait is far shorter)."""
@@ -353,18 +355,24 @@ class AgentProcess:
         return 0.0 if s is None else s.t_vehicle
 
     def _barrier_clock(self) -> float:
-        """The agent's clock for its start proposal; on the vehicle's clock, a whole number
-        of periods, so that every tick falls on a sample."""
+        """The agent's clock for its start proposal (which adds the barrier's lead); on the
+        vehicle's clock such that the proposal is a whole number of periods, so that every
+        tick falls on a sample."""
         if not self.vehicle_clock:
             return time.time()
-        return math.ceil(self._now() / self.period) * self.period
+        lead = self.opt.barrier_lead_s
+        return math.ceil((self._now() + lead) / self.period - 1e-9) * self.period - lead
 
     async def _wait_clock(self, t: float) -> None:
         """Until ``t`` on the agent's clock."""
         if not self.vehicle_clock:
             return await self._sleep_until(t)
-        while not await self.vehicle.wait_vehicle_time(t, SAMPLE_STALE_S):
+        for _ in range(int(PRESTART_SILENCE_S / SAMPLE_STALE_S)):
+            if await self.vehicle.wait_vehicle_time(t, SAMPLE_STALE_S):
+                return
             self.log("waiting for the vehicle's clock (no telemetry)")
+        raise LinkError(f"vehicle {self.vehicle.sysid}: no telemetry for {PRESTART_SILENCE_S:g} s "
+                        f"before the start")
 
     def _sample_time(self, s) -> float:
         return s.t_vehicle if self.vehicle_clock else s.t_wall
@@ -411,7 +419,7 @@ class AgentProcess:
         if not self.vehicle_clock or self.epoch is None:
             return None
         stamp = self.epoch - self.period
-        return stamp if stamp - self._now() < HOLD_STAMP_AHEAD_S else None
+        return stamp if 0 < stamp - self._now() < HOLD_STAMP_AHEAD_S else None
 
     def _send(self, u: np.ndarray, stamp: float | None = None) -> None:
         """Stream ``u``; ``stamp`` (vehicle time, s) marks it as the command from then on."""
@@ -483,6 +491,9 @@ class AgentProcess:
         # uses its measured time, so the law does not care
         phase = self.phase_s
         v = self.vehicle
+        # on the vehicle's clock the mission ends when that clock says; without it, at most
+        # twice its length (+10 s) of real time after the start
+        give_up = time.time() + (self.epoch - self._now()) + 2 * self.t_end + 10.0
         k = 0
         while k <= K:
             if self._stop.is_set():
@@ -494,7 +505,12 @@ class AgentProcess:
                 wait = self.period * TELEMETRY_EVERY
                 if not await self._until(v.wait_vehicle_time(self.epoch + t, wait)):
                     wall = time.time()
-                    self._check_link(wall)
+                    s = v.sample
+                    self._check_link(wall, 0.0 if s is None else self.epoch + t - s.t_vehicle)
+                    if wall > give_up:
+                        self.log(f"the vehicle's clock has not reached the end "
+                                 f"{wall - give_up + self.t_end:.0f} s after the start; stopping")
+                        break
                     if self.degraded:
                         # no vehicle time: the mission time is the last sample's plus the
                         # real time since it came
@@ -543,13 +559,18 @@ class AgentProcess:
                                    "safety_events": self.safety_events}) + "\n")
         self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
 
-    def _check_link(self, wall: float) -> None:
+    def _check_link(self, wall: float, clock_behind_s: float = 0.0) -> None:
+        """Degraded while the vehicle is silent (or, on its clock, when fresh samples come
+        from a clock far behind the mission: a restarted vehicle)."""
         v = self.vehicle
         s = v.sample
-        lost = (not v.alive) or s is None or \
+        silent = (not v.alive) or s is None or \
             wall - (s.t_rx if self.vehicle_clock else s.t_wall) > SAMPLE_STALE_S
+        lost = silent or clock_behind_s > CLOCK_SPREAD_S
         if lost and not self.degraded:
-            self.log(f"vehicle {v.sysid} lost (heartbeat age {v.heartbeat_age():.1f} s); degraded")
+            self.log(f"vehicle {v.sysid} lost (heartbeat age {v.heartbeat_age():.1f} s); degraded"
+                     if silent else f"vehicle {v.sysid}'s clock is {clock_behind_s:.1f} s behind "
+                     f"the mission (restarted?); degraded")
         elif not lost and self.degraded:
             self.log(f"vehicle {v.sysid} back")
         self.degraded = lost
@@ -610,7 +631,8 @@ class AgentProcess:
     def _emit(self, res, stamp: float | None, wall: float, t: float, y, vel) -> None:
         """Send the tick's command and publish its state. The command goes first on the
         wall clock (latency); on the vehicle's clock the state goes first: the clock moves on
-        only once the command is in, so neighbours find this tick's state, as in the twin."""
+        only once the command is in, so neighbours usually find this tick's state (as in the
+        twin; Zenoh's delivery races the next sample)."""
         if self.vehicle_clock:
             self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
         self._send(res.u, stamp)

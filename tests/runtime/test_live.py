@@ -20,7 +20,9 @@ from gfmav.sampled_sim import simulate_sampled
 
 pytestmark = [pytest.mark.timeout(240)]
 
-T_END = 15.0
+T_END = {"vehicle": 40.0, "wall": 15.0}
+"""Lockstep flies the whole mission (the fidelity criteria are about its end); free-running a
+shorter horizon."""
 
 
 @pytest.fixture(scope="module", params=["vehicle", "wall"])
@@ -49,7 +51,7 @@ def live(request, mission, paper_design, tmp_path_factory):
 
     async def main():
         task = asyncio.create_task(watch())
-        result = await run_mission(mission, paper_design, out, t_end=T_END,
+        result = await run_mission(mission, paper_design, out, t_end=T_END[clock],
                                    zenoh_listen=endpoint, mavlink_urls=urls, log=lines.append,
                                    clock=clock)
         await asyncio.wait_for(task, 100)
@@ -93,21 +95,35 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     milliseconds, several a second here) hold commands the twin does not hold."""
     result, _, _ = live
     run = result.run
-    twin = simulate_sampled(mission, paper_design, t_end=T_END,
+    t_end = T_END[result.clock]
+    twin = simulate_sampled(mission, paper_design, t_end=t_end,
                             initial_states=initial_states(mission, run))
     lockstep = result.clock == "vehicle"
     assert np.isfinite(run.y).all(axis=2).mean() > (0.99 if lockstep else 0.9)
     eta_scale = np.nanmax(np.linalg.norm(twin.eta, axis=2))
     eta_dev = np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2))
     so = run.state_observer_error()
-    last = (run.t >= T_END - 3) & np.isfinite(run.tracking_error()).any(axis=1)
+    last = (run.t >= t_end - 3) & np.isfinite(run.tracking_error()).any(axis=1)
     te_live = np.nanmedian(np.nanmax(run.tracking_error()[last], axis=1))
     te_twin = np.nanmedian(np.nanmax(twin.tracking_error()[last], axis=1))
     print(f"{result.clock}: eta {eta_dev / eta_scale:.4f} of scale, state observer "
-          f"{np.nanmax(so[run.t >= T_END - 3]):.4f}, tracking {te_live:.4f} (twin {te_twin:.4f})")
+          f"{np.nanmax(so[run.t >= t_end - 3]):.4f}, tracking {te_live:.4f} (twin {te_twin:.4f})")
     assert eta_dev < (0.005 if lockstep else 0.06) * eta_scale, (eta_dev, eta_scale)
-    assert np.nanmax(so[run.t >= T_END - 3]) < (0.01 if lockstep else 0.1) * np.nanmax(so[run.t <= 2.0])
-    assert abs(te_live - te_twin) < (0.1 * te_twin if lockstep else 0.5), (te_live, te_twin)
+    assert np.nanmax(so[run.t >= t_end - 3]) < (0.01 if lockstep else 0.1) * np.nanmax(so[run.t <= 2.0])
+    assert abs(te_live - te_twin) < (0.01 if lockstep else 0.5), (te_live, te_twin)
+
+
+@pytest.mark.parametrize("live", ["vehicle"], indirect=True)
+def test_in_lockstep_the_live_run_meets_the_fidelity_criteria(live, mission):
+    """The issue's criteria, on what the vehicles did: final tracking error within 0.1 m,
+    the band held all the time, no violations, observers converged (``gfmav demo``'s check).
+    Free-running, this machine's stalls cost more than 0.1 m (README, two clocks)."""
+    from gfmav.runtime.cli import fidelity
+
+    result, _, _ = live
+    assert result.clock == "vehicle"
+    summary = metrics(result.run)
+    assert fidelity(summary, mission) == [], summary
 
 
 def test_the_run_is_recorded_and_reported(live, tmp_path):

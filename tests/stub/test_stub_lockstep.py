@@ -99,3 +99,96 @@ def test_a_hold_that_is_not_a_whole_number_of_physics_steps_is_refused(profile):
         add_vehicle(server, profile("paper_follower_a"), 0, base_port=free_ports(1, span=41))
     with pytest.raises(ValueError, match="needs lockstep"):
         StubServer(hold_s=0.02)
+
+
+# --- the gate logic without sockets: an instant controller against StubServer's lockstep tick
+
+def _stamped(ms: int, a=(0.0, 0.0)):
+    return ml.MAVLink_set_position_target_local_ned_message(
+        ms, 1, 1, ml.MAV_FRAME_LOCAL_NED, ACC, 0, 0, 0, 0, 0, 0, float(a[0]), float(a[1]), 0, 0, 0)
+
+
+def _offboard_at(profile, feeder, t0: float, speedup: float = 1.0):
+    """A lockstep server with one PX4-stub vehicle in OFFBOARD, its clock at ``t0``."""
+    from gfmav.mavlink.modes import PX4_MULTIROTOR
+    from sim_stub.clock import ManualClock
+
+    server = StubServer(ManualClock(), lockstep=True, tick_s=0.01, speedup=speedup, hold_s=HOLD,
+                        gate_timeout_s=0.05)
+    v = add_vehicle(server, profile("paper_follower_b"), 0, base_port=free_ports(1, span=41))
+    f = feeder(v)
+    f.send(ml.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    f.send(ml.MAVLink_command_long_message(1, 1, ml.MAV_CMD_NAV_TAKEOFF, 0, *[math.nan] * 7))
+    v.advance(t0 - 1.5 - v.t)
+    for _ in range(60):   # >= 1 s of setpoints, then OFFBOARD
+        f.send(_stamped(0))
+        v.advance(0.02)
+    f.send(ml.MAVLink_command_long_message(1, 1, ml.MAV_CMD_DO_SET_MODE, 0,
+                                           *PX4_MULTIROTOR.command_params("OFFBOARD"), 0, 0, 0, 0))
+    assert v.mode == "OFFBOARD" and v.armed
+    server.clock.advance_to(v.t)
+    server._t_ns = round(v.t * 1e9)
+    return server, v, f
+
+
+@pytest.mark.parametrize("t0, speedup", [(3.0, 1.0), (171.0, 1.0), (3600.0, 1.0), (3.0, 3.0),
+                                         (3.0, 1.5)])
+def test_an_instant_controller_is_never_released(profile, feeder, t0, speedup):
+    """Hours into a run (no drift of the clock against the physics grid) and with ticks
+    longer than the hold (``--speedup``), every tick's sample comes and is answered."""
+    import asyncio
+
+    server, v, f = _offboard_at(profile, feeder, t0, speedup)
+    step_ns = round(server.tick_s * speedup * 1e9)
+    stamps = []
+
+    async def go():
+        for _ in range(300):
+            if v.gate_t() <= v.t + 1e-9 or v.stamp_t is None:   # the clock waits for us
+                ms = round(v.t * 1e3)
+                assert ms % 20 == round(t0 * 1e3) % 20 or not stamps  # on the tick grid
+                f.send(_stamped(ms))
+                stamps.append(ms)
+            await server._lockstep_tick(step_ns)
+            server.advance_to(server.clock.now())
+
+    t_start = v.t
+    asyncio.run(go())
+    elapsed = v.t - t_start
+    assert v.counters.lockstep_releases == 0
+    assert elapsed >= 300 * min(server.tick_s * speedup, HOLD) / 2   # it did run
+    assert np.all(np.diff(stamps) == 20)                             # every tick, once
+    assert abs((stamps[-1] - stamps[0]) * 1e-3 - elapsed) <= HOLD + 1e-9
+
+
+def test_reordered_and_stale_stamps_neither_hold_nor_move_the_gate_back(profile, feeder):
+    server, v, f = _offboard_at(profile, feeder, 3.0)
+    ms = round(v.t * 1e3)
+    f.send(_stamped(ms, (1.0, 0.0)))
+    f.send(_stamped(ms - 20, (9.0, 9.0)))        # arrives late: older than the one in force
+    assert v.stamp_t == pytest.approx(ms * 1e-3)
+    assert v.counters.setpoints_stale == 1
+    np.testing.assert_allclose(v.target.u, [1.0, 0.0])
+    v.advance(0.1)
+    f.send(_stamped(ms + 20, (2.0, 0.0)))        # its interval is over: applied, holds nothing
+    assert v.stamp_t == pytest.approx(ms * 1e-3) and v.gate_t() < v.t
+    np.testing.assert_allclose(v.target.u, [2.0, 0.0])
+
+
+def test_a_new_engagement_does_not_wait_for_the_old_stamps(profile, feeder):
+    from gfmav.mavlink.modes import PX4_MULTIROTOR
+
+    server, v, f = _offboard_at(profile, feeder, 3.0)
+    f.send(_stamped(round(v.t * 1e3)))
+    assert v.gate_t() < math.inf
+    old = v.stamp_t
+    v.set_mode("AUTO.LOITER")
+    assert v.gate_t() == math.inf
+    for _ in range(60):   # a controller streaming before it asks for OFFBOARD again
+        v.advance(0.02)
+        f.send(_stamped(round(v.t * 1e3)))
+    assert v.stamp_t == old  # not taken outside the external mode
+    v.advance(0.01)
+    f.send(ml.MAVLink_command_long_message(1, 1, ml.MAV_CMD_DO_SET_MODE, 0,
+                                           *PX4_MULTIROTOR.command_params("OFFBOARD"), 0, 0, 0, 0))
+    assert v.mode == "OFFBOARD" and v.stamp_t is None and v.gate_t() == math.inf
