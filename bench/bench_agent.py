@@ -427,7 +427,7 @@ def _neighbours_in(mission, d, a, b, data, n, warm, rows) -> None:
                              d=d)
         agent._table = table
         # interleaved, so that both rows see the same machine
-        calls = (table.snapshot, lambda: agent._peers(time.monotonic()))
+        calls = (table.snapshot, lambda: agent._peers(time.monotonic(), 0.0))
         both = _timed(lambda k: calls[k % 2](), 2 * n, arg=lambda k: (k,), prep=publish_all,
                       warmup=warm)
         rows["e"], rows["e_peers"] = both[warm % 2::2], both[(warm + 1) % 2::2]

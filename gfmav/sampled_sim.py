@@ -52,7 +52,9 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                      rate_hz: float | None = None, progress=None,
                      initial_states: list[np.ndarray] | None = None,
                      actuation_delay_s: float = 0.0, lead_s: float | None = None,
-                     stall_rate_hz: float = 0.0, stall_s: float = 0.08, seed: int = 0) -> RunData:
+                     stall_rate_hz: float = 0.0, stall_s: float = 0.08, seed: int = 0,
+                     stalls: tuple[tuple[float, float], ...] = (),
+                     hold_s: float | None = None) -> RunData:
     """Simulate the sampled-data loop; ``initial_states`` (one per follower) replaces the
     mission's ``x0``, e.g. with the states a live run actually started from;
     ``actuation_delay_s`` makes every command reach its vehicle that much after its tick
@@ -62,7 +64,8 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     ``stall_rate_hz`` stalls every controller at random (Poisson, ``seed``) for ``stall_s``
     at a time, as a busy computer does: no tick runs, the vehicles fly on the last commands
     and the next tick sees the longer interval — what a free-running live loop pays for its
-    host's scheduling."""
+    host's scheduling. ``stalls`` adds stalls at given times: ``((t_start, length), ...)``.
+    ``hold_s`` is the controllers' barrier horizon (:attr:`SampledFollower.hold_s`)."""
     t_end = mission.horizon_s if t_end is None else float(t_end)
     rate = mission.rate_hz if rate_hz is None else float(rate_hz)
     dt = 1.0 / rate
@@ -72,6 +75,9 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     ctl = follower_controllers(mission, d, dt, safety,
                                lead_s=actuation_delay_s if lead_s is None else lead_s)
     partners = field_partners(mission, d)
+    for c in ctl:
+        c.hold_s = hold_s
+    planned = {int(round(t0 / dt)): int(round(length / dt)) for t0, length in stalls}
     adj = d.topology.adjacency
     groups = [g.id for g in mission.groups]
     leader_of = [groups.index(a.group) for a in fol]
@@ -111,6 +117,7 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         vs = [a.vehicle.model.C @ a.vehicle.model.A @ x[i] for i, a in enumerate(fol)]
         if stall_left == 0 and k > 0 and rng.random() < stall_rate_hz * dt:
             stall_left = int(round(stall_s / dt))
+        stall_left = max(stall_left, planned.get(k, 0))
         stalled = stall_left > 0
         stall_left -= stalled
         # a stalled computer runs no tick: the commands and the published states stay

@@ -98,6 +98,8 @@ class _Track:
     __slots__ = (
         "latest",
         "received_s",
+        "previous",
+        "previous_received_s",
         "received",
         "malformed",
         "lost",
@@ -109,6 +111,8 @@ class _Track:
     def __init__(self) -> None:
         self.latest: StateMsg | None = None
         self.received_s = 0.0
+        self.previous: StateMsg | None = None
+        self.previous_received_s = 0.0
         self.received = 0
         self.malformed = 0
         self.lost = 0
@@ -215,16 +219,22 @@ class NeighbourTable:
                 track.lost += step - 1
             else:
                 track.restarts += 1
+        track.previous, track.previous_received_s = track.latest, track.received_s
         track.latest = msg
         track.received_s = received_s
 
-    def snapshot(self, now: float | None = None) -> dict[str, Neighbour]:
+    def snapshot(self, now: float | None = None,
+                 before_stamp_s: float | None = None) -> dict[str, Neighbour]:
         """The neighbours whose latest valid state is fresh.
 
         Parameters
         ----------
         now : float, optional
             Current time on the table's clock, in s; the clock is read when omitted.
+        before_stamp_s : float, optional
+            Take, per neighbour, the latest state stamped before this mission time (the
+            latest or the one before it), so that every tick of a lockstep run sees its
+            neighbours' previous tick whichever of them ticked first.
 
         Returns
         -------
@@ -237,11 +247,16 @@ class NeighbourTable:
             self._drain()
             out = {}
             for agent, track in self._tracks.items():
-                if track.latest is None:
+                msg, received_s = track.latest, track.received_s
+                if msg is not None and before_stamp_s is not None and msg.stamp_s >= before_stamp_s:
+                    msg, received_s = track.previous, track.previous_received_s
+                    if msg is not None and msg.stamp_s >= before_stamp_s:
+                        msg = None
+                if msg is None:
                     continue
-                age_s = now - track.received_s
+                age_s = now - received_s
                 if age_s <= self.max_age_s:
-                    out[agent] = Neighbour(agent, track.latest, track.received_s, age_s)
+                    out[agent] = Neighbour(agent, msg, received_s, age_s)
             return out
 
     def ages(self, now: float | None = None) -> dict[str, float]:

@@ -138,6 +138,9 @@ class SampledFollower:
         self.lead_s = float(lead_s)
         """Expected time from a tick to its command acting on the vehicle (compute, link and
         autopilot latency); the law is evaluated for the interval the command will act in."""
+        self.hold_s: float | None = None
+        """How long the coming command may be held (default: the period). A host that
+        stalls holds it longer; the barrier is then felt over that longer horizon."""
         self.u_old = np.zeros(gains.model.m)
         self.g, self.d, self.formation = gains, d, formation
         self.w0, self.period, self.bound, self.safety = float(pinning), float(period_s), bound, safety
@@ -231,8 +234,8 @@ class SampledFollower:
         if self.safety is not None and others:
             oy = np.array([p.position_at(t) for p in others])
             ov = np.array([np.zeros_like(y) if p.vel is None else p.vel for p in others])
-            F = predicted_forces(y, np.asarray(v, float), oy, ov, self.safety, tau,
-                                 self.period + tau)
+            hold = self.period if self.hold_s is None else max(self.hold_s, self.period)
+            F = predicted_forces(y, np.asarray(v, float), oy, ov, self.safety, tau, hold + tau)
         u_law = control(self.g.K1, self.g.K2, self._K3Ct, xhat_m, eta_m + h, r,
                         F if self.safety is not None else None)
         u, clipped = self.bound.apply(u_law)

@@ -58,6 +58,11 @@ __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_
 
 SAMPLE_STALE_S = 0.5
 """Vehicle telemetry older than this makes the agent degraded."""
+FREE_RUNNING_HOLD_S = 0.2
+"""On the wall clock a command may be held this long (a stalled host): the barrier is
+predicted over it. The offline twin with a 160 ms stall at the worst moment of the default
+mission leaves the band with one period's horizon and holds with 0.2 s
+(``tests/core/test_sampled.py``); the nominal tracking error is unchanged."""
 PRESTART_SILENCE_S = 10.0
 """On the vehicle's clock, no telemetry this long before the start is an error."""
 CLOCK_SPREAD_S = 2.0
@@ -97,6 +102,10 @@ class AgentOptions:
     barrier_lead_s: float = 3.0
     lead_s: float | None = None
     """Actuation latency the law compensates (default: measured, :meth:`AgentProcess._lead`)."""
+    barrier_hold_s: float | None = None
+    """Horizon over which the barrier is predicted, i.e. how long a command may be held
+    (default: on the vehicle's clock one period, which is exact; on the wall clock
+    :data:`FREE_RUNNING_HOLD_S` or the longest recent tick period, whichever is longer)."""
     phase_s: float | None = None
     """Offset of this agent's ticks within a period (default: spread by instance)."""
     priority: bool = True
@@ -283,6 +292,15 @@ class AgentProcess:
         send = float(np.median(self._send_delays)) if self._send_delays else 0.0
         link = self.vehicle.link_delay_s or 0.0
         return float(np.clip(send + link, 0.0, self.period / 2))
+
+    def _barrier_hold(self) -> float:
+        if self.opt.barrier_hold_s is not None:
+            return self.opt.barrier_hold_s
+        if self.vehicle_clock:
+            return self.period
+        recent = self.stats.periods_ms[-500:]
+        longest = max(recent) * 1e-3 if recent else 0.0
+        return min(max(FREE_RUNNING_HOLD_S, longest), SAMPLE_STALE_S)
 
     async def _fly(self, session, logf) -> None:
         m, a, v = self.mission, self.spec, self.vehicle
@@ -471,8 +489,10 @@ class AgentProcess:
         x = Ad @ x + Bd @ u
         return model.C @ x, model.output_rate(x, u), tau, x
 
-    def _peers(self, now_mono: float):
-        snap = self._table.snapshot(now_mono) if self._table is not None else {}
+    def _peers(self, now_mono: float, t: float):
+        # on the vehicle's clock: the neighbours' previous tick, as in the offline twin
+        before = t - self.period / 2 if self.vehicle_clock else None
+        snap = self._table.snapshot(now_mono, before) if self._table is not None else {}
         out = {}
         for name, n in snap.items():
             msg = n.msg
@@ -598,7 +618,7 @@ class AgentProcess:
             return {"k": k, "t": t, "degraded": True}
         stamp = at if self.vehicle_clock else None
         y, vel, age, x_meas = self._measured(at)
-        peers = self._peers(time.monotonic())
+        peers = self._peers(time.monotonic(), t)
         if a.is_leader:
             res = self.controller.tick(t, y, None if self.controller.xhat is not None else
                                        _state_from_output(self.profile.model, y, vel))
@@ -613,6 +633,7 @@ class AgentProcess:
         for n in list(peers):
             self.stats.neighbour_ages_ms.append((t - peers[n].stamp_s) * 1e3)
         self.controller.lead_s = lead = self._lead()
+        self.controller.hold_s = self._barrier_hold()
         res = self.controller.tick(t, y, vel, comm, leader if self.pinned else None, others)
         if res.clipped:
             self.stats.clipped += 1

@@ -153,6 +153,7 @@ def initial_states(mission, run) -> list | None:
 
 def cmd_demo(args) -> int:
     from gfmav.cli import default_out
+    from gfmav.runtime.agent import FREE_RUNNING_HOLD_S
     from gfmav.runtime.supervisor import run_mission, wait_for_ports
     from gfmav.sampled_sim import simulate_sampled
 
@@ -189,8 +190,10 @@ def cmd_demo(args) -> int:
                 clock=clock))
         agent_log.close()
         result.loop["wall_time_s"] = time.time() - t0
+        # the twin predicts the barrier over the horizon the agents used
         offline = simulate_sampled(m, d, safety=not args.no_safety, t_end=t_end,
-                                   initial_states=initial_states(m, result.run))
+                                   initial_states=initial_states(m, result.run),
+                                   hold_s=FREE_RUNNING_HOLD_S if args.realtime else None)
         summary = _finish(m, d, result, args, offline=offline)
     finally:
         stubs.terminate()

@@ -238,3 +238,18 @@ def test_sessions_in_client_mode_meet_through_a_router():
     ):
         _publish_when_matched(pub, _state())
         wait_until(lambda: "b" in table.snapshot(), what="b's state through the router")
+
+
+def test_a_snapshot_before_a_stamp_gives_the_previous_tick_when_the_latest_is_newer(mesh):
+    a, b = mesh(2)
+    with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
+        wait_until(lambda: pub.matched, what="matching subscriber")
+        pub.publish(_state(seq=1))          # stamp 0.1
+        wait_until(lambda: "b" in table.snapshot(), what="b's first state")
+        assert table.snapshot(before_stamp_s=0.15)["b"].msg.seq == 1
+        assert "b" not in table.snapshot(before_stamp_s=0.05)  # nothing that old
+        pub.publish(_state(seq=2))          # stamp 0.2: b ticked before us
+        wait_until(lambda: table.snapshot()["b"].msg.seq == 2, what="b's second state")
+        assert table.snapshot(before_stamp_s=0.15)["b"].msg.seq == 1
+        assert table.snapshot(before_stamp_s=0.25)["b"].msg.seq == 2
+        assert table.snapshot()["b"].msg.seq == 2

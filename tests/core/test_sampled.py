@@ -68,3 +68,17 @@ def test_host_stalls_cost_tracking_not_safety(mission, paper_design, sampled):
     a = simulate_sampled(mission, paper_design, t_end=2.0)
     b = simulate_sampled(mission, paper_design, t_end=2.0, stall_rate_hz=5.0, stall_s=0.0)
     np.testing.assert_array_equal(a.y, b.y)
+
+
+def test_a_barrier_horizon_as_long_as_a_stall_keeps_the_band(mission, paper_design):
+    """A 160 ms stall of every controller at 2.2 s, when group 1 spreads towards D_CM,max:
+    with one period's horizon the pair crosses 55 m (and, outside the band, feels no force);
+    predicting the barrier over 0.2 s keeps it inside. Without stalls that horizon leaves the
+    tracking error as it is."""
+    stall = ((2.2, 0.16),)
+    short = metrics(simulate_sampled(mission, paper_design, t_end=8.0, stalls=stall))
+    assert short["groups"]["1"]["max_distance"] > 55.0 and short["safety_violations"] >= 1
+    long = metrics(simulate_sampled(mission, paper_design, t_end=8.0, stalls=stall, hold_s=0.2))
+    assert long["groups"]["1"]["max_distance"] < 55.0 and long["safety_violations"] == 0
+    nominal = metrics(simulate_sampled(mission, paper_design, hold_s=0.2))
+    assert nominal["final_tracking_error_max"] < 0.06 and nominal["safety_violations"] == 0
