@@ -232,9 +232,9 @@ class NeighbourTable:
         now : float, optional
             Current time on the table's clock, in s; the clock is read when omitted.
         before_stamp_s : float, optional
-            Take, per neighbour, the latest state stamped before this mission time (the
-            latest or the one before it), so that every tick of a lockstep run sees its
-            neighbours' previous tick whichever of them ticked first.
+            Take, per neighbour, the latest state stamped before this mission time when it
+            is the latest or the one before it (else the latest), so that every tick of a
+            lockstep run sees its neighbours' previous tick whichever of them ticked first.
 
         Returns
         -------
@@ -248,12 +248,12 @@ class NeighbourTable:
             out = {}
             for agent, track in self._tracks.items():
                 msg, received_s = track.latest, track.received_s
-                if msg is not None and before_stamp_s is not None and msg.stamp_s >= before_stamp_s:
-                    msg, received_s = track.previous, track.previous_received_s
-                    if msg is not None and msg.stamp_s >= before_stamp_s:
-                        msg = None
                 if msg is None:
                     continue
+                prev = track.previous
+                if before_stamp_s is not None and msg.stamp_s >= before_stamp_s \
+                        and prev is not None and prev.stamp_s < before_stamp_s:
+                    msg, received_s = prev, track.previous_received_s
                 age_s = now - received_s
                 if age_s <= self.max_age_s:
                     out[agent] = Neighbour(agent, msg, received_s, age_s)

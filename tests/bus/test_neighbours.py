@@ -247,7 +247,7 @@ def test_a_snapshot_before_a_stamp_gives_the_previous_tick_when_the_latest_is_ne
         pub.publish(_state(seq=1))          # stamp 0.1
         wait_until(lambda: "b" in table.snapshot(), what="b's first state")
         assert table.snapshot(before_stamp_s=0.15)["b"].msg.seq == 1
-        assert "b" not in table.snapshot(before_stamp_s=0.05)  # nothing that old
+        assert table.snapshot(before_stamp_s=0.05)["b"].msg.seq == 1  # nothing older: the latest
         pub.publish(_state(seq=2))          # stamp 0.2: b ticked before us
         wait_until(lambda: table.snapshot()["b"].msg.seq == 2, what="b's second state")
         assert table.snapshot(before_stamp_s=0.15)["b"].msg.seq == 1

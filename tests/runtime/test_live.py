@@ -114,7 +114,10 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
           f"{np.nanmax(so[run.t >= t_end - 3]):.4f}, tracking {te_live:.4f} (twin {te_twin:.4f})")
     assert eta_dev < (0.005 if lockstep else 0.06) * eta_scale, (eta_dev, eta_scale)
     assert np.nanmax(so[run.t >= t_end - 3]) < (0.01 if lockstep else 0.1) * np.nanmax(so[run.t <= 2.0])
-    assert abs(te_live - te_twin) < (0.01 if lockstep else 0.5), (te_live, te_twin)
+    if lockstep:
+        assert abs(te_live - te_twin) < 0.01, (te_live, te_twin)
+    else:  # the host's stalls add error (README: 0.2-3 m at the end of the mission here)
+        assert -0.5 < te_live - te_twin < 1.0, (te_live, te_twin)
 
 
 @pytest.mark.parametrize("live", ["vehicle"], indirect=True)
