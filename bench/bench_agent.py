@@ -73,7 +73,7 @@ from gfmav.core.design import design
 from gfmav.mavlink.codec import Codec, mavlink2
 from gfmav.mavlink.geo import GeoPoint
 from gfmav.mission import load_mission
-from gfmav.runtime.agent import AgentOptions, AgentProcess
+from gfmav.runtime.agent import FREE_RUNNING_HOLD_S, AgentOptions, AgentProcess
 from gfmav.runtime.autopilot import strategy_for
 from gfmav.runtime.supervisor import free_port, free_udp_base, loop_summary, run_mission
 from gfmav.runtime.vehicle import VehicleClient
@@ -936,7 +936,8 @@ def bench_fidelity(t_end: float, out: Path, timeout_s: float) -> None:
             print(f"  {label:22} failed: {live.error or live.codes}")
             continue
         run = merge_logs(mission, d, out / clock / "agents", t_end, True)
-        twin = simulate_sampled(mission, d, t_end=t_end, initial_states=initial_states(mission, run))
+        twin = simulate_sampled(mission, d, t_end=t_end, initial_states=initial_states(mission, run),
+                                hold_s=None if clock == "vehicle" else FREE_RUNNING_HOLD_S)
         te = metrics(run)["final_tracking_error_max"]
         te_twin = metrics(twin)["final_tracking_error_max"]
         eta = float(np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2)))
