@@ -22,6 +22,18 @@ def _mission_and_design(path):
     return _load(path)
 
 
+def _positive(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (v > 0 and np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text!r}")
+    return v
+
+
 def cmd_stub(args) -> int:
     from gfmav.mission import load_mission
     from gfmav.runtime.priority import raise_priority
@@ -43,7 +55,8 @@ def cmd_agent(args) -> int:
         mavlink_url=args.mavlink, system_id=args.sysid, zenoh_connect=tuple(args.zenoh_connect),
         zenoh_listen=tuple(args.zenoh_listen), zenoh_config=args.zenoh_config,
         safety=not args.no_safety, on_exit=args.on_exit,
-        log_path=Path(args.log) if args.log else None, t_end=args.t_end, clock=args.clock)
+        log_path=Path(args.log) if args.log else None, t_end=args.t_end, clock=args.clock,
+        barrier_hold_s=args.barrier_hold)
     agent = AgentProcess(m, args.id, opt, log=lambda s: print(s, flush=True), d=d)
     return asyncio.run(agent.run())
 
@@ -246,6 +259,10 @@ def add_subcommands(sub) -> None:
                    help="tick on this computer's clock (default; real vehicles) or on the "
                         "vehicle's time stamps (simulated vehicles sharing one clock, "
                         "gfmav stub --lockstep)")
+    s.add_argument("--barrier-hold", type=_positive, default=None, metavar="S",
+                   help="horizon over which the barrier is predicted, i.e. the longest a "
+                        "command may be held (default: one period on the vehicle's clock; 0.2 s "
+                        "or the longest recent tick period on the wall clock)")
     s.set_defaults(func=cmd_agent)
 
     for name, func, helptext in (
