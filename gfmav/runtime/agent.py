@@ -539,6 +539,9 @@ class AgentProcess:
                         rec = self._tick(tm, wall, k, wall)
                         if logf is not None:
                             logf.write(json.dumps(rec) + "\n")
+                        if tm > self.t_end:
+                            self.log("the mission ended while the vehicle was silent")
+                            break
                     continue
             else:
                 await self._sleep_until(self.epoch + t)
