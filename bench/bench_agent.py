@@ -75,7 +75,7 @@ from gfmav.mavlink.geo import GeoPoint
 from gfmav.mission import load_mission
 from gfmav.runtime.agent import FREE_RUNNING_HOLD_S, AgentOptions, AgentProcess
 from gfmav.runtime.autopilot import strategy_for
-from gfmav.runtime.supervisor import free_port, free_udp_base, loop_summary, run_mission
+from gfmav.runtime.supervisor import free_port, free_udp_base, loop_summary, read_tick_log, run_mission
 from gfmav.runtime.vehicle import VehicleClient
 from gfmav.sampled_sim import follower_controllers, simulate_sampled
 
@@ -638,19 +638,6 @@ class _Live:
         return [s for _, s in self.lines if " error: " in s]
 
 
-def _read_rows(path: Path) -> list[dict]:
-    rows = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if "summary" not in r:
-                rows.append(r)
-    return rows
-
-
 async def _run_live(mission, d, out: Path, t_end: float, in_process: bool, stub: _Stub,
                     timeout_s: float, tap: bool, live: _Live, clock: str = "wall") -> None:
     listen = f"tcp/127.0.0.1:{free_port()}"
@@ -702,7 +689,7 @@ def live_run(mission, d, out: Path, t_end: float, in_process: bool, timeout_s: f
             stub.close()
     (out / "run.log").write_text("".join(f"{t:.3f} {s}\n" for t, s in live.lines))
     for a in mission.agents:
-        live.rows[a.id] = _read_rows(out / "agents" / f"{a.id}.jsonl")
+        live.rows[a.id] = read_tick_log(out / "agents" / f"{a.id}.jsonl")[0]
     live.epoch = _epoch(live)
     if live.epoch is not None:
         live.cpu = sampler.window(live.epoch, live.epoch + t_end)

@@ -276,8 +276,8 @@ class StubServer:
 
     def _blocking(self, now_ns: int) -> list[VehicleEndpoint]:
         """Endpoints whose vehicle may not run past ``now_ns`` yet (lockstep)."""
-        return [ep for ep in self.endpoints
-                if ep.vehicle.gate_t() != math.inf and round(ep.vehicle.gate_t() * 1e9) <= now_ns]
+        return [ep for ep in self.endpoints if (g := ep.vehicle.gate_t()) != math.inf
+                and round(g * 1e9) <= now_ns]
 
     async def _wait_gates(self, now_ns: int) -> None:
         """Lockstep: wait until every vehicle may run past ``now_ns``; a controller silent for

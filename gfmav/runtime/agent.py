@@ -446,8 +446,7 @@ class AgentProcess:
         if self._last_setpoint_wall is not None and self.started:
             self.stats.setpoint_gaps_ms.append((now - self._last_setpoint_wall) * 1e3)
         self._last_setpoint_wall = now
-        self._cmd_hist.append((now if stamp is None and not self.vehicle_clock else
-                               stamp if stamp is not None else self._now(),
+        self._cmd_hist.append((self._now() if stamp is None else stamp,
                                np.asarray(u, float).copy()))
         ms = 0 if stamp is None else int(round(stamp * 1e3)) & 0xFFFFFFFF
         v.send(self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m, ms))

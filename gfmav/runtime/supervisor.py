@@ -29,7 +29,7 @@ from gfmav.mission import Mission
 from gfmav.run import RunData
 
 __all__ = ["free_port", "free_udp_base", "RunResult", "run_mission", "merge_logs", "loop_summary",
-           "DEFAULT_ZENOH_LISTEN"]
+           "read_tick_log", "DEFAULT_ZENOH_LISTEN"]
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -174,7 +174,9 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
     return dict(zip(agents, codes, strict=True))
 
 
-def _read_log(path: Path) -> tuple[list[dict], dict | None]:
+def read_tick_log(path: Path) -> tuple[list[dict], dict | None]:
+    """An agent's tick log (JSON lines): its rows and its final summary (None while it runs);
+    a line cut by a killed process is skipped."""
     rows, summary = [], None
     if not path.is_file():
         return rows, summary
@@ -204,7 +206,7 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
                                 nan(K, M, nmax), nan(K, M, mmax), nan(K, M, p))
     falt, x0, lalt = nan(K, M), nan(K, N, n0), nan(K, N)
     for i, a in enumerate(fol):
-        rows = [r for r in _read_log(logs / f"{a.id}.jsonl")[0] if "y" in r]
+        rows = [r for r in read_tick_log(logs / f"{a.id}.jsonl")[0] if "y" in r]
         if not rows:
             continue
         # each agent ticks at its own phase and with jitter: put its samples on the grid by
@@ -221,7 +223,7 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
             arr[:, i, :] = _on_grid(t, tr, vals, 3.0 / mission.rate_hz)
         falt[:, i] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 3.0 / mission.rate_hz)[:, 0]
     for g, a in enumerate(lead):
-        rows = [r for r in _read_log(logs / f"{a.id}.jsonl")[0] if "x0" in r]
+        rows = [r for r in read_tick_log(logs / f"{a.id}.jsonl")[0] if "x0" in r]
         if not rows:
             continue
         tr = np.array([r["t"] for r in rows])
@@ -272,7 +274,7 @@ def loop_summary(logs: Path) -> dict:
     ``neighbour_age_p99_ms`` (worst agent), plus per-agent figures."""
     per = {}
     for path in sorted(logs.glob("*.jsonl")):
-        _, s = _read_log(path)
+        _, s = read_tick_log(path)
         if s is not None:
             per[path.stem] = s["summary"]
 

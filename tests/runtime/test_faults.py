@@ -6,14 +6,13 @@ stop the others' clock for more than the stub's gate timeout)."""
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import signal
 from pathlib import Path
 
 import pytest
 
-from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
+from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, run_mission
 
 pytestmark = [pytest.mark.timeout(240)]
 
@@ -23,16 +22,7 @@ KILL_AT = 6.0
 
 
 def _ticks(path: Path) -> list[dict]:
-    out = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if "k" in r:
-                out.append(r)
-    return out
+    return [r for r in read_tick_log(path)[0] if "k" in r]
 
 
 def _pid_of(agent_id: str, log: Path) -> int | None:
@@ -96,6 +86,7 @@ def faulty(request, mission, paper_design, tmp_path_factory):
     lines: list[str] = []
     with StubThread(server):
         result = asyncio.run(main())
+    result.clock = clock
     result.releases = {v.name: v.counters.lockstep_releases for v in server.vehicles}
     return result, lines, events, logs
 
@@ -130,7 +121,7 @@ def test_a_dead_neighbour_does_not_stop_the_others(faulty):
     assert late and all("6" in r["missing"] for r in late)
     # in lockstep the stub stopped waiting for the dead agent's (and the silent vehicle's)
     # setpoints; nobody else's
-    if result.releases and any(result.releases.values()):
+    if result.clock == "vehicle":
         assert result.releases["6"] >= 1 and result.releases["7"] >= 1
         assert all(n <= 2 for name, n in result.releases.items() if name not in ("6", "7")), \
             result.releases
