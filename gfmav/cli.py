@@ -184,7 +184,8 @@ _EXTRA: list = []
 def _register_extras():
     import importlib
 
-    for module in ("sim_stub.cli", "gfmav.runtime.cli", "gfmav.monitor", "gfmav.report"):
+    for module in ("sim_stub.cli", "gfmav.runtime.cli", "gfmav.monitor", "gfmav.report",
+                   "gfmav.identify", "gfmav.sitl"):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:
