@@ -34,18 +34,34 @@ def safety_events(run: RunData) -> list[dict]:
     return out
 
 
+def _finite(a: np.ndarray) -> np.ndarray:
+    """The finite entries (a live run has gaps where a vehicle was silent)."""
+    a = np.asarray(a, dtype=float)
+    return a[np.isfinite(a)]
+
+
 def _nanmax(a: np.ndarray) -> float | None:
-    """Maximum over the finite entries (a live run has gaps where a vehicle was silent)."""
-    a = a[np.isfinite(a)]
+    a = _finite(a)
     return float(a.max()) if a.size else None
+
+
+def _nanmin(a: np.ndarray) -> float | None:
+    a = _finite(a)
+    return float(a.min()) if a.size else None
 
 
 def metrics(run: RunData) -> dict:
     """``final_tracking_error_max``, ``leader_observer_error_final_max``,
     ``state_observer_error_final_max``, per-group ``min_distance``/``max_distance`` (same-group
     pairs, whole run), ``safety_violations`` (pair excursions out of the safe band) and
-    ``wall_time_s``."""
+    ``wall_time_s``.
+
+    Every figure is a finite number or None, never NaN; each None has its reason under
+    ``missing`` (no finite sample: the agents were degraded or silent), and ``incomplete``
+    counts the samples of the final window that had gaps.
+    """
     last = run.t >= run.t[-1] - FINAL_WINDOW_S
+    missing: dict[str, str] = {}
     groups = {}
     for g in run.groups():
         gp = run.group_pairs(g)
@@ -53,12 +69,26 @@ def metrics(run: RunData) -> dict:
             groups[g] = {"min_distance": None, "max_distance": None}
             continue
         D = np.linalg.norm(run.y[:, gp[:, 0]] - run.y[:, gp[:, 1]], axis=2)
-        groups[g] = {"min_distance": float(np.nanmin(D)), "max_distance": float(np.nanmax(D))}
-    return {
-        "final_tracking_error_max": _nanmax(run.tracking_error()[last]),
-        "leader_observer_error_final_max": _nanmax(run.leader_observer_error()[last]),
-        "state_observer_error_final_max": _nanmax(run.state_observer_error()[last]),
+        groups[g] = {"min_distance": _nanmin(D), "max_distance": _nanmax(D)}
+        if groups[g]["min_distance"] is None:
+            missing[f"groups.{g}"] = "no sample with every follower of the group measured"
+    out = {}
+    for key, series in (("final_tracking_error_max", run.tracking_error()),
+                        ("leader_observer_error_final_max", run.leader_observer_error()),
+                        ("state_observer_error_final_max", run.state_observer_error())):
+        window = np.asarray(series, dtype=float)[last]
+        out[key] = _nanmax(window)
+        if out[key] is None:
+            missing[key] = (f"no finite sample in the final {FINAL_WINDOW_S:g} s "
+                            f"(the agents were degraded or silent)")
+        gaps = int(np.count_nonzero(~np.isfinite(window)))
+        if gaps and out[key] is not None:
+            out.setdefault("incomplete", {})[key] = f"{gaps} of {window.size} final samples missing"
+    out.update({
         "groups": groups,
         "safety_violations": len(safety_events(run)),
         "wall_time_s": float(run.wall_time_s),
-    }
+    })
+    if missing:
+        out["missing"] = missing
+    return out

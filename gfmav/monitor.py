@@ -35,7 +35,7 @@ Snapshot (``--json``)
                      "age_s", "mode", "armed", "degraded", "heartbeat_age_s",
                      "neighbour_age_max_s", "loop_rate_hz", "tracking_error_m",
                      "leader_observer_error", "state_observer_error",
-                     "nearest_distance_m", "safety_events", "alt_m", "y"}},
+                     "nearest_distance_m", "safety_events", "alt_m", "warning", "y"}},
      "groups": {g: {"followers": int, "live_followers": int, "min_distance": float|null,
                     "max_distance": float|null, "lambda2": float|null}},
      "malformed": int}
@@ -298,7 +298,7 @@ def _position(e: AgentEntry) -> tuple[float, ...] | None:
 
 _TELEMETRY_FIELDS = ("mode", "armed", "degraded", "heartbeat_age_s", "loop_rate_hz",
                      "tracking_error_m", "leader_observer_error", "state_observer_error",
-                     "nearest_distance_m", "safety_events", "alt_m")
+                     "nearest_distance_m", "safety_events", "alt_m", "warning")
 
 
 def snapshot(entries: Mapping[str, AgentEntry], info: MissionInfo, now: float,
@@ -451,7 +451,8 @@ def render(snap: Mapping, note: str | None = None):
             # Text, not str: role, group and mode are free text from the network, which a
             # str cell would parse as rich markup.
             Text(aid), Text(r["role"] or "?"), Text(r["group"] or "?"), st,
-            Text(r["mode"] or "—"),
+            Text(r["mode"] or "—") if not r.get("warning") else
+            Text(f"{r['mode'] or '—'}: {r['warning']}", "bold red"),
             "—" if r["armed"] is None else ("yes" if r["armed"] else "no"),
             Text("—") if r["degraded"] is None else
             (Text("YES", "yellow") if r["degraded"] else Text("no")),
@@ -513,7 +514,8 @@ NET_SCHEMAS: dict[str, dict] = {
         "neighbour_ages_s": {"type": "object", "additionalProperties": _NUM},
         "loop_rate_hz": _NUM, "tracking_error_m": _OPT, "leader_observer_error": _OPT,
         "state_observer_error": _OPT, "nearest_distance_m": _OPT,
-        "safety_events": {"type": "integer"}, "alt_m": _NUM, "y": _VEC}),
+        "safety_events": {"type": "integer"}, "alt_m": _NUM, "y": _VEC,
+        "warning": {"type": ["string", "null"]}}),
     "gfmav.NetState": _schema("gfmav.NetState", "One StateMsg as received.", {
         "agent": _STR, "seq": {"type": "integer"}, "stamp_s": _NUM, "wall_s": _NUM,
         "y": _VEC, "yhat": _VEC, "degraded": _BOOL, "leader": _BOOL,

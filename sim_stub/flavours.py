@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import TYPE_CHECKING
 
+from gfmav.mavlink.codec import PositionTarget, copter_guided_target, rover_guided_target
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.modes import (
     ARDUCOPTER,
@@ -39,6 +40,10 @@ __all__ = [
     "ArduCopterFlavour", "ArduRoverFlavour", "flavour_for", "PX4_PORTS", "ARDUPILOT_PORTS",
     "FORCE_MAGIC",
 ]
+
+PILOT_SPEED_UP_M_S = 2.5
+"""ArduCopter's default PILOT_SPEED_UP (250 cm/s), the descent rate of LOITER with the
+throttle at minimum when PILOT_SPEED_DN is 0 (its default)."""
 
 FORCE_MAGIC = 21196
 """``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that skips the checks (PX4 and ArduPilot)."""
@@ -210,6 +215,19 @@ class Flavour:
     def accepts_setpoints(self, v: StubVehicle) -> bool:
         """Whether a setpoint received now is kept (PX4 keeps them in any mode)."""
         return True
+
+    def position_target(self, pt: PositionTarget) -> tuple[PositionTarget | None, str | None, bool]:
+        """What the autopilot's parser keeps of a SET_POSITION_TARGET_LOCAL_NED.
+
+        Returns ``(target, refusal, hold)``: the fields the autopilot uses, or None with the
+        reason; ``hold`` when the autopilot then stops and holds where it is (rather than
+        dropping the message and keeping the previous target). PX4 reads each axis on its
+        own (``src/modules/mavlink/mavlink_receiver.cpp``: an ignored field becomes NaN in
+        ``trajectory_setpoint``, so position z with velocity x/y is a valid mix).
+        """
+        if pt.force:
+            return None, "force not supported", False
+        return pt, None, False
 
     def check_setpoint_loss(self, v: StubVehicle) -> None:
         """Called every physics step: react to a setpoint stream that stopped."""
@@ -416,14 +434,22 @@ class _ArduPilotFlavour(Flavour):
 
 
 class ArduCopterFlavour(_ArduPilotFlavour):
-    """ArduCopter: boots in STABILIZE; GUIDED, LOITER, LAND, BRAKE simulated (STABILIZE
-    holds, as a copter with centred sticks and no pilot would be kept by the stub).
+    """ArduCopter: boots in STABILIZE; GUIDED, LOITER, LAND, BRAKE and STABILIZE simulated.
 
+    - No RC input reaches the stub, so the throttle stick reads its minimum, as on ArduPilot
+      SITL without a joystick: LOITER and STABILIZE descend (LOITER at PILOT_SPEED_DN, which
+      defaults to PILOT_SPEED_UP, 2.5 m/s: ``ArduCopter/mode_loiter.cpp``,
+      ``get_pilot_desired_climb_rate``), land and disarm. BRAKE stops and holds position and
+      altitude whatever the sticks say (``ArduCopter/mode_brake.cpp``); so does GUIDED with a
+      position target, which never times out.
     - Arming is refused in LAND and BRAKE; armed and not taken off within DISARM_DELAY
       (10 s), or landed, the copter disarms itself.
     - NAV_TAKEOFF only in GUIDED and armed: ``param7`` is the altitude above home (m); the
       copter climbs and stays in GUIDED holding that point.
     - NAV_LAND enters LAND (LAND_SPEED, cm/s); after touchdown it disarms at once.
+    - SET_POSITION_TARGET_LOCAL_NED is read as ArduCopter reads it
+      (:func:`gfmav.mavlink.codec.copter_guided_target`): a combination it does not support
+      makes it hold where it is.
     """
 
     name = "ardupilot"
@@ -438,10 +464,16 @@ class ArduCopterFlavour(_ArduPilotFlavour):
         super().__init__(frame)
         self.modes = ARDUCOPTER
         self.behaviours = {
-            "STABILIZE": Behaviour.HOLD, "LOITER": Behaviour.HOLD, "BRAKE": Behaviour.HOLD,
+            "STABILIZE": Behaviour.LAND, "LOITER": Behaviour.LAND, "BRAKE": Behaviour.HOLD,
             "GUIDED": Behaviour.EXTERNAL, "LAND": Behaviour.LAND,
         }
         self.armable = frozenset({"STABILIZE", "LOITER", "GUIDED"})
+
+    def position_target(self, pt):
+        submode, target = copter_guided_target(pt)
+        if submode is None:
+            return None, "unsupported type_mask combination (GCS_MAVLink_Copter.cpp), holding", True
+        return target, None, False
 
     def takeoff(self, v, params):
         if not v.armed:
@@ -457,6 +489,8 @@ class ArduCopterFlavour(_ArduPilotFlavour):
         return None
 
     def land_speed_m_s(self, v):
+        if v.mode != "LAND":
+            return PILOT_SPEED_UP_M_S  # throttle at minimum, no pilot
         return v.param("LAND_SPEED") / 100.0
 
     def auto_disarm_delay_s(self, v):
@@ -487,6 +521,12 @@ class ArduRoverFlavour(_ArduPilotFlavour):
             "GUIDED": Behaviour.EXTERNAL,
         }
         self.armable = frozenset(self.behaviours)
+
+    def position_target(self, pt):
+        submode, target = rover_guided_target(pt)
+        if submode is None:
+            return None, "acceleration must be ignored, or no full position/velocity group", False
+        return target, None, False
 
     def takeoff(self, v, params):
         return "Takeoff denied: a rover cannot take off"

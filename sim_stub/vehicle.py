@@ -99,6 +99,8 @@ class Counters:
     """Non-finite values, unsupported frame or type mask."""
     setpoints_ignored: int = 0
     """Well-formed setpoints the flavour does not take in the current mode."""
+    setpoints_held: int = 0
+    """Setpoints the autopilot answers by holding where it is (an unsupported type_mask)."""
     commands: int = 0
     commands_denied: int = 0
     commands_unsupported: int = 0
@@ -612,9 +614,13 @@ class StubVehicle:
         if msg.coordinate_frame != ml.MAV_FRAME_LOCAL_NED:
             return self._reject_setpoint(f"Setpoint refused: frame {msg.coordinate_frame} "
                                          f"(use LOCAL_NED)", "frame")
-        pt = position_target_fields(msg)
-        if pt.force:
-            return self._reject_setpoint("Setpoint refused: force not supported", "force")
+        pt, refusal, hold = self.flavour.position_target(position_target_fields(msg))
+        if pt is None:
+            if hold and self.flavour.accepts_setpoints(self):
+                self.counters.setpoints_held += 1
+                self.target = Setpoint(t=self.t, pos_ne=self.position_ne_m, vel_ne=np.zeros(2),
+                                       alt_m=self.alt_m)
+            return self._reject_setpoint(f"Setpoint type_mask {msg.type_mask}: {refusal}", "mask")
         if not all(math.isfinite(v) for v in pt.used_values()):
             return self._reject_setpoint("Setpoint refused: non-finite value", "nan")
         lim = self.profile.limits

@@ -35,7 +35,7 @@ AGENT_FIELDS = {
     "role", "group", "status", "mode", "armed", "degraded", "silent", "age_s",
     "heartbeat_age_s", "neighbour_age_max_s", "loop_rate_hz", "tracking_error_m",
     "leader_observer_error", "state_observer_error", "nearest_distance_m", "safety_events",
-    "alt_m", "y",
+    "alt_m", "warning", "y",
 }
 
 

@@ -260,3 +260,27 @@ def test_recorder_refuses_samples_after_close(run, tmp_path):
     rec.close()
     with pytest.raises(ValueError, match="closed"):
         _feed(rec, run, 1)
+
+
+def test_metrics_of_a_run_whose_final_window_is_empty_are_null_with_a_reason():
+    import json
+    import warnings
+
+    import numpy as np
+
+    from gfmav.core.design import design
+    from gfmav.metrics import metrics
+    from gfmav.mission import load_mission
+    from gfmav.sim import simulate
+
+    m = load_mission(None)
+    run = simulate(m, design(m.problem()), safety=True, t_end=6.0)
+    last = run.t >= run.t[-1] - 5.0
+    for name in ("y", "eta", "xhat"):
+        getattr(run, name)[last] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no All-NaN RuntimeWarning
+        s = metrics(run)
+    json.dumps(s, allow_nan=False)  # never NaN in JSON
+    assert s["final_tracking_error_max"] is None
+    assert "final_tracking_error_max" in s["missing"] and "degraded" in s["missing"]["final_tracking_error_max"]

@@ -301,10 +301,15 @@ class TelemetryMsg:
     """Altitude above the home point (``−down``), in m."""
     y: tuple[float, ...]
     """Position output ``y_i`` in the mission frame, in m."""
+    warning: str | None = None
+    """What is wrong with the vehicle right now, e.g. that it does not follow its setpoints
+    (free text, at most 64 characters); None when nothing is."""
 
     def __post_init__(self) -> None:
         _set(self, "agent", _agent(self.agent))
         _set(self, "seq", _int("seq", self.seq, _U32_MAX))
+        if self.warning is not None:
+            _set(self, "warning", _text("warning", self.warning))
         for name in ("stamp_s", "wall_s", "loop_rate_hz", "alt_m"):
             _set(self, name, _float(name, getattr(self, name)))
         for name in ("role", "group", "mode"):

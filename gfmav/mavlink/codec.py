@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 __all__ = [
     "mavlink2", "Codec", "Decoded", "PositionTargetMask", "AttitudeTargetMask",
     "PositionTarget", "position_target_fields", "position_target_type_mask",
+    "copter_guided_target", "rover_guided_target",
     "quaternion_from_euler", "euler_from_quaternion", "tilt_from_quaternion",
     "quaternion_from_tilt", "param_to_wire", "param_from_wire", "PARAM_TYPE_INT",
     "MAV_COMP_ID_AUTOPILOT1", "message_target",
@@ -230,6 +231,72 @@ def position_target_type_mask(*, pos_ne: bool = False, pos_d: bool = False,
         if not used:
             mask |= int(bits)
     return mask
+
+
+def _groups(pt: PositionTarget) -> tuple[bool, bool, bool]:
+    """Whether position, velocity and acceleration are each given in all three axes."""
+    return (pt.pos_ne is not None and pt.pos_d is not None,
+            pt.vel_ne is not None and pt.vel_d is not None,
+            pt.acc_ne is not None and pt.acc_d is not None)
+
+
+def copter_guided_target(pt: PositionTarget) -> tuple[str | None, PositionTarget]:
+    """What ArduCopter's GUIDED mode makes of a SET_POSITION_TARGET_LOCAL_NED.
+
+    ``ArduCopter/GCS_MAVLink_Copter.cpp`` (``handle_message_set_position_target_local_ned``)
+    treats position, velocity and acceleration each as one group of three axes, ignored as a
+    whole as soon as any one of its bits is set; it then accepts exactly four combinations
+    (position+velocity[+acceleration], velocity[+acceleration], acceleration, position) and
+    answers anything else, or a force setpoint, with ``mode_guided.init(true)``: the copter
+    stops and holds where it is. A velocity group with a NaN or a component above 1000 m/s
+    (``sane_vel_or_acc_vector``) is refused the same way.
+
+    Returns
+    -------
+    (submode, target)
+        ``submode`` is ``"posvelaccel"``, ``"velaccel"``, ``"accel"``, ``"pos"`` or None (held);
+        ``target`` keeps only the groups ArduCopter uses.
+    """
+    pos, vel, acc = _groups(pt)
+    if pt.force and acc:
+        return None, PositionTarget()
+    if vel and not all(math.isfinite(x) and abs(x) <= 1000.0 for x in (*pt.vel_ne, pt.vel_d)):
+        return None, PositionTarget()
+    keep = dict(yaw_rad=pt.yaw_rad, yaw_rate_rad_s=pt.yaw_rate_rad_s)
+    if pos:
+        keep.update(pos_ne=pt.pos_ne, pos_d=pt.pos_d)
+    if vel:
+        keep.update(vel_ne=pt.vel_ne, vel_d=pt.vel_d)
+    if acc and (vel or not pos):
+        keep.update(acc_ne=pt.acc_ne, acc_d=pt.acc_d)
+    if pos and vel:
+        return "posvelaccel", PositionTarget(**keep)
+    if vel:
+        return "velaccel", PositionTarget(**keep)
+    if acc and not pos:
+        return "accel", PositionTarget(**keep)
+    if pos and not acc:
+        return "pos", PositionTarget(**keep)
+    return None, PositionTarget()
+
+
+def rover_guided_target(pt: PositionTarget) -> tuple[str | None, PositionTarget]:
+    """What ArduRover's GUIDED mode makes of a SET_POSITION_TARGET_LOCAL_NED.
+
+    ``Rover/GCS_MAVLink_Rover.cpp``: the groups are read as in Copter; a message whose
+    acceleration is not ignored is dropped ("acceleration must be ignored"); a position is
+    driven to; otherwise a velocity (all three axes given, as in Copter) becomes a speed and
+    heading. Returns ``(submode, target)``
+    with ``submode`` ``"pos"``, ``"vel"`` or None (dropped: the previous target stays).
+    """
+    pos, vel, acc = _groups(pt)
+    if acc:
+        return None, PositionTarget()
+    if pos:
+        return "pos", PositionTarget(pos_ne=pt.pos_ne, pos_d=pt.pos_d, yaw_rad=pt.yaw_rad)
+    if vel:
+        return "vel", PositionTarget(vel_ne=pt.vel_ne, yaw_rad=pt.yaw_rad)
+    return None, PositionTarget()
 
 
 def quaternion_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:

@@ -215,8 +215,8 @@ PX4_ROVER = ModeTable(
 )
 ARDUCOPTER = ModeTable(
     autopilot="ardupilot", vehicle="multirotor", modes={m.name: int(m) for m in CopterMode},
-    external="GUIDED", hold="LOITER", land="LAND", takeoff=None, brake="BRAKE",
-    aliases={"HOLD": "LOITER", "POSCTL": "LOITER"},
+    external="GUIDED", hold="BRAKE", land="LAND", takeoff=None, brake="BRAKE",
+    aliases={"HOLD": "BRAKE", "POSCTL": "LOITER"},
 )
 ARDUROVER = ModeTable(
     autopilot="ardupilot", vehicle="rover", modes={m.name: int(m) for m in RoverMode},

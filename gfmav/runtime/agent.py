@@ -50,6 +50,7 @@ from gfmav.mavlink.geo import GeoPoint
 from gfmav.mission import Agent as AgentSpec
 from gfmav.mission import Mission
 from gfmav.runtime.autopilot import strategy_for
+from gfmav.runtime.follow import FollowMonitor
 from gfmav.runtime.priority import raise_priority
 from gfmav.runtime.vehicle import VehicleClient
 from gfmav.sampled_sim import bound_for
@@ -93,7 +94,8 @@ class AgentOptions:
     zenoh_config: str | None = None
     safety: bool = True
     on_exit: str = "hold"
-    """``hold`` or ``land``."""
+    """``hold`` (hover where it is), ``brake``, ``land`` or ``rtl``
+    (:meth:`gfmav.runtime.autopilot.Autopilot.release`)."""
     log_path: Path | None = None
     """JSON lines, one per tick."""
     t_end: float | None = None
@@ -193,6 +195,7 @@ class AgentProcess:
         """(time sent on the agent's clock, command): to propagate the latest vehicle sample
         to a tick."""
         self._plant = LinearPropagator(self.profile.model.A)
+        self.follow = FollowMonitor(self.profile.model)
         self.exit_code = 0
         self._build_controller()
 
@@ -451,6 +454,21 @@ class AgentProcess:
         ms = 0 if stamp is None else int(round(stamp * 1e3)) & 0xFFFFFFFF
         v.send(self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m, ms))
 
+    def _hold_kind(self) -> str:
+        return ("holding the last measured position (position target)"
+                if self.vehicle.sample is not None else "no position known: nothing to hold")
+
+    def _send_hold(self) -> None:
+        """While degraded: a position target at the last measured position, so that the
+        vehicle neither flies on a stale command nor waits out its setpoint timeout
+        (ArduCopter GUID_TIMEOUT, PX4 COM_OF_LOSS_T) and its failsafe."""
+        v = self.vehicle
+        s = v.sample
+        if s is None:
+            return
+        self._last_setpoint_wall = time.time()
+        v.send(self.strategy.position_setpoint(v, s.pos_ne, self.spec.altitude_m))
+
     @property
     def started(self) -> bool:
         return self.epoch is not None and self._now() > self.epoch
@@ -578,7 +596,8 @@ class AgentProcess:
             k += 1
         if logf is not None:
             logf.write(json.dumps({"summary": self.stats.summary(), "agent": a.id,
-                                   "safety_events": self.safety_events}) + "\n")
+                                   "safety_events": self.safety_events,
+                                   "follows": self.follow.following}) + "\n")
         self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
 
     def _check_link(self, wall: float, clock_behind_s: float = 0.0) -> None:
@@ -590,9 +609,10 @@ class AgentProcess:
             wall - (s.t_rx if self.vehicle_clock else s.t_wall) > SAMPLE_STALE_S
         lost = silent or clock_behind_s > CLOCK_SPREAD_S
         if lost and not self.degraded:
-            self.log(f"vehicle {v.sysid} lost (heartbeat age {v.heartbeat_age():.1f} s); degraded"
-                     if silent else f"vehicle {v.sysid}'s clock is {clock_behind_s:.1f} s behind "
-                     f"the mission (restarted?); degraded")
+            self.log(f"vehicle {v.sysid} lost ({_silence_cause(v, wall, self.vehicle_clock)}); "
+                     f"degraded, {self._hold_kind()}" if silent else
+                     f"vehicle {v.sysid}'s clock is {clock_behind_s:.1f} s behind the mission "
+                     f"(restarted?); degraded, {self._hold_kind()}")
         elif not lost and self.degraded:
             self.log(f"vehicle {v.sysid} back")
         self.degraded = lost
@@ -616,6 +636,7 @@ class AgentProcess:
         a = self.spec
         if self.degraded:
             self.stats.degraded_ticks += 1
+            self._send_hold()
             self._publish_state(None, wall, pre_start=False, t=t)
             return {"k": k, "t": t, "degraded": True}
         stamp = at if self.vehicle_clock else None
@@ -625,6 +646,7 @@ class AgentProcess:
             res = self.controller.tick(t, y, None if self.controller.xhat is not None else
                                        _state_from_output(self.profile.model, y, vel))
             self._emit(res, stamp, wall, t, y, vel)
+            self._check_follow(at, x_meas, vel, res.u)
             return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(),
                     "x0": self.controller.reference(t).tolist(), "u": res.u.tolist(),
                     "alt": self.vehicle.sample.alt_m, "sample_age_ms": age * 1e3}
@@ -640,6 +662,7 @@ class AgentProcess:
         if res.clipped:
             self.stats.clipped += 1
         self._emit(res, stamp, wall, t, y, vel)
+        self._check_follow(at, x_meas, vel, res.u)
         self._count_events(y, named, t)
         ctl = self.controller
         return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(), "xhat": ctl.xhat.tolist(),
@@ -662,6 +685,12 @@ class AgentProcess:
         self._send_delays.append(time.time() - wall)
         if not self.vehicle_clock:
             self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
+
+    def _check_follow(self, at: float, x_meas, vel, u) -> None:
+        line = self.follow.update(at, x_meas, vel, u)
+        if line is not None:
+            self.log(f"{'warning: ' if not self.follow.following else ''}vehicle "
+                     f"{self.vehicle.sysid} ({self.strategy.mode_name(self.vehicle)}): {line}")
 
     def _count_events(self, y, others: list[tuple[str, Peer]], t: float) -> None:
         """Count pairs entering the violated region; keep the nearest distance for telemetry."""
@@ -734,7 +763,8 @@ class AgentProcess:
                 state_observer_error=so, nearest_distance_m=near, safety_events=self.safety_events,
                 alt_m=0.0 if v.sample is None else float(v.sample.alt_m),
                 y=tuple(map(float, rec["y"])) if rec and "y" in rec else
-                (tuple(map(float, v.sample.pos_ne)) if v.sample is not None else (0.0, 0.0))))
+                (tuple(map(float, v.sample.pos_ne)) if v.sample is not None else (0.0, 0.0)),
+                warning=None if self.follow.following else "not following its setpoints"))
         except GfmavError as e:
             self.log(f"telemetry not published: {e}")
 
@@ -744,14 +774,26 @@ class AgentProcess:
         if v is None or v.heartbeat is None or not v.alive:
             return
         try:
-            await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit), 8.0)
-            self.log(f"released in {self.strategy.mode_name(v)}")
+            left = await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit), 8.0)
+            self.log(f"released in {left}")
         except (TimeoutError, GfmavError) as e:
             self.log(f"warning: could not switch to {self.opt.on_exit}: {e}")
 
 
 class _Stopped(GfmavError):
     """Raised inside the agent when Ctrl-C/SIGTERM asks it to stop."""
+
+
+def _silence_cause(v: VehicleClient, wall: float, vehicle_clock: bool) -> str:
+    """Why a vehicle counts as lost: no heartbeat, or heartbeats without fresh telemetry."""
+    hb = v.heartbeat_age(wall)
+    s = v.sample
+    if s is None:
+        return f"no position telemetry, heartbeat age {hb:.1f} s"
+    age = wall - (s.t_rx if vehicle_clock else s.t_wall)
+    if not v.alive:
+        return f"no heartbeat for {hb:.1f} s, telemetry {age:.1f} s old"
+    return f"telemetry {age:.1f} s old while heartbeats arrive (age {hb:.1f} s)"
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -21,8 +21,27 @@ __all__ = ["Autopilot", "Px4", "ArduCopter", "ArduRover", "strategy_for", "READY
 READY_TIMEOUT_S = 120.0
 """How long a vehicle may take to become armable (a real SITL needs 40-60 s after boot)."""
 
-_VEL_MASK = position_target_type_mask(vel_ne=True, pos_d=True, yaw=True)
-_ACC_MASK = position_target_type_mask(acc_ne=True, pos_d=True, yaw=True)
+# Every setpoint gives whole groups of three axes: ArduCopter ignores a group as soon as one
+# of its bits is set and holds position on a mix such as velocity x/y with position z
+# (ArduCopter/GCS_MAVLink_Copter.cpp; gfmav.mavlink.codec.copter_guided_target). PX4 reads
+# each axis on its own (src/modules/mavlink/mavlink_receiver.cpp) and takes them as well.
+# Yaw is held at 0 (north): the attitude profiles' tilt convention assumes it.
+_VEL_MASK = position_target_type_mask(vel_ne=True, vel_d=True, yaw=True)
+_ACC_MASK = position_target_type_mask(acc_ne=True, acc_d=True, yaw=True)
+_POS_MASK = position_target_type_mask(pos_ne=True, pos_d=True, yaw=True)
+
+ALT_GAIN_1_S = 1.0
+"""Altitude loop of velocity setpoints: climb rate = gain x altitude error."""
+ALT_MAX_CLIMB_M_S = 1.0
+"""Largest climb or sink rate the altitude loop asks for while the formation flies."""
+ALT_ACC_KP, ALT_ACC_KD, ALT_MAX_ACC_M_S2 = 1.0, 2.0, 2.0
+"""Altitude loop of acceleration setpoints (critically damped, 1 rad/s) and its bound."""
+
+
+def climb_for(alt_target_m: float, alt_m: float) -> float:
+    """Climb rate (m/s, up) of the altitude loop that holds ``alt_target_m``."""
+    return float(np.clip(ALT_GAIN_1_S * (alt_target_m - alt_m), -ALT_MAX_CLIMB_M_S,
+                         ALT_MAX_CLIMB_M_S))
 
 
 class Autopilot:
@@ -102,33 +121,63 @@ class Autopilot:
         if not self.in_mode(v, self.external):
             await self.set_mode(v, self.external)
 
-    async def release(self, v: VehicleClient, action: str) -> None:
-        """At the end: ``hold`` or ``land``."""
-        name = self.table.land if action == "land" and self.table.land else self.table.hold
+    async def release(self, v: VehicleClient, action: str) -> str:
+        """At the end: ``hold`` (hover where it is), ``brake``, ``land`` or ``rtl``; returns
+        what the vehicle was left doing."""
+        if action == "hold":
+            return await self.hold(v)
+        name = {"land": self.table.land, "brake": self.table.brake, "rtl": "RTL"}.get(action)
+        if name is None:
+            raise LinkError(f"vehicle {v.sysid}: {self.name} has no {action} mode")
         await self.set_mode(v, name)
+        return self.mode_name(v)
+
+    async def hold(self, v: VehicleClient) -> str:
+        """Leave the vehicle holding its position without a pilot."""
+        await self.set_mode(v, self.table.hold)
+        return self.mode_name(v)
 
     # ---------------------------------------------------------------- setpoints
     def setpoint(self, v: VehicleClient, kind: str, u: np.ndarray, alt_m: float,
                  time_boot_ms: int = 0):
-        """The message that streams ``u`` (the law's input kind) holding ``alt_m``."""
-        z = v.local_down_for(alt_m)
+        """The message that streams ``u`` (the law's input kind) holding ``alt_m``.
+
+        Velocity and acceleration setpoints carry all three axes, the vertical one from an
+        altitude loop on the latest sample; attitude setpoints carry the tilt with yaw 0 and
+        a thrust of 0.5 ± the altitude error (ArduCopter reads it as a climb rate, 0.5 =
+        hold: ``handle_message_set_attitude_target``).
+        """
         mav = v.link.mav
         target = v.sysid or 1
+        s = v.sample
+        alt_now = s.alt_m if s is not None else alt_m
         if kind == "velocity":
+            vz = -climb_for(alt_m, alt_now)
             return mav.set_position_target_local_ned_encode(
                 time_boot_ms, target, 1, ml.MAV_FRAME_LOCAL_NED, _VEL_MASK,
-                0, 0, z, float(u[0]), float(u[1]), 0, 0, 0, 0, 0.0, 0.0)
+                0, 0, 0, float(u[0]), float(u[1]), vz, 0, 0, 0, 0.0, 0.0)
         if kind == "acceleration":
+            climb = s.climb_m_s if s is not None else 0.0
+            az = -float(np.clip(ALT_ACC_KP * (alt_m - alt_now) - ALT_ACC_KD * climb,
+                                -ALT_MAX_ACC_M_S2, ALT_MAX_ACC_M_S2))
             return mav.set_position_target_local_ned_encode(
                 time_boot_ms, target, 1, ml.MAV_FRAME_LOCAL_NED, _ACC_MASK,
-                0, 0, z, 0, 0, 0, float(u[0]), float(u[1]), 0, 0.0, 0.0)
+                0, 0, 0, 0, 0, 0, float(u[0]), float(u[1]), az, 0.0, 0.0)
         if kind == "attitude":
             q = quaternion_from_tilt(float(u[0]), float(u[1]), 0.0)
-            err = alt_m - (v.sample.alt_m if v.sample is not None else alt_m)
-            thrust = float(np.clip(0.5 + 0.05 * err, 0.2, 0.8))
+            thrust = float(np.clip(0.5 + 0.05 * (alt_m - alt_now), 0.2, 0.8))
             return mav.set_attitude_target_encode(time_boot_ms, target, 1, 0b00000111, q, 0, 0, 0,
                                                   thrust)
         raise ValueError(f"unknown input kind {kind!r}")
+
+    def position_setpoint(self, v: VehicleClient, pos_ne: np.ndarray, alt_m: float,
+                          time_boot_ms: int = 0):
+        """A position target (mission frame north/east, altitude above the origin): what a
+        vehicle is left with to hold where it is. It never times out in GUIDED."""
+        n, e = v.local_ne_for(pos_ne)
+        return v.link.mav.set_position_target_local_ned_encode(
+            time_boot_ms, v.sysid or 1, 1, ml.MAV_FRAME_LOCAL_NED, _POS_MASK,
+            float(n), float(e), v.local_down_for(alt_m), 0, 0, 0, 0, 0, 0, 0.0, 0.0)
 
 class Px4(Autopilot):
     """PX4: arm, AUTO.TAKEOFF to an AMSL altitude, stream, OFFBOARD (after >= 1 s of
@@ -146,12 +195,27 @@ class Px4(Autopilot):
 
 class ArduCopter(Autopilot):
     """ArduPilot Copter: GUIDED, arm, NAV_TAKEOFF to a height above home at once (it
-    disarms when armed and idle for 10 s), setpoints in GUIDED, LOITER or LAND at the end."""
+    disarms when armed and idle for 10 s), setpoints in GUIDED; at the end a position target
+    in GUIDED (hold), BRAKE, LAND or RTL."""
 
     name = "ardupilot-copter"
 
     async def before_arm(self, v: VehicleClient) -> None:
         await self.set_mode(v, "GUIDED")
+
+    async def hold(self, v: VehicleClient) -> str:
+        """GUIDED with a position target where the copter is: it never times out, and it
+        holds without RC, which LOITER does not (throttle at minimum: it descends and lands).
+        Outside GUIDED, or without a position: BRAKE."""
+        s = v.sample
+        if s is None or not self.in_mode(v, self.external):
+            await self.set_mode(v, self.table.brake)
+            return self.mode_name(v)
+        for _ in range(3):  # UDP: say it more than once
+            v.send(self.position_setpoint(v, s.pos_ne, s.alt_m))
+            await asyncio.sleep(0.05)
+        return (f"GUIDED holding {s.pos_ne[0]:.1f} m N, {s.pos_ne[1]:.1f} m E, "
+                f"{s.alt_m:.1f} m (position target)")
 
     async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
         rel = alt_m - ((v.home.alt_m - v.origin.alt_m) if v.home is not None else 0.0)

@@ -101,15 +101,42 @@ def cmd_run(args) -> int:
     log = (lambda s: None) if quiet and not args.verbose else (lambda s: print(s, file=sys.stderr))
     show = sys.stderr.isatty() and not args.verbose
     t0 = time.time()
+    urls = mavlink_urls(m, args.mavlink)
     with _progress_bar(t_end, show) as bar:
         result = asyncio.run(run_mission(
             m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
             zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t),
-            log=log if not show else (lambda s: None), clock=args.clock))
+            log=log if not show else (lambda s: None), clock=args.clock, mavlink_urls=urls,
+            on_exit=args.on_exit))
     result.loop["wall_time_s"] = time.time() - t0
     summary = _finish(m, d, result, args)
     _report(summary, result, out, args.json)
-    return 0 if all(c == 0 for c in result.exit_codes.values()) else 1
+    return outcome(summary, result, safety=not args.no_safety)
+
+
+ON_EXIT = ("hold", "brake", "land", "rtl")
+
+
+def mavlink_urls(m, specs: list[str]) -> dict[str, str]:
+    """``ID=URL`` options of ``gfmav run --mavlink`` as a map (one-line errors)."""
+    urls = {}
+    for spec in specs or []:
+        agent_id, sep, url = spec.partition("=")
+        if not sep or not url:
+            raise GfmavError(f"--mavlink {spec!r}: expected ID=URL, e.g. F1=udpin:127.0.0.1:14560")
+        m.agent(agent_id)  # a one-line error for an unknown id
+        if agent_id in urls:
+            raise GfmavError(f"--mavlink: agent {agent_id} given twice")
+        urls[agent_id] = url
+    return urls
+
+
+def outcome(summary: dict, result, safety: bool = True) -> int:
+    """Exit status of a live run: 1 when an agent failed, a figure could not be computed
+    (``missing``: the final window was degraded) or, with safety on, a pair left the band."""
+    failed = any(c != 0 for c in result.exit_codes.values())
+    unsafe = safety and summary.get("safety_violations", 0) > 0
+    return 1 if failed or unsafe or summary.get("missing") else 0
 
 
 def _report(summary, result, out, as_json) -> None:
@@ -219,11 +246,8 @@ def cmd_demo(args) -> int:
     fails = fidelity(summary, m) if not args.no_safety else []
     if not args.json:
         print("fidelity: " + ("all criteria hold" if not fails else "not met: " + "; ".join(fails)))
-    failed_agents = [k for k, c in result.exit_codes.items() if c != 0]
-    unsafe = summary.get("safety_violations", 0) > 0 and not args.no_safety
-    if failed_agents or unsafe or (args.strict and fails):
-        return 1
-    return 0
+    status = outcome(summary, result, safety=not args.no_safety)
+    return 1 if status or (args.strict and fails) else 0
 
 
 def add_subcommands(sub) -> None:
@@ -252,7 +276,10 @@ def add_subcommands(sub) -> None:
     s.add_argument("--zenoh-listen", action="append", default=[], metavar="EP")
     s.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
     s.add_argument("--no-safety", action="store_true", help="law (5)")
-    s.add_argument("--on-exit", choices=("hold", "land"), default="hold")
+    s.add_argument("--on-exit", choices=ON_EXIT, default="hold",
+                   help="what the vehicle is left doing at the end, on Ctrl-C or SIGTERM: hold "
+                        "(hover in place: PX4 AUTO.LOITER, ArduCopter GUIDED position target), "
+                        "brake, land or rtl")
     s.add_argument("--log", metavar="FILE", help="tick log (JSON lines)")
     s.add_argument("--t-end", type=float, default=None, metavar="S")
     s.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
@@ -280,6 +307,11 @@ def add_subcommands(sub) -> None:
         if name == "run":
             s.add_argument("--clock", choices=("wall", "vehicle"), default="wall",
                            help="the agents' clock (see gfmav agent --help)")
+            s.add_argument("--mavlink", action="append", default=[], metavar="ID=URL",
+                           help="one agent's MAVLink connection string (repeat per agent; "
+                                "default: the stub's port layout, see gfmav agent --help)")
+            s.add_argument("--on-exit", choices=ON_EXIT, default="hold",
+                           help="what every vehicle is left doing (see gfmav agent --help)")
         if name == "demo":
             s.add_argument("--realtime", action="store_true",
                            help="free-running stubs and agents on the wall clock, as with real "

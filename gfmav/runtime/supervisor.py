@@ -100,7 +100,7 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                       t_end: float | None = None, in_process: bool = False,
                       zenoh_listen: str = DEFAULT_ZENOH_LISTEN, mavlink_urls: dict | None = None,
                       progress=None, log=print, agent_extra: list[str] | None = None,
-                      clock: str = "wall") -> RunResult:
+                      clock: str = "wall", on_exit: str = "hold") -> RunResult:
     """Run every agent of ``mission`` against the vehicles that answer at their links
     (``clock``: :attr:`gfmav.runtime.agent.AgentOptions.clock`)."""
     from gfmav.bus.session import open_session
@@ -118,10 +118,11 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
         try:
             if in_process:
                 codes = await _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
-                                              mavlink_urls or {}, log, clock)
+                                              mavlink_urls or {}, log, clock, on_exit)
             else:
                 codes = await _run_processes(mission, logs, safety, t_end, zenoh_listen,
-                                             mavlink_urls or {}, log, agent_extra or [], clock)
+                                             mavlink_urls or {}, log,
+                                             ["--on-exit", on_exit] + (agent_extra or []), clock)
         finally:
             done.set()
             if watcher is not None:
@@ -161,14 +162,15 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
 
 
 async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
-                          clock) -> dict[str, int]:
+                          clock, on_exit) -> dict[str, int]:
     from gfmav.runtime.agent import AgentOptions, AgentProcess
 
     agents = {}
     for a in mission.agents:
         opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
                            zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), safety=safety,
-                           log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock)
+                           log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock,
+                           on_exit=on_exit)
         agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
     codes = await asyncio.gather(*(ag.run() for ag in agents.values()))
     return dict(zip(agents, codes, strict=True))

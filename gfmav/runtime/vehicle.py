@@ -43,6 +43,8 @@ class Sample:
     vel_ne: np.ndarray
     alt_m: float
     """Altitude above the mission origin, m."""
+    climb_m_s: float = 0.0
+    """Climb rate (``-vz``), m/s."""
 
 
 @dataclass
@@ -196,7 +198,8 @@ class VehicleClient:
             return  # no absolute fix yet: the mission frame is unknown
         t = self._vehicle_time(m.time_boot_ms, t_rx)
         self.sample = Sample(t_wall=t, t_vehicle=m.time_boot_ms * 1e-3, t_rx=t_rx,
-                             pos_ne=local_ne + off_ne, vel_ne=vel, alt_m=-m.z + off_up)
+                             pos_ne=local_ne + off_ne, vel_ne=vel, alt_m=-m.z + off_up,
+                             climb_m_s=-float(m.vz) if math.isfinite(m.vz) else 0.0)
         self.samples += 1
         self.new_sample.set()
 
