@@ -1,0 +1,69 @@
+"""The SITL mission (``mission/sitl_quad.toml``: ArduCopter profiles, GUIDED velocity
+setpoints) flown by every agent against ArduPilot-flavoured stub vehicles, which parse
+setpoints as ArduCopter does: the formation must fly, match its offline twin, keep the band
+and leave every copter hovering where it ended. The same mission flies on real SITL in
+``tests/sitl``."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gfmav.core.design import design
+from gfmav.metrics import metrics
+from gfmav.mission import load_mission
+from gfmav.runtime.cli import initial_states
+from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
+from gfmav.sampled_sim import simulate_sampled
+
+pytestmark = [pytest.mark.timeout(240)]
+
+ROOT = Path(__file__).resolve().parents[2]
+T_END = 30.0
+
+
+@pytest.fixture(scope="module", params=["sitl_quad", "sitl_quad_attitude"])
+def flown(request, tmp_path_factory):
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
+    m = load_mission(ROOT / "mission" / f"{request.param}.toml")
+    d = design(m.problem())
+    n = len(m.agents)
+    base = free_udp_base(10 * n, listen_offset=5)
+    server = mission_server(m, base_port=base, lockstep=True)
+    out = tmp_path_factory.mktemp(request.param)
+    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
+    lines: list[str] = []
+    with StubThread(server):
+        result = asyncio.run(run_mission(m, d, out, t_end=T_END, zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+                                         mavlink_urls=urls, log=lines.append, clock="vehicle"))
+        modes = {v.name: (v.mode, v.armed, v.alt_m, v.target) for v in server.vehicles}
+        speeds = {v.name: float(np.linalg.norm(v.velocity_ne_m_s)) for v in server.vehicles}
+    twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run))
+    return m, result, metrics(result.run), metrics(twin), lines, modes, speeds
+
+
+def test_the_sitl_mission_flies_on_arducopter_stubs_like_its_twin(flown):
+    m, result, live, twin, lines, _, _ = flown
+    assert all(c == 0 for c in result.exit_codes.values()), result.exit_codes
+    assert live["safety_violations"] == 0
+    s = m.safety.params
+    for g in live["groups"].values():
+        assert s.D_CA_min < g["min_distance"] and g["max_distance"] < s.D_CM_max
+    te, te_twin = live["final_tracking_error_max"], twin["final_tracking_error_max"]
+    assert te < 0.5 and te <= 3 * te_twin + 0.02, (te, te_twin)
+    assert not any("does not follow" in ln for ln in lines)
+
+
+def test_every_copter_is_left_hovering_in_guided_where_it_ended(flown):
+    m, _, _, _, lines, modes, speeds = flown
+    for a in m.agents:
+        mode, armed, alt, target = modes[a.id]
+        assert mode == "GUIDED" and armed, (a.id, mode, armed)
+        assert alt == pytest.approx(a.altitude_m, abs=0.5)
+        assert target is not None and target.pos_ne is not None and not target.times_out
+        assert any(f"[{a.id}] released in GUIDED holding" in ln for ln in lines)
