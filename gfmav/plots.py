@@ -19,7 +19,7 @@ from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from gfmav.run import RunData
+from gfmav.run import LEADER_MEASURED, RunData
 
 __all__ = ["draw_figures", "FIGURE_FILES", "distance_figure_name"]
 
@@ -95,10 +95,13 @@ def _fig_trajectories_3d(run: RunData) -> Figure:
     fig = _new((8.5, 7))
     ax = fig.add_subplot(projection="3d")
     style = _group_style(run)
+    measured = _leader_measured(run)
     for j, g in enumerate(run.leader_group):
         c, _ = style[g]
         y0, z = run.y0[:, j], run.leader_alt_m[:, j]
         ax.plot(y0[:, 0], y0[:, 1], z, color=c, lw=1.0, ls="--", alpha=0.8)
+        if measured is not None:
+            ax.plot(measured[:, j, 0], measured[:, j, 1], z, color=c, lw=1.6, alpha=0.5)
         ax.scatter(y0[-1, 0], y0[-1, 1], z[-1], color=c, marker="*", s=180, depthshade=False,
                    edgecolor="k", linewidth=0.5)
     for g in run.groups():
@@ -122,6 +125,15 @@ def _fig_trajectories_3d(run: RunData) -> Figure:
     return fig
 
 
+def _leader_measured(run: RunData) -> np.ndarray | None:
+    """(T, N, p) where the leader vehicles were (a live run), or None (the reference only)."""
+    raw = run.extra.get(LEADER_MEASURED)
+    if raw is None:
+        return None
+    a = np.array(raw, dtype=float)
+    return a if a.shape == run.y0.shape else None
+
+
 def _group_handles(run: RunData) -> list[Line2D]:
     style = _group_style(run)
     h = []
@@ -129,7 +141,10 @@ def _group_handles(run: RunData) -> list[Line2D]:
         c, mk = style[g]
         h.append(Line2D([], [], color=c, marker=mk, mec="k", mew=0.5, label=f"group {g} followers"))
         h.append(Line2D([], [], color=c, ls="--", marker="*", ms=12, mec="k", mew=0.5,
-                        label=f"group {g} leader"))
+                        label=f"group {g} leader" + (" (reference)" if _leader_measured(run) is not None
+                                                     else "")))
+        if _leader_measured(run) is not None:
+            h.append(Line2D([], [], color=c, lw=2.0, alpha=0.4, label=f"group {g} leader vehicle"))
     return h
 
 
@@ -141,10 +156,13 @@ def _fig_plan_view(run: RunData, compare: RunData | None) -> Figure:
     for r, ls, alpha, lw in [(run, "-", 1.0, 1.1)] + (
             [(compare, ":", 0.9, 1.4)] if compare is not None else []):
         rstyle = {g: style.get(g, ("black", "o")) for g in r.groups()}
+        measured = _leader_measured(r)
         for j, g in enumerate(r.leader_group):
             c, _ = rstyle[g]
             ax.plot(r.y0[:, j, 0], r.y0[:, j, 1], color=c, lw=lw * 0.8, ls="--" if r is run
                     else ":", alpha=0.7 * alpha)
+            if measured is not None:
+                ax.plot(measured[:, j, 0], measured[:, j, 1], color=c, lw=lw * 1.6, alpha=0.35)
             ax.plot(r.y0[-1, j, 0], r.y0[-1, j, 1], marker="*", ms=15, color=c, mec="k",
                     mew=0.5, ls="none", alpha=alpha)
         for i, g in enumerate(r.follower_group):

@@ -11,7 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["RunData"]
+__all__ = ["RunData", "LEADER_MEASURED"]
+
+LEADER_MEASURED = "leader_y_measured"
+"""Key of :attr:`RunData.extra`: (T, N, p) where the leader vehicles were in a live run (the
+leaders' ``y0`` is their reference, which the followers track)."""
 
 
 @dataclass(eq=False)

@@ -104,14 +104,36 @@ class Autopilot:
         raise NotImplementedError
 
     async def prepare(self, v: VehicleClient, alt_m: float) -> None:
-        """From boot to hovering (or standing) at ``alt_m`` above the mission origin."""
+        """From boot to hovering (or standing) at ``alt_m`` above the mission origin; a
+        vehicle already flying (a previous run left it hovering) is taken where it is."""
         await self.wait_ready(v)
+        if self.takes_off and self.airborne(v):
+            self.log(f"vehicle {v.sysid} is already flying at {v.sample.alt_m:.1f} m: "
+                     f"taking it where it is")
+            await self.reposition(v, alt_m)
+            await v.wait_for(lambda: v.sample is not None and abs(v.sample.alt_m - alt_m) < 0.5,
+                             60.0, f"altitude {alt_m:g} m")
+            return
         await self.before_arm(v)
         await self.arm(v)
         if self.takes_off:
             await self.takeoff(v, alt_m)
             await v.wait_for(lambda: v.sample is not None and abs(v.sample.alt_m - alt_m) < 0.5,
                              60.0, f"altitude {alt_m:g} m")
+
+    def airborne(self, v: VehicleClient) -> bool:
+        """Armed and in the air (EXTENDED_SYS_STATE, else more than 1 m above its home)."""
+        if not v.armed or v.sample is None:
+            return False
+        if v.landed_state is not None:
+            return v.landed_state == ml.MAV_LANDED_STATE_IN_AIR
+        home_up = (v.home.alt_m - v.origin.alt_m) if v.home is not None else 0.0
+        return v.sample.alt_m - home_up > 1.0
+
+    async def reposition(self, v: VehicleClient, alt_m: float) -> None:
+        """Bring a flying vehicle to ``alt_m`` over where it is."""
+        raise LinkError(f"vehicle {v.sysid} is already flying; {self.name} is only taken from "
+                        f"the ground: land it first")
 
     async def before_arm(self, v: VehicleClient) -> None:
         """Mode to be in when arming (ArduPilot takes off from GUIDED)."""
@@ -216,6 +238,14 @@ class ArduCopter(Autopilot):
             await asyncio.sleep(0.05)
         return (f"GUIDED holding {s.pos_ne[0]:.1f} m N, {s.pos_ne[1]:.1f} m E, "
                 f"{s.alt_m:.1f} m (position target)")
+
+    async def reposition(self, v: VehicleClient, alt_m: float) -> None:
+        if not self.in_mode(v, self.external):
+            await self.set_mode(v, self.external)
+        here = v.sample.pos_ne.copy()
+        for _ in range(3):
+            v.send(self.position_setpoint(v, here, alt_m))
+            await asyncio.sleep(0.05)
 
     async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
         rel = alt_m - ((v.home.alt_m - v.origin.alt_m) if v.home is not None else 0.0)

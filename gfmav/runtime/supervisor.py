@@ -26,12 +26,13 @@ from gfmav.core.design import Design
 from gfmav.core.potential import pair_indices
 from gfmav.errors import GfmavError
 from gfmav.mission import Mission
-from gfmav.run import RunData
+from gfmav.run import LEADER_MEASURED, RunData
 
 __all__ = ["free_port", "free_udp_base", "RunResult", "run_mission", "merge_logs", "loop_summary",
            "read_tick_log", "DEFAULT_ZENOH_LISTEN"]
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
+
 
 
 def free_port() -> int:
@@ -206,7 +207,7 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
     nan = lambda *s: np.full(s, np.nan)  # noqa: E731
     y, h, eta, x, xhat, u, F = (nan(K, M, p), nan(K, M, n0), nan(K, M, n0), nan(K, M, nmax),
                                 nan(K, M, nmax), nan(K, M, mmax), nan(K, M, p))
-    falt, x0, lalt = nan(K, M), nan(K, N, n0), nan(K, N)
+    falt, x0, lalt, ly = nan(K, M), nan(K, N, n0), nan(K, N), nan(K, N, p)
     for i, a in enumerate(fol):
         rows = [r for r in read_tick_log(logs / f"{a.id}.jsonl")[0] if "y" in r]
         if not rows:
@@ -230,6 +231,7 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
             continue
         tr = np.array([r["t"] for r in rows])
         lalt[:, g] = _on_grid(t, tr, np.array([[r["alt"]] for r in rows]), 3.0 / mission.rate_hz)[:, 0]
+        ly[:, g] = _on_grid(t, tr, np.array([r["y"] for r in rows]), 3.0 / mission.rate_hz)
     # the leaders' reference is known in closed form: x_0(t) = e^{A0 t} x_0(0) on the grid
     from gfmav.core.dynamics import LinearPropagator
 
@@ -245,7 +247,9 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
         t=t, y=y, h_y=h @ d.C0.T, x0=x0, y0=x0 @ d.C0.T, eta=eta, x=x, xhat=xhat, u=u, F=F,
         follower_alt_m=falt, leader_alt_m=lalt, pairs=np.stack([I, J], axis=1),
         D_CA_min=mission.safety.params.D_CA_min, D_CM_max=mission.safety.params.D_CM_max,
-        extra={"rate_hz": mission.rate_hz},
+        # the followers track the leaders' reference (what the leaders publish); where the
+        # leader vehicles actually flew is drawn beside it
+        extra={"rate_hz": mission.rate_hz, LEADER_MEASURED: ly.tolist()},
     )
 
 

@@ -67,3 +67,39 @@ def test_every_copter_is_left_hovering_in_guided_where_it_ended(flown):
         assert alt == pytest.approx(a.altitude_m, abs=0.5)
         assert target is not None and target.pos_ne is not None and not target.times_out
         assert any(f"[{a.id}] released in GUIDED holding" in ln for ln in lines)
+
+
+def test_a_copter_left_hovering_is_taken_where_it_is_by_the_next_run():
+    from gfmav.mavlink.geo import GeoPoint
+    from gfmav.runtime.autopilot import strategy_for
+    from gfmav.runtime.vehicle import VehicleClient
+    from gfmav.vehicle import load_vehicle
+    from sim_stub.cli import add_vehicle
+    from sim_stub.server import StubServer, StubThread
+
+    prof = load_vehicle(ROOT / "vehicles" / "arducopter_velocity.toml")
+    base = free_udp_base(10, listen_offset=5)
+    server = StubServer(None)
+    origin = GeoPoint(-35.363261, 149.165230, 584.0)
+    add_vehicle(server, prof, 0, origin=origin, x0=np.zeros(4), name="c", base_port=base)
+    said: list[str] = []
+
+    async def prepare(alt):
+        v = VehicleClient(f"udpin:127.0.0.1:{base}", origin, 1)
+        await v.open()
+        try:
+            await v.wait_heartbeat(10)
+            for mid, hz in ((32, 20), (33, 5), (245, 2), (242, 1)):
+                await v.set_message_interval(mid, hz)
+            ap = strategy_for("ardupilot", "multirotor", said.append)
+            await ap.prepare(v, alt)
+            return ap.mode_name(v), v.sample.alt_m
+        finally:
+            v.close()
+
+    with StubThread(server):
+        first = asyncio.run(prepare(8.0))
+        second = asyncio.run(prepare(12.0))
+    assert first[0] == "GUIDED" and first[1] == pytest.approx(8.0, abs=0.5)
+    assert second[0] == "GUIDED" and second[1] == pytest.approx(12.0, abs=0.5)
+    assert any("already flying" in s for s in said)
