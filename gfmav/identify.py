@@ -1,0 +1,718 @@
+"""``gfmav identify``: fly a short, bounded excitation and fit a vehicle profile to it.
+
+Starting from an existing profile (autopilot, frame, input kind, limits), the command
+connects to the vehicle, prepares it as the agent does (heartbeat, telemetry streams, arm,
+take off to ``--altitude``), streams hold setpoints, engages the external mode
+(OFFBOARD/GUIDED) and then streams an excitation of the profile's input kind at
+``--rate-hz``, recording every setpoint it sends and every LOCAL_POSITION_NED sample. At
+the end it lets the vehicle hold (HOLD/LOITER), fits the closed-loop model with
+:func:`gfmav.core.identify.fit_closed_loop`, prints the fit and writes a profile that
+:func:`gfmav.vehicle.load_vehicle` reads (the limits and stub parameters of the starting
+profile, no gains: those of the old model would not fit the new one).
+
+Times: a sample's time is the vehicle's ``time_boot_ms`` plus the smallest ``t_received −
+t_vehicle`` of the flight (one offset, so the samples stay in order); a setpoint's time is
+when it was sent plus the link's one-way delay, the median over the flight of TIMESYNC
+round trips on the same clock, i.e. when the vehicle acted on it. A millisecond of error
+here is a millisecond of apparent delay: against the stub it moves a fitted ``tau`` of
+0.5 s by 0.2 % and a drag of 0.3 1/s by 1 %.
+
+The excitation, per axis, is ``u = amplitude · s(t) + feedback``:
+
+- ``steps``: ``s = ±1``, alternating, each level held for 0.6-1.8 s drawn at random (north
+  and east independently, ``--seed``); a level due while the vehicle is more than 40 % of
+  ``--max-distance`` from the start along that axis points back towards it;
+- ``chirp``: a logarithmic sweep from 0.1 to 2 Hz, north sweeping up and east down, with
+  1 s ramps at either end;
+- the feedback pulls towards the start point: ``−0.3 e`` (m/s per m) for a velocity input,
+  ``−1.0 e − 1.4 v`` (m/s², divided by g for a tilt) for an acceleration or attitude input.
+
+The command is bounded to the profile's limits and, for a velocity input, to
+``--max-speed``. The flight is aborted (back to hold, no profile written) when the vehicle
+gets farther than ``--max-distance`` from the start, faster than ``--max-speed`` (1.5 times
+that for a velocity input, which may overshoot its setpoint), or when its telemetry stops
+for 0.5 s.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import re
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gfmav.errors import ConfigError, GfmavError, LinkError
+from gfmav.mavlink.geo import GeoPoint
+from gfmav.vehicle import GRAVITY_M_S2, VehicleProfile, load_vehicle
+
+__all__ = ["IdentifyPlan", "Flight", "Excitation", "fly_excitation", "identify",
+           "profile_toml", "fit_json", "fit_text", "add_subcommands", "EXCITATIONS"]
+
+EXCITATIONS = ("steps", "chirp")
+TELEMETRY_HZ = 50.0
+"""Rate requested for LOCAL_POSITION_NED during the flight."""
+HOLD_BEFORE_ENGAGE_S = 1.5
+"""Hold setpoints streamed before the external mode is requested (PX4 needs 1 s)."""
+SAMPLE_STALE_S = 0.5
+"""Telemetry older than this aborts the excitation."""
+DEFAULT_AMPLITUDE = {"velocity": 1.0, "acceleration": 1.0, "attitude": 0.08}
+"""Default excitation amplitude per input kind (m/s, m/s², rad)."""
+UNIT = {"velocity": "m/s", "acceleration": "m/s^2", "attitude": "rad"}
+KP_VELOCITY = 0.3
+"""Return-to-start gain of a velocity input, (m/s)/m."""
+KP_ACCEL, KD_ACCEL = 1.0, 1.4
+"""Return-to-start gains of an acceleration input, (m/s²)/m and (m/s²)/(m/s)."""
+STEP_DWELL_S = (0.6, 1.8)
+CHIRP_HZ = (0.1, 2.0)
+CHIRP_RAMP_S = 1.0
+RETURN_FRACTION = 0.4
+"""A step level due beyond this fraction of ``--max-distance`` points back to the start."""
+VELOCITY_OVERSHOOT = 1.5
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+@dataclass(frozen=True)
+class IdentifyPlan:
+    """What to fly."""
+
+    excitation: str = "steps"
+    """``steps`` or ``chirp``."""
+    amplitude: float | None = None
+    """Excitation amplitude in the input's unit (default :data:`DEFAULT_AMPLITUDE`)."""
+    duration_s: float = 20.0
+    """Length of the excitation, s."""
+    max_speed_m_s: float = 3.0
+    """Largest commanded speed (velocity input) and abort threshold, m/s."""
+    max_distance_m: float = 10.0
+    """Abort beyond this horizontal distance from the start, m."""
+    altitude_m: float = 5.0
+    """Altitude above home to fly at (multirotors), m."""
+    rate_hz: float = 50.0
+    """Setpoint rate, Hz."""
+    seed: int = 1
+    """Seed of the step sequence."""
+    heartbeat_timeout_s: float = 30.0
+    """How long to wait for the vehicle's first heartbeat, s."""
+
+
+@dataclass
+class Flight:
+    """What was sent and measured during the excitation (wall-clock times, s)."""
+
+    t_u: np.ndarray
+    """(M,) times the setpoints took effect: when sent plus the link's one-way delay."""
+    u: np.ndarray
+    """(M, 2) setpoints sent, input units."""
+    t: np.ndarray
+    """(N,) sample times: the vehicle's time stamps plus the smallest observed
+    ``t_received − t_vehicle`` of the flight (wall time)."""
+    pos_ne: np.ndarray
+    """(N, 2) position, m (north, east)."""
+    vel_ne: np.ndarray
+    """(N, 2) velocity, m/s."""
+    start_ne: np.ndarray
+    """Where the excitation started, m."""
+    t_start: float
+    t_end: float
+    max_distance_m: float
+    """Largest distance from the start measured during the excitation, m."""
+    max_speed_m_s: float
+    """Largest horizontal speed measured during the excitation, m/s."""
+    link_delay_s: float = 0.0
+    """One-way delay of a setpoint to the vehicle (TIMESYNC), added to ``t_u``, s."""
+
+    def save(self, path: Path) -> None:
+        """The recording as ``.npz`` (``t_u, u, t, pos_ne, vel_ne, start_ne, link_delay_s``)."""
+        np.savez(path, t_u=self.t_u, u=self.u, t=self.t, pos_ne=self.pos_ne, vel_ne=self.vel_ne,
+                 start_ne=self.start_ne, link_delay_s=self.link_delay_s)
+
+
+class Excitation:
+    """The excitation signal ``amplitude · s(t)`` per axis (see the module docstring).
+
+    Parameters
+    ----------
+    kind : str
+        ``steps`` or ``chirp``.
+    amplitude : float
+        In the input's unit.
+    duration_s : float
+    max_distance_m : float
+        Steps due beyond :data:`RETURN_FRACTION` of it point back to the start.
+    seed : int
+    """
+
+    def __init__(self, kind: str, amplitude: float, duration_s: float, max_distance_m: float,
+                 seed: int = 1):
+        if kind not in EXCITATIONS:
+            raise ConfigError(f"--excitation must be one of {', '.join(EXCITATIONS)}, got {kind!r}")
+        self.kind = kind
+        self.amplitude = float(amplitude)
+        self.duration_s = float(duration_s)
+        self.max_distance_m = float(max_distance_m)
+        self._rng = np.random.default_rng(seed)
+        self._sign = self._rng.choice([-1.0, 1.0], size=2)
+        self._next = self._rng.uniform(*STEP_DWELL_S, size=2) / 2
+
+    def __call__(self, t: float, offset_ne: np.ndarray) -> np.ndarray:
+        """The excitation at ``t`` s after its start, with the vehicle ``offset_ne`` m from
+        the start."""
+        if not 0.0 <= t <= self.duration_s:
+            return np.zeros(2)
+        if self.kind == "chirp":
+            return self.amplitude * self._chirp(t)
+        for j in range(2):
+            while t >= self._next[j]:
+                self._sign[j] = -self._sign[j]
+                off = float(offset_ne[j])
+                if abs(off) > RETURN_FRACTION * self.max_distance_m:
+                    self._sign[j] = -math.copysign(1.0, off)
+                self._next[j] += self._rng.uniform(*STEP_DWELL_S)
+        return self.amplitude * self._sign.copy()
+
+    def _chirp(self, t: float) -> np.ndarray:
+        f0, f1 = CHIRP_HZ
+        T = self.duration_s
+        r = math.log(f1 / f0) / T
+        up = 2 * math.pi * f0 * math.expm1(r * t) / r
+        # the down sweep: instantaneous frequency f1 e^{-r t}
+        down = 2 * math.pi * f1 * -math.expm1(-r * t) / r
+        ramp = min(1.0, t / CHIRP_RAMP_S, (T - t) / CHIRP_RAMP_S)
+        return ramp * np.array([math.sin(up), math.sin(down)])
+
+
+def _feedback(kind: str, offset_ne: np.ndarray, vel_ne: np.ndarray) -> np.ndarray:
+    """The weak return-to-start component of the command."""
+    if kind == "velocity":
+        return -KP_VELOCITY * offset_ne
+    acc = -KP_ACCEL * offset_ne - KD_ACCEL * vel_ne
+    return acc if kind == "acceleration" else acc / GRAVITY_M_S2
+
+
+def _bound(bound, kind: str, max_speed_m_s: float, u: np.ndarray) -> np.ndarray:
+    """The profile's bound, and for a velocity input ``--max-speed``."""
+    u = bound.apply(u)[0]
+    if kind == "velocity":
+        speed = float(np.linalg.norm(u))
+        if speed > max_speed_m_s:
+            u = u * (max_speed_m_s / speed)
+    return u
+
+
+class _Abort(GfmavError):
+    """The excitation was stopped for safety."""
+
+
+class _Streamer:
+    """Streams setpoints at the plan's rate: hold until :meth:`start`, then the excitation
+    until :meth:`stop`; records what it sends and checks the vehicle against the bounds."""
+
+    def __init__(self, v, strategy, profile: VehicleProfile, plan: IdentifyPlan,
+                 excitation: Excitation, centre_ne: np.ndarray, alt_m: float):
+        from gfmav.sampled_sim import bound_for
+
+        self.v, self.strategy, self.profile, self.plan = v, strategy, profile, plan
+        self.bound = bound_for(profile)
+        self.excitation = excitation
+        self.centre = np.asarray(centre_ne, float).copy()
+        self.alt_m = alt_m
+        self.t_u: list[float] = []
+        self.u: list[np.ndarray] = []
+        self.t_start: float | None = None
+        self.exciting = False
+        self.abort: _Abort | None = None
+        self.aborted = asyncio.Event()
+        self.max_distance = 0.0
+        self.max_speed = 0.0
+
+    def start(self) -> float:
+        self.t_start = time.time()
+        self.exciting = True
+        return self.t_start
+
+    def stop(self) -> None:
+        self.exciting = False
+
+    def _check(self, s, now: float) -> None:
+        plan = self.plan
+        if now - s.t_rx > SAMPLE_STALE_S or not self.v.alive:
+            raise _Abort(f"vehicle telemetry lost for {now - s.t_rx:.1f} s during the excitation")
+        dist = float(np.linalg.norm(s.pos_ne - self.centre))
+        speed = float(np.linalg.norm(s.vel_ne))
+        self.max_distance = max(self.max_distance, dist)
+        self.max_speed = max(self.max_speed, speed)
+        if dist > plan.max_distance_m:
+            raise _Abort(f"vehicle {dist:.2f} m from the start, beyond --max-distance "
+                         f"{plan.max_distance_m:g} m")
+        limit = plan.max_speed_m_s * (VELOCITY_OVERSHOOT if self.profile.input == "velocity" else 1.0)
+        if speed > limit:
+            raise _Abort(f"vehicle at {speed:.2f} m/s, beyond {limit:g} m/s (--max-speed "
+                         f"{plan.max_speed_m_s:g})")
+
+    def command(self, now: float) -> np.ndarray:
+        s = self.v.sample
+        offset = s.pos_ne - self.centre
+        u = _feedback(self.profile.input, offset, s.vel_ne)
+        if self.exciting and self.abort is None:
+            try:
+                self._check(s, now)
+            except _Abort as e:
+                self.abort = e
+                self.aborted.set()
+            else:
+                u = u + self.excitation(now - self.t_start, offset)
+        return _bound(self.bound, self.profile.input, self.plan.max_speed_m_s, u)
+
+    async def run(self) -> None:
+        period = 1.0 / self.plan.rate_hz
+        loop = asyncio.get_running_loop()
+        due = loop.time()
+        while True:
+            if self.v.sample is not None:
+                now = time.time()
+                u = self.command(now)
+                msg = self.strategy.setpoint(self.v, self.profile.input, u, self.alt_m, 0)
+                self.t_u.append(time.time())
+                self.u.append(u)
+                self.v.send(msg)
+            due += period
+            delay = due - loop.time()
+            if delay < -period:
+                due = loop.time()  # a stalled loop does not send a burst to catch up
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+
+class _Tap:
+    """Records, while :attr:`recording`, every LOCAL_POSITION_NED sample the vehicle client
+    makes and every TIMESYNC reply, as the link hands them over (none is missed)."""
+
+    def __init__(self, v):
+        from gfmav.mavlink.codec import mavlink2 as ml
+
+        self.v = v
+        self.recording = False
+        self.samples: list = []
+        self.timesync: list[tuple[float, float]] = []
+        """``(tc1, ts1)`` in s: when the vehicle handled our request (its clock), when we sent it."""
+        self._local, self._sync = ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_TIMESYNC
+        self._handle = v.link.on_message
+        v.link.on_message = self._on_message
+
+    def _on_message(self, m, t_rx: float) -> None:
+        before = self.v.sample
+        self._handle(m, t_rx)
+        if not self.recording:
+            return
+        mid = m.get_msgId()
+        if mid == self._local and self.v.sample is not before:
+            self.samples.append(self.v.sample)
+        elif (mid == self._sync and m.tc1 != 0 and m.ts1 > 0 and self.v.sysid is not None
+              and m.get_srcSystem() == self.v.sysid):
+            self.timesync.append((m.tc1 * 1e-9, m.ts1 * 1e-9))
+
+    def clock_offset(self) -> float:
+        """Wall time minus vehicle time: the smallest ``t_rx − t_vehicle`` of the samples."""
+        return min((s.t_rx - s.t_vehicle for s in self.samples), default=0.0)
+
+    def link_delay(self, offset: float) -> float:
+        """Median one-way delay of our messages to the vehicle's handling of them, on the
+        clock ``vehicle time + offset`` (0 without TIMESYNC replies)."""
+        delays = [tc1 + offset - ts1 for tc1, ts1 in self.timesync]
+        delays = [d for d in delays if -0.005 < d < 0.5]
+        return max(float(np.median(delays)), 0.0) if delays else 0.0
+
+
+async def _gcs_heartbeat(v, timesync: bool = False) -> None:
+    """HEARTBEAT at 1 Hz (a ground station's); with ``timesync``, TIMESYNC at 4 Hz."""
+    from gfmav.mavlink.codec import mavlink2 as ml
+
+    k = 0
+    while True:
+        if k % 4 == 0:
+            v.send(v.link.mav.heartbeat_encode(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0,
+                                               ml.MAV_STATE_ACTIVE))
+        if timesync:
+            v.send_timesync()
+        k += 1
+        await asyncio.sleep(0.25)
+
+
+def _check_autopilot(v, profile: VehicleProfile) -> None:
+    from gfmav.mavlink.codec import mavlink2 as ml
+
+    expected = {"px4": ml.MAV_AUTOPILOT_PX4, "stub": ml.MAV_AUTOPILOT_PX4,
+                "ardupilot": ml.MAV_AUTOPILOT_ARDUPILOTMEGA}[profile.autopilot]
+    if v.heartbeat.autopilot != expected:
+        raise LinkError(f"vehicle {v.sysid} on {v.link.url} reports autopilot {v.heartbeat.autopilot}, "
+                        f"the profile {profile.name} expects {profile.autopilot}")
+
+
+async def _home(url: str, system_id: int | None, profile: VehicleProfile, plan: IdentifyPlan,
+                log) -> tuple[GeoPoint, int]:
+    """The vehicle's home (the frame's origin: altitudes are above it) and its system id.
+
+    The runtime's vehicle client measures positions against an origin given when it is
+    created; here there is no mission, so a first connection asks the vehicle for its home.
+    """
+    from gfmav.mavlink.codec import mavlink2 as ml
+    from gfmav.runtime.autopilot import READY_TIMEOUT_S
+    from gfmav.runtime.vehicle import VehicleClient
+
+    v = VehicleClient(url, GeoPoint(0.0, 0.0, 0.0), system_id)
+    await v.open()
+    beat = asyncio.create_task(_gcs_heartbeat(v))
+    try:
+        await v.wait_heartbeat(plan.heartbeat_timeout_s)
+        _check_autopilot(v, profile)
+        with contextlib.suppress(LinkError):
+            await v.set_message_interval(ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)
+        deadline = time.time() + READY_TIMEOUT_S
+        while v.home is None:
+            if time.time() > deadline:
+                raise LinkError(f"vehicle {v.sysid}: no HOME_POSITION within {READY_TIMEOUT_S:g} s")
+            v.send(v.link.mav.command_long_encode(v.sysid, 1, ml.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                  ml.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0))
+            for _ in range(20):
+                if v.home is not None:
+                    break
+                await asyncio.sleep(0.05)
+        log(f"vehicle {v.sysid} ({profile.autopilot}) home {v.home.lat_deg:.7f}, "
+            f"{v.home.lon_deg:.7f}, {v.home.alt_m:.1f} m")
+        return v.home, v.sysid
+    finally:
+        beat.cancel()
+        v.close()
+        await asyncio.sleep(0.05)  # the transport lets its socket go on the loop's next turns
+
+
+async def _request_streams(v, log) -> None:
+    from gfmav.mavlink.codec import mavlink2 as ml
+
+    for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, TELEMETRY_HZ),
+                    (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
+                    (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+                    (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)):
+        try:
+            await v.set_message_interval(mid, hz)
+        except LinkError as e:
+            log(f"warning: {e}")
+
+
+async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
+                         system_id: int | None = None, log=print) -> Flight:
+    """Prepare the vehicle, fly the excitation, leave it holding; the recording.
+
+    Raises
+    ------
+    GfmavError
+        No heartbeat, a refusal of the autopilot, or an abort (the vehicle is then holding).
+    """
+    from gfmav.runtime.autopilot import strategy_for
+    from gfmav.runtime.vehicle import VehicleClient
+
+    amplitude = plan.amplitude if plan.amplitude is not None else DEFAULT_AMPLITUDE[profile.input]
+    excitation = Excitation(plan.excitation, amplitude, plan.duration_s, plan.max_distance_m, plan.seed)
+    home, sysid = await _home(url, system_id, profile, plan, log)
+    strategy = strategy_for(profile.autopilot, profile.frame, log)
+    v = VehicleClient(url, home, sysid)
+    await v.open()
+    tasks = [asyncio.create_task(_gcs_heartbeat(v, timesync=True))]
+    tap = _Tap(v)
+    streamer = None
+    try:
+        await v.wait_heartbeat(plan.heartbeat_timeout_s)
+        await _request_streams(v, log)
+        alt = plan.altitude_m if strategy.takes_off else 0.0
+        log(f"preparing vehicle {v.sysid} ({strategy.name}): arm"
+            + (f", climb to {alt:g} m" if strategy.takes_off else ""))
+        await strategy.prepare(v, alt)
+        centre = v.sample.pos_ne.copy()
+        streamer = _Streamer(v, strategy, profile, plan, excitation, centre, alt)
+        tasks.append(asyncio.create_task(streamer.run()))
+        await asyncio.sleep(HOLD_BEFORE_ENGAGE_S)
+        await strategy.engage(v)
+        log(f"{strategy.mode_name(v)} confirmed; {plan.excitation} excitation of "
+            f"{amplitude:g} {UNIT[profile.input]} for {plan.duration_s:g} s")
+        tap.recording = True
+        t_start = streamer.start()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(streamer.aborted.wait(), plan.duration_s)
+        t_end = time.time()
+        tap.recording = False
+        streamer.stop()
+        if streamer.abort is not None:
+            raise streamer.abort
+    finally:
+        if streamer is not None and v.alive:
+            try:
+                await asyncio.wait_for(strategy.release(v, "hold"), 8.0)
+                log(f"released in {strategy.mode_name(v)}")
+            except (TimeoutError, GfmavError) as e:
+                log(f"warning: could not switch to hold: {e}")
+        for task in tasks:
+            task.cancel()
+        v.close()
+    # one offset for the whole flight (the smallest observed delay) keeps the vehicle's
+    # time stamps in order on the wall clock; a setpoint acts when the vehicle handles it,
+    # the link's one-way delay (TIMESYNC, on the same clock) after it was sent
+    offset = tap.clock_offset()
+    keep = [s for s in tap.samples if t_start <= s.t_vehicle + offset <= t_end]
+    link = tap.link_delay(offset)
+    t_u = np.array(streamer.t_u) + link
+    sent = t_u <= t_end
+    return Flight(
+        t_u=t_u[sent], u=np.array(streamer.u)[sent].reshape(-1, 2),
+        t=np.array([s.t_vehicle + offset for s in keep]),
+        pos_ne=np.array([s.pos_ne for s in keep]).reshape(-1, 2),
+        vel_ne=np.array([s.vel_ne for s in keep]).reshape(-1, 2), start_ne=streamer.centre,
+        t_start=t_start, t_end=t_end, max_distance_m=streamer.max_distance,
+        max_speed_m_s=streamer.max_speed, link_delay_s=link)
+
+
+def identify(profile: VehicleProfile, flight: Flight, order: int, estimate_delay: bool):
+    """The fit of a flight (:func:`gfmav.core.identify.fit_closed_loop`)."""
+    from gfmav.core.identify import fit_closed_loop
+
+    t = flight.t
+    if t.shape[0] > 1:
+        ok = np.concatenate([[True], np.diff(t) > 0])  # a repeated vehicle time stamp
+        t, pos, vel = t[ok], flight.pos_ne[ok], flight.vel_ne[ok]
+    else:
+        pos, vel = flight.pos_ne, flight.vel_ne
+    try:
+        return fit_closed_loop(t, flight.u, pos, vel, t_u=flight.t_u, input_kind=profile.input,
+                               order=order, estimate_delay=estimate_delay)
+    except ValueError as e:
+        raise GfmavError(f"the flight's recording cannot be fitted: {e}") from None
+
+
+# --------------------------------------------------------------------------- output
+
+
+def _num(x: float) -> str:
+    x = float(x)
+    if not math.isfinite(x):
+        raise GfmavError(f"the fit gave a non-finite model entry ({x!r}); not written")
+    if x == 0.0:
+        return "0"
+    return f"{x:.9g}"
+
+
+def _matrix(a: np.ndarray) -> str:
+    return "[" + ", ".join("[" + ", ".join(_num(e) for e in row) + "]" for row in np.atleast_2d(a)) + "]"
+
+
+def _params_text(fit) -> str:
+    return ", ".join(f"{k} = {v:.6g}" for k, v in fit.params.items())
+
+
+def _state_names(fit) -> list[str]:
+    names = ["p", "v"] + (["a"] if fit.order == 2 else [])
+    if fit.A_block.shape[0] > len(names):
+        names.append("w")
+    return names
+
+
+def profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
+                 excitation: str, date: str | None = None) -> str:
+    """The text of a vehicle profile holding ``fit``, with the limits of ``profile``."""
+    date = date or time.strftime("%Y-%m-%d")
+    duration = f"{flight.t_end - flight.t_start:.1f} s of " if flight is not None else ""
+    description = (f"Identified by gfmav identify on {date} from {duration}{excitation} excitation "
+                   f"of {profile.name} ({profile.input} input): order {fit.order}, {_params_text(fit)}; "
+                   f"residual {fit.residual_vel_rms_m_s:.3g} m/s, {fit.residual_pos_rms_m:.3g} m; "
+                   f"R2 {fit.r2_vel:.5f} (velocity), {fit.r2_pos:.5f} (position)")
+    names = _state_names(fit)
+    state = ", ".join(f"{s}_{ax}" for ax in ("n", "e") for s in names)
+    lines = [
+        f"# Identified by gfmav identify on {date}: closed-loop model of the horizontal motion",
+        f"# under {profile.input} setpoints, fitted to a {excitation} excitation flight of {profile.name}.",
+        f"# Per axis: {_structure(fit)}.",
+    ]
+    if "w" in names:
+        lines.append(f"# The input delay d = {fit.delay_s:.4g} s is a first-order Pade state w: "
+                     f"w' = -(2/d) w + u, delayed input (4/d) w - u.")
+    lines += [
+        f"name = {json.dumps(name)}",
+        f"description = {json.dumps(description)}",
+        f"autopilot = {json.dumps(profile.autopilot)}",
+        f"frame = {json.dumps(profile.frame)}",
+        f"input = {json.dumps(profile.input)}",
+        "",
+        "[model]",
+        f"# state [{state}]",
+        f"A = {{ kron_eye = 2, block = {_matrix(fit.A_block)} }}",
+        f"B = {{ kron_eye = 2, block = {_matrix(fit.B_block)} }}",
+        f"C = {{ kron_eye = 2, block = {_matrix(fit.C_block)} }}",
+        "",
+        "[limits]",
+    ]
+    lim = profile.limits
+    lines += [f"{k} = {_num(getattr(lim, k))}" for k in ("speed_m_s", "accel_m_s2", "tilt_rad", "climb_m_s")]
+    lines += ["", "[stub]"]
+    st = profile.stub
+    lines += [f"{k} = {_num(getattr(st, k))}" for k in ("alt_tau_s", "tracker_kp", "tracker_kv", "boot_delay_s")]
+    return "\n".join(lines) + "\n"
+
+
+def _structure(fit) -> str:
+    if fit.order == 1:
+        return ("v' = (k u - v)/tau" if fit.input_kind == "velocity" else "v' = k u - c v") + \
+            (", u delayed by d" if fit.delay_s > 0 else "")
+    return ("v'' + 2 zeta omega v' + omega^2 v = k omega^2 u" if fit.input_kind == "velocity"
+            else "tau a' = k u - c v - a") + (", u delayed by d" if fit.delay_s > 0 else "")
+
+
+def _fit_dict(fit) -> dict:
+    return {
+        "params": fit.params, "den": fit.den.tolist(), "num": fit.num, "delay_s": fit.delay_s,
+        "input_offset": fit.input_offset.tolist(),
+        "poles": [[float(p.real), float(p.imag)] for p in fit.poles],
+        "residual_vel_rms_m_s": fit.residual_vel_rms_m_s, "residual_pos_rms_m": fit.residual_pos_rms_m,
+        "r2_vel": fit.r2_vel, "r2_pos": fit.r2_pos, "at_bound": fit.at_bound,
+    }
+
+
+def fit_json(fit, flight: Flight | None = None, profile_path: str | None = None) -> dict:
+    """The JSON object of ``gfmav identify --json``."""
+    out = {"input": fit.input_kind, "order": fit.order, **_fit_dict(fit),
+           "per_axis": {a.axes: _fit_dict(a) for a in fit.per_axis},
+           "A": fit.A.tolist(), "B": fit.B.tolist(), "C": fit.C.tolist(),
+           "n_samples": fit.n_samples, "duration_s": fit.duration_s, "profile": profile_path}
+    if flight is not None:
+        out["flight"] = {"max_distance_m": flight.max_distance_m, "max_speed_m_s": flight.max_speed_m_s,
+                         "setpoints": int(flight.t_u.shape[0]), "samples": int(flight.t.shape[0]),
+                         "link_delay_s": flight.link_delay_s}
+    return out
+
+
+def _poles_text(poles) -> str:
+    return ", ".join(f"{p.real:.4g}" if abs(p.imag) < 1e-12 else f"{p.real:.4g}{p.imag:+.4g}j" for p in poles)
+
+
+def fit_text(fit, profile: VehicleProfile, flight: Flight | None, plan: IdentifyPlan) -> str:
+    unit = UNIT[fit.input_kind]
+    out = [f"identified {profile.name} ({fit.input_kind} input, order {fit.order}) from "
+           f"{fit.duration_s:.1f} s of {plan.excitation} excitation, {fit.n_samples} samples",
+           f"  both axes: {_params_text(fit)}"]
+    out += [f"  {a.axes:9s}: {_params_text(a)}" for a in fit.per_axis]
+    out += [f"  residual : velocity {fit.residual_vel_rms_m_s:.4g} m/s, position {fit.residual_pos_rms_m:.4g} m",
+            f"  R2       : velocity {fit.r2_vel:.6f}, position {fit.r2_pos:.6f}",
+            f"  poles    : {_poles_text(fit.poles)} 1/s" + (f", delay {fit.delay_s:.4g} s" if fit.delay_s else ""),
+            "  offset   : " + ", ".join(f"{ax} {o:+.4g} {unit}" for ax, o in zip(("north", "east"), fit.input_offset,
+                                                                               strict=True))]
+    if fit.at_bound:
+        out.append(f"  warning  : the search ended at a bound (poles {_poles_text(fit.poles)}, delay "
+                   f"{fit.delay_s:.3g} s): the flight does not support order {fit.order}"
+                   + (" with a delay" if fit.delay_s else "") + "; try a lower order")
+    if flight is not None:
+        out.append(f"  flight   : max distance {flight.max_distance_m:.2f} m (limit {plan.max_distance_m:g}), "
+                   f"max speed {flight.max_speed_m_s:.2f} m/s (limit {plan.max_speed_m_s:g}), "
+                   f"link delay {flight.link_delay_s * 1e3:.2f} ms")
+    return "\n".join(out)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _plan(args, profile: VehicleProfile) -> IdentifyPlan:
+    checks = [("--duration", args.duration, 3.0, None), ("--max-speed", args.max_speed, 0.0, None),
+              ("--max-distance", args.max_distance, 0.0, None), ("--altitude", args.altitude, 0.0, None),
+              ("--rate-hz", args.rate_hz, 10.0, 100.0), ("--timeout", args.timeout, 0.0, None)]
+    for flag, value, lo, hi in checks:
+        if not (math.isfinite(value) and value > lo and (hi is None or value <= hi)):
+            bound = f"in ({lo:g}, {hi:g}]" if hi is not None else f"> {lo:g}"
+            raise ConfigError(f"{flag} must be {bound}, got {value:g}")
+    if args.order not in (1, 2):
+        raise ConfigError(f"--order must be 1 or 2, got {args.order}")
+    if args.amplitude is not None:
+        limit = {"velocity": min(profile.limits.speed_m_s, args.max_speed),
+                 "acceleration": profile.limits.accel_m_s2, "attitude": profile.limits.tilt_rad}[profile.input]
+        if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= limit):
+            raise ConfigError(f"--amplitude must be in (0, {limit:g}] {UNIT[profile.input]} for {profile.name} "
+                              f"({profile.input} input), got {args.amplitude:g}")
+    return IdentifyPlan(excitation=args.excitation, amplitude=args.amplitude, duration_s=args.duration,
+                        max_speed_m_s=args.max_speed, max_distance_m=args.max_distance,
+                        altitude_m=args.altitude, rate_hz=args.rate_hz, seed=args.seed,
+                        heartbeat_timeout_s=args.timeout)
+
+
+def _out_path(args, name: str) -> Path:
+    out = Path(args.out) if args.out else Path("vehicles") / f"{name}.toml"
+    if out.suffix != ".toml":
+        raise ConfigError(f"--out must be a .toml file, got {out}")
+    if out.exists() and not args.force:
+        raise ConfigError(f"{out} exists (--force replaces it)")
+    return out
+
+
+def cmd_identify(args) -> int:
+    profile = load_vehicle(args.profile)
+    plan = _plan(args, profile)
+    name = args.name or (Path(args.out).stem if args.out else f"{profile.name}_identified")
+    if not _NAME.match(name):
+        raise ConfigError(f"--name must be letters, digits, '_', '-' or '.', got {name!r}")
+    out = _out_path(args, name)
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
+    flight = asyncio.run(fly_excitation(profile, args.mavlink, plan, args.sysid, log))
+    if args.save_data:
+        flight.save(Path(args.save_data))
+    fit = identify(profile, flight, args.order, args.delay)
+    text = profile_toml(fit, profile, name, flight, plan.excitation)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(text)
+    try:
+        load_vehicle(tmp)
+    except GfmavError as e:
+        tmp.unlink()
+        raise GfmavError(f"the identified profile does not load: {e}") from None
+    tmp.replace(out)
+    if args.json:
+        print(json.dumps(fit_json(fit, flight, str(out))))
+    else:
+        print(fit_text(fit, profile, flight, plan))
+        print(f"profile written to {out}")
+    return 0
+
+
+def add_subcommands(sub) -> None:
+    """Register ``gfmav identify`` on the CLI's subparsers."""
+    p = sub.add_parser("identify", help="fly an excitation and fit a vehicle profile's closed-loop model",
+                       description="Fly a short, bounded excitation and fit the vehicle's closed-loop "
+                                   "model; write it as a vehicle profile (details: the gfmav.identify "
+                                   "module's documentation).")
+    p.add_argument("profile", metavar="PROFILE",
+                   help="an existing vehicle profile (name or .toml): autopilot, frame, input kind, limits")
+    p.add_argument("--mavlink", required=True, metavar="URL",
+                   help="MAVLink connection string, e.g. udpin:127.0.0.1:14540")
+    p.add_argument("--sysid", type=int, default=None, metavar="N", help="expected system id (default: the first heard)")
+    p.add_argument("--order", type=int, default=1, metavar="1|2", help="order of the velocity response (default 1)")
+    p.add_argument("--delay", action="store_true", help="also estimate a pure input delay (0-0.5 s)")
+    p.add_argument("--excitation", choices=EXCITATIONS, default="steps", help="excitation signal (default steps)")
+    p.add_argument("--amplitude", type=float, default=None, metavar="A",
+                   help="excitation amplitude in the input's unit (default 1 m/s, 1 m/s^2 or 0.08 rad)")
+    p.add_argument("--duration", type=float, default=20.0, metavar="S", help="excitation length, s (default 20)")
+    p.add_argument("--max-speed", type=float, default=3.0, metavar="M",
+                   help="largest commanded speed and abort threshold, m/s (default 3)")
+    p.add_argument("--max-distance", type=float, default=10.0, metavar="M",
+                   help="abort beyond this distance from the start, m (default 10)")
+    p.add_argument("--altitude", type=float, default=5.0, metavar="M", help="altitude above home, m (default 5)")
+    p.add_argument("--rate-hz", type=float, default=50.0, metavar="HZ", help="setpoint rate (default 50)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the step sequence (default 1)")
+    p.add_argument("--timeout", type=float, default=30.0, metavar="S",
+                   help="longest wait for the vehicle's heartbeat, s (default 30)")
+    p.add_argument("--out", metavar="FILE", help="profile to write (default vehicles/NAME.toml)")
+    p.add_argument("--name", help="profile name (default: the --out file's stem, or PROFILE_identified)")
+    p.add_argument("--force", action="store_true", help="replace an existing --out file")
+    p.add_argument("--save-data", metavar="FILE.npz", help="also save the flight's recording")
+    p.add_argument("--json", action="store_true", help="print the fit as one JSON object (progress on stderr)")
+    p.set_defaults(func=cmd_identify)

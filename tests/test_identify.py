@@ -1,0 +1,228 @@
+"""``gfmav identify`` end to end: a stub vehicle per profile (its own process, real UDP),
+``gfmav identify`` flying it (its own process), the written profile against the stub's.
+Both flights run at once (about 20 s of wall time together). Then the command's bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gfmav.cli import main
+from gfmav.core.identify import DELAY_MIN_S, fit_closed_loop
+from gfmav.identify import RETURN_FRACTION, Excitation, profile_toml
+from gfmav.runtime.supervisor import free_udp_base, wait_for_ports
+from gfmav.vehicle import load_vehicle
+
+ROOT = Path(__file__).resolve().parent.parent
+PROFILES = {"velocity": "multirotor_velocity", "attitude": "multirotor_attitude"}
+MAX_DISTANCE_M = 4.0
+DURATION_S = 8.0
+
+pytestmark = [pytest.mark.timeout(120)]
+
+
+FLIGHTS = {
+    # case: (profile, --max-distance)
+    "velocity": ("multirotor_velocity", MAX_DISTANCE_M),
+    "attitude": ("multirotor_attitude", MAX_DISTANCE_M),
+    "abort": ("multirotor_velocity", 0.3),
+}
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    """Every case flown at once: ``{case: (returncode, json or None, stderr, out dir)}``."""
+    out = tmp_path_factory.mktemp("identify")
+    base = free_udp_base(len(FLIGHTS))
+    stubs, procs = [], {}
+    try:
+        for i, (name, _) in enumerate(FLIGHTS.values()):
+            stubs.append(subprocess.Popen(
+                [sys.executable, "-m", "sim_stub", "--profile", str(ROOT / "vehicles" / f"{name}.toml"),
+                 "--base-port", str(base + i), "--duration", "100"],
+                stdout=open(out / f"stub-{i}.log", "w"), stderr=subprocess.STDOUT))
+        wait_for_ports([base + 40 + i for i in range(len(FLIGHTS))], 20.0)
+        for i, (case, (name, max_distance)) in enumerate(FLIGHTS.items()):
+            procs[case] = subprocess.Popen(
+                [sys.executable, "-m", "gfmav", "identify", str(ROOT / "vehicles" / f"{name}.toml"),
+                 "--mavlink", f"udpin:127.0.0.1:{base + i}", "--duration", str(DURATION_S),
+                 "--altitude", "2", "--max-distance", str(max_distance), "--timeout", "20",
+                 "--out", str(out / f"{case}.toml"), "--save-data", str(out / f"{case}.npz"), "--json"],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        results = {}
+        for case, p in procs.items():
+            stdout, stderr = p.communicate(timeout=90)
+            results[case] = (p.returncode, json.loads(stdout) if p.returncode == 0 else None, stderr, out)
+        return results
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+        for s in stubs:
+            s.terminate()
+            s.wait(10)
+
+
+def _rel_error(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest relative error over the nonzero entries of ``b``; zeros must stay zeros."""
+    nz = b != 0
+    assert np.all(a[~nz] == 0), a
+    return float(np.max(np.abs(a[nz] - b[nz]) / np.abs(b[nz])))
+
+
+@pytest.mark.parametrize("kind", sorted(PROFILES))
+def test_identified_profile_matches_the_stub_within_2_percent(flights, kind):
+    rc, result, stderr, out = flights[kind]
+    assert rc == 0, stderr
+    stub = load_vehicle(ROOT / "vehicles" / f"{PROFILES[kind]}.toml")
+    fitted = load_vehicle(out / f"{kind}.toml")
+    assert (fitted.input, fitted.autopilot, fitted.frame) == (stub.input, stub.autopilot, stub.frame)
+    assert fitted.limits == stub.limits
+    err_A = _rel_error(fitted.model.A, stub.model.A)
+    err_B = _rel_error(fitted.model.B, stub.model.B)
+    print(f"{kind}: A {100 * err_A:.3f} %, B {100 * err_B:.3f} %, params {result['params']}, "
+          f"residual {result['residual_vel_rms_m_s']:.2e} m/s, link {result['flight']['link_delay_s'] * 1e3:.2f} ms")
+    assert err_A < 0.02 and err_B < 0.02
+    np.testing.assert_array_equal(fitted.model.C, stub.model.C)
+    assert result["r2_vel"] > 0.999 and not result["at_bound"]
+    assert set(result["per_axis"]) == {"north", "east"}
+
+
+@pytest.mark.parametrize("kind", sorted(PROFILES))
+def test_flight_stayed_within_max_distance(flights, kind):
+    rc, result, stderr, out = flights[kind]
+    assert rc == 0, stderr
+    data = np.load(out / f"{kind}.npz")
+    dist = np.linalg.norm(data["pos_ne"] - data["start_ne"], axis=1)
+    assert result["flight"]["max_distance_m"] <= MAX_DISTANCE_M
+    assert dist.max() <= MAX_DISTANCE_M
+    assert dist.max() > 0.1  # it did move
+    span = data["t"][-1] - data["t"][0]
+    assert DURATION_S - 0.5 < span <= DURATION_S and len(data["t"]) > 30 * DURATION_S
+    assert "released in AUTO.LOITER" in stderr
+
+
+def test_leaving_max_distance_aborts_to_hold_with_one_line(flights):
+    rc, _, stderr, out = flights["abort"]
+    lines = stderr.strip().splitlines()
+    assert rc == 2, stderr
+    assert lines[-1].startswith("gfmav: error: vehicle ") and "beyond --max-distance 0.3 m" in lines[-1]
+    assert "released in AUTO.LOITER" in stderr
+    assert not (out / "abort.toml").exists()
+
+
+def test_delay_fitted_to_the_stub_flight_is_below_the_pade_threshold(flights):
+    rc, _, stderr, out = flights["velocity"]
+    assert rc == 0, stderr
+    d = np.load(out / "velocity.npz")
+    fit = fit_closed_loop(d["t"], d["u"], d["pos_ne"], d["vel_ne"], t_u=d["t_u"], estimate_delay=True,
+                          per_axis=False)
+    print(f"delay on the stub: {fit.delay_s * 1e3:.3f} ms")
+    assert fit.delay_s < DELAY_MIN_S and fit.A_block.shape == (2, 2)
+
+
+def _uniform_flight(A: np.ndarray, B: np.ndarray, delay_steps: int = 0, h: float = 0.02, seed: int = 4):
+    """Exact samples every ``h`` of ``I2 ⊗ (A, B)`` under random steps, the input delayed by
+    whole samples."""
+    import scipy.linalg as sla
+
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n:] = A * h, B * h
+    E = sla.expm(M)
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 12, h)
+    u = np.repeat(rng.choice([-1.0, 1.0], (len(t) // 40 + 1, 2)), 40, axis=0)[:len(t)]
+    u[:40] = 0.0  # at rest before the steps (the fit takes the first input to hold before it)
+    u_act = np.vstack([np.zeros((delay_steps, 2)), u])[:len(t)]
+    x = np.zeros((len(t), 2, n))
+    for k in range(len(t) - 1):
+        x[k + 1] = x[k] @ E[:n, :n].T + np.outer(u_act[k], E[:n, n])
+    return t, u, x[:, :, 0], x[:, :, 1]
+
+
+def test_written_profiles_of_every_structure_load(tmp_path):
+    """Order 1, order 2 and a Padé delay state, as written, are read back to the same
+    matrices; the fits of exact data are the models."""
+    base = load_vehicle(ROOT / "vehicles" / "multirotor_velocity.toml")
+    first = (np.array([[0, 1], [0, -2.0]]), np.array([[0], [2.0]]))
+    second = (np.array([[0, 1, 0], [0, 0, 1], [0, -16.0, -4.8]]), np.array([[0], [0], [16.0]]))
+    for name, (A, B), order, steps in (("p1", first, 1, 0), ("p2", second, 2, 0), ("p1d", first, 1, 5)):
+        t, u, pos, vel = _uniform_flight(A, B, steps)
+        fit = fit_closed_loop(t, u, pos, vel, order=order, estimate_delay=steps > 0, per_axis=False)
+        assert abs(fit.delay_s - 0.02 * steps) < 1e-6
+        path = tmp_path / f"{name}.toml"
+        path.write_text(profile_toml(fit, base, name, None, "steps", date="2025-01-01"))
+        prof = load_vehicle(path)
+        np.testing.assert_allclose(prof.model.A, fit.A, rtol=1e-8)
+        np.testing.assert_allclose(prof.model.B, fit.B, rtol=1e-8)
+        np.testing.assert_array_equal(prof.model.C, fit.C)
+        assert prof.name == name and "order" in prof.description and prof.limits == base.limits
+        if steps:
+            assert prof.model.A.shape == (6, 6)  # [p, v, w] per axis
+        else:
+            np.testing.assert_allclose(prof.model.A, np.kron(np.eye(2), A), rtol=1e-6, atol=1e-9)
+
+
+def test_steps_return_towards_the_start():
+    exc = Excitation("steps", 1.0, 60.0, max_distance_m=10.0, seed=3)
+    far = np.array([RETURN_FRACTION * 10.0 + 0.5, -(RETURN_FRACTION * 10.0 + 0.5)])
+    levels = np.array([exc(t, far) for t in np.arange(0, 60, 0.02)])
+    assert set(np.unique(levels)) <= {-1.0, 1.0}
+    # after each axis's first switch every level points back (north negative, east positive)
+    first = [np.argmax(levels[:, j] != levels[0, j]) for j in range(2)]
+    assert np.all(levels[first[0]:, 0] == -1.0) and np.all(levels[first[1]:, 1] == 1.0)
+    near = Excitation("steps", 1.0, 60.0, max_distance_m=10.0, seed=3)
+    lv = np.array([near(t, np.zeros(2)) for t in np.arange(0, 60, 0.02)])
+    assert abs(lv.mean()) < 0.2 and (np.diff(lv[:, 0]) != 0).sum() > 30  # alternating
+    assert np.all(near(61.0, np.zeros(2)) == 0)
+
+
+def test_chirp_is_bounded_and_ramps_in_and_out():
+    exc = Excitation("chirp", 0.5, 20.0, max_distance_m=10.0)
+    s = np.array([exc(t, np.zeros(2)) for t in np.arange(0, 20.001, 0.01)])
+    assert np.abs(s).max() <= 0.5 + 1e-12 and np.abs(s[0]).max() == 0 and np.abs(s[-1]).max() < 1e-9
+    assert np.corrcoef(s[:, 0], s[:, 1])[0, 1] < 0.2
+
+
+def _one_line_error(capsys, argv: list[str], expected: str) -> None:
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and err.startswith("gfmav: error:") and expected in err, err
+
+
+def test_nonexistent_profile_is_one_line_and_exit_2(capsys, tmp_path):
+    _one_line_error(capsys, ["identify", str(tmp_path / "nope.toml"), "--mavlink", "udpin:127.0.0.1:14999"],
+                    "nope.toml")
+
+
+def test_order_3_is_one_line_and_exit_2(capsys, tmp_path):
+    _one_line_error(capsys, ["identify", "multirotor_velocity", "--mavlink", "udpin:127.0.0.1:14999",
+                             "--order", "3", "--out", str(tmp_path / "x.toml")], "--order must be 1 or 2, got 3")
+
+
+def test_amplitude_beyond_the_limit_is_one_line_and_exit_2(capsys, tmp_path):
+    _one_line_error(capsys, ["identify", "multirotor_attitude", "--mavlink", "udpin:127.0.0.1:14999",
+                             "--amplitude", "0.5", "--out", str(tmp_path / "x.toml")],
+                    "--amplitude must be in (0, 0.35] rad")
+
+
+def test_existing_output_is_not_replaced_without_force(capsys, tmp_path):
+    out = tmp_path / "x.toml"
+    out.write_text("keep")
+    _one_line_error(capsys, ["identify", "multirotor_velocity", "--mavlink", "udpin:127.0.0.1:14999",
+                             "--out", str(out)], "exists (--force replaces it)")
+    assert out.read_text() == "keep"
+
+
+def test_url_nobody_answers_is_one_line_and_exit_2(capsys, tmp_path):
+    port = free_udp_base(1)
+    _one_line_error(capsys, ["identify", "multirotor_velocity", "--mavlink", f"udpin:127.0.0.1:{port}",
+                             "--timeout", "1", "--out", str(tmp_path / "x.toml")], "no heartbeat")
+    assert not (tmp_path / "x.toml").exists()
