@@ -54,7 +54,7 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                      actuation_delay_s: float = 0.0, lead_s: float | None = None,
                      stall_rate_hz: float = 0.0, stall_s: float = 0.08, seed: int = 0,
                      stalls: tuple[tuple[float, float], ...] = (),
-                     hold_s: float | None = None) -> RunData:
+                     hold_s: float | None = None, plant_delays: bool = True) -> RunData:
     """Simulate the sampled-data loop; ``initial_states`` (one per follower) replaces the
     mission's ``x0``, e.g. with the states a live run actually started from;
     ``actuation_delay_s`` makes every command reach its vehicle that much after its tick
@@ -65,7 +65,9 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     at a time, as a busy computer does: no tick runs, the vehicles fly on the last commands
     and the next tick sees the longer interval — what a free-running live loop pays for its
     host's scheduling. ``stalls`` adds stalls at given times: ``((t_start, length), ...)``.
-    ``hold_s`` is the controllers' barrier horizon (:attr:`SampledFollower.hold_s`)."""
+    ``hold_s`` is the controllers' barrier horizon (:attr:`SampledFollower.hold_s`).
+    With ``plant_delays`` each vehicle also applies its profile's inner-loop ``delay_s``
+    (what the real autopilot does; the controllers do not know it)."""
     t_end = mission.horizon_s if t_end is None else float(t_end)
     rate = mission.rate_hz if rate_hz is None else float(rate_hz)
     dt = 1.0 / rate
@@ -84,15 +86,20 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     delay = float(actuation_delay_s)
     if not 0.0 <= delay < dt:
         raise ValueError(f"actuation delay must be in [0, {dt:g}) s, got {delay:g}")
+    # every command reaches its plant after the link's delay and the profile's inner-loop
+    # delay: whole ticks (a queue of commands) plus a remainder within the tick
+    delays = [delay + (a.vehicle.delay_s if plant_delays else 0.0) for a in fol]
+    whole = [int((dl + 1e-12) // dt) for dl in delays]
+    part = [dl - q * dt for dl, q in zip(delays, whole, strict=True)]
+    queues = [[np.zeros(a.vehicle.model.m)] * (q + 1) for a, q in zip(fol, whole, strict=True)]
     if not (stall_rate_hz >= 0 and stall_s >= 0):
         raise ValueError(f"stalls need a rate and a length >= 0, got {stall_rate_hz:g} Hz, "
                          f"{stall_s:g} s")
     rng = np.random.default_rng(seed)
     stall_left = 0
     us = [np.zeros(a.vehicle.model.m) for a in fol]
-    plant = [zoh(a.vehicle.model.A, a.vehicle.model.B, dt - delay) for a in fol]
-    plant_delay = [zoh(a.vehicle.model.A, a.vehicle.model.B, delay) for a in fol]
-    u_prev = [np.zeros(a.vehicle.model.m) for a in fol]
+    plant = [zoh(a.vehicle.model.A, a.vehicle.model.B, dt - r) for a, r in zip(fol, part, strict=True)]
+    plant_delay = [zoh(a.vehicle.model.A, a.vehicle.model.B, r) for a, r in zip(fol, part, strict=True)]
     x = [np.asarray(s0 if initial_states is not None else a.x0, float).copy()
          for s0, a in zip(initial_states or [None] * len(fol), fol, strict=True)]
     x0 = np.array([a.x0 for a in lead], float)
@@ -142,10 +149,14 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         rec["x0"][k] = x0
         published = new_pub
         for i in range(M):
-            if delay > 0:
-                x[i] = plant_delay[i][0] @ x[i] + plant_delay[i][1] @ u_prev[i]
-            x[i] = plant[i][0] @ x[i] + plant[i][1] @ us[i]
-            u_prev[i] = us[i]
+            # queue[0]: the command acting until the remainder of the delay has passed in this
+            # tick, queue[1]: the one acting after it (this tick's when the delay is below a tick)
+            q = queues[i]
+            q.append(us[i])
+            if part[i] > 0:
+                x[i] = plant_delay[i][0] @ x[i] + plant_delay[i][1] @ q[0]
+            x[i] = plant[i][0] @ x[i] + plant[i][1] @ q[1]
+            q.pop(0)
         x0 = x0 @ EA.T
         if progress is not None:
             progress(t)

@@ -22,6 +22,8 @@ AUTOPILOTS = ("px4", "ardupilot", "stub")
 FRAMES = ("multirotor", "rover")
 INPUT_KINDS = ("velocity", "acceleration", "attitude")
 GRAVITY_M_S2 = 9.80665
+MAX_DELAY_S = 2.0
+"""Longest inner-loop input delay a profile may declare, s."""
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,10 @@ class VehicleProfile:
     """LQR input weight used when ``K1`` is not given (default identity)."""
     description: str = ""
     stub: StubParams = field(default_factory=StubParams)
+    delay_s: float = 0.0
+    """Input delay of the autopilot's inner loop, s (``gfmav identify --delay`` fits it): the
+    model's ``u`` acts this much after it is sent. The offline twin applies it; the law
+    and the stub do not."""
 
 
 def vehicle_dirs() -> list[Path]:
@@ -131,6 +137,9 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
     frame = t.str("frame", "multirotor", FRAMES)
     kind = t.str("input", choices=INPUT_KINDS)
     description = t.str("description", "")
+    delay_s = t.float("delay_s", 0.0, ge=0)
+    if delay_s > MAX_DELAY_S:
+        raise t.error("delay_s", f"must be at most {MAX_DELAY_S:g} s, got {delay_s:g}")
 
     mt = t.table("model")
     A = mt.matrix("A")
@@ -188,5 +197,5 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
     return VehicleProfile(
         name=name, path=str(path), autopilot=autopilot, frame=frame, input=kind,
         model=LinearModel(A, B, C), limits=limits, K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R,
-        description=description, stub=stub,
+        description=description, stub=stub, delay_s=delay_s,
     )
