@@ -114,6 +114,8 @@ class AgentOptions:
     """Ask for a higher CPU priority (:mod:`gfmav.runtime.priority`)."""
     telemetry_rate_hz: float | None = None
     """Rate requested for LOCAL_POSITION_NED (default: twice the mission's tick rate)."""
+    handle_signals: bool = True
+    """Stop on SIGINT/SIGTERM (off when several agents share a process: its owner stops them)."""
     clock: str = "wall"
     """``wall``: ticks on this computer's clock, the start epoch in unix time (real
     vehicles). ``vehicle``: ticks on the vehicle's clock (``time_boot_ms``), one per
@@ -189,6 +191,8 @@ class AgentProcess:
         self.vehicle: VehicleClient | None = None
         self._reengaging = False
         self._table = None
+        self._degraded_peers: list[str] = []
+        self._released = False
         self._nearest: float | None = None
         self._send_delays: deque = deque(maxlen=50)
         self._cmd_hist: deque = deque(maxlen=32)
@@ -229,12 +233,17 @@ class AgentProcess:
         self.watch = sorted({n for _, n in self.comm} | set(self.partners) | {self.leader_id})
         self.group_index = groups.index(a.group)
 
+    def stop(self) -> None:
+        """Ask the agent to stop as on SIGTERM: it leaves its vehicle as ``on_exit`` says."""
+        self._stop.set()
+
     # ------------------------------------------------------------------ run
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(sig, self._stop.set)
+        if self.opt.handle_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(NotImplementedError, RuntimeError):
+                    loop.add_signal_handler(sig, self._stop.set)
         m, a = self.mission, self.spec
         if self.opt.priority:
             raise_priority(self.log)
@@ -254,6 +263,7 @@ class AgentProcess:
                 try:
                     await self._fly(session, logf)
                 finally:
+                    await self._release()  # the vehicle first: closing Zenoh takes a while
                     token.undeclare()
             finally:
                 # closing a session blocks for a while: not on the loop other agents share
@@ -511,8 +521,14 @@ class AgentProcess:
         before = t - self.period / 2 if self.vehicle_clock else None
         snap = self._table.snapshot(now_mono, before) if self._table is not None else {}
         out = {}
+        self._degraded_peers = []
         for name, n in snap.items():
             msg = n.msg
+            if msg.degraded and not msg.leader:
+                # its estimate is frozen while its vehicle is lost: the observer sum and the
+                # fields leave it out, as for a silent neighbour
+                self._degraded_peers.append(name)
+                continue
             out[name] = Peer(y=np.array(msg.y), vel=None if msg.vel is None else np.array(msg.vel),
                              eta=None if msg.eta is None else np.array(msg.eta),
                              yhat=np.array(msg.yhat), stamp_s=msg.stamp_s)
@@ -672,7 +688,8 @@ class AgentProcess:
                 "x0_leader": None if leader is None or leader.eta is None else
                 (ctl._P0.expm(t - leader.stamp_s) @ leader.eta).tolist(),
                 "clipped": res.clipped, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
-                "missing": [n for n in self.watch if n not in peers]}
+                "missing": [n for n in self.watch if n not in peers],
+                "degraded_peers": list(self._degraded_peers)}
 
     def _emit(self, res, stamp: float | None, wall: float, t: float, y, vel) -> None:
         """Send the tick's command and publish its state. The command goes first on the
@@ -771,8 +788,9 @@ class AgentProcess:
     # ------------------------------------------------------------------ the end
     async def _release(self) -> None:
         v = self.vehicle
-        if v is None or v.heartbeat is None or not v.alive:
+        if self._released or v is None or v.heartbeat is None or not v.alive:
             return
+        self._released = True
         try:
             left = await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit), 8.0)
             self.log(f"released in {left}")

@@ -75,6 +75,10 @@ def _finish(m, d, result, args, offline=None) -> dict:
     summary = metrics(run)
     summary["loop"] = {k: result.loop.get(k) for k in
                        ("rate_hz", "period_p99_ms", "setpoint_gap_max_ms", "neighbour_age_p99_ms")}
+    summary["counters"] = counters(result)
+    if result.interrupted:
+        summary["interrupted"] = {"flown_s": float(run.t[-1]),
+                                  "reason": "stopped by Ctrl-C or SIGTERM; figures cover what was flown"}
     if offline is not None:
         write_run(offline, out / "offline.mcap")
         summary["offline"] = metrics(offline)
@@ -82,6 +86,31 @@ def _finish(m, d, result, args, offline=None) -> dict:
     (out / "loop.json").write_text(json.dumps(result.loop, indent=2) + "\n")
     draw_figures(run, out, compare=offline)
     return summary
+
+
+def counters(result) -> dict:
+    """Every agent's counters summed over the run (and who failed), for ``metrics.json``."""
+    per = result.loop.get("agents", {})
+    out = {k: int(sum(a.get(k) or 0 for a in per.values()))
+           for k in ("degraded_ticks", "clipped_ticks", "skipped_ticks")}
+    out["agents_failed"] = sorted(k for k, c in result.exit_codes.items() if c != 0)
+    out["agents_without_summary"] = sorted(set(result.exit_codes) - set(per))
+    return out
+
+
+def run_until_stopped(coro):
+    """``asyncio.run(coro)`` where Ctrl-C and SIGTERM cancel it (the supervisor then stops
+    the agents, which leave their vehicles holding, and writes what was flown)."""
+    import signal
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        return await coro
+
+    return asyncio.run(main())
 
 
 def _progress_bar(total: float, enabled: bool):
@@ -103,7 +132,7 @@ def cmd_run(args) -> int:
     t0 = time.time()
     urls = mavlink_urls(m, args.mavlink)
     with _progress_bar(t_end, show) as bar:
-        result = asyncio.run(run_mission(
+        result = run_until_stopped(run_mission(
             m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
             zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t),
             log=log if not show else (lambda s: None), clock=args.clock, mavlink_urls=urls,
@@ -132,8 +161,11 @@ def mavlink_urls(m, specs: list[str]) -> dict[str, str]:
 
 
 def outcome(summary: dict, result, safety: bool = True) -> int:
-    """Exit status of a live run: 1 when an agent failed, a figure could not be computed
-    (``missing``: the final window was degraded) or, with safety on, a pair left the band."""
+    """Exit status of a live run: 130 when it was stopped before its end (what was flown is
+    written); 1 when an agent failed, a figure could not be computed (``missing``: the final
+    window was degraded) or, with safety on, a pair left the band."""
+    if result.interrupted:
+        return 130
     failed = any(c != 0 for c in result.exit_codes.values())
     unsafe = safety and summary.get("safety_violations", 0) > 0
     return 1 if failed or unsafe or summary.get("missing") else 0
@@ -209,7 +241,10 @@ def cmd_demo(args) -> int:
     stub_log = open(out / "stubs.log", "w")
     argv = [sys.executable, "-m", "gfmav", "stub"] + ([args.mission] if args.mission else []) \
         + ([] if args.realtime else ["--lockstep"])
-    stubs = subprocess.Popen(argv, stdout=stub_log, stderr=subprocess.STDOUT)
+    # its own session: a Ctrl-C at the terminal reaches the agents (which leave their
+    # vehicles holding) but not the vehicles, which this process stops once the agents are done
+    stubs = subprocess.Popen(argv, stdout=stub_log, stderr=subprocess.STDOUT,
+                             start_new_session=True)
     try:
         wait_for_ports([14580 + a.instance for a in m.agents], 30.0)
         if stubs.poll() is not None:
@@ -224,14 +259,15 @@ def cmd_demo(args) -> int:
                 print(s, file=sys.stderr)
 
         with _progress_bar(t_end, show) as bar:
-            result = asyncio.run(run_mission(
+            result = run_until_stopped(run_mission(
                 m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
                 zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log,
                 clock=clock))
         agent_log.close()
         result.loop["wall_time_s"] = time.time() - t0
         # the twin predicts the barrier over the horizon the agents used
-        offline = simulate_sampled(m, d, safety=not args.no_safety, t_end=t_end,
+        offline = simulate_sampled(m, d, safety=not args.no_safety,
+                                   t_end=float(result.run.t[-1]) if result.interrupted else t_end,
                                    initial_states=initial_states(m, result.run),
                                    hold_s=FREE_RUNNING_HOLD_S if args.realtime else None)
         summary = _finish(m, d, result, args, offline=offline)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import signal
 import socket
@@ -65,12 +66,18 @@ def _udp_free(port: int) -> bool:
     return True
 
 
+STOP_GRACE_S = 10.0
+"""How long stopped agents get to leave their vehicles holding before they are killed."""
+
+
 @dataclass
 class RunResult:
     run: RunData
     loop: dict
     exit_codes: dict[str, int]
     out_dir: Path
+    interrupted: bool = False
+    """Stopped by Ctrl-C or SIGTERM before the horizon (``run`` holds what was flown)."""
 
 
 def _agent_argv(mission_path: str, agent_id: str, connect: str, listen: str, log: Path,
@@ -116,25 +123,57 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
         watcher = None
         if progress is not None:
             watcher = asyncio.create_task(_watch_progress(session, mission, horizon, progress, done))
+        stopping = asyncio.Event()
         try:
             if in_process:
-                codes = await _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
-                                              mavlink_urls or {}, log, clock, on_exit)
+                work = _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
+                                       mavlink_urls or {}, log, clock, on_exit, stopping)
             else:
-                codes = await _run_processes(mission, logs, safety, t_end, zenoh_listen,
-                                             mavlink_urls or {}, log,
-                                             ["--on-exit", on_exit] + (agent_extra or []), clock)
+                work = _run_processes(mission, logs, safety, t_end, zenoh_listen,
+                                      mavlink_urls or {}, log,
+                                      ["--on-exit", on_exit] + (agent_extra or []), clock,
+                                      stopping)
+            codes, interrupted = await _until_cancelled(work, stopping, log)
         finally:
             done.set()
             if watcher is not None:
                 await asyncio.gather(watcher, return_exceptions=True)
+    if interrupted:
+        # what was flown until the stop, recorded like a whole run
+        horizon = min(horizon, _flown(logs, mission.rate_hz))
     run = merge_logs(mission, d, logs, horizon, safety)
     loop = loop_summary(logs)
-    return RunResult(run=run, loop=loop, exit_codes=codes, out_dir=out_dir)
+    return RunResult(run=run, loop=loop, exit_codes=codes, out_dir=out_dir,
+                     interrupted=interrupted)
+
+
+async def _until_cancelled(work, stopping: asyncio.Event, log) -> tuple[dict[str, int], bool]:
+    """Run the agents; when this task is cancelled (Ctrl-C, SIGTERM) tell them to stop —
+    each leaves its vehicle holding — and wait for them instead of abandoning them."""
+    task = asyncio.ensure_future(work)
+    try:
+        return await asyncio.shield(task), False
+    except asyncio.CancelledError:
+        if task.done():
+            raise
+        log("stopping: every agent leaves its vehicle as --on-exit says, then the run is written")
+        stopping.set()
+        return await task, True
+
+
+def _flown(logs: Path, rate_hz: float) -> float:
+    """The last mission time any agent's log reached (the horizon of an interrupted run)."""
+    last = 0.0
+    for path in logs.glob("*.jsonl"):
+        rows, _ = read_tick_log(path)
+        ts = [r["t"] for r in rows if "t" in r and isinstance(r["t"], int | float)]
+        if ts:
+            last = max(last, max(ts))
+    return max(1.0 / rate_hz, math.floor(last * rate_hz) / rate_hz)
 
 
 async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra,
-                         clock) -> dict[str, int]:
+                         clock, stopping: asyncio.Event) -> dict[str, int]:
     procs = {}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for a in mission.agents:
@@ -151,19 +190,30 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
         return await p.wait()
 
     tasks = {n: asyncio.create_task(pump(n, p)) for n, p in procs.items()}
+    everyone = asyncio.ensure_future(asyncio.gather(*tasks.values()))
+    stop = asyncio.ensure_future(stopping.wait())
     try:
-        await asyncio.gather(*tasks.values())
-    except asyncio.CancelledError:
+        await asyncio.wait({everyone, stop}, return_when=asyncio.FIRST_COMPLETED)
+        if stopping.is_set() and not everyone.done():
+            for p in procs.values():
+                if p.returncode is None:
+                    p.send_signal(signal.SIGTERM)
+            _, late = await asyncio.wait({everyone}, timeout=STOP_GRACE_S)
+            for p in procs.values():
+                if late and p.returncode is None:
+                    log(f"an agent did not stop within {STOP_GRACE_S:g} s: killed")
+                    p.kill()
+        await asyncio.gather(everyone, return_exceptions=True)
+    finally:
+        stop.cancel()
         for p in procs.values():
             if p.returncode is None:
-                p.send_signal(signal.SIGTERM)
-        await asyncio.gather(*(p.wait() for p in procs.values()), return_exceptions=True)
-        raise
+                p.kill()
     return {n: procs[n].returncode for n in procs}
 
 
 async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
-                          clock, on_exit) -> dict[str, int]:
+                          clock, on_exit, stopping: asyncio.Event) -> dict[str, int]:
     from gfmav.runtime.agent import AgentOptions, AgentProcess
 
     agents = {}
@@ -171,9 +221,16 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
         opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
                            zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), safety=safety,
                            log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock,
-                           on_exit=on_exit)
+                           on_exit=on_exit, handle_signals=False)
         agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
-    codes = await asyncio.gather(*(ag.run() for ag in agents.values()))
+    runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))
+    stop = asyncio.ensure_future(stopping.wait())
+    await asyncio.wait({runs, stop}, return_when=asyncio.FIRST_COMPLETED)
+    if not runs.done():
+        for ag in agents.values():
+            ag.stop()
+    codes = await runs
+    stop.cancel()
     return dict(zip(agents, codes, strict=True))
 
 

@@ -127,10 +127,13 @@ def test_a_dead_neighbour_does_not_stop_the_others(faulty):
             result.releases
 
 
-def test_degraded_state_reaches_the_neighbours(faulty):
+def test_degraded_state_reaches_the_neighbours_and_they_leave_it_out(faulty):
     _, _, events, logs = faulty
-    # while its vehicle was silent, agent 7 still published (degraded) and stayed present:
-    # agent 5 never listed it as missing then
+    # while its vehicle was silent, agent 7 still published that it is degraded: agent 5
+    # heard it (never missing) and kept its frozen estimate out of its observer and fields
     during = [r for r in _ticks(logs / "5.jsonl")
-              if events["silenced"] + 0.5 < r["t"] < events["restored"]]
+              if events["silenced"] + 1.0 < r["t"] < events["restored"] - 0.2]
     assert during and not any("7" in r.get("missing", []) for r in during)
+    assert all("7" in r.get("degraded_peers", []) for r in during)
+    late = [r for r in _ticks(logs / "5.jsonl") if r["t"] > events["restored"] + 2.0]
+    assert late and not any("7" in r.get("degraded_peers", []) for r in late)
