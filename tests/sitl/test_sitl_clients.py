@@ -1,0 +1,156 @@
+"""Client flows of a real ArduCopter, each written once and run against the stub's ArduPilot
+flavour and against ArduCopter SITL. The expectations are what ArduCopter does; windows are
+measured on the vehicle's clock (``time_boot_ms``), which runs at the speedup."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import numpy as np
+import pytest
+
+from gfmav.mavlink.codec import mavlink2 as ml
+
+pytestmark = [pytest.mark.sitl, pytest.mark.timeout(120)]
+
+MASK_VEL_YAW_RATE = 2503
+"""vx, vy, vz and yaw rate used: a velocity setpoint ArduCopter flies."""
+MASK_VEL_YAW = 3527
+"""vx, vy, vz and yaw used: also flown."""
+MASK_VEL_NE_POS_D = 2531
+"""vx, vy with position z: neither a whole velocity nor a whole position group, so ArduCopter
+drops to its "stop and hold" target."""
+UNSOLICITED = {"HEARTBEAT", "TIMESYNC", "STATUSTEXT"}
+"""What ArduCopter sends on SERIAL0 before any stream is asked for."""
+
+
+def north_east(m) -> np.ndarray:
+    return np.array([m.x, m.y])
+
+
+def test_heartbeat_is_an_ardupilot_quadrotor(vehicle):
+    hb = vehicle.recv("HEARTBEAT")
+    assert hb.autopilot == ml.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert hb.type == ml.MAV_TYPE_QUADROTOR
+    assert (hb.get_srcSystem(), hb.get_srcComponent()) == (vehicle.sysid, 1)
+
+
+def test_only_heartbeats_until_streams_are_requested_then_local_position_at_the_rate(vehicle, observe):
+    for _ in range(3):
+        vehicle.recv("HEARTBEAT")
+    kinds = {m.get_type() for m in vehicle.seen}
+    observe(before_request=sorted(kinds))
+    assert kinds <= UNSOLICITED, kinds - UNSOLICITED
+    ack = vehicle.set_interval(ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10.0)
+    assert ack.result == ml.MAV_RESULT_ACCEPTED
+    samples = [vehicle.recv("LOCAL_POSITION_NED") for _ in range(31)]
+    stamps = np.array([m.time_boot_ms for m in samples]) / 1000.0
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    observe(requested_hz=10.0, vehicle_clock_hz=rate)
+    assert 8.5 < rate < 11.5, rate
+
+
+def test_velocity_setpoint_with_all_three_components_moves_north_then_land_disarms(vehicle, observe):
+    top = vehicle.take_off(10.0)
+    observe(takeoff_z_m=top.z)
+    for mask in (MASK_VEL_YAW_RATE, MASK_VEL_YAW):
+        samples = vehicle.stream_for(6.0, lambda mask=mask: vehicle.velocity(mask, 1.0, 0.0))
+        moved = north_east(samples[-1]) - north_east(samples[0])
+        observe(mask=mask, d_north_m=moved[0], d_east_m=moved[1], vx_end=samples[-1].vx)
+        assert 4.0 < moved[0] < 6.5 and abs(moved[1]) < 0.5, (mask, moved)
+        assert 0.8 < samples[-1].vx < 1.2, (mask, samples[-1].vx)
+        vehicle.stream_for(5.0)                               # GUID_TIMEOUT: stops
+    last = vehicle.land()
+    observe(landed_z_m=last.z, armed=vehicle.armed)
+    assert abs(last.z) < 0.5, last.z
+    assert not vehicle.armed
+
+
+def test_unsupported_mask_velocity_ne_with_position_d_leaves_the_vehicle_holding(vehicle, observe):
+    vehicle.take_off(10.0)
+    vehicle.stream_for(2.0)
+    samples = vehicle.stream_for(6.0, lambda: vehicle.velocity(MASK_VEL_NE_POS_D, 1.0, 0.0))
+    moved = north_east(samples[-1]) - north_east(samples[0])
+    observe(mask=MASK_VEL_NE_POS_D, d_north_m=moved[0], d_east_m=moved[1],
+            vx_max=max(abs(m.vx) for m in samples))
+    assert abs(moved[0]) < 0.5 and abs(moved[1]) < 0.5, moved
+    assert max(abs(m.vx) for m in samples) < 0.3
+    vehicle.land()
+
+
+def test_guided_velocity_decays_to_zero_after_3_s_of_setpoint_silence(vehicle, observe):
+    vehicle.take_off(10.0)
+    vehicle.stream_for(4.0, lambda: vehicle.velocity(MASK_VEL_YAW_RATE, 1.0, 0.0))
+    silent = vehicle.stream_for(7.0)
+    t0 = silent[0].time_boot_ms
+
+    def window(a_s, b_s):
+        return [m for m in silent if a_s * 1000 <= m.time_boot_ms - t0 <= b_s * 1000]
+
+    before, stopped = window(0.0, 2.5), window(6.0, 7.0)
+    observe(vx_min_0_2_5_s=min(m.vx for m in before), vx_min_3_7_s=min(m.vx for m in window(3.0, 7.0)),
+            speed_max_6_7_s=max(np.hypot(m.vx, m.vy) for m in stopped))
+    assert min(m.vx for m in before) > 0.7, [round(m.vx, 2) for m in before]    # no early stop
+    assert max(np.hypot(m.vx, m.vy) for m in stopped) < 0.1, [round(m.vx, 2) for m in stopped]
+    vehicle.land()
+
+
+async def _until(get, cond, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = await get()
+        if cond(value):
+            return value
+        assert time.monotonic() < deadline, f"timed out waiting for {what} (last: {value})"
+        await asyncio.sleep(0.05)
+
+
+def test_mavsdk_connects_reads_position_and_health_arms_takes_off_and_lands(backend, reset_after, observe):
+    pytest.importorskip("mavsdk.asyncio")
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+    wall = 30.0
+
+    async def fly():
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(cfg) as m:
+            await m.add_any_connection(backend.mavsdk_url)
+            system = await m.first_autopilot(timeout_s=10.0)
+            assert system is not None and await system.get_system_id() == backend.system_id
+            tel, action = TelemetryAsync(system), ActionAsync(system)
+            # ArduPilot streams only what is asked for, and MAVSDK asks for no SYS_STATUS,
+            # which carries the health (sensor and pre-arm bits)
+            ack = await MavlinkDirectAsync(system).send_command(MavlinkMessage(
+                message_name="COMMAND_LONG", system_id=245, component_id=190,
+                target_system_id=backend.system_id, target_component_id=1, fields_json=json.dumps({
+                    "target_system": backend.system_id, "target_component": 1, "confirmation": 0,
+                    "command": ml.MAV_CMD_SET_MESSAGE_INTERVAL, "param1": ml.MAVLINK_MSG_ID_SYS_STATUS,
+                    "param2": 500000, **{f"param{k}": 0 for k in range(3, 8)}})))
+            assert json.loads(ack.fields_json)["result"] == ml.MAV_RESULT_ACCEPTED
+            await tel.set_rate_position(10.0)
+            await tel.set_rate_position_velocity_ned(10.0)
+            pos = await _until(tel.position, lambda p: abs(p.latitude_deg) > 1, wall, "position")
+            assert abs(pos.latitude_deg - (-35.363262)) < 1e-3 and abs(pos.longitude_deg - 149.165237) < 1e-3
+            await _until(tel.health_all_ok, bool, wall, "health all ok")
+            ground = (await tel.position_velocity_ned()).position
+            await action.set_takeoff_altitude(5.0)
+            await action.arm()
+            await _until(tel.armed, bool, wall, "armed")
+            await action.takeoff()
+            await _until(tel.in_air, bool, wall, "in air")
+            pv = await _until(tel.position_velocity_ned, lambda p: p.position.down_m < -4.0, wall, "5 m up")
+            observe(lat_deg=pos.latitude_deg, lon_deg=pos.longitude_deg, up_m=-pv.position.down_m,
+                    drift_m=float(np.hypot(pv.position.north_m - ground.north_m, pv.position.east_m - ground.east_m)))
+            drift = np.hypot(pv.position.north_m - ground.north_m, pv.position.east_m - ground.east_m)
+            assert drift < 1.0, drift
+            await action.land()
+            await _until(tel.in_air, lambda a: not a, wall * 2, "landed")
+            await _until(tel.armed, lambda a: not a, wall, "disarmed after landing")
+
+    asyncio.run(fly())
