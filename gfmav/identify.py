@@ -27,6 +27,20 @@ The excitation, per axis, is ``u = amplitude · s(t) + feedback``:
 - the feedback pulls towards the start point: ``−0.3 e`` (m/s per m) for a velocity input,
   ``−1.0 e − 1.4 v`` (m/s², divided by g for a tilt) for an acceleration or attitude input.
 
+An ArduPilot velocity input is excited differently. ArduCopter's GUIDED mode passes each
+velocity setpoint through jerk- and acceleration-limited shaping (one acceleration limit for
+the horizontal vector) and tracks a position target built from the shaped velocity: a
+reversal starts after ~0.3 s and takes well over a second to complete. So its steps are
+smaller (0.8 m/s by default), held 2.5-4 s, and move one axis at a time: blocks of the levels
+``s, −s, 0`` on north, then on east, and so on (``s`` pointing back to the start when the
+vehicle is off it along that axis); the return-to-start pull is a dead zone, nothing within
+half of ``--max-distance`` of the start along an axis and ``−0.3`` (m/s per m) beyond; the
+delay search goes up to 1 s (:data:`ARDUPILOT_MAX_DELAY_S`, ``--max-delay``).
+
+The written profile holds the delay-free lag as its ``(A, B, C)`` and the fitted input delay
+as its top-level ``delay_s`` (applied by the offline twin); with ``--pade`` the delay is
+instead folded into the model as a first-order Padé state per axis.
+
 The command is bounded to the profile's limits and, for a velocity input, to
 ``--max-speed``. The flight is aborted (back to hold, no profile written) when the vehicle
 gets farther than ``--max-distance`` from the start, faster than ``--max-speed`` (1.5 times
@@ -51,9 +65,10 @@ import numpy as np
 from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.geo import GeoPoint
 from gfmav.vehicle import GRAVITY_M_S2, VehicleProfile, load_vehicle
+from gfmav.vehicle import MAX_DELAY_S as PROFILE_MAX_DELAY_S
 
-__all__ = ["IdentifyPlan", "Flight", "Excitation", "fly_excitation", "identify",
-           "profile_toml", "fit_json", "fit_text", "add_subcommands", "EXCITATIONS"]
+__all__ = ["IdentifyPlan", "Flight", "Excitation", "fly_excitation", "identify", "shaped_velocity",
+           "default_max_delay", "profile_toml", "fit_json", "fit_text", "add_subcommands", "EXCITATIONS"]
 
 EXCITATIONS = ("steps", "chirp")
 TELEMETRY_HZ = 50.0
@@ -67,9 +82,27 @@ DEFAULT_AMPLITUDE = {"velocity": 1.0, "acceleration": 1.0, "attitude": 0.08}
 UNIT = {"velocity": "m/s", "acceleration": "m/s^2", "attitude": "rad"}
 KP_VELOCITY = 0.3
 """Return-to-start gain of a velocity input, (m/s)/m."""
+ARDUPILOT_VELOCITY_AMPLITUDE = 0.8
+"""Default step of an ArduPilot velocity input, m/s: small enough that ArduCopter's jerk- and
+acceleration-limited shaping stays close to a linear lag."""
+ARDUPILOT_DEAD_ZONE_FRACTION = 0.5
+"""For an ArduPilot velocity input the return-to-start pull acts only beyond this fraction of
+``--max-distance`` from the start along an axis (and then as ``KP_VELOCITY`` times the excess):
+inside, the held levels are the steps alone."""
+ARDUPILOT_MAX_DELAY_S = 1.0
+"""Default upper end of the delay search for an ArduPilot velocity input, s (GUIDED's shaping
+and position tracker act like ~0.5 s of delay ahead of a ~0.45 s lag)."""
 KP_ACCEL, KD_ACCEL = 1.0, 1.4
 """Return-to-start gains of an acceleration input, (m/s²)/m and (m/s²)/(m/s)."""
 STEP_DWELL_S = (0.6, 1.8)
+ARDUPILOT_STEP_DWELL_S = (2.5, 4.0)
+"""Step dwell for an ArduPilot velocity input: its GUIDED setpoints go through jerk- and acceleration-limited
+shaping and a position-stabilised tracker (a 3 m/s reversal takes ~1.4 s to complete, with
+~0.3 s before it starts), so levels held 0.6-1.8 s never settle and the stabiliser's
+accumulated position error drives the vehicle against the current level; a first-order fit
+of such a flight is meaningless."""
+STEP_BLOCK = (1.0, -1.0, 0.0)
+"""Levels, times ``s``, of one block of a one-axis-at-a-time step excitation."""
 CHIRP_HZ = (0.1, 2.0)
 CHIRP_RAMP_S = 1.0
 RETURN_FRACTION = 0.4
@@ -100,6 +133,8 @@ class IdentifyPlan:
     """Seed of the step sequence."""
     heartbeat_timeout_s: float = 30.0
     """How long to wait for the vehicle's first heartbeat, s."""
+    max_delay_s: float | None = None
+    """Upper end of the delay search, s (default :func:`default_max_delay`)."""
 
 
 @dataclass
@@ -147,19 +182,29 @@ class Excitation:
     max_distance_m : float
         Steps due beyond :data:`RETURN_FRACTION` of it point back to the start.
     seed : int
+    dwell_s : (float, float)
+        Range of a step level's hold, s.
+    one_axis : bool
+        Steps on one axis at a time: blocks of :data:`STEP_BLOCK` times ``±1`` on north, then
+        on east, alternating (the other axis at 0); ``s`` of a block points back to the start
+        when the vehicle is more than 10 % of ``max_distance_m`` off it along that axis.
     """
 
     def __init__(self, kind: str, amplitude: float, duration_s: float, max_distance_m: float,
-                 seed: int = 1):
+                 seed: int = 1, dwell_s: tuple[float, float] = STEP_DWELL_S, one_axis: bool = False):
         if kind not in EXCITATIONS:
             raise ConfigError(f"--excitation must be one of {', '.join(EXCITATIONS)}, got {kind!r}")
         self.kind = kind
         self.amplitude = float(amplitude)
         self.duration_s = float(duration_s)
         self.max_distance_m = float(max_distance_m)
+        self.dwell_s = (float(dwell_s[0]), float(dwell_s[1]))
+        self.one_axis = bool(one_axis)
         self._rng = np.random.default_rng(seed)
         self._sign = self._rng.choice([-1.0, 1.0], size=2)
-        self._next = self._rng.uniform(*STEP_DWELL_S, size=2) / 2
+        self._next = self._rng.uniform(*self.dwell_s, size=2) / 2
+        # one axis at a time: the level index (within blocks), its end, the level now
+        self._k, self._k_end, self._level, self._s = 0, 0.0, np.zeros(2), 1.0
 
     def __call__(self, t: float, offset_ne: np.ndarray) -> np.ndarray:
         """The excitation at ``t`` s after its start, with the vehicle ``offset_ne`` m from
@@ -168,14 +213,34 @@ class Excitation:
             return np.zeros(2)
         if self.kind == "chirp":
             return self.amplitude * self._chirp(t)
+        if self.one_axis:
+            while t >= self._k_end:
+                self._advance(offset_ne)
+            return self.amplitude * self._level.copy()
         for j in range(2):
             while t >= self._next[j]:
                 self._sign[j] = -self._sign[j]
                 off = float(offset_ne[j])
                 if abs(off) > RETURN_FRACTION * self.max_distance_m:
                     self._sign[j] = -math.copysign(1.0, off)
-                self._next[j] += self._rng.uniform(*STEP_DWELL_S)
+                self._next[j] += self._rng.uniform(*self.dwell_s)
         return self.amplitude * self._sign.copy()
+
+    def _advance(self, offset_ne: np.ndarray) -> None:
+        """The next level of a one-axis-at-a-time excitation."""
+        block, i = divmod(self._k, len(STEP_BLOCK))
+        j = block % 2
+        off = float(offset_ne[j])
+        if i == 0:
+            far = abs(off) > 0.1 * self.max_distance_m
+            self._s = -math.copysign(1.0, off) if far else float(self._rng.choice([-1.0, 1.0]))
+        value = STEP_BLOCK[i] * self._s
+        if value != 0 and abs(off) > RETURN_FRACTION * self.max_distance_m:
+            value = -math.copysign(1.0, off)
+        self._level = np.zeros(2)
+        self._level[j] = value
+        self._k_end += self._rng.uniform(*self.dwell_s)
+        self._k += 1
 
     def _chirp(self, t: float) -> np.ndarray:
         f0, f1 = CHIRP_HZ
@@ -188,10 +253,26 @@ class Excitation:
         return ramp * np.array([math.sin(up), math.sin(down)])
 
 
-def _feedback(kind: str, offset_ne: np.ndarray, vel_ne: np.ndarray) -> np.ndarray:
-    """The weak return-to-start component of the command."""
+def shaped_velocity(profile: VehicleProfile) -> bool:
+    """An ArduPilot velocity input: GUIDED's jerk- and acceleration-limited setpoint shaping
+    (see the module's documentation)."""
+    return profile.autopilot == "ardupilot" and profile.input == "velocity"
+
+
+def default_max_delay(profile: VehicleProfile) -> float:
+    """Upper end of the delay search: :data:`ARDUPILOT_MAX_DELAY_S` for an ArduPilot velocity
+    input, else :data:`gfmav.core.identify.MAX_DELAY_S`."""
+    from gfmav.core.identify import MAX_DELAY_S
+
+    return ARDUPILOT_MAX_DELAY_S if shaped_velocity(profile) else MAX_DELAY_S
+
+
+def _feedback(kind: str, offset_ne: np.ndarray, vel_ne: np.ndarray, dead_zone_m: float = 0.0) -> np.ndarray:
+    """The weak return-to-start component of the command; for a velocity input nothing within
+    ``dead_zone_m`` of the start along an axis, ``KP_VELOCITY`` times the excess beyond."""
     if kind == "velocity":
-        return -KP_VELOCITY * offset_ne
+        excess = np.maximum(np.abs(offset_ne) - dead_zone_m, 0.0)
+        return -KP_VELOCITY * np.sign(offset_ne) * excess
     acc = -KP_ACCEL * offset_ne - KD_ACCEL * vel_ne
     return acc if kind == "acceleration" else acc / GRAVITY_M_S2
 
@@ -231,6 +312,7 @@ class _Streamer:
         self.aborted = asyncio.Event()
         self.max_distance = 0.0
         self.max_speed = 0.0
+        self.dead_zone_m = ARDUPILOT_DEAD_ZONE_FRACTION * plan.max_distance_m if shaped_velocity(profile) else 0.0
 
     def start(self) -> float:
         self.t_start = time.time()
@@ -259,7 +341,7 @@ class _Streamer:
     def command(self, now: float) -> np.ndarray:
         s = self.v.sample
         offset = s.pos_ne - self.centre
-        u = _feedback(self.profile.input, offset, s.vel_ne)
+        u = _feedback(self.profile.input, offset, s.vel_ne, self.dead_zone_m)
         if self.exciting and self.abort is None:
             try:
                 self._check(s, now)
@@ -406,6 +488,11 @@ async def _request_streams(v, log) -> None:
             log(f"warning: {e}")
 
 
+def default_amplitude(profile: VehicleProfile) -> float:
+    """The excitation amplitude without ``--amplitude``, in the input's unit."""
+    return ARDUPILOT_VELOCITY_AMPLITUDE if shaped_velocity(profile) else DEFAULT_AMPLITUDE[profile.input]
+
+
 async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
                          system_id: int | None = None, log=print) -> Flight:
     """Prepare the vehicle, fly the excitation, leave it holding; the recording.
@@ -418,8 +505,10 @@ async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
     from gfmav.runtime.autopilot import strategy_for
     from gfmav.runtime.vehicle import VehicleClient
 
-    amplitude = plan.amplitude if plan.amplitude is not None else DEFAULT_AMPLITUDE[profile.input]
-    excitation = Excitation(plan.excitation, amplitude, plan.duration_s, plan.max_distance_m, plan.seed)
+    amplitude = plan.amplitude if plan.amplitude is not None else default_amplitude(profile)
+    shaped = shaped_velocity(profile)
+    excitation = Excitation(plan.excitation, amplitude, plan.duration_s, plan.max_distance_m, plan.seed,
+                            dwell_s=ARDUPILOT_STEP_DWELL_S if shaped else STEP_DWELL_S, one_axis=shaped)
     home, sysid = await _home(url, system_id, profile, plan, log)
     strategy = strategy_for(profile.autopilot, profile.frame, log)
     v = VehicleClient(url, home, sysid)
@@ -477,8 +566,10 @@ async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
         max_speed_m_s=streamer.max_speed, link_delay_s=link)
 
 
-def identify(profile: VehicleProfile, flight: Flight, order: int, estimate_delay: bool):
-    """The fit of a flight (:func:`gfmav.core.identify.fit_closed_loop`)."""
+def identify(profile: VehicleProfile, flight: Flight, order: int, estimate_delay: bool,
+             max_delay_s: float | None = None):
+    """The fit of a flight (:func:`gfmav.core.identify.fit_closed_loop`); the delay searched
+    in ``[0, max_delay_s]`` (default :func:`default_max_delay`)."""
     from gfmav.core.identify import fit_closed_loop
 
     t = flight.t
@@ -489,7 +580,8 @@ def identify(profile: VehicleProfile, flight: Flight, order: int, estimate_delay
         pos, vel = flight.pos_ne, flight.vel_ne
     try:
         return fit_closed_loop(t, flight.u, pos, vel, t_u=flight.t_u, input_kind=profile.input,
-                               order=order, estimate_delay=estimate_delay)
+                               order=order, estimate_delay=estimate_delay,
+                               max_delay_s=default_max_delay(profile) if max_delay_s is None else max_delay_s)
     except ValueError as e:
         raise GfmavError(f"the flight's recording cannot be fitted: {e}") from None
 
@@ -514,23 +606,35 @@ def _params_text(fit) -> str:
     return ", ".join(f"{k} = {v:.6g}" for k, v in fit.params.items())
 
 
-def _state_names(fit) -> list[str]:
+def _model_blocks(fit, pade: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The per-axis blocks written: the delay-free lag, or with ``pade`` the delay folded in."""
+    return fit.pade_blocks() if pade else (fit.A_block, fit.B_block, fit.C_block)
+
+
+def _state_names(fit, pade: bool = False) -> list[str]:
     names = ["p", "v"] + (["a"] if fit.order == 2 else [])
-    if fit.A_block.shape[0] > len(names):
+    if _model_blocks(fit, pade)[0].shape[0] > len(names):
         names.append("w")
     return names
 
 
 def profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
-                 excitation: str, date: str | None = None) -> str:
-    """The text of a vehicle profile holding ``fit``, with the limits of ``profile``."""
+                 excitation: str, date: str | None = None, pade: bool = False) -> str:
+    """The text of a vehicle profile holding ``fit``, with the limits of ``profile``.
+
+    The model is the delay-free lag and the fitted delay the top-level ``delay_s``; with
+    ``pade`` the delay (from :data:`gfmav.core.identify.DELAY_MIN_S` on) is a Padé state of
+    the model instead, and no ``delay_s`` is written.
+    """
     date = date or time.strftime("%Y-%m-%d")
     duration = f"{flight.t_end - flight.t_start:.1f} s of " if flight is not None else ""
     description = (f"Identified by gfmav identify on {date} from {duration}{excitation} excitation "
                    f"of {profile.name} ({profile.input} input): order {fit.order}, {_params_text(fit)}; "
                    f"residual {fit.residual_vel_rms_m_s:.3g} m/s, {fit.residual_pos_rms_m:.3g} m; "
                    f"R2 {fit.r2_vel:.5f} (velocity), {fit.r2_pos:.5f} (position)")
-    names = _state_names(fit)
+    names = _state_names(fit, pade)
+    A_block, B_block, C_block = _model_blocks(fit, pade)
+    delay_key = not pade and fit.delay_s > 0
     state = ", ".join(f"{s}_{ax}" for ax in ("n", "e") for s in names)
     lines = [
         f"# Identified by gfmav identify on {date}: closed-loop model of the horizontal motion",
@@ -540,18 +644,25 @@ def profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
     if "w" in names:
         lines.append(f"# The input delay d = {fit.delay_s:.4g} s is a first-order Pade state w: "
                      f"w' = -(2/d) w + u, delayed input (4/d) w - u.")
+    elif delay_key:
+        lines.append("# The model is the delay-free lag; delay_s is the inner loop's input delay d "
+                     "(applied by the offline twin).")
     lines += [
         f"name = {json.dumps(name)}",
         f"description = {json.dumps(description)}",
         f"autopilot = {json.dumps(profile.autopilot)}",
         f"frame = {json.dumps(profile.frame)}",
         f"input = {json.dumps(profile.input)}",
+    ]
+    if delay_key:
+        lines.append(f"delay_s = {_num(fit.delay_s)}")
+    lines += [
         "",
         "[model]",
         f"# state [{state}]",
-        f"A = {{ kron_eye = 2, block = {_matrix(fit.A_block)} }}",
-        f"B = {{ kron_eye = 2, block = {_matrix(fit.B_block)} }}",
-        f"C = {{ kron_eye = 2, block = {_matrix(fit.C_block)} }}",
+        f"A = {{ kron_eye = 2, block = {_matrix(A_block)} }}",
+        f"B = {{ kron_eye = 2, block = {_matrix(B_block)} }}",
+        f"C = {{ kron_eye = 2, block = {_matrix(C_block)} }}",
         "",
         "[limits]",
     ]
@@ -577,7 +688,7 @@ def _fit_dict(fit) -> dict:
         "input_offset": fit.input_offset.tolist(),
         "poles": [[float(p.real), float(p.imag)] for p in fit.poles],
         "residual_vel_rms_m_s": fit.residual_vel_rms_m_s, "residual_pos_rms_m": fit.residual_pos_rms_m,
-        "r2_vel": fit.r2_vel, "r2_pos": fit.r2_pos, "at_bound": fit.at_bound,
+        "r2_vel": fit.r2_vel, "r2_pos": fit.r2_pos, "at_bound": fit.at_bound, "max_delay_s": fit.max_delay_s,
     }
 
 
@@ -609,7 +720,10 @@ def fit_text(fit, profile: VehicleProfile, flight: Flight | None, plan: Identify
             f"  poles    : {_poles_text(fit.poles)} 1/s" + (f", delay {fit.delay_s:.4g} s" if fit.delay_s else ""),
             "  offset   : " + ", ".join(f"{ax} {o:+.4g} {unit}" for ax, o in zip(("north", "east"), fit.input_offset,
                                                                                strict=True))]
-    if fit.at_bound:
+    if fit.at_bound and fit.max_delay_s > 0 and fit.delay_s >= fit.max_delay_s * (1 - 1e-6):
+        out.append(f"  warning  : the delay ended at the bound of its search, {fit.max_delay_s:g} s: "
+                   f"widen it (--max-delay)")
+    elif fit.at_bound:
         out.append(f"  warning  : the search ended at a bound (poles {_poles_text(fit.poles)}, delay "
                    f"{fit.delay_s:.3g} s): the flight does not support order {fit.order}"
                    + (" with a delay" if fit.delay_s else "") + "; try a lower order")
@@ -633,6 +747,8 @@ def _plan(args, profile: VehicleProfile) -> IdentifyPlan:
             raise ConfigError(f"{flag} must be {bound}, got {value:g}")
     if args.order not in (1, 2):
         raise ConfigError(f"--order must be 1 or 2, got {args.order}")
+    if args.max_delay is not None and not (math.isfinite(args.max_delay) and 0 < args.max_delay <= PROFILE_MAX_DELAY_S):
+        raise ConfigError(f"--max-delay must be in (0, {PROFILE_MAX_DELAY_S:g}] s, got {args.max_delay:g}")
     if args.amplitude is not None:
         limit = {"velocity": min(profile.limits.speed_m_s, args.max_speed),
                  "acceleration": profile.limits.accel_m_s2, "attitude": profile.limits.tilt_rad}[profile.input]
@@ -642,7 +758,7 @@ def _plan(args, profile: VehicleProfile) -> IdentifyPlan:
     return IdentifyPlan(excitation=args.excitation, amplitude=args.amplitude, duration_s=args.duration,
                         max_speed_m_s=args.max_speed, max_distance_m=args.max_distance,
                         altitude_m=args.altitude, rate_hz=args.rate_hz, seed=args.seed,
-                        heartbeat_timeout_s=args.timeout)
+                        heartbeat_timeout_s=args.timeout, max_delay_s=args.max_delay)
 
 
 def _out_path(args, name: str) -> Path:
@@ -665,8 +781,8 @@ def cmd_identify(args) -> int:
     flight = asyncio.run(fly_excitation(profile, args.mavlink, plan, args.sysid, log))
     if args.save_data:
         flight.save(Path(args.save_data))
-    fit = identify(profile, flight, args.order, args.delay)
-    text = profile_toml(fit, profile, name, flight, plan.excitation)
+    fit = identify(profile, flight, args.order, args.delay, plan.max_delay_s)
+    text = profile_toml(fit, profile, name, flight, plan.excitation, pade=args.pade)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(text)
@@ -696,10 +812,16 @@ def add_subcommands(sub) -> None:
                    help="MAVLink connection string, e.g. udpin:127.0.0.1:14540")
     p.add_argument("--sysid", type=int, default=None, metavar="N", help="expected system id (default: the first heard)")
     p.add_argument("--order", type=int, default=1, metavar="1|2", help="order of the velocity response (default 1)")
-    p.add_argument("--delay", action="store_true", help="also estimate a pure input delay (0-0.5 s)")
+    p.add_argument("--delay", action="store_true",
+                   help="also estimate a pure input delay (0 to --max-delay), written as the profile's delay_s")
+    p.add_argument("--max-delay", type=float, default=None, metavar="S",
+                   help="upper end of the delay search, s (default 1 for an ArduPilot velocity input, else 0.5)")
+    p.add_argument("--pade", action="store_true",
+                   help="write the delay into the model as a first-order Pade state instead of delay_s")
     p.add_argument("--excitation", choices=EXCITATIONS, default="steps", help="excitation signal (default steps)")
     p.add_argument("--amplitude", type=float, default=None, metavar="A",
-                   help="excitation amplitude in the input's unit (default 1 m/s, 1 m/s^2 or 0.08 rad)")
+                   help="excitation amplitude in the input's unit (default 1 m/s, 0.8 m/s for ArduPilot, "
+                        "1 m/s^2 or 0.08 rad)")
     p.add_argument("--duration", type=float, default=20.0, metavar="S", help="excitation length, s (default 20)")
     p.add_argument("--max-speed", type=float, default=3.0, metavar="M",
                    help="largest commanded speed and abort threshold, m/s (default 3)")

@@ -13,8 +13,21 @@ import numpy as np
 import pytest
 
 from gfmav.cli import main
-from gfmav.core.identify import DELAY_MIN_S, fit_closed_loop
-from gfmav.identify import RETURN_FRACTION, Excitation, profile_toml
+from gfmav.core.identify import DELAY_MIN_S, MAX_DELAY_S, fit_closed_loop
+from gfmav.identify import (
+    ARDUPILOT_MAX_DELAY_S,
+    ARDUPILOT_STEP_DWELL_S,
+    ARDUPILOT_VELOCITY_AMPLITUDE,
+    RETURN_FRACTION,
+    Excitation,
+    Flight,
+    IdentifyPlan,
+    default_amplitude,
+    default_max_delay,
+    fit_text,
+    identify,
+    profile_toml,
+)
 from gfmav.runtime.supervisor import free_udp_base, wait_for_ports
 from gfmav.vehicle import load_vehicle
 
@@ -147,8 +160,9 @@ def _uniform_flight(A: np.ndarray, B: np.ndarray, delay_steps: int = 0, h: float
 
 
 def test_written_profiles_of_every_structure_load(tmp_path):
-    """Order 1, order 2 and a Padé delay state, as written, are read back to the same
-    matrices; the fits of exact data are the models."""
+    """Order 1, order 2 and a delay, as written, are read back to the same matrices; the fits
+    of exact data are the models. The delay is the top-level ``delay_s`` with the delay-free
+    lag as the model, or with ``pade`` a Padé state of the model."""
     base = load_vehicle(ROOT / "vehicles" / "multirotor_velocity.toml")
     first = (np.array([[0, 1], [0, -2.0]]), np.array([[0], [2.0]]))
     second = (np.array([[0, 1, 0], [0, 0, 1], [0, -16.0, -4.8]]), np.array([[0], [0], [16.0]]))
@@ -163,10 +177,66 @@ def test_written_profiles_of_every_structure_load(tmp_path):
         np.testing.assert_allclose(prof.model.B, fit.B, rtol=1e-8)
         np.testing.assert_array_equal(prof.model.C, fit.C)
         assert prof.name == name and "order" in prof.description and prof.limits == base.limits
+        np.testing.assert_allclose(prof.model.A, np.kron(np.eye(2), A), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(prof.model.B, np.kron(np.eye(2), B), rtol=1e-6, atol=1e-9)
+        assert prof.delay_s == pytest.approx(fit.delay_s, rel=1e-8, abs=0)
         if steps:
-            assert prof.model.A.shape == (6, 6)  # [p, v, w] per axis
-        else:
-            np.testing.assert_allclose(prof.model.A, np.kron(np.eye(2), A), rtol=1e-6, atol=1e-9)
+            pade = tmp_path / f"{name}_pade.toml"
+            pade.write_text(profile_toml(fit, base, name, None, "steps", date="2025-01-01", pade=True))
+            prof = load_vehicle(pade)
+            assert prof.model.A.shape == (6, 6) and prof.delay_s == 0.0  # [p, v, w] per axis
+            Ap, Bp, Cp = fit.pade_blocks()
+            np.testing.assert_allclose(prof.model.A, np.kron(np.eye(2), Ap), rtol=1e-8)
+            np.testing.assert_allclose(prof.model.B, np.kron(np.eye(2), Bp), rtol=1e-8)
+
+
+def test_ardupilot_velocity_defaults_and_max_delay_reach_the_fit():
+    """An ArduPilot velocity input searches the delay up to 1 s by default, others 0.5 s;
+    ``max_delay_s`` overrides both. A 0.7 s delay is only found with the wider bound."""
+    ardu = load_vehicle(ROOT / "vehicles" / "arducopter_velocity.toml")
+    px4 = load_vehicle(ROOT / "vehicles" / "multirotor_velocity.toml")
+    assert default_max_delay(ardu) == ARDUPILOT_MAX_DELAY_S == 1.0 and default_max_delay(px4) == MAX_DELAY_S == 0.5
+    assert default_amplitude(ardu) == ARDUPILOT_VELOCITY_AMPLITUDE and 0.7 <= default_amplitude(ardu) <= 1.0
+    A, B = np.array([[0, 1], [0, -2.0]]), np.array([[0], [2.0]])
+    t, u, pos, vel = _uniform_flight(A, B, 35)  # 0.7 s
+    flight = Flight(t_u=t, u=u, t=t, pos_ne=pos, vel_ne=vel, start_ne=np.zeros(2), t_start=0.0, t_end=t[-1],
+                    max_distance_m=0.0, max_speed_m_s=0.0)
+    fit = identify(ardu, flight, 1, True)
+    assert fit.max_delay_s == 1.0 and abs(fit.delay_s - 0.7) < 0.014 and not fit.at_bound
+    short = identify(px4, flight, 1, True)
+    assert short.max_delay_s == 0.5 and short.at_bound and short.delay_s == pytest.approx(0.5)
+    assert "--max-delay" in fit_text(short, px4, None, IdentifyPlan())
+    assert abs(identify(px4, flight, 1, True, max_delay_s=0.9).delay_s - 0.7) < 0.014
+
+
+def test_ardupilot_steps_move_one_axis_at_a_time_in_blocks():
+    exc = Excitation("steps", 0.8, 60.0, max_distance_m=15.0, seed=2, dwell_s=ARDUPILOT_STEP_DWELL_S, one_axis=True)
+    levels = np.array([exc(t, np.zeros(2)) for t in np.arange(0, 60, 0.02)])
+    assert set(np.unique(levels)) <= {-0.8, 0.0, 0.8}
+    assert np.all((levels[:, 0] == 0) | (levels[:, 1] == 0))  # never both axes
+    changes = np.flatnonzero(np.any(np.diff(levels, axis=0) != 0, axis=1)) + 1
+    runs = [levels[k] for k in np.r_[0, changes]]
+    active = [int(np.argmax(np.abs(r))) if np.any(r) else -1 for r in runs]
+    # blocks s, -s, 0 on north, then on east, ...
+    assert active[:6] == [0, 0, -1, 1, 1, -1] and runs[1][0] == -runs[0][0] and runs[4][1] == -runs[3][1]
+    dwell = np.diff(np.r_[0, changes]) * 0.02
+    assert np.all((dwell > ARDUPILOT_STEP_DWELL_S[0] - 0.03) & (dwell < ARDUPILOT_STEP_DWELL_S[1] + 0.03))
+    # off the start along the block's axis, the block's first level points back
+    back = Excitation("steps", 0.8, 60.0, max_distance_m=15.0, seed=2, dwell_s=ARDUPILOT_STEP_DWELL_S, one_axis=True)
+    assert back(0.0, np.array([3.0, 0.0]))[0] == -0.8
+
+
+def test_ardupilot_velocity_return_pull_has_a_dead_zone():
+    from gfmav.identify import _feedback
+
+    np.testing.assert_array_equal(_feedback("velocity", np.array([7.0, -7.0]), np.zeros(2), 7.5), [0.0, 0.0])
+    np.testing.assert_allclose(_feedback("velocity", np.array([8.5, -9.5]), np.zeros(2), 7.5), [-0.3, 0.6])
+    np.testing.assert_allclose(_feedback("velocity", np.array([1.0, -2.0]), np.zeros(2)), [-0.3, 0.6])
+
+
+def test_max_delay_beyond_what_a_profile_holds_is_one_line_and_exit_2(capsys, tmp_path):
+    _one_line_error(capsys, ["identify", "arducopter_velocity", "--mavlink", "udpin:127.0.0.1:14999",
+                             "--max-delay", "3", "--out", str(tmp_path / "x.toml")], "--max-delay must be in (0, 2] s")
 
 
 def test_steps_return_towards_the_start():

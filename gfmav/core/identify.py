@@ -15,7 +15,9 @@ velocity ``v`` responds to the input as
   ``v'' + 2ζω v' + ω² v = k ω² u``; for an acceleration or attitude input an acceleration
   lag ``τ a' = k u − c v − a`` (``a1 = 1/τ``, ``a0 = c/τ``, ``b = k/τ``);
 
-optionally behind a pure input delay ``d`` (``0 ≤ d ≤ max_delay_s``) and with a constant
+optionally behind a pure input delay ``d`` (``0 ≤ d ≤ max_delay_s``, a parameter of the fit:
+:data:`MAX_DELAY_S` by default, more for an autopilot that shapes its setpoints, such as
+ArduCopter's jerk-limited GUIDED velocity) and with a constant
 input offset per axis (a hover trim, a wind; estimated, reported, not part of the profile).
 
 Fitting is output error: the candidate model is simulated over the recorded input with an
@@ -31,11 +33,13 @@ refinement from the best grid points.
 
 The profile's state per axis is ``[p, v]`` (order 1) or ``[p, v, a]`` (order 2); the model
 written to a profile is ``A = I₂ ⊗ A_block``, ``B = I₂ ⊗ B_block``, ``C = I₂ ⊗ C_block``
-with the state ``[p_n, v_n, (a_n), p_e, v_e, (a_e)]``. A linear profile cannot hold a pure
-delay: a delay of at least :data:`DELAY_MIN_S` is represented by its first-order Padé
-approximant ``e^{−ds} ≈ (1 − ds/2)/(1 + ds/2)``, one more state ``w`` per axis with
-``w' = −(2/d) w + u`` and the delayed input ``u_d = (4/d) w − u`` (see
-:func:`closed_loop_blocks`).
+with the state ``[p_n, v_n, (a_n), p_e, v_e, (a_e)]``: the delay-free lag, the delay kept
+apart (:attr:`ClosedLoopFit.delay_s`, a profile's top-level ``delay_s``, which the offline
+twin applies). Where a profile must hold the delay in its linear model instead, a delay of
+at least :data:`DELAY_MIN_S` is represented by its first-order Padé approximant
+``e^{−ds} ≈ (1 − ds/2)/(1 + ds/2)``, one more state ``w`` per axis with
+``w' = −(2/d) w + u`` and the delayed input ``u_d = (4/d) w − u``
+(:meth:`ClosedLoopFit.pade_blocks`, :func:`closed_loop_blocks`).
 """
 
 from __future__ import annotations
@@ -64,9 +68,9 @@ _MIN_SAMPLES = 20
 class ClosedLoopFit:
     """A fitted closed-loop model of one vehicle (both axes, or one of them).
 
-    Matrices are for the profile's state layout ``[p_n, v_n, (a_n), (w_n), p_e, v_e, (a_e),
-    (w_e)]``: ``A = I₂ ⊗ A_block`` and so on (``a`` for order 2, ``w`` the Padé state of a
-    delay of at least :data:`DELAY_MIN_S`).
+    Matrices are for the profile's state layout ``[p_n, v_n, (a_n), p_e, v_e, (a_e)]``:
+    ``A = I₂ ⊗ A_block`` and so on (``a`` for order 2), the delay-free lag; the input delay is
+    :attr:`delay_s` (:meth:`pade_blocks` folds it into the model as a Padé state).
     """
 
     input_kind: str
@@ -92,7 +96,7 @@ class ClosedLoopFit:
     poles: np.ndarray
     """Poles of the velocity response (the position's integrator and the Padé pole left out), 1/s."""
     A_block: np.ndarray
-    """Per-axis state matrix: state ``[p, v]``, ``[p, v, a]``, with a Padé state ``w`` last."""
+    """Per-axis state matrix of the delay-free lag: state ``[p, v]`` or ``[p, v, a]``."""
     B_block: np.ndarray
     """Per-axis input matrix (n, 1)."""
     C_block: np.ndarray
@@ -112,6 +116,8 @@ class ClosedLoopFit:
     at_bound: bool = False
     """The search ended at a bound of the denominator's coefficients (a pole faster than
     −1000 1/s: the data do not support this order) or at ``max_delay_s``."""
+    max_delay_s: float = 0.0
+    """Upper end of the delay search, s (0 when the delay was not estimated)."""
     per_axis: tuple[ClosedLoopFit, ...] = field(default=())
     """For a joint fit: the same fit for each axis alone (north, east)."""
 
@@ -129,6 +135,12 @@ class ClosedLoopFit:
     def C(self) -> np.ndarray:
         """``I₂ ⊗ C_block``: the positions."""
         return np.kron(np.eye(2), self.C_block)
+
+    def pade_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-axis ``(A, B, C)`` with the delay folded in as a first-order Padé state ``w``
+        (last, from :data:`DELAY_MIN_S` on; below it the delay-free blocks), see
+        :func:`closed_loop_blocks`."""
+        return closed_loop_blocks(self.order, self.den, self.num, self.delay_s)
 
 
 def closed_loop_blocks(order: int, den, num: float, delay_s: float = 0.0):
@@ -207,7 +219,8 @@ def fit_closed_loop(t, u, pos, vel, *, input_kind: str = "velocity", order: int 
     estimate_delay : bool
         Estimate a pure input delay in ``[0, max_delay_s]``.
     max_delay_s : float
-        Upper end of the delay search, s.
+        Upper end of the delay search, s (default :data:`MAX_DELAY_S`). A fit that ends at
+        it is reported (``at_bound``): widen it.
     t_u : (M,) array, optional
         Time stamps of the input (non-decreasing), s, on the clock of ``t``.
     input_offset : bool
@@ -236,14 +249,14 @@ def fit_closed_loop(t, u, pos, vel, *, input_kind: str = "velocity", order: int 
         raise ValueError(f"max_delay_s must be finite and >= 0, got {max_delay_s!r}")
     max_d = float(max_delay_s) if estimate_delay else 0.0
     theta, d, edge = _search(data, order, input_offset, max_d)
-    joint = _result(data, order, theta, d, input_offset, input_kind, "both", edge)
+    joint = _result(data, order, theta, d, input_offset, input_kind, "both", edge, max_d)
     if not per_axis:
         return joint
     axes = []
     for j, name in enumerate(_AXIS_NAMES):
         sub = data.axis(j)
         th, dj, edge_j = _refine(sub, order, input_offset, theta, d, max_d)
-        axes.append(_result(sub, order, th, dj, input_offset, input_kind, name, edge_j))
+        axes.append(_result(sub, order, th, dj, input_offset, input_kind, name, edge_j, max_d))
     return replace(joint, per_axis=tuple(axes))
 
 
@@ -573,12 +586,12 @@ def _r2(res: np.ndarray, y: np.ndarray) -> float:
 
 
 def _result(data: _Data, order: int, theta: np.ndarray, d: float, offset: bool, kind: str,
-            axes: str, at_bound: bool) -> ClosedLoopFit:
+            axes: str, at_bound: bool, max_d: float) -> ClosedLoopFit:
     den = np.concatenate([[1.0], theta])
     d = d if d >= 1e-6 else 0.0  # the bound at 0, reached to the solver's tolerance
     _, sim, b, offsets = _project(data, order, den, d, offset)
     res_p, res_v = sim[:, 0, :] - data.p, sim[:, 1, :] - data.v
-    A, B, C = closed_loop_blocks(order, den, b, d)
+    A, B, C = closed_loop_blocks(order, den, b)
     return ClosedLoopFit(
         input_kind=kind, order=order, axes=axes, den=den, num=b, delay_s=d,
         params=_physical(kind, order, den, b, d), input_offset=np.asarray(offsets, float),
@@ -587,4 +600,4 @@ def _result(data: _Data, order: int, theta: np.ndarray, d: float, offset: bool, 
         residual_pos_rms_m=float(np.sqrt(np.mean(res_p ** 2))),
         r2_vel=_r2(res_v, data.v), r2_pos=_r2(res_p, data.p),
         n_samples=int(data.t.shape[0]), duration_s=float(data.t[-1] - data.t[0]),
-        at_bound=at_bound)
+        at_bound=at_bound, max_delay_s=float(max_d))

@@ -688,7 +688,7 @@ class AgentProcess:
                 "x0_leader": None if leader is None or leader.eta is None else
                 (ctl._P0.expm(t - leader.stamp_s) @ leader.eta).tolist(),
                 "clipped": res.clipped, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
-                "missing": [n for n in self.watch if n not in peers],
+                "missing": [n for n in self.watch if n not in peers and n not in self._degraded_peers],
                 "degraded_peers": list(self._degraded_peers)}
 
     def _emit(self, res, stamp: float | None, wall: float, t: float, y, vel) -> None:

@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg as sla
 from scipy.signal import freqs
 
-from gfmav.core.identify import DELAY_MIN_S, closed_loop_blocks, fit_closed_loop
+from gfmav.core.identify import DELAY_MIN_S, MAX_DELAY_S, closed_loop_blocks, fit_closed_loop
 
 G = 9.80665
 
@@ -96,6 +96,24 @@ def test_fit_recovers_known_models_within_2_percent(name):
     if fit.delay_s < DELAY_MIN_S:
         np.testing.assert_allclose(fit.A_block, A, rtol=0.02, atol=1e-9)
         np.testing.assert_allclose(fit.B_block, B, rtol=0.02, atol=1e-9)
+
+
+def test_max_delay_is_a_parameter_of_the_fit():
+    """A 0.7 s delay (beyond the default bound of 0.5 s) is recovered within 2 % with
+    ``max_delay_s=1.0``, together with the lag; at the default bound the fit reports it."""
+    A, B = np.array([[0, 1], [0, -1 / 0.45]]), np.array([[0], [1 / 0.45]])
+    t, t_u, u, pos, vel = simulate_flight(A, B, "velocity", 0.8, duration_s=40.0, delay_s=0.7, seed=11)
+    fit = fit_closed_loop(t, u, pos, vel, t_u=t_u, estimate_delay=True, max_delay_s=1.0)
+    print(f"delay {fit.delay_s:.5f} s, tau {fit.params['tau_s']:.5f} s, gain {fit.params['gain']:.5f}")
+    assert rel(fit.delay_s, 0.7) < 0.02 and fit.params["delay_s"] == fit.delay_s
+    assert rel(fit.params["tau_s"], 0.45) < 0.02 and rel(fit.params["gain"], 1.0) < 0.02
+    assert not fit.at_bound and fit.max_delay_s == 1.0
+    assert all(rel(a.delay_s, 0.7) < 0.02 for a in fit.per_axis)
+    # the model is the delay-free lag; the Padé form holds the delay
+    np.testing.assert_allclose(fit.A_block, A, rtol=0.02, atol=1e-9)
+    assert fit.pade_blocks()[0].shape == (3, 3)
+    bounded = fit_closed_loop(t, u, pos, vel, t_u=t_u, estimate_delay=True, per_axis=False)
+    assert bounded.max_delay_s == MAX_DELAY_S == 0.5 and bounded.at_bound and bounded.delay_s == pytest.approx(0.5)
 
 
 def test_fit_of_uniform_samples_without_separate_input_times():
