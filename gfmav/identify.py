@@ -784,7 +784,7 @@ def cmd_identify(args) -> int:
     fit = identify(profile, flight, args.order, args.delay, plan.max_delay_s)
     text = profile_toml(fit, profile, name, flight, plan.excitation, pade=args.pade)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
+    tmp = out.with_name(f".{out.stem}.partial.toml")  # a profile file the loader reads
     tmp.write_text(text)
     try:
         load_vehicle(tmp)

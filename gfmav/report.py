@@ -134,6 +134,8 @@ def _fmt(v, unit: str = "") -> str:
         a = abs(v)
         s = f"{v:.3e}" if a != 0 and (a < 1e-2 or a >= 1e5) else f"{v:.5g}"
         return f"{s}{unit}"
+    if isinstance(v, list | tuple):
+        return ", ".join(map(str, v)) or "none"
     return f"{v}{unit}"
 
 

@@ -24,6 +24,7 @@ import zenoh
 from gfmav.bus._publisher import Publisher
 from gfmav.bus.keys import check_name, state_key
 from gfmav.bus.payload import PayloadError, StateMsg, decode
+from gfmav.bus.plausibility import Plausibility
 
 __all__ = [
     "DEFAULT_MAX_AGE_S",
@@ -90,6 +91,10 @@ class NeighbourStats:
     """Sequence number of the latest valid message, None before the first."""
     last_error: str | None
     """Reason the latest malformed payload was refused, None if none was."""
+    refused: int = 0
+    """Well-formed states refused as physically impossible (:mod:`gfmav.bus.plausibility`)."""
+    last_refusal: str | None = None
+    """Why the latest of those was refused."""
 
 
 class _Track:
@@ -106,6 +111,8 @@ class _Track:
         "duplicates",
         "restarts",
         "last_error",
+        "refused",
+        "last_refusal",
     )
 
     def __init__(self) -> None:
@@ -119,6 +126,8 @@ class _Track:
         self.duplicates = 0
         self.restarts = 0
         self.last_error: str | None = None
+        self.refused = 0
+        self.last_refusal: str | None = None
 
 
 class NeighbourTable:
@@ -139,6 +148,9 @@ class NeighbourTable:
         Zenoh's thread to stamp each arrival, and by :meth:`snapshot` when no time is given.
     dim : int, optional
         Expected output dimension ``p``; states of another dimension count as malformed.
+    plausibility : mapping of str to Plausibility, optional
+        Per neighbour, what its states may be; an impossible one is refused and counted
+        (see :mod:`gfmav.bus.plausibility`).
 
     Raises
     ------
@@ -160,6 +172,7 @@ class NeighbourTable:
         max_age_s: float = DEFAULT_MAX_AGE_S,
         clock: Callable[[], float] = time.monotonic,
         dim: int | None = None,
+        plausibility: dict[str, Plausibility] | None = None,
     ) -> None:
         agents = tuple(dict.fromkeys(check_name(a) for a in agents))
         if not max_age_s > 0:
@@ -168,6 +181,8 @@ class NeighbourTable:
         self.agents = agents
         self.max_age_s = float(max_age_s)
         self.dim = dim
+        self.plausibility = dict(plausibility or {})
+        self._mission_now_s: float | None = None
         self._clock = clock
         self._lock = threading.Lock()
         self._inbox = {a: deque(maxlen=INBOX_LEN) for a in agents}
@@ -197,6 +212,13 @@ class NeighbourTable:
                     track.malformed += 1
                     track.last_error = str(exc)
                     continue
+                bounds = self.plausibility.get(agent)
+                if bounds is not None:
+                    why = bounds.refusal(msg, track.latest, self._mission_now_s)
+                    if why is not None:
+                        track.refused += 1
+                        track.last_refusal = why
+                        continue
                 self._accept(track, msg, received_s)
 
     def _check(self, agent: str, msg: object) -> StateMsg:
@@ -223,8 +245,8 @@ class NeighbourTable:
         track.latest = msg
         track.received_s = received_s
 
-    def snapshot(self, now: float | None = None,
-                 before_stamp_s: float | None = None) -> dict[str, Neighbour]:
+    def snapshot(self, now: float | None = None, before_stamp_s: float | None = None,
+                 mission_now_s: float | None = None) -> dict[str, Neighbour]:
         """The neighbours whose latest valid state is fresh.
 
         Parameters
@@ -235,6 +257,8 @@ class NeighbourTable:
             Take, per neighbour, the latest state stamped before this mission time when it
             is the latest or the one before it (else the latest), so that every tick of a
             lockstep run sees its neighbours' previous tick whichever of them ticked first.
+        mission_now_s : float, optional
+            The receiver's mission time: states stamped ahead of it are refused.
 
         Returns
         -------
@@ -244,6 +268,8 @@ class NeighbourTable:
         """
         now = self._clock() if now is None else now
         with self._lock:
+            if mission_now_s is not None:
+                self._mission_now_s = mission_now_s
             self._drain()
             out = {}
             for agent, track in self._tracks.items():
@@ -294,6 +320,8 @@ class NeighbourTable:
                     restarts=t.restarts,
                     last_seq=None if t.latest is None else t.latest.seq,
                     last_error=t.last_error,
+                    refused=t.refused,
+                    last_refusal=t.last_refusal,
                 )
                 for agent, t in self._tracks.items()
             }

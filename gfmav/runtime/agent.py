@@ -37,6 +37,7 @@ import numpy as np
 from gfmav.bus.barrier import StartBarrier
 from gfmav.bus.neighbours import NeighbourTable, StatePublisher
 from gfmav.bus.payload import StateMsg, TelemetryMsg
+from gfmav.bus.plausibility import for_mission as plausibility_for
 from gfmav.bus.presence import declare_presence
 from gfmav.bus.session import open_session
 from gfmav.bus.telemetry import TelemetryPublisher
@@ -114,6 +115,8 @@ class AgentOptions:
     """Ask for a higher CPU priority (:mod:`gfmav.runtime.priority`)."""
     telemetry_rate_hz: float | None = None
     """Rate requested for LOCAL_POSITION_NED (default: twice the mission's tick rate)."""
+    plausibility: bool = True
+    """Refuse neighbours' states that are physically impossible (:mod:`gfmav.bus.plausibility`)."""
     handle_signals: bool = True
     """Stop on SIGINT/SIGTERM (off when several agents share a process: its owner stops them)."""
     clock: str = "wall"
@@ -193,6 +196,8 @@ class AgentProcess:
         self._table = None
         self._degraded_peers: list[str] = []
         self._released = False
+        self._refused: dict[str, int] = {}
+        self._refusal_said: dict[str, float] = {}
         self._nearest: float | None = None
         self._send_delays: deque = deque(maxlen=50)
         self._cmd_hist: deque = deque(maxlen=32)
@@ -319,8 +324,9 @@ class AgentProcess:
         m, a, v = self.mission, self.spec, self.vehicle
         state_pub = StatePublisher(session, m.name, a.id)
         tele_pub = TelemetryPublisher(session, m.name, a.id)
-        table = NeighbourTable(session, m.name, self.watch, self.opt.max_neighbour_age_s) \
-            if self.watch else None
+        bounds = plausibility_for(m, self.watch) if self.opt.plausibility and self.watch else None
+        table = NeighbourTable(session, m.name, self.watch, self.opt.max_neighbour_age_s,
+                               plausibility=bounds) if self.watch else None
         self._state_pub, self._tele_pub, self._table = state_pub, tele_pub, table
         hb = await self._until(v.wait_heartbeat(60.0))
         expected = {"px4": ml.MAV_AUTOPILOT_PX4, "stub": ml.MAV_AUTOPILOT_PX4,
@@ -519,7 +525,8 @@ class AgentProcess:
     def _peers(self, now_mono: float, t: float):
         # on the vehicle's clock: the neighbours' previous tick, as in the offline twin
         before = t - self.period / 2 if self.vehicle_clock else None
-        snap = self._table.snapshot(now_mono, before) if self._table is not None else {}
+        snap = self._table.snapshot(now_mono, before, mission_now_s=t) \
+            if self._table is not None else {}
         out = {}
         self._degraded_peers = []
         for name, n in snap.items():
@@ -613,7 +620,8 @@ class AgentProcess:
         if logf is not None:
             logf.write(json.dumps({"summary": self.stats.summary(), "agent": a.id,
                                    "safety_events": self.safety_events,
-                                   "follows": self.follow.following}) + "\n")
+                                   "follows": self.follow.following,
+                                   "neighbours": self._neighbour_counters()}) + "\n")
         self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
 
     def _check_link(self, wall: float, clock_behind_s: float = 0.0) -> None:
@@ -751,7 +759,36 @@ class AgentProcess:
         except GfmavError as e:
             self.log(f"state not published: {e}")
 
+    def _warning(self) -> str | None:
+        """The telemetry's one-line warning: the worst thing wrong now."""
+        if not self.follow.following:
+            return "not following its setpoints"
+        recent = [n for n, t in self._refusal_said.items() if time.monotonic() - t < 5.0]
+        return f"refusing states of {', '.join(recent)}"[:64] if recent else None
+
+    def _neighbour_counters(self) -> dict:
+        if self._table is None:
+            return {}
+        return {name: {"received": st.received, "malformed": st.malformed, "refused": st.refused,
+                       "lost": st.lost, "last_refusal": st.last_refusal}
+                for name, st in self._table.stats().items()}
+
+    def _report_refusals(self) -> None:
+        """One line per neighbour whose states start being refused (again after 5 s)."""
+        if self._table is None:
+            return
+        for name, st in self._table.stats().items():
+            seen = self._refused.get(name, 0)
+            if st.refused > seen:
+                last = self._refusal_said.get(name, -math.inf)
+                if time.monotonic() - last > 5.0:
+                    self._refusal_said[name] = time.monotonic()
+                    self.log(f"warning: refusing states of {name} ({st.refused} so far): "
+                             f"{st.last_refusal}")
+                self._refused[name] = st.refused
+
     def _publish_telemetry(self, t: float, wall: float, rec: dict | None) -> None:
+        self._report_refusals()
         v = self.vehicle
         ages = self._table.ages(time.monotonic()) if self._table is not None else {}
         te = lo = so = None
@@ -781,7 +818,7 @@ class AgentProcess:
                 alt_m=0.0 if v.sample is None else float(v.sample.alt_m),
                 y=tuple(map(float, rec["y"])) if rec and "y" in rec else
                 (tuple(map(float, v.sample.pos_ne)) if v.sample is not None else (0.0, 0.0)),
-                warning=None if self.follow.following else "not following its setpoints"))
+                warning=self._warning()))
         except GfmavError as e:
             self.log(f"telemetry not published: {e}")
 

@@ -93,6 +93,10 @@ def counters(result) -> dict:
     per = result.loop.get("agents", {})
     out = {k: int(sum(a.get(k) or 0 for a in per.values()))
            for k in ("degraded_ticks", "clipped_ticks", "skipped_ticks")}
+    for k in ("malformed", "refused", "lost"):
+        out[f"neighbour_states_{k}"] = int(sum(n.get(k) or 0 for a in per.values()
+                                               for n in (a.get("neighbours") or {}).values()))
+    out["safety_events_reported"] = int(sum(a.get("safety_events") or 0 for a in per.values()))
     out["agents_failed"] = sorted(k for k, c in result.exit_codes.items() if c != 0)
     out["agents_without_summary"] = sorted(set(result.exit_codes) - set(per))
     return out

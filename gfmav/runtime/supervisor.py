@@ -339,7 +339,8 @@ def loop_summary(logs: Path) -> dict:
     for path in sorted(logs.glob("*.jsonl")):
         _, s = read_tick_log(path)
         if s is not None:
-            per[path.stem] = s["summary"]
+            per[path.stem] = dict(s["summary"], neighbours=s.get("neighbours") or {},
+                                  safety_events=s.get("safety_events"))
 
     def worst(key, fn):
         vals = [v[key] for v in per.values() if v.get(key) is not None]

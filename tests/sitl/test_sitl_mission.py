@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from gfmav.core.design import design
@@ -32,7 +33,7 @@ MISSIONS = ("sitl_quad", "sitl_quad_attitude")
 TRACKING_LIMIT_M = 0.5
 
 
-def _fly(name: str, sitl_binary, work):
+def _fly(name: str, sitl_binary, work, after=None):
     """Boot one SITL per agent (homes from the mission's x0), fly the mission with every
     agent as its own process, and compute the twin from the measured start."""
     m = load_mission(ROOT / "mission" / f"{name}.toml")
@@ -50,19 +51,63 @@ def _fly(name: str, sitl_binary, work):
         result = asyncio.run(run_mission(
             m, d, work / "run", zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
             mavlink_urls=fleet.urls, log=lines.append, clock="wall"))
+        extra = after(m, fleet, work) if after is not None else None
     twin = simulate_sampled(m, d, t_end=m.horizon_s, initial_states=initial_states(m, result.run))
     live_m, twin_m = metrics(result.run), metrics(twin)
     (work / "metrics.json").write_text(json.dumps({"live": live_m, "twin": twin_m}, indent=2))
-    return m, result, live_m, twin_m, lines
+    return m, result, live_m, twin_m, lines, extra
+
+
+def _identify_twice(m, fleet, work):
+    """On the velocity mission's leader, left hovering: identify its profile from one
+    excitation, then record a second one with another seed (a fresh run to predict)."""
+    from gfmav.cli import main
+
+    a = m.agent("LA")
+    url = fleet.urls[a.id]
+    common = [a.vehicle.path, "--mavlink", url, "--sysid", str(a.instance + 1), "--order", "1",
+              "--delay", "--altitude", str(a.altitude_m), "--duration", "20", "--max-distance", "15"]
+    fitted = work / "identified.toml"
+    assert main(["identify", *common, "--seed", "3", "--out", str(fitted), "--force"]) == 0
+    fresh = work / "fresh.npz"
+    assert main(["identify", *common, "--seed", "4", "--out", str(work / "second.toml"), "--force",
+                 "--save-data", str(fresh)]) == 0
+    return fitted, fresh
 
 
 @pytest.fixture(scope="module", params=MISSIONS)
 def flight(request, sitl_binary, tmp_path_factory):
-    return _fly(request.param, sitl_binary, tmp_path_factory.mktemp(request.param))
+    after = _identify_twice if request.param == "sitl_quad" else None
+    return _fly(request.param, sitl_binary, tmp_path_factory.mktemp(request.param), after)
+
+
+def _predict(profile, rec) -> tuple[np.ndarray, np.ndarray]:
+    """The profile's velocity along a recorded flight: its model from the first sample,
+    driven by the recorded setpoints delayed by the profile's delay_s (exact ZOH)."""
+    from gfmav.core.dynamics import LinearPropagator
+
+    model = profile.model
+    prop = LinearPropagator(model.A)
+    t, t_u, u = rec["t"], rec["t_u"] + profile.delay_s, rec["u"]
+    O = np.vstack([model.C, model.C @ model.A])
+    x = np.linalg.pinv(O) @ np.concatenate([rec["pos_ne"][0], rec["vel_ne"][0]])
+    vel = [model.C @ model.A @ x]
+    now = t[0]
+    for k in range(1, len(t)):
+        # the setpoints acting in (t[k-1], t[k]]: the latest one sent (delayed) before each moment
+        cuts = [now] + [s for s in t_u if now < s < t[k]] + [t[k]]
+        for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True):
+            j = np.searchsorted(t_u, t0, side="right") - 1
+            uj = u[j] if j >= 0 else np.zeros(model.m)
+            Ad, Bd = prop.zoh(model.B, t1 - t0)
+            x = Ad @ x + Bd @ uj
+        now = t[k]
+        vel.append(model.output_rate(x, np.zeros(model.m)))
+    return np.array(vel), rec["vel_ne"]
 
 
 def test_the_sitl_mission_flies_on_real_arducopter(flight):
-    m, result, live, twin, lines = flight
+    m, result, live, twin, lines, _ = flight
     name = m.name
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
     assert live["safety_violations"] == 0
@@ -76,6 +121,22 @@ def test_the_sitl_mission_flies_on_real_arducopter(flight):
 
 
 def test_every_copter_is_left_hovering_where_it_ended(flight):
-    m, _, _, _, lines = flight
+    m, _, _, _, lines, _ = flight
     for a in m.agents:
         assert any(f"[{a.id}] released in GUIDED holding" in ln for ln in lines), a.id
+
+
+def test_the_identified_profile_predicts_a_fresh_sitl_flight(flight):
+    m, *_, extra = flight
+    if extra is None:
+        pytest.skip("identified on the velocity mission's fleet")
+    from gfmav.vehicle import load_vehicle
+
+    fitted, fresh = extra
+    profile = load_vehicle(fitted)
+    rec = dict(np.load(fresh))
+    pred, meas = _predict(profile, rec)
+    rms = float(np.sqrt(np.mean(np.sum((pred - meas) ** 2, axis=1))))
+    r2 = 1 - float(np.sum((pred - meas) ** 2) / np.sum((meas - meas.mean(axis=0)) ** 2))
+    print(f"identified {profile.description}; fresh flight: velocity RMS {rms:.3f} m/s, R2 {r2:.3f}")
+    assert rms < 0.15 and r2 > 0.9, (rms, r2)

@@ -1,0 +1,113 @@
+"""Is a neighbour's state physically possible? Checked at the receiver, whatever the transport.
+
+A state that decodes is not yet a state to steer by: a faulty or forged publisher can send
+positions a kilometre away, estimates of 1e300, a copy of a leader shifted by 20 m, or time
+stamps from the future. :class:`Plausibility` refuses, per neighbour,
+
+- positions farther from the mission origin than the mission's area allows, and velocities
+  above the sender's profile limit;
+- leader-observer estimates (``η̂``, ``ŷ``) outside the same area;
+- a position that moved farther since the previous accepted state than the sender's speed
+  allows over the time between their stamps (plus a measurement margin);
+- a time stamp ahead of the receiver's mission clock, and a sequence number that jumps far
+  ahead of the previous one.
+
+A refused state is counted and never becomes the neighbour's latest; a neighbour whose
+every state is refused goes stale and is left out as a silent one. A compromised agent can
+then bend the formation only within physically possible states.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from gfmav.bus.payload import StateMsg
+
+__all__ = ["Plausibility", "for_mission"]
+
+_SEQ_MOD = 2**32
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """What one neighbour's states may be.
+
+    Parameters
+    ----------
+    speed_m_s : float
+        Largest horizontal speed of the sender's vehicle (its profile's limit).
+    area_m : float
+        Largest distance from the mission origin of any position or estimate.
+    margin_m : float
+        Slack on the position jump between two states (measurement noise, timing).
+    clock_ahead_s : float
+        How far a stamp may be ahead of the receiver's mission clock.
+    max_seq_jump : int
+        Largest forward jump of the sequence number (beyond the stamps' distance).
+    """
+
+    speed_m_s: float
+    area_m: float
+    margin_m: float = 2.0
+    clock_ahead_s: float = 0.5
+    max_seq_jump: int = 1000
+
+    def refusal(self, msg: StateMsg, previous: StateMsg | None,
+                mission_now_s: float | None = None) -> str | None:
+        """Why ``msg`` is not a possible successor of ``previous`` (None: it is)."""
+        if _norm(msg.y) > self.area_m:
+            return f"position {_norm(msg.y):.3g} m from the origin, beyond the area ({self.area_m:g} m)"
+        if msg.vel is not None and _norm(msg.vel) > 1.5 * self.speed_m_s:
+            return f"speed {_norm(msg.vel):.3g} m/s above the sender's limit ({self.speed_m_s:g} m/s)"
+        if _norm(msg.yhat) > self.area_m:
+            return f"estimate y_hat {_norm(msg.yhat):.3g} m from the origin, beyond the area"
+        if msg.eta is not None and not all(abs(v) <= 10 * self.area_m for v in msg.eta):
+            return "estimate eta_hat beyond the area"
+        if mission_now_s is not None and msg.stamp_s > mission_now_s + self.clock_ahead_s:
+            return f"stamp {msg.stamp_s:.3f} s ahead of the mission clock ({mission_now_s:.3f} s)"
+        if previous is None:
+            return None
+        dt = abs(msg.stamp_s - previous.stamp_s)
+        jump = math.dist(msg.y, previous.y)
+        if jump > self.speed_m_s * dt + self.margin_m:
+            return (f"moved {jump:.3g} m in {dt:.3g} s, more than its speed allows "
+                    f"({self.speed_m_s:g} m/s)")
+        step = (msg.seq - previous.seq) % _SEQ_MOD
+        if step < _SEQ_MOD // 2 and step > self.max_seq_jump + 100 * dt:
+            return f"sequence number jumped by {step}"
+        return None
+
+
+def for_mission(mission, agents, samples: int = 400) -> dict[str, Plausibility]:
+    """The bounds of each of ``agents`` (ids) from the mission.
+
+    An agent's speed bound is 1.5 times the fastest its group's reference moves over the
+    horizon (the leader's ``C0 A0 x_0(t)`` plus, for a follower, the formation's
+    ``C0 h'(t)``), and at least its profile's speed limit. The area holds every initial
+    position plus the horizon at the fastest bound.
+    """
+    import numpy as np
+    import scipy.linalg as sla
+
+    t = np.linspace(0.0, mission.horizon_s, samples)
+    A0, C0 = mission.A0, mission.C0
+    ref_speed = {}
+    for g in mission.groups:
+        lead = mission.agent(g.leader)
+        x = np.stack([sla.expm(A0 * tk) @ lead.x0 for tk in t])
+        ref_speed[g.id] = float(np.max(np.linalg.norm(x @ (C0 @ A0).T, axis=1)))
+    speed = {}
+    for a in mission.agents:
+        v = ref_speed[a.group]
+        if not a.is_leader and a.formation is not None:
+            v += max(float(np.linalg.norm(C0 @ a.formation.hdot(tk))) for tk in t)
+        speed[a.id] = max(a.vehicle.limits.speed_m_s, 1.5 * v)
+    start = max(float(np.linalg.norm((C0 @ a.x0) if a.is_leader else (a.vehicle.model.C @ a.x0)))
+                for a in mission.agents)
+    area = start + max(speed.values()) * mission.horizon_s + 100.0
+    return {aid: Plausibility(speed_m_s=speed[aid], area_m=area) for aid in agents}
+
+
+def _norm(v) -> float:
+    return math.hypot(*v) if v is not None else 0.0
