@@ -59,26 +59,37 @@ that clients drive it as PX4), ``ardupilot`` (Copter 4.5 or Rover by the profile
 
 - PX4: boots in POSCTL; simulated modes POSCTL and AUTO.LOITER (hold), OFFBOARD,
   AUTO.TAKEOFF, AUTO.LAND; others are refused with COMMAND_ACK DENIED and a STATUSTEXT.
-  OFFBOARD (by DO_SET_MODE or arming in it) is refused until setpoints have streamed for
-  1 s with no gap over 0.5 s. Armed in OFFBOARD, no setpoint for COM_OF_LOSS_T (1 s)
-  switches to the COM_OBL_RC_ACT mode (stub default 5 = Hold; 4 = Land, 0 = Position) and
-  sends a STATUSTEXT. NAV_TAKEOFF climbs to ``param7`` (AMSL) or MIS_TAKEOFF_ALT (2.5 m)
-  when NaN, then holds; a multirotor disarms itself 10 s after arming without takeoff
-  (COM_DISARM_PRFLT) and 2 s after landing (COM_DISARM_LAND). Streams run from start.
+  OFFBOARD (by DO_SET_MODE or arming in it) needs a setpoint received within COM_OF_LOSS_T
+  (1 s), as PX4's commander ``offboardCheck.cpp``: one setpoint then ``offboard.start()``
+  works. Armed in OFFBOARD, no setpoint for COM_OF_LOSS_T switches to the COM_OBL_RC_ACT
+  mode (stub default 5 = Hold; 4 = Land, 0 = Position) and sends a STATUSTEXT.
+  NAV_TAKEOFF climbs to ``param7`` (AMSL) or MIS_TAKEOFF_ALT (2.5 m) when NaN, then holds;
+  a multirotor disarms itself 10 s after arming without takeoff (COM_DISARM_PRFLT) and 2 s
+  after landing (COM_DISARM_LAND). On disarming it returns to the last mode asked for that
+  allows arming and is not a takeoff (commander ``UserModeIntention``: AUTO.LOITER after a
+  takeoff), so the next sortie arms at once. Streams run from start (GPS_RAW_INT at 8 Hz,
+  the simulated receiver's rate); PROTOCOL_VERSION is answered (MAVLink 2).
 - ArduPilot Copter: boots in STABILIZE; GUIDED, LOITER, LAND, BRAKE (and STABILIZE,
   held) simulated. Only HEARTBEAT is sent until a client asks (SET_MESSAGE_INTERVAL or
   REQUEST_DATA_STREAM). Setpoints are taken in GUIDED only; velocity, acceleration or
   attitude setpoints that stop for GUID_TIMEOUT (3 s) make it stop and hold, still in
   GUIDED. NAV_TAKEOFF needs GUIDED and arming, ``param7`` metres above home. Armed and not
   taken off within DISARM_DELAY (10 s) it disarms itself; it disarms on touchdown in LAND.
+  REQUEST_DATA_STREAM sets a stream group's rate (EXTENDED_STATUS: SYS_STATUS, GPS_RAW_INT,
+  EXTENDED_SYS_STATE; POSITION; EXTRA1), which SET_MESSAGE_INTERVAL 0 restores (SR defaults
+  0: not streamed); SYS_STATUS has the geofence present and healthy, not enabled.
 - ArduPilot Rover: boots in MANUAL (stopped); HOLD, LOITER, GUIDED simulated; no takeoff
   or landing; GUIDED timeout as Copter.
 - All: arming refused during ``boot_delay_s`` with the reason as STATUSTEXT; disarming
   refused in the air unless forced (``param2 = 21196``); every COMMAND_LONG/COMMAND_INT
   addressed to the stub gets a COMMAND_ACK (unknown commands: UNSUPPORTED); REQUEST_MESSAGE,
-  SET/GET_MESSAGE_INTERVAL, AUTOPILOT_VERSION, HOME_POSITION, TIMESYNC replies,
+  SET/GET_MESSAGE_INTERVAL (interval -1 stops a stream, 0 restores its default, both as
+  each autopilot does), AUTOPILOT_VERSION, HOME_POSITION, TIMESYNC replies,
   PARAM_REQUEST_LIST/READ/SET for the flavour's few parameters (PX4 bytewise, ArduPilot
-  C-cast encoding), MISSION_COUNT 0 for a mission download.
+  C-cast encoding), MISSION_COUNT 0 for a mission download, and an immediate NAK to every
+  MAVLink FTP request (FileNotFound for a path, InvalidSession, UnknownCommand; ACK for
+  None and ResetSessions, which cannot fail), so that MAVProxy and QGroundControl fall back
+  to PARAM_REQUEST_LIST at once (:mod:`sim_stub.mavlink_extras`).
 
 Setpoints and the tracker
 -------------------------
@@ -126,8 +137,8 @@ stamps. Unstamped setpoints never hold the clock. ``--control-hz`` must be the c
 rate (``gfmav stub MISSION --lockstep`` takes the mission's).
 
 Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies),
-:mod:`sim_stub.server` (asyncio UDP), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`,
-:mod:`sim_stub.cli`.
+:mod:`sim_stub.mavlink_extras` (PROTOCOL_VERSION, MAVLink FTP replies), :mod:`sim_stub.server`
+(asyncio UDP), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`, :mod:`sim_stub.cli`.
 """
 
 __all__ = ["StubVehicle", "StubServer", "StubThread", "ManualClock", "RealTimeClock"]

@@ -36,9 +36,9 @@ if TYPE_CHECKING:
     from sim_stub.vehicle import StubVehicle
 
 __all__ = [
-    "Behaviour", "ParamSpec", "PortLayout", "Flavour", "Px4Flavour", "StubFlavour",
+    "Behaviour", "ParamSpec", "PortLayout", "GpsReport", "Flavour", "Px4Flavour", "StubFlavour",
     "ArduCopterFlavour", "ArduRoverFlavour", "flavour_for", "PX4_PORTS", "ARDUPILOT_PORTS",
-    "FORCE_MAGIC",
+    "FORCE_MAGIC", "STREAMABLE",
 ]
 
 PILOT_SPEED_UP_M_S = 2.5
@@ -121,7 +121,23 @@ STREAMABLE = (
     ml.MAVLINK_MSG_ID_HEARTBEAT, ml.MAVLINK_MSG_ID_SYS_STATUS, ml.MAVLINK_MSG_ID_ATTITUDE,
     ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, ml.MAVLINK_MSG_ID_HOME_POSITION,
+    ml.MAVLINK_MSG_ID_GPS_RAW_INT,
 )
+
+_RESULT_ACCEPTED = ml.MAV_RESULT_ACCEPTED
+_RESULT_FAILED = ml.MAV_RESULT_FAILED
+
+
+@dataclass(frozen=True)
+class GpsReport:
+    """What the simulated receiver reports in GPS_RAW_INT (always a 3D fix)."""
+
+    satellites: int
+    hdop: float
+    vdop: float
+    h_acc_m: float
+    v_acc_m: float
+    vel_acc_m_s: float
 
 
 class Flavour:
@@ -171,6 +187,22 @@ class Flavour:
         """Message id -> interval (s) of the streams running before any client asks."""
         return {}
 
+    gps = GpsReport(satellites=10, hdop=1.0, vdop=1.0, h_acc_m=1.0, v_acc_m=1.5, vel_acc_m_s=0.3)
+
+    def sys_status_flags(self, v: StubVehicle) -> tuple[int, int, int]:
+        """Extra SYS_STATUS ``(present, enabled, health)`` bits of this autopilot."""
+        return 0, 0, 0
+
+    # message protocol ------------------------------------------------------------------
+    answers_protocol_version = False
+    """Whether MAV_CMD_REQUEST_MESSAGE(PROTOCOL_VERSION) is answered."""
+    request_unknown_result = ml.MAV_RESULT_DENIED
+    """COMMAND_ACK result of a REQUEST_MESSAGE for a message the autopilot cannot send."""
+
+    def set_message_interval(self, v: StubVehicle, msg_id: int, interval_us: float) -> int:
+        """Carry out MAV_CMD_SET_MESSAGE_INTERVAL (finite arguments); the MAV_RESULT."""
+        raise NotImplementedError
+
     # modes -----------------------------------------------------------------------------
     def mode_from_command(self, param1: float, param2: float, param3: float) -> int | None:
         """``custom_mode`` asked for by MAV_CMD_DO_SET_MODE, ``None`` if malformed."""
@@ -192,6 +224,14 @@ class Flavour:
     def disarm_refusal(self, v: StubVehicle) -> str | None:
         if v.in_air:
             return "Disarming denied: not landed"
+        return None
+
+    def user_mode_changed(self, v: StubVehicle, name: str) -> None:
+        """The mode was changed on request (command, takeoff/landing, end of takeoff); not
+        by a failsafe or a disarm."""
+
+    def mode_after_disarm(self, v: StubVehicle) -> str | None:
+        """The mode the vehicle switches to when it disarms (``None``: it stays)."""
         return None
 
     # takeoff and landing ------------------------------------------------------------------
@@ -245,17 +285,28 @@ class Flavour:
 class Px4Flavour(Flavour):
     """PX4 v1.14-like (multirotor and rover).
 
-    - Boots in POSCTL. Arming in POSCTL, AUTO.LOITER, AUTO.TAKEOFF or OFFBOARD (with a live
-      setpoint stream); a multirotor disarms itself when not taken off within
+    - Boots in POSCTL. Arming in POSCTL, AUTO.LOITER, AUTO.TAKEOFF or OFFBOARD (with an
+      offboard signal); a multirotor disarms itself when not taken off within
       COM_DISARM_PRFLT (10 s) and COM_DISARM_LAND (2 s) after touching down.
-    - OFFBOARD is refused until setpoints have streamed for 1 s with no gap over 0.5 s
-      (real PX4 is more lenient; a client that satisfies the stub satisfies PX4). Armed in
-      OFFBOARD, a gap over COM_OF_LOSS_T (1 s) switches to the COM_OBL_RC_ACT mode
-      (stub default 5 = Hold; 4 = Land, 0 = Position) with a STATUSTEXT.
+    - OFFBOARD (entering it, or arming in it) needs an offboard signal: a setpoint received
+      less than COM_OF_LOSS_T (1 s) ago, as PX4's
+      ``src/modules/commander/HealthAndArmingChecks/checks/offboardCheck.cpp`` decides
+      ``offboard_control_signal_lost`` (``now < offboard_control_mode.timestamp +
+      COM_OF_LOSS_T``; the mavlink receiver publishes ``offboard_control_mode`` for every
+      setpoint, in any mode). One setpoint then ``offboard.start()`` (MAVSDK's examples) is
+      accepted. Armed in OFFBOARD, no setpoint for COM_OF_LOSS_T switches to the
+      COM_OBL_RC_ACT mode (stub default 5 = Hold; 4 = Land, 0 = Position) with a STATUSTEXT.
     - NAV_TAKEOFF: ``param7`` is the AMSL altitude; NaN (MAVSDK) or less than 1 m above
       home means MIS_TAKEOFF_ALT. The vehicle enters AUTO.TAKEOFF and AUTO.LOITER on
       arrival. NAV_LAND enters AUTO.LAND (MPC_LAND_SPEED).
-    - Streams run from start; integer parameters are encoded bytewise.
+    - On disarming it returns to the last mode asked for that does not prevent arming and is
+      not a takeoff (``src/modules/commander/UserModeIntention.cpp``), e.g. AUTO.LOITER after
+      takeoff, hold and landing: a second sortie can be armed at once.
+    - Streams run from start, at the stub's rates except GPS_RAW_INT, which comes at the rate
+      of PX4 SITL's offboard link (``mavlink start ... -m onboard`` in
+      ``ROMFS/px4fmu_common/init.d-posix/px4-rc.mavlink``). SET_MESSAGE_INTERVAL as
+      ``src/modules/mavlink/mavlink_receiver.cpp``; PROTOCOL_VERSION on request; integer
+      parameters are encoded bytewise.
     """
 
     name = "px4"
@@ -264,10 +315,15 @@ class Px4Flavour(Flavour):
     ports = PX4_PORTS
     flight_sw_version = (1 << 24) | (14 << 16) | (0 << 8) | ml.FIRMWARE_VERSION_TYPE_OFFICIAL
     initial_mode = "POSCTL"
-    prestream_s = 1.0
-    """How long setpoints must have streamed before OFFBOARD is accepted, s."""
-    max_gap_s = 0.5
-    """Largest gap that still counts as a stream (2 Hz), s."""
+    answers_protocol_version = True
+    gps = GpsReport(satellites=10, hdop=0.7, vdop=1.1, h_acc_m=0.9, v_acc_m=1.78, vel_acc_m_s=0.4)
+    """PX4's simulated receiver (``src/modules/simulation/sensor_gps_sim/SensorGpsSim.cpp``:
+    hdop 0.7, vdop 1.1, eph 0.9 m, epv 1.78 m, speed variance 0.4 m/s, SIM_GPS_USED = 10),
+    reported as ``src/modules/mavlink/streams/GPS_RAW_INT.hpp`` does (eph/epv = DOP x 100)."""
+    gps_interval_s = 0.125
+    """GPS_RAW_INT on the offboard link: ``unlimited_rate`` in the onboard profile
+    (``src/modules/mavlink/mavlink_main.cpp``), i.e. every sample of the simulated receiver,
+    which SensorGpsSim schedules every 125 ms (8 Hz)."""
     params = (
         ParamSpec("COM_OF_LOSS_T", 1.0, _REAL32, 0.0, 60.0,
                   doc="Offboard loss timeout, s"),
@@ -291,6 +347,9 @@ class Px4Flavour(Flavour):
         if frame != "rover":
             self.behaviours |= {"AUTO.TAKEOFF": Behaviour.TAKEOFF, "AUTO.LAND": Behaviour.LAND}
         self.armable = frozenset({"POSCTL", "AUTO.LOITER", "AUTO.TAKEOFF", "OFFBOARD"})
+        self.prevents_arming = frozenset(self.behaviours) - self.armable
+        """AUTO.LAND (``mode_req_prevent_arming`` in
+        ``src/modules/commander/ModeUtil/mode_requirements.cpp``)."""
 
     def streams_at_start(self, rate_hz: float) -> dict[int, float]:
         fast = 1.0 / rate_hz
@@ -298,8 +357,24 @@ class Px4Flavour(Flavour):
             ml.MAVLINK_MSG_ID_SYS_STATUS: 1.0, ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
             ml.MAVLINK_MSG_ID_HOME_POSITION: 2.0,
             ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED: fast, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: fast,
-            ml.MAVLINK_MSG_ID_ATTITUDE: fast,
+            ml.MAVLINK_MSG_ID_ATTITUDE: fast, ml.MAVLINK_MSG_ID_GPS_RAW_INT: self.gps_interval_s,
         }
+
+    def set_message_interval(self, v, msg_id, interval_us):
+        """As ``MavlinkReceiver::set_message_interval`` (``src/modules/mavlink/
+        mavlink_receiver.cpp``): HEARTBEAT and unknown ids FAILED; interval < 0 stops the
+        stream, > 0 sets it, 0 restores the link's default rate (``rate = -2`` ->
+        ``Mavlink::configure_streams_to_default(name)`` in ``mavlink_main.cpp``; a stream
+        that is not in the default set is disabled)."""
+        if msg_id == ml.MAVLINK_MSG_ID_HEARTBEAT or msg_id not in STREAMABLE:
+            return _RESULT_FAILED
+        if interval_us < -0.00001:
+            v.set_stream(msg_id, 0.0)
+        elif interval_us > 0.00001:
+            v.set_stream(msg_id, interval_us * 1e-6)
+        else:
+            v.set_stream(msg_id, self.streams_at_start(v.telemetry_rate_hz).get(msg_id, 0.0))
+        return _RESULT_ACCEPTED
 
     def mode_from_command(self, param1, param2, param3):
         if not all(math.isfinite(p) for p in (param1, param2, param3)):
@@ -311,25 +386,37 @@ class Px4Flavour(Flavour):
             return None
         return px4_custom_mode(main, sub)
 
-    def stream_live(self, v: StubVehicle) -> bool:
-        return v.last_setpoint_t is not None and v.t - v.last_setpoint_t <= self.max_gap_s
-
-    def stream_established(self, v: StubVehicle) -> bool:
-        return self.stream_live(v) and v.t - v.stream_start_t >= self.prestream_s - 1e-9
+    def offboard_signal(self, v: StubVehicle) -> bool:
+        """A setpoint came less than COM_OF_LOSS_T ago (``offboardCheck.cpp``:
+        ``hrt_absolute_time() < offboard_control_mode.timestamp + COM_OF_LOSS_T``)."""
+        return v.last_setpoint_t is not None and v.t < v.last_setpoint_t + v.param("COM_OF_LOSS_T")
 
     def mode_refusal(self, v, name):
         why = super().mode_refusal(v, name)
         if why is None and self.behaviours[name] is Behaviour.EXTERNAL \
-                and not self.stream_established(v):
-            why = f"Offboard denied: no setpoint stream for {self.prestream_s:g} s"
+                and not self.offboard_signal(v):
+            why = (f"Offboard denied: no setpoint in the last COM_OF_LOSS_T "
+                   f"({v.param('COM_OF_LOSS_T'):g} s)")
         return why
 
     def arm_refusal(self, v):
         why = super().arm_refusal(v)
         if why is None and self.behaviours[v.mode] is Behaviour.EXTERNAL \
-                and not self.stream_live(v):
-            why = self.deny_prefix + "no offboard setpoint stream"
+                and not self.offboard_signal(v):
+            why = self.deny_prefix + "no offboard signal"
         return why
+
+    def user_mode_changed(self, v, name):
+        """``UserModeIntention::change``: a mode that does not prevent arming and is not a
+        takeoff (``isTakeOffIntended``) becomes ``_nav_state_after_disarming``."""
+        if name not in self.prevents_arming and self.behaviours[name] is not Behaviour.TAKEOFF:
+            v.mode_after_disarm = name
+
+    def mode_after_disarm(self, v):
+        """``Commander::disarm`` calls ``UserModeIntention::onDisarm``, which makes
+        ``_nav_state_after_disarming`` the mode again. (PX4 starts it at AUTO.LOITER; the stub,
+        which boots in POSCTL, starts it at its boot mode.)"""
+        return v.mode_after_disarm
 
     def takeoff(self, v, params):
         if self.frame == "rover":
@@ -381,12 +468,20 @@ class _ArduPilotFlavour(Flavour):
     """ArduPilot 4.5-like behaviour shared by Copter and Rover.
 
     - Nothing but HEARTBEAT (and TIMESYNC and replies) is sent until a client asks with
-      SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM (POSITION: GLOBAL_POSITION_INT and
-      LOCAL_POSITION_NED; EXTRA1: ATTITUDE; EXTENDED_STATUS: SYS_STATUS and
-      EXTENDED_SYS_STATE; ALL: every one).
+      SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM: the SRn_* stream rates default to 0
+      (``GCS_MAVLINK_Parameters::var_info`` in ``ArduCopter/GCS_Mavlink.cpp``). Stream
+      groups (``STREAM_*_msgs`` there): POSITION: GLOBAL_POSITION_INT and LOCAL_POSITION_NED;
+      EXTRA1: ATTITUDE; EXTENDED_STATUS: SYS_STATUS, GPS_RAW_INT (``MSG_GPS_RAW``) and, a
+      stub choice, EXTENDED_SYS_STATE; ALL: every one.
+    - REQUEST_DATA_STREAM sets the group's rate (``handle_request_data_stream`` sets
+      ``streamRates[group]``); SET_MESSAGE_INTERVAL with 0 restores the message's default,
+      its group's current rate, and -1 stops it (``GCS_MAVLINK::set_message_interval`` in
+      ``libraries/GCS_MAVLink/GCS_Common.cpp``).
     - Setpoints are only taken in GUIDED (others are counted and dropped). When velocity,
       acceleration or attitude setpoints stop for GUID_TIMEOUT (3 s) the vehicle stops
       and holds where it is, staying in GUIDED; position targets do not time out.
+    - SYS_STATUS reports the geofence present and healthy but not enabled, as ArduPilot does
+      with FENCE_ENABLE = 0 and the default FENCE_TYPE (which includes the circle).
     - Parameters use the C-cast encoding.
     """
 
@@ -395,6 +490,71 @@ class _ArduPilotFlavour(Flavour):
     ports = ARDUPILOT_PORTS
     flight_sw_version = (4 << 24) | (5 << 16) | (0 << 8) | ml.FIRMWARE_VERSION_TYPE_OFFICIAL
     deny_prefix = "PreArm: "
+    request_unknown_result = _RESULT_FAILED
+    """``GCS_MAVLINK::handle_command_request_message``: no ``ap_message`` for the id
+    (``mavlink_id_to_ap_message_id`` returns MSG_LAST) -> MAV_RESULT_FAILED. PROTOCOL_VERSION
+    has none, so ArduPilot does not answer it either."""
+    gps = GpsReport(satellites=10, hdop=1.0, vdop=1.0, h_acc_m=1.0, v_acc_m=1.5, vel_acc_m_s=0.3)
+    """SITL-like values (10 satellites, SIM_GPS_NUMSATS' default); the DOPs and accuracies are
+    plausible numbers, not taken from ArduPilot's source."""
+    stream_groups = {
+        ml.MAV_DATA_STREAM_EXTENDED_STATUS: (ml.MAVLINK_MSG_ID_SYS_STATUS,
+                                             ml.MAVLINK_MSG_ID_GPS_RAW_INT,
+                                             ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+        ml.MAV_DATA_STREAM_POSITION: (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                      ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+        ml.MAV_DATA_STREAM_EXTRA1: (ml.MAVLINK_MSG_ID_ATTITUDE,),
+    }
+    """The stub's messages by stream group (``STREAM_EXTENDED_STATUS_msgs`` lists MSG_SYS_STATUS
+    and MSG_GPS_RAW, ``STREAM_POSITION_msgs`` MSG_LOCATION and MSG_LOCAL_POSITION,
+    ``STREAM_EXTRA1_msgs`` MSG_ATTITUDE in ``ArduCopter/GCS_Mavlink.cpp``; ArduPilot streams
+    EXTENDED_SYS_STATE in no group, the stub keeps it with SYS_STATUS)."""
+
+    def sys_status_flags(self, v):
+        """``GCS_MAVLINK::update_sensor_status_flags`` (``libraries/GCS_MAVLink/
+        GCS_Common.cpp``) sets MAV_SYS_STATUS_GEOFENCE from ``AC_Fence::sys_status_present``
+        (``present()``: the configured FENCE_TYPE has the circle, default
+        ``AC_FENCE_TYPE_DEFAULT`` in ``libraries/AC_Fence/AC_Fence.cpp``), ``sys_status_enabled``
+        (FENCE_ENABLE, default 0) and ``!sys_status_failed`` (no breach): present, not
+        enabled, healthy. (MAVProxy's ``mavproxy_fence.py`` says "fence breach" when the health
+        bit goes from set to clear.)"""
+        fence = ml.MAV_SYS_STATUS_GEOFENCE
+        return fence, 0, fence
+
+    def group_of(self, msg_id: int) -> int | None:
+        for group, ids in self.stream_groups.items():
+            if msg_id in ids:
+                return group
+        return None
+
+    def set_message_interval(self, v, msg_id, interval_us):
+        """``GCS_MAVLINK::set_message_interval``: ``(int32_t)param2``; 0 is "reset to default
+        rate" (``get_default_interval_for_ap_message``: 1 s for HEARTBEAT, else the rate of the
+        message's stream group, FAILED when it is in none); -1 is "stop sending"; other values
+        below 1000 us are 1 ms ("don't squash sub-ms times to zero"), above 60 s are 60 s;
+        otherwise whole milliseconds. An id without an ``ap_message`` is FAILED."""
+        if msg_id not in STREAMABLE:
+            return _RESULT_FAILED
+        us = int(max(-2.0**31, min(2.0**31 - 1, interval_us)))   # the C cast truncates
+        if us == 0:
+            if msg_id == ml.MAVLINK_MSG_ID_HEARTBEAT:
+                interval_s = 1.0
+            else:
+                group = self.group_of(msg_id)
+                if group is None:
+                    return _RESULT_FAILED
+                hz = v.stream_rates_hz.get(group, 0.0)
+                interval_s = min(1.0 / hz, 60.0) if hz > 0 else 0.0
+        elif us == -1:
+            interval_s = 0.0
+        elif us < 1000:
+            interval_s = 0.001
+        elif us > 60_000_000:
+            interval_s = 60.0
+        else:
+            interval_s = (us // 1000) * 1e-3
+        v.set_stream(msg_id, interval_s)
+        return _RESULT_ACCEPTED
 
     def mode_from_command(self, param1, param2, param3):
         if not all(math.isfinite(p) for p in (param1, param2)):
@@ -417,19 +577,18 @@ class _ArduPilotFlavour(Flavour):
             v.stop_here("Guided: setpoint timeout, stopping")
 
     def request_data_stream(self, v, stream_id, rate_hz, start):
-        groups = {
-            ml.MAV_DATA_STREAM_EXTENDED_STATUS: (ml.MAVLINK_MSG_ID_SYS_STATUS,
-                                                 ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
-            ml.MAV_DATA_STREAM_POSITION: (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-                                          ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
-            ml.MAV_DATA_STREAM_EXTRA1: (ml.MAVLINK_MSG_ID_ATTITUDE,),
-        }
+        """``GCS_MAVLINK::handle_request_data_stream``: the group's rate becomes
+        ``req_message_rate`` (0 when ``start_stop`` is 0; ALL sets every group) and every
+        message of the group is sent at it."""
+        hz = max(0.0, rate_hz) if start else 0.0
         if stream_id == ml.MAV_DATA_STREAM_ALL:
-            ids = tuple(i for g in groups.values() for i in g)
+            groups = list(self.stream_groups)
         else:
-            ids = groups.get(stream_id, ())
-        for mid in ids:
-            v.set_stream(mid, 1.0 / rate_hz if start and rate_hz > 0 else 0.0)
+            groups = [stream_id] if stream_id in self.stream_groups else []
+        for group in groups:
+            v.stream_rates_hz[group] = hz
+            for mid in self.stream_groups[group]:
+                v.set_stream(mid, min(1.0 / hz, 60.0) if hz > 0 else 0.0)
         return True
 
 

@@ -58,7 +58,8 @@ from gfmav.mavlink.codec import (
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
 from gfmav.vehicle import GRAVITY_M_S2, VehicleProfile
-from sim_stub.flavours import FORCE_MAGIC, STREAMABLE, Behaviour, Flavour, flavour_for
+from sim_stub.flavours import FORCE_MAGIC, Behaviour, Flavour, flavour_for
+from sim_stub.mavlink_extras import MAVLINK_MSG_ID_PROTOCOL_VERSION, ProtocolVersionMessage, ftp_reply
 
 __all__ = ["StubVehicle", "Counters", "Setpoint", "DEFAULT_ORIGIN", "AIR_M"]
 
@@ -226,13 +227,16 @@ class StubVehicle:
         self._gate_released = False
         self.failsafe_t: float | None = None
         """Simulated time of the last setpoint-loss failsafe."""
-        self.stream_start_t = 0.0
         self.mode = self.flavour.initial_mode
         self.behaviour = self.flavour.behaviours[self.mode]
+        self.mode_after_disarm = self.mode
+        """Where the flavour's disarm returns to (PX4: the last armable mode asked for)."""
 
         self.params = {p.name: float(p.default) for p in self.flavour.params}
         self._param_specs = {p.name: p for p in self.flavour.params}
         self.streams: dict[int, float] = {}
+        self.stream_rates_hz: dict[int, float] = {}
+        """Stream-group rates (MAV_DATA_STREAM -> Hz) for flavours with stream groups."""
         self._next_due: dict[int, float] = {}
         self._earliest_due = math.inf
         self.set_stream(ml.MAVLINK_MSG_ID_HEARTBEAT, 1.0)
@@ -471,7 +475,11 @@ class StubVehicle:
         return np.clip(u, -lim.tilt_rad, lim.tilt_rad)
 
     # actions the flavour calls -----------------------------------------------------------
-    def set_mode(self, name: str, takeoff_alt_m: float | None = None) -> None:
+    def set_mode(self, name: str, takeoff_alt_m: float | None = None, user: bool = True) -> None:
+        """Enter mode ``name``; ``user`` when it was asked for (a command, a takeoff or landing,
+        the end of a takeoff), not a failsafe's or a disarm's choice."""
+        if user:
+            self.flavour.user_mode_changed(self, name)
         behaviour = self.flavour.behaviours[name]
         if behaviour is Behaviour.EXTERNAL and self.behaviour is not Behaviour.EXTERNAL:
             self.stamp_t = None  # lockstep waits only for stamps taken in this engagement
@@ -485,7 +493,7 @@ class StubVehicle:
     def failsafe(self, mode: str, text: str) -> None:
         self.counters.failsafes += 1
         self.failsafe_t = self.t
-        self.set_mode(mode)
+        self.set_mode(mode, user=False)
         self.statustext(text, ml.MAV_SEVERITY_WARNING, key="failsafe", min_interval=0.0)
 
     def stop_here(self, text: str) -> None:
@@ -508,6 +516,9 @@ class StubVehicle:
     def disarm(self) -> None:
         self.armed = False
         self.alt_target_m = 0.0
+        mode = self.flavour.mode_after_disarm(self)
+        if mode is not None and mode != self.mode:
+            self.set_mode(mode, user=False)
 
     def set_stream(self, msg_id: int, interval_s: float) -> None:
         """Stream ``msg_id`` every ``interval_s`` simulated seconds (0: stop)."""
@@ -702,8 +713,6 @@ class StubVehicle:
                             f"({self.counters.setpoints_clamped} so far)",
                             ml.MAV_SEVERITY_WARNING, key="clamp")
         self.counters.setpoints += 1
-        if self.last_setpoint_t is None or self.t - self.last_setpoint_t > 0.5:
-            self.stream_start_t = self.t
         self.last_setpoint_t = self.t
         previous = self.target
         if sp.climb_m_s is not None and (previous is None or previous.climb_m_s is None):
@@ -769,6 +778,11 @@ class StubVehicle:
     def _on_heartbeat(self, msg) -> None:
         pass
 
+    def _on_file_transfer_protocol(self, msg) -> None:
+        # No files: NAK (or ACK where nothing can fail), see sim_stub.mavlink_extras.ftp_reply
+        self.outbox.append(ml.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), ftp_reply(msg.payload)))
+
     _HANDLERS = {
         ml.MAVLINK_MSG_ID_HEARTBEAT: _on_heartbeat,
         ml.MAVLINK_MSG_ID_COMMAND_LONG: _on_command_long,
@@ -782,6 +796,7 @@ class StubVehicle:
         ml.MAVLINK_MSG_ID_TIMESYNC: _on_timesync,
         ml.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: _on_request_data_stream,
         ml.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _on_mission_request_list,
+        ml.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: _on_file_transfer_protocol,
     }
 
     # commands ----------------------------------------------------------------------------
@@ -821,19 +836,10 @@ class StubVehicle:
 
     def _cmd_set_message_interval(self, p):
         mid, interval_us = p[0], p[1]
-        if not (math.isfinite(mid) and math.isfinite(interval_us)) or int(mid) not in STREAMABLE:
-            return _DENIED, None
-        mid = int(mid)
-        if interval_us < 0:
-            if mid == ml.MAVLINK_MSG_ID_HEARTBEAT:
-                return _DENIED, "Heartbeat cannot be disabled"
-            self.set_stream(mid, 0.0)
-        elif interval_us == 0:
-            default = self.flavour.streams_at_start(self.telemetry_rate_hz).get(mid, 0.0)
-            self.set_stream(mid, 1.0 if mid == ml.MAVLINK_MSG_ID_HEARTBEAT else default)
-        else:
-            self.set_stream(mid, interval_us * 1e-6)
-        return _ACK, None
+        if not (math.isfinite(mid) and math.isfinite(interval_us)):
+            return _FAILED, None
+        # interval < 0 stops, 0 restores the default, > 0 sets: each autopilot's own rules
+        return self.flavour.set_message_interval(self, int(round(mid)), interval_us), None
 
     def _cmd_get_message_interval(self, p):
         if not math.isfinite(p[0]):
@@ -846,12 +852,23 @@ class StubVehicle:
 
     def _cmd_request_message(self, p):
         if not math.isfinite(p[0]):
-            return _DENIED, None
-        mid = int(p[0])
+            return self.flavour.request_unknown_result, None
+        mid = int(round(p[0]))
+        if mid == MAVLINK_MSG_ID_PROTOCOL_VERSION and self.flavour.answers_protocol_version:
+            return self._cmd_request_protocol_version(p)
         build = self._BUILDERS.get(mid)
         if build is None:
-            return _DENIED, None
+            return self.flavour.request_unknown_result, None
         self._after_ack.append(build(self))
+        return _ACK, None
+
+    def _cmd_request_protocol_version(self, p):
+        """PX4 ``Mavlink::send_protocol_version`` (``src/modules/mavlink/mavlink_main.cpp``):
+        version = protocol in use x 100 (MAVLink 2 here), min 100, max 200, sent as MAVLink 2.
+        ArduPilot has no PROTOCOL_VERSION (see ``_ArduPilotFlavour.request_unknown_result``)."""
+        if not self.flavour.answers_protocol_version:
+            return _UNSUPPORTED, None
+        self._after_ack.append(ProtocolVersionMessage(200, 100, 200))
         return _ACK, None
 
     def _cmd_autopilot_capabilities(self, p):
@@ -872,6 +889,7 @@ class StubVehicle:
         ml.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
         ml.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_autopilot_capabilities,
         ml.MAV_CMD_GET_HOME_POSITION: _cmd_get_home,
+        ml.MAV_CMD_REQUEST_PROTOCOL_VERSION: _cmd_request_protocol_version,
     }
 
     # telemetry ---------------------------------------------------------------------------
@@ -914,8 +932,28 @@ class StubVehicle:
                    | ml.MAV_SYS_STATUS_SENSOR_GPS | ml.MAV_SYS_STATUS_AHRS
                    | ml.MAV_SYS_STATUS_PREARM_CHECK)
         health = sensors & ~ml.MAV_SYS_STATUS_PREARM_CHECK if self.booting else sensors
-        return ml.MAVLink_sys_status_message(sensors, sensors, health, 0, 16000, -1, 100,
+        present, enabled, healthy = self.flavour.sys_status_flags(self)
+        return ml.MAVLink_sys_status_message(sensors | present, sensors | enabled,
+                                             health | healthy, 0, 16000, -1, 100,
                                              0, 0, 0, 0, 0, 0)
+
+    def _msg_gps_raw_int(self):
+        """GPS_RAW_INT of a receiver with a 3D fix at the vehicle's position (no noise): the
+        fields as PX4's ``src/modules/mavlink/streams/GPS_RAW_INT.hpp`` and ArduPilot's
+        ``AP_GPS::send_mavlink_gps_raw`` fill them (eph/epv = HDOP/VDOP x 100, vel cm/s,
+        cog cdeg, alt and alt_ellipsoid mm AMSL, accuracies mm)."""
+        g = self.flavour.gps
+        lat, lon = self._geodetic(*self.position_ne_m)
+        v = self.velocity_ne_m_s
+        speed = float(np.hypot(v[0], v[1]))
+        cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100)) % 36000 if speed > 0 else 0
+        alt_mm = int(round((self.plane.origin.alt_m + self.alt_m) * 1000))
+        return ml.MAVLink_gps_raw_int_message(
+            int(round(self.t * 1e6)), ml.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
+            int(round(lon * 1e7)), alt_mm, int(round(g.hdop * 100)), int(round(g.vdop * 100)),
+            min(int(round(speed * 100)), 65534), cog, g.satellites, alt_mm,
+            int(round(g.h_acc_m * 1000)), int(round(g.v_acc_m * 1000)),
+            int(round(g.vel_acc_m_s * 1000)), 0, 0)
 
     def _landed_state(self) -> int:
         if not self.in_air:
@@ -990,6 +1028,7 @@ class StubVehicle:
         ml.MAVLINK_MSG_ID_ATTITUDE: _msg_attitude,
         ml.MAVLINK_MSG_ID_HOME_POSITION: _msg_home_position,
         ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _msg_autopilot_version,
+        ml.MAVLINK_MSG_ID_GPS_RAW_INT: _msg_gps_raw_int,
     }
 
 

@@ -142,15 +142,18 @@ def test_position_setpoints_fly_every_profile_to_the_point(profile, feeder, name
         assert v.alt_m == pytest.approx(5.0, abs=0.05)
 
 
-def test_px4_refuses_offboard_without_a_setpoint_stream_then_accepts(profile, feeder):
+def test_px4_refuses_offboard_without_a_recent_setpoint_then_accepts(profile, feeder):
+    """PX4 (commander offboardCheck.cpp) needs one setpoint within COM_OF_LOSS_T, no stream."""
     v = StubVehicle(profile("multirotor_velocity"))
     f = feeder(v)
     px4_airborne(f)
     out = f.send(set_mode(PX4_MULTIROTOR, "OFFBOARD"))
     assert acks(out, 176) == [ml.MAV_RESULT_DENIED] and texts(out)
-    stream(f, setpoint(VEL), 0.5)
+    f.send(setpoint(VEL))
+    v.advance(1.0)                                    # COM_OF_LOSS_T = 1 s: too old now
     assert acks(f.send(set_mode(PX4_MULTIROTOR, "OFFBOARD")), 176) == [ml.MAV_RESULT_DENIED]
-    stream(f, setpoint(VEL), 0.6)
+    f.send(setpoint(VEL))
+    v.advance(0.9)
     assert acks(f.send(set_mode(PX4_MULTIROTOR, "OFFBOARD")), 176) == [0]
     assert v.mode == "OFFBOARD"
 
@@ -288,7 +291,7 @@ def test_every_command_gets_an_ack_and_bad_modes_are_refused(profile, feeder):
               (1, 2, 0)):                                 # ALTCTL exists but is not simulated
         assert acks(f.send(cmd(ml.MAV_CMD_DO_SET_MODE, *p)), 176) == [ml.MAV_RESULT_DENIED]
     assert acks(f.send(cmd(400, 7)), 400) == [ml.MAV_RESULT_DENIED]
-    assert acks(f.send(cmd(ml.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000)), 511) == [2]
+    assert acks(f.send(cmd(ml.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000)), 511) == [ml.MAV_RESULT_FAILED]
     assert acks(f.send(cmd(ml.MAV_CMD_REQUEST_MESSAGE, math.inf)), 512) == [2]
     assert v.mode == "POSCTL"
     assert f.send(cmd(400, 1, target=7)) == []           # another system's command: silence
