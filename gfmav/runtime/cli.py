@@ -56,7 +56,7 @@ def cmd_agent(args) -> int:
         zenoh_listen=tuple(args.zenoh_listen), zenoh_config=args.zenoh_config,
         safety=not args.no_safety, on_exit=args.on_exit,
         log_path=Path(args.log) if args.log else None, t_end=args.t_end, clock=args.clock,
-        barrier_hold_s=args.barrier_hold)
+        barrier_hold_s=args.barrier_hold, plausibility=not args.no_plausibility)
     agent = AgentProcess(m, args.id, opt, log=lambda s: print(s, flush=True), d=d)
     return asyncio.run(agent.run())
 
@@ -316,6 +316,8 @@ def add_subcommands(sub) -> None:
     s.add_argument("--zenoh-listen", action="append", default=[], metavar="EP")
     s.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
     s.add_argument("--no-safety", action="store_true", help="law (5)")
+    s.add_argument("--no-plausibility", action="store_true",
+                   help="take neighbours' states as they come (default: refuse impossible ones)")
     s.add_argument("--on-exit", choices=ON_EXIT, default="hold",
                    help="what the vehicle is left doing at the end, on Ctrl-C or SIGTERM: hold "
                         "(hover in place: PX4 AUTO.LOITER, ArduCopter GUIDED position target), "

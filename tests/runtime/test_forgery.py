@@ -1,0 +1,131 @@
+"""Forged neighbour states on an open Zenoh network (no credentials needed): copies of
+leader L1's state with y and eta_hat = 1e300, then shifted 20 m north with the sequence
+number + 1, at L1's rate. With plausibility at the receivers (on by default) the followers
+refuse them, count them, and group 1 stays in its band with no safety violation. The whole
+live chain in lockstep on the stubs' clock, one process per agent."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import threading
+import time
+
+import pytest
+
+from gfmav.bus.keys import state_key
+from gfmav.bus.neighbours import StatePublisher
+from gfmav.bus.payload import PayloadError, decode
+from gfmav.bus.session import open_session
+from gfmav.metrics import metrics
+from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, run_mission
+
+pytestmark = [pytest.mark.timeout(240)]
+
+T_END = 14.0
+HUGE = (2.0, 6.0)
+SHIFTED = (7.0, 13.0)
+EXTRA: list[str] = []
+"""Extra agent options (``["--no-plausibility"]`` shows what the forgeries do unrefused)."""
+FORGED_WALL_S = 1.0
+"""Marks the forger's own messages when it hears them back."""
+
+
+class Forger:
+    """Publishes a forged copy of every state L1 publishes, as the attacks of the table."""
+
+    def __init__(self, endpoint: str, mission: str):
+        self.session = open_session(connect=(endpoint,))
+        self.pub = StatePublisher(self.session, mission, "L1")
+        self.sent = {"huge": 0, "shifted": 0}
+        self._lock = threading.Lock()
+        self._latest = None
+        self.session.declare_subscriber(state_key(mission, "L1"), self._on_state)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _on_state(self, sample):
+        try:
+            msg = decode(sample.payload.to_bytes())
+        except PayloadError:
+            return
+        if msg.wall_s == FORGED_WALL_S:
+            return  # our own forgery, heard back
+        with self._lock:
+            if self._latest is None or msg.seq > self._latest.seq:
+                self._latest = msg
+
+    def _loop(self):
+        while not self._stop.is_set():
+            with self._lock:
+                msg = self._latest
+            if msg is not None:
+                t = msg.stamp_s
+                forged = None
+                if HUGE[0] <= t < HUGE[1]:
+                    forged = dataclasses.replace(msg, seq=msg.seq + 1, y=(1e300, 1e300), yhat=(1e300, 1e300),
+                                                 eta=(1e300, 0.0, 1e300, 0.0), wall_s=FORGED_WALL_S)
+                    kind = "huge"
+                elif SHIFTED[0] <= t < SHIFTED[1]:
+                    shifted = (msg.eta[0] + 20.0, *msg.eta[1:])
+                    forged = dataclasses.replace(msg, seq=msg.seq + 1, y=(msg.y[0] + 20.0, msg.y[1]),
+                                                 yhat=(msg.yhat[0] + 20.0, msg.yhat[1]), eta=shifted,
+                                                 wall_s=FORGED_WALL_S)
+                    kind = "shifted"
+                if forged is not None:
+                    self.pub.publish(forged)
+                    self.sent[kind] += 1
+            time.sleep(0.02)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+        self.pub.close()
+        self.session.close()
+
+
+def test_forged_leader_states_are_refused_and_group_1_keeps_its_band(mission, paper_design, tmp_path):
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
+    base = free_udp_base(len(mission.agents))
+    server = mission_server(mission, base_port=base, lockstep=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    urls = {a.id: f"udpin:127.0.0.1:{base + a.instance}" for a in mission.agents}
+    lines: list[str] = []
+    forger: list[Forger] = []
+
+    async def main():
+        async def start_forger():
+            await asyncio.sleep(3.0)  # once the run's endpoint listens
+            forger.append(await asyncio.to_thread(Forger, endpoint, mission.name))
+
+        task = asyncio.create_task(start_forger())
+        result = await run_mission(mission, paper_design, tmp_path, t_end=T_END, zenoh_listen=endpoint,
+                                   mavlink_urls=urls, log=lines.append, clock="vehicle",
+                                   agent_extra=EXTRA)
+        await task
+        return result
+
+    with StubThread(server):
+        try:
+            result = asyncio.run(main())
+        finally:
+            for f in forger:
+                f.close()
+    assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, [ln for ln in lines if "error" in ln])
+    sent = forger[0].sent
+    assert sent["huge"] > 50 and sent["shifted"] > 100, sent
+    summary = metrics(result.run)
+    print(f"forged {sent}: group 1 {summary['groups']['1']}, violations {summary['safety_violations']}, "
+          f"tracking {summary['final_tracking_error_max']}")
+    s = mission.safety.params
+    assert summary["safety_violations"] == 0, summary
+    assert summary["groups"]["1"]["max_distance"] < s.D_CM_max
+    assert summary["groups"]["1"]["min_distance"] > s.D_CA_min
+    # agent 1 (pinned to L1) refused the forgeries, both kinds, and said so
+    _, end = read_tick_log(tmp_path / "agents" / "1.jsonl")
+    l1 = end["neighbours"]["L1"]
+    assert l1["refused"] >= 0.8 * (sent["huge"] + sent["shifted"]), (l1, sent)
+    assert any("[1] warning: refusing states of L1" in ln for ln in lines)
