@@ -113,6 +113,7 @@ class _Track:
         "last_error",
         "refused",
         "last_refusal",
+        "reference",
     )
 
     def __init__(self) -> None:
@@ -128,6 +129,7 @@ class _Track:
         self.last_error: str | None = None
         self.refused = 0
         self.last_refusal: str | None = None
+        self.reference: StateMsg | None = None
 
 
 class NeighbourTable:
@@ -182,7 +184,9 @@ class NeighbourTable:
         self.max_age_s = float(max_age_s)
         self.dim = dim
         self.plausibility = dict(plausibility or {})
-        self._mission_now_s: float | None = None
+        self._mission_ref: tuple[float, float] | None = None
+        """(table clock, mission time) at the latest snapshot that gave one: the mission time
+        at each arrival follows from it (a drain by stats() or ages() is not a snapshot)."""
         self._clock = clock
         self._lock = threading.Lock()
         self._inbox = {a: deque(maxlen=INBOX_LEN) for a in agents}
@@ -214,11 +218,17 @@ class NeighbourTable:
                     continue
                 bounds = self.plausibility.get(agent)
                 if bounds is not None:
-                    why = bounds.refusal(msg, track.latest, self._mission_now_s)
+                    ref = self._mission_ref
+                    now = None if ref is None else ref[1] + (received_s - ref[0])
+                    # a degraded sender's position is its last measurement: no reference for
+                    # how far it may move next
+                    why = bounds.refusal(msg, track.reference, now)
                     if why is not None:
                         track.refused += 1
                         track.last_refusal = why
                         continue
+                    if not msg.degraded:
+                        track.reference = msg
                 self._accept(track, msg, received_s)
 
     def _check(self, agent: str, msg: object) -> StateMsg:
@@ -269,7 +279,7 @@ class NeighbourTable:
         now = self._clock() if now is None else now
         with self._lock:
             if mission_now_s is not None:
-                self._mission_now_s = mission_now_s
+                self._mission_ref = (now, mission_now_s)
             self._drain()
             out = {}
             for agent, track in self._tracks.items():

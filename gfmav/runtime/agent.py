@@ -661,7 +661,10 @@ class AgentProcess:
         if self.degraded:
             self.stats.degraded_ticks += 1
             self._send_hold()
-            self._publish_state(None, wall, pre_start=False, t=t)
+            # stamped with its last measurement, never with the tick's fresh time
+            s = self.vehicle.sample
+            stamp = t if s is None or self.epoch is None else self._sample_time(s) - self.epoch
+            self._publish_state(None, wall, pre_start=False, t=min(t, stamp))
             return {"k": k, "t": t, "degraded": True}
         stamp = at if self.vehicle_clock else None
         y, vel, age, x_meas = self._measured(at)
