@@ -16,17 +16,56 @@ from pathlib import Path
 import numpy as np
 
 from gfmav.core.design import FollowerSpec, Problem
-from gfmav.core.formation import ExpressionError, ExpressionFormation, Formation, RotatingPolygon
+from gfmav.core.formation import (
+    ExpressionError,
+    ExpressionFormation,
+    Formation,
+    RotatingPolygon,
+    check_bounded,
+)
 from gfmav.core.graph import Topology
 from gfmav.core.potential import PAIR_MODES, SafetyParams
 from gfmav.errors import ConfigError
-from gfmav.tomlkit import Table, read_toml
-from gfmav.vehicle import VehicleProfile, load_vehicle
+from gfmav.tomlkit import Table, check_number, read_toml, show_value
+from gfmav.vehicle import MAX_STATES, VehicleProfile, load_vehicle, resolve_vehicle
 
 __all__ = ["Agent", "Group", "Origin", "Safety", "Mission", "load_mission", "default_mission_path"]
 
 DEFAULT_MISSION = "atmospheric_monitoring"
-_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+# Ids are Zenoh key chunks: the rule of gfmav.bus.keys.check_name (not imported here, as the
+# bus package imports zenoh; tests/test_bad_input.py checks that the two agree).
+MAX_ID_LEN = 64
+_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
+
+# Ranges of the mission's numbers: wide enough for any formation flown, narrow enough that
+# no value can overflow, stall the integrator or a plot.
+MAX_AGENTS = 2048
+"""Most leaders plus followers (the Laplacian is dense: M x M)."""
+MAX_HORIZON_S = 3600.0
+"""Longest horizon, s (an hour: longer than a multirotor's battery)."""
+MAX_RATE_HZ = 1000.0
+"""Fastest tick rate, Hz."""
+MAX_DISTANCE_M = 1e4
+"""Largest formation radius, spread or safety distance, m."""
+ALTITUDE_RANGE_M = (-1000.0, 1e4)
+"""Altitudes above the origin and of the origin above sea level, m."""
+MAX_TURN_RATE_RAD_S = 10.0
+"""Fastest turn of a rotating polygon, rad/s (either sense)."""
+MAX_WEIGHT = 1e3
+"""Largest magnitude of an edge or pinning weight."""
+MAX_MU = 1e3
+"""Largest coupling gain μ (the paper's is 2.68)."""
+MAX_FIELD_GAIN = 1e3
+"""Largest k_CA, k_CM."""
+MAX_FIELD_EXPONENT = 20.0
+"""Largest v_CA, v_CM."""
+MAX_FIELD_FORCE = 1e6
+"""Largest peak field magnitude f̄_CA, |f̄_CM| (SPEC §3.3)."""
+MIN_FIELD_GAP_M = 1e-3
+"""Smallest gap between consecutive safety distances, m (the fields' ω = π / gap)."""
+MAX_FORMATION = 1e5
+"""Largest magnitude of an expression formation's h and h' over the horizon (m, m/s)."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +164,11 @@ class Mission:
                                     L0=a.L0 if a.L0 is not None else a.vehicle.L0,
                                     lqr_Q=a.vehicle.lqr_Q, lqr_R=a.vehicle.lqr_R)
                        for a in self.followers],
+            leaders=[FollowerSpec(id=a.id, model=a.vehicle.model,
+                                  formation=ExpressionFormation.parse(["0"] * self.A0.shape[0]),
+                                  K1=a.vehicle.K1, L0=a.vehicle.L0, lqr_Q=a.vehicle.lqr_Q,
+                                  lqr_R=a.vehicle.lqr_R)
+                     for a in self.leaders],
         )
 
 
@@ -136,14 +180,66 @@ def default_mission_path() -> Path:
     return Path(__file__).resolve().parent.parent / "mission" / f"{DEFAULT_MISSION}.toml"
 
 
-def _check_id(t: Table, key: str, value: str) -> str:
-    if not _ID.match(value):
-        raise t.error(key, f"{value!r}: ids use letters, digits, '_' and '-' only")
+def _id(t: Table, key: str, default=None) -> str:
+    """An id: 1 to 64 ASCII letters, digits, '_', '-', '.', starting with a letter or digit."""
+    value = t.str(key) if default is None else t.str(key, default)
+    if len(value) > MAX_ID_LEN or not _ID.fullmatch(value) or not value.isascii():
+        raise t.error(key, f"{show_value(value)}: an id is 1 to {MAX_ID_LEN} ASCII letters, digits, "
+                           "'_', '-', '.', starting with a letter or digit (a Zenoh key chunk)")
     return value
+
+
+def _altitude(t: Table, key: str, default=None) -> float:
+    lo, hi = ALTITUDE_RANGE_M
+    return t.float(key, ge=lo, le=hi) if default is None else t.float(key, default, ge=lo, le=hi)
+
+
+def _profile(t: Table, base: Path, cache: dict, default=None) -> VehicleProfile:
+    """The profile a leader or follower names; a name that resolves to no profile is reported
+    at the mission's key, a bad profile in its own file."""
+    ref = t.str("vehicle", max_len=4096) if default is None else t.str("vehicle", default, max_len=4096)
+    try:
+        path = resolve_vehicle(ref, base)
+    except ConfigError as e:
+        raise t.error("vehicle", str(e)) from None
+    if path not in cache:
+        cache[path] = load_vehicle(path)
+    return cache[path]
+
+
+def _slots(ft: Table, fol: list[dict], phase0: float, step: float, radius: float) -> None:
+    """Refuse a polygon that puts two followers of a group on the same slot (less than 1 mm
+    apart on the circle; ``phase_step_rad = 0`` puts them all on one)."""
+    turn = 2 * math.pi
+    slots = sorted(((phase0 + k * step) % turn, k) for k in range(len(fol)))
+    for (p1, k1), (p2, k2) in zip(slots, slots[1:] + slots[:1], strict=True):
+        chord = 2 * radius * abs(math.sin((p2 - p1) / 2))
+        if k1 != k2 and chord < 1e-3:
+            first, second = sorted((k1, k2))
+            raise ft.error("phase_step_rad", f"{step:g} puts followers {fol[first]['id']} and "
+                                             f"{fol[second]['id']} on the same slot of the polygon")
+
+
+def _fields(sft: Table, p: SafetyParams) -> None:
+    """Refuse fields too stiff to integrate: two safety distances closer than MIN_FIELD_GAP_M
+    (the fields' ω = π / gap) or a peak f̄ above MAX_FIELD_FORCE."""
+    names = ("D_CA_min", "D_CA_max", "D_CA_max_exp", "D_CM_min_exp", "D_CM_min", "D_CM_max")
+    for lo, hi in zip(names, names[1:], strict=False):
+        if getattr(p, hi) - getattr(p, lo) < MIN_FIELD_GAP_M:
+            raise sft.error(hi, f"must exceed {lo} by at least {MIN_FIELD_GAP_M:g} m, got "
+                                f"{getattr(p, hi):.9g} and {getattr(p, lo):.9g}")
+    for key, peak in (("k_CA", p.f_bar_CA), ("k_CM", -p.f_bar_CM)):
+        if not peak <= MAX_FIELD_FORCE:
+            raise sft.error(key, f"gives a field peak f̄ = k D / (2 |ΔD|^v) = {peak:.3g} above "
+                                 f"{MAX_FIELD_FORCE:g} (SPEC §3.3): too stiff to integrate")
 
 
 def load_mission(path: str | Path | None = None) -> Mission:
     """Read and validate a mission file (the embedded default when ``path`` is None).
+
+    Every number is checked against a stated range (the module's ``MAX_*`` constants), every
+    id against the Zenoh key-chunk rule, every expression formation for finite values over
+    the horizon, polygons for distinct slots.
 
     Raises
     ------
@@ -151,20 +247,21 @@ def load_mission(path: str | Path | None = None) -> Mission:
         One line naming the file and key (or agent) and what was expected.
     """
     path = default_mission_path() if path is None else Path(path)
-    if path.is_dir():
-        raise ConfigError(f"{path}: is a folder, not a mission file")
     t = Table(read_toml(path), str(path))
     base = path.resolve().parent
-    name = _check_id(t, "name", t.str("name", path.stem))
-    description = t.str("description", "")
-    horizon = t.float("horizon_s", gt=0)
-    rate = t.float("rate_hz", 50.0, gt=0)
+    profiles: dict[Path, VehicleProfile] = {}
+    name = _id(t, "name", path.stem)
+    description = t.str("description", "", max_len=4096)
+    horizon = t.float("horizon_s", gt=0, le=MAX_HORIZON_S)
+    rate = t.float("rate_hz", 50.0, gt=0, le=MAX_RATE_HZ)
 
     lm = t.table("leader_model")
     A0 = lm.matrix("A0")
     if A0.shape[0] != A0.shape[1]:
         raise lm.error("A0", f"must be square, got {A0.shape[0]}x{A0.shape[1]}")
     n0 = A0.shape[0]
+    if n0 > MAX_STATES:
+        raise lm.error("A0", f"at most {MAX_STATES} states, got {n0}")
     C0 = lm.matrix("C0")
     if C0.shape != (2, n0):
         raise lm.error("C0", f"must be 2x{n0} (horizontal position), got {C0.shape[0]}x{C0.shape[1]}")
@@ -173,66 +270,68 @@ def load_mission(path: str | Path | None = None) -> Mission:
     Q = mu = None
     dt = t.table("design", None)
     if dt is not None:
-        Q = dt.matrix("Q", None, shape=(n0, n0))
-        mu = dt.float("mu", None, gt=0)
+        Q = dt.matrix("Q", None, shape=(n0, n0), definite="positive")
+        mu = dt.float("mu", None, gt=0, le=MAX_MU)
         dt.done()
 
     ot = t.table("origin", None)
     origin = Origin(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
     if ot is not None:
-        origin = Origin(ot.float("lat_deg"), ot.float("lon_deg"), ot.float("alt_m", 0.0))
-        if not -90 <= origin.lat_deg <= 90:
-            raise ot.error("lat_deg", f"must be in [-90, 90], got {origin.lat_deg:g}")
-        if not -180 <= origin.lon_deg <= 180:
-            raise ot.error("lon_deg", f"must be in [-180, 180], got {origin.lon_deg:g}")
+        origin = Origin(ot.float("lat_deg", ge=-90, le=90), ot.float("lon_deg", ge=-180, le=180),
+                        _altitude(ot, "alt_m", 0.0))
         ot.done()
+
+    # ---- groups
+    group_tables = t.tables("groups", max_len=MAX_AGENTS)
+    if not group_tables:
+        raise t.error("groups", "at least one group is needed")
+    groups_raw = {}
+    for gt in group_tables:
+        gid = _id(gt, "id")
+        if gid in groups_raw:
+            raise gt.error("id", f"group {gid!r} is defined twice")
+        ft = gt.table("formation", None)
+        groups_raw[gid] = dict(table=gt, altitude=_altitude(gt, "altitude_m"), formation=ft)
 
     # ---- initial-state recipe for followers without x0
     it = t.table("initial", None)
     rng = spread = None
     if it is not None:
-        seed = it.int("seed", ge=0)
+        seed = it.int("seed", ge=0, le=2**63 - 1)
         st = it.table("spread_m", None)
         spread = {}
         if st is not None:
             for k in list(st.data):
-                spread[k] = st.float(k, gt=0)
+                if k not in groups_raw:
+                    raise st.error(k, f"unknown group (groups: {', '.join(list(groups_raw)[:8])})")
+                spread[k] = st.float(k, gt=0, le=MAX_DISTANCE_M)
             st.done()
         rng = np.random.default_rng(seed)
         it.done()
 
-    # ---- groups
-    group_tables = t.tables("groups")
-    if not group_tables:
-        raise t.error("groups", "at least one group is needed")
-    groups_raw = {}
-    for gt in group_tables:
-        gid = _check_id(gt, "id", gt.str("id"))
-        if gid in groups_raw:
-            raise gt.error("id", f"group {gid!r} is defined twice")
-        ft = gt.table("formation", None)
-        groups_raw[gid] = dict(table=gt, altitude=gt.float("altitude_m"), formation=ft)
-
     # ---- agents
-    leaders_t = t.tables("leaders")
-    followers_t = t.tables("followers")
+    leaders_t = t.tables("leaders", max_len=MAX_AGENTS)
+    followers_t = t.tables("followers", max_len=MAX_AGENTS)
+    if len(leaders_t) + len(followers_t) > MAX_AGENTS:
+        raise t.error("followers", f"at most {MAX_AGENTS} agents (leaders and followers), got "
+                                   f"{len(leaders_t) + len(followers_t)}")
     ids: set[str] = set()
     leader_of: dict[str, str] = {}
     agents: list[dict] = []
     for lt in leaders_t:
-        aid = _check_id(lt, "id", lt.str("id"))
+        aid = _id(lt, "id")
         if aid in ids:
             raise lt.error("id", f"agent {aid!r} is defined twice")
         ids.add(aid)
         gid = lt.str("group")
         if gid not in groups_raw:
-            raise lt.error("group", f"unknown group {gid!r}")
+            raise lt.error("group", f"unknown group {show_value(gid)}")
         if gid in leader_of:
             raise lt.error("group", f"group {gid!r} already has leader {leader_of[gid]!r}")
         leader_of[gid] = aid
         x0 = lt.vector("x0", length=n0)
-        alt = lt.float("altitude_m")
-        vehicle = load_vehicle(lt.str("vehicle", "multirotor_velocity"), base)
+        alt = _altitude(lt, "altitude_m")
+        vehicle = _profile(lt, base, profiles, "multirotor_velocity")
         lt.done()
         agents.append(dict(id=aid, role="leader", group=gid, vehicle=vehicle, x0=x0, altitude_m=alt))
     missing = [g for g in groups_raw if g not in leader_of]
@@ -241,15 +340,15 @@ def load_mission(path: str | Path | None = None) -> Mission:
 
     members: dict[str, list[str]] = {g: [] for g in groups_raw}
     for ft in followers_t:
-        aid = _check_id(ft, "id", ft.str("id"))
+        aid = _id(ft, "id")
         if aid in ids:
             raise ft.error("id", f"agent {aid!r} is defined twice")
         ids.add(aid)
         gid = ft.str("group")
         if gid not in groups_raw:
-            raise ft.error("group", f"unknown group {gid!r}")
+            raise ft.error("group", f"unknown group {show_value(gid)}")
         members[gid].append(aid)
-        vehicle = load_vehicle(ft.str("vehicle"), base)
+        vehicle = _profile(ft, base, profiles)
         n = vehicle.model.n
         if ft.has("x0"):
             x0 = ft.vector("x0", length=n)
@@ -261,10 +360,10 @@ def load_mission(path: str | Path | None = None) -> Mission:
             x0 = np.where(pos, s * w, w)
         else:
             raise ft.error("x0", f"missing (and no [initial] seed to draw it from) for follower {aid}")
-        alt = ft.float("altitude_m", groups_raw[gid]["altitude"])
+        alt = _altitude(ft, "altitude_m", groups_raw[gid]["altitude"])
         K1 = ft.matrix("K1", None, shape=(vehicle.model.m, n))
         L0 = ft.matrix("L0", None, shape=(n, 2))
-        h = ft.raw("h", None)
+        h = ft.list("h", None, max_len=MAX_STATES)
         ft.done()
         agents.append(dict(id=aid, role="follower", group=gid, vehicle=vehicle, x0=x0,
                            altitude_m=alt, K1=K1, L0=L0, h=h, table=ft))
@@ -281,10 +380,11 @@ def load_mission(path: str | Path | None = None) -> Mission:
             if n0 != 4:
                 raise ft.error("kind", f"rotating_polygon needs the leader state [p_n, v_n, p_e, v_e] "
                                        f"(n0 = 4), got n0 = {n0}; use kind = \"expressions\"")
-            r = ft.float("radius_m", gt=0)
-            w = ft.float("rate_rad_s", 1.0)
-            step = ft.float("phase_step_rad", 2 * math.pi / len(fol))
-            ph0 = ft.float("phase0_rad", 0.0)
+            r = ft.float("radius_m", gt=0, le=MAX_DISTANCE_M)
+            w = ft.float("rate_rad_s", 1.0, ge=-MAX_TURN_RATE_RAD_S, le=MAX_TURN_RATE_RAD_S)
+            step = ft.float("phase_step_rad", 2 * math.pi / len(fol), ge=-2 * math.pi, le=2 * math.pi)
+            ph0 = ft.float("phase0_rad", 0.0, ge=-2 * math.pi, le=2 * math.pi)
+            _slots(ft, fol, ph0, step, r)
             for k, a in enumerate(fol):
                 a["formation"] = RotatingPolygon(radius_m=r, phase_rad=ph0 + k * step, rate_rad_s=w)
         elif kind == "expressions":
@@ -300,16 +400,16 @@ def load_mission(path: str | Path | None = None) -> Mission:
                     raise a["table"].error("h", f"per-follower h needs formation.kind = \"expressions\" "
                                                 f"in group {gid!r}")
                 h = a["h"]
-                if not isinstance(h, list) or len(h) != n0 or not all(isinstance(s, str | int | float)
-                                                                       for s in h):
+                if len(h) != n0 or not all(isinstance(s, str | int | float) and not isinstance(s, bool)
+                                           for s in h):
                     raise a["table"].error("h", f"expected {n0} expressions of t (strings)")
                 try:
-                    a["formation"] = ExpressionFormation.parse([str(s) for s in h])
+                    a["formation"] = ExpressionFormation.parse([s if isinstance(s, str) else
+                                                                str(check_number(s, a["table"].at("h")))
+                                                                for s in h])
+                    check_bounded(a["formation"], horizon, MAX_FORMATION)
                 except ExpressionError as e:
                     raise a["table"].error("h", str(e)) from None
-                bad = a["formation"].h(np.linspace(0, horizon, 101))
-                if not np.all(np.isfinite(bad)):
-                    raise a["table"].error("h", "is not finite everywhere on [0, horizon_s]")
             elif kind == "expressions":
                 raise a["table"].error("h", f"missing (group {gid!r} uses expressions)")
         g["table"].done()
@@ -322,19 +422,17 @@ def load_mission(path: str | Path | None = None) -> Mission:
     pinning = np.zeros(M)
     tt = t.table("topology")
     directed = tt.bool("directed", False)
-    for k, e in enumerate(tt.raw("edges")):
+    for k, e in enumerate(tt.list("edges")):
         where = f"edges[{k}]"
         if not (isinstance(e, list) and len(e) in (2, 3) and all(isinstance(v, str) for v in e[:2])):
             raise tt.error(where, "an edge is [from, to] or [from, to, weight]")
         a, b = e[0], e[1]
         for v in (a, b):
             if v not in index:
-                raise tt.error(where, f"{v!r} is not a follower")
+                raise tt.error(where, f"{show_value(v)} is not a follower")
         if a == b:
             raise tt.error(where, f"self-loop on {a!r}")
-        w = e[2] if len(e) == 3 else 1.0
-        if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w):
-            raise tt.error(where, "weight must be a finite number")
+        w = check_number(e[2], f"{tt.at(where)}: weight", ge=-MAX_WEIGHT, le=MAX_WEIGHT) if len(e) == 3 else 1.0
         # an edge [from, to] means `to` receives from `from`: a_{to,from} = w
         adjacency[index[b], index[a]] += w
         if not directed:
@@ -343,19 +441,22 @@ def load_mission(path: str | Path | None = None) -> Mission:
     for key in list(pt.data):
         if key not in index:
             raise pt.error(key, "is not a follower")
-        pinning[index[key]] = pt.float(key, ge=0)
+        pinning[index[key]] = pt.float(key, ge=0, le=MAX_WEIGHT)
     pt.done()
     tt.done()
 
     # ---- safety
     sft = t.table("safety")
     pairs = sft.str("pairs", "group", PAIR_MODES)
-    params = SafetyParams(**{k: sft.float(k, gt=0) for k in (
-        "D_CA_min", "D_CA_max", "D_CA_max_exp", "k_CA", "v_CA",
-        "D_CM_max", "D_CM_min", "D_CM_min_exp", "k_CM", "v_CM")})
+    bounds = dict(D_CA_min=MAX_DISTANCE_M, D_CA_max=MAX_DISTANCE_M, D_CA_max_exp=MAX_DISTANCE_M,
+                  k_CA=MAX_FIELD_GAIN, v_CA=MAX_FIELD_EXPONENT, D_CM_max=MAX_DISTANCE_M,
+                  D_CM_min=MAX_DISTANCE_M, D_CM_min_exp=MAX_DISTANCE_M, k_CM=MAX_FIELD_GAIN,
+                  v_CM=MAX_FIELD_EXPONENT)
+    params = SafetyParams(**{k: sft.float(k, gt=0, le=hi) for k, hi in bounds.items()})
     problems = params.problems()
     if problems:
         raise sft.error("D_*", f"inconsistent safety distances: {problems[0]}")
+    _fields(sft, params)
     sft.done()
     t.done()
 

@@ -3,6 +3,7 @@ inner loop closed, the meaning of its input, its limits and its autopilot flavou
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -24,6 +25,10 @@ INPUT_KINDS = ("velocity", "acceleration", "attitude")
 GRAVITY_M_S2 = 9.80665
 MAX_DELAY_S = 2.0
 """Longest inner-loop input delay a profile may declare, s."""
+MAX_STATES = 16
+"""Most states of a profile's model (the regulator equations (4) have ``n n0`` unknowns per
+matrix and are solved densely: 16 states take milliseconds, 64 take a minute)."""
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}")  # what `gfmav identify --name` writes
 
 
 @dataclass(frozen=True)
@@ -103,10 +108,24 @@ def vehicle_dirs() -> list[Path]:
 
 
 def resolve_vehicle(name_or_path: str, relative_to: Path | None = None) -> Path:
-    """A profile path from a file path or a bare profile name."""
+    """A profile path from a file path or a bare profile name.
+
+    Raises
+    ------
+    ConfigError
+        Not found, or a path that does not name a ``.toml`` file (a profile is never read
+        from an arbitrary file such as ``/etc/passwd``).
+    """
+    shown = repr(name_or_path) if len(name_or_path) <= 200 else f"{name_or_path[:160]!r}..."
+    if len(name_or_path) > 4096 or "\0" in name_or_path:
+        raise ConfigError(f"vehicle profile {shown} is not a profile name or a path")
     p = Path(name_or_path)
     candidates = []
-    if p.suffix == ".toml" or "/" in name_or_path:
+    explicit = p.suffix == ".toml" or "/" in name_or_path
+    if explicit:
+        if p.suffix != ".toml":
+            raise ConfigError(f"vehicle profile {shown} is not a .toml file (a profile is a name "
+                              "from vehicles/ or a path to a .toml profile)")
         candidates.append(p if p.is_absolute() or relative_to is None else relative_to / p)
         candidates.append(p)
     else:
@@ -115,9 +134,13 @@ def resolve_vehicle(name_or_path: str, relative_to: Path | None = None) -> Path:
             candidates.append(relative_to.parent / "vehicles" / f"{name_or_path}.toml")
         candidates += [d / f"{name_or_path}.toml" for d in vehicle_dirs()]
     for c in candidates:
-        if c.is_file():
-            return c
-    raise ConfigError(f"vehicle profile {name_or_path!r} not found (looked in "
+        try:
+            # a path is returned if it exists at all, so that read_toml says what it is instead
+            if c.is_file() or (explicit and c.exists()):
+                return c
+        except OSError:  # a name too long for the file system is not found, not a traceback
+            continue
+    raise ConfigError(f"vehicle profile {shown} not found (looked in "
                       f"{', '.join(str(c.parent) for c in candidates[:3])})")
 
 
@@ -127,25 +150,28 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
     Raises
     ------
     ConfigError
-        One line naming the file and key: malformed TOML, unknown keys, wrong shapes,
-        non-finite numbers, ``rank B < m``.
+        One line naming the file and key: not a regular ``.toml`` file of at most 1 MiB,
+        malformed TOML, unknown keys, wrong shapes, numbers out of their stated range,
+        LQR weights that are not symmetric positive (semi)definite, ``rank B < m``.
     """
     path = resolve_vehicle(str(name_or_path), relative_to)
     t = Table(read_toml(path), str(path))
     name = t.str("name", path.stem)
+    if t.has("name") and not _NAME.fullmatch(name):
+        raise t.error("name", f"{name!r}: 1 to 64 letters, digits, '_', '-' or '.', not starting with '-' or '.'")
     autopilot = t.str("autopilot", "stub", AUTOPILOTS)
     frame = t.str("frame", "multirotor", FRAMES)
     kind = t.str("input", choices=INPUT_KINDS)
-    description = t.str("description", "")
-    delay_s = t.float("delay_s", 0.0, ge=0)
-    if delay_s > MAX_DELAY_S:
-        raise t.error("delay_s", f"must be at most {MAX_DELAY_S:g} s, got {delay_s:g}")
+    description = t.str("description", "", max_len=4096)
+    delay_s = t.float("delay_s", 0.0, ge=0, le=MAX_DELAY_S)
 
     mt = t.table("model")
     A = mt.matrix("A")
     if A.shape[0] != A.shape[1]:
         raise mt.error("A", f"must be square, got {A.shape[0]}x{A.shape[1]}")
     n = A.shape[0]
+    if n > MAX_STATES:
+        raise mt.error("A", f"at most {MAX_STATES} states, got {n}")
     B = mt.matrix("B")
     if B.shape[0] != n:
         raise mt.error("B", f"must have {n} rows (the size of A), got {B.shape[0]}")
@@ -164,13 +190,11 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
     limits = Limits()
     if lt is not None:
         limits = Limits(
-            speed_m_s=lt.float("speed_m_s", Limits.speed_m_s, gt=0),
-            accel_m_s2=lt.float("accel_m_s2", Limits.accel_m_s2, gt=0),
-            tilt_rad=lt.float("tilt_rad", Limits.tilt_rad, gt=0),
-            climb_m_s=lt.float("climb_m_s", Limits.climb_m_s, gt=0),
+            speed_m_s=lt.float("speed_m_s", Limits.speed_m_s, gt=0, le=1000),
+            accel_m_s2=lt.float("accel_m_s2", Limits.accel_m_s2, gt=0, le=1e4),
+            tilt_rad=lt.float("tilt_rad", Limits.tilt_rad, gt=0, lt=np.pi / 2),
+            climb_m_s=lt.float("climb_m_s", Limits.climb_m_s, gt=0, le=100),
         )
-        if limits.tilt_rad >= np.pi / 2:
-            raise lt.error("tilt_rad", f"must be below pi/2, got {limits.tilt_rad:g}")
         lt.done()
 
     gt = t.table("gains", None)
@@ -179,18 +203,18 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
     if gt is not None:
         K1 = gt.matrix("K1", None, shape=(m, n))
         L0 = gt.matrix("L0", None, shape=(n, 2))
-        lqr_Q = gt.matrix("lqr_Q", None, shape=(n, n))
-        lqr_R = gt.matrix("lqr_R", None, shape=(m, m))
+        lqr_Q = gt.matrix("lqr_Q", None, shape=(n, n), definite="semidefinite")
+        lqr_R = gt.matrix("lqr_R", None, shape=(m, m), definite="positive")
         gt.done()
 
     st = t.table("stub", None)
     stub = StubParams()
     if st is not None:
         stub = StubParams(
-            alt_tau_s=st.float("alt_tau_s", StubParams.alt_tau_s, gt=0),
-            tracker_kp=st.float("tracker_kp", StubParams.tracker_kp, gt=0),
-            tracker_kv=st.float("tracker_kv", StubParams.tracker_kv, gt=0),
-            boot_delay_s=st.float("boot_delay_s", StubParams.boot_delay_s, ge=0),
+            alt_tau_s=st.float("alt_tau_s", StubParams.alt_tau_s, gt=0, le=100),
+            tracker_kp=st.float("tracker_kp", StubParams.tracker_kp, gt=0, le=100),
+            tracker_kv=st.float("tracker_kv", StubParams.tracker_kv, gt=0, le=100),
+            boot_delay_s=st.float("boot_delay_s", StubParams.boot_delay_s, ge=0, le=600),
         )
         st.done()
     t.done()

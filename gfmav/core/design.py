@@ -6,6 +6,7 @@ and the equation it violates.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +53,9 @@ class Problem:
     horizon_s: float
     Q: np.ndarray | None = None
     mu: float | None = None
+    leaders: list[FollowerSpec] = field(default_factory=list)
+    """The leaders' own vehicles (zero formation): checked as :func:`design_tracker` would
+    design them, so a leader that cannot track its reference fails here, not in flight."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,23 +165,46 @@ def feasibility(B_hat: np.ndarray, X: np.ndarray, A0: np.ndarray, formation: For
     """Worst residual of Eq. (6), ``‖B̂ X (A0 h − h')‖``, on a dense grid over the horizon.
 
     Returns ``(residual, time)``: the residual relative to ``max ‖X (A0 h − h')‖`` (or
-    absolute when that is below 1), and the time where it is largest.
+    absolute when that is below 1), and the time where it is largest; ``(nan, time)`` with
+    the first time where ``h`` or ``h'`` is not finite.
     """
+    ts = np.linspace(0.0, horizon_s, samples)
+    with np.errstate(all="ignore"):  # a formation that is not finite is reported, not warned about
+        H = np.asarray(formation.h(ts), dtype=float).reshape(A0.shape[0], -1)
+        Hd = np.asarray(formation.hdot(ts), dtype=float).reshape(A0.shape[0], -1)
+        D = X @ (A0 @ H - Hd)  # (n, T): every sample at once
+    bad = ~(np.isfinite(H).all(axis=0) & np.isfinite(Hd).all(axis=0) & np.isfinite(D).all(axis=0))
+    if bad.any():
+        return math.nan, float(ts[np.flatnonzero(bad)[0]])
     if B_hat.shape[0] == 0:
         return 0.0, 0.0
-    ts = np.linspace(0.0, horizon_s, samples)
-    H = np.asarray(formation.h(ts), dtype=float).reshape(A0.shape[0], -1)
-    Hd = np.asarray(formation.hdot(ts), dtype=float).reshape(A0.shape[0], -1)
-    D = X @ (A0 @ H - Hd)  # (n, T): every sample at once
     R = np.abs(B_hat @ D).max(axis=0)
     k = int(np.argmax(R))
     scale = max(1.0, float(np.abs(D).max()))
     return float(R[k]) / scale, float(ts[k])
 
 
-def _design_follower(f: FollowerSpec, A0, C0, horizon_s) -> FollowerGains:
+def _check_weight(who: str, name: str, W: np.ndarray | None, size: int, definite: bool) -> None:
+    """An LQR weight is symmetric positive semidefinite (``lqr_Q``) or definite (``lqr_R``),
+    checked before SciPy's Riccati solver sees it."""
+    if W is None:
+        return
+    W = np.asarray(W, dtype=float)
+    kind = "definite" if definite else "semidefinite"
+    if W.shape != (size, size) or not np.all(np.isfinite(W)):
+        raise DesignError(f"{who}: {name} must be a finite {size}x{size} matrix, got shape {W.shape}")
+    scale = max(1.0, float(np.abs(W).max()))
+    if np.abs(W - W.T).max() > 1e-9 * scale:
+        raise DesignError(f"{who}: {name} must be symmetric positive {kind} (LQR weight)")
+    ev = float(np.linalg.eigvalsh(W).min())
+    if (definite and not ev > 1e-12 * scale) or not ev >= -1e-9 * scale:
+        raise DesignError(f"{who}: {name} must be symmetric positive {kind} (LQR weight), "
+                          f"smallest eigenvalue {ev:.3g}")
+
+
+def _design_follower(f: FollowerSpec, A0, C0, horizon_s, role: str = "follower") -> FollowerGains:
     A, B, C = f.model.A, f.model.B, f.model.C
-    who = f"follower {f.id}"
+    who = f"{role} {f.id}"
     if C.shape[0] != C0.shape[0]:
         raise DesignError(f"{who}: output size p = {C.shape[0]} differs from the leaders' "
                           f"{C0.shape[0]} (Eq. 3 compares y_i with y_0)")
@@ -196,11 +223,19 @@ def _design_follower(f: FollowerSpec, A0, C0, horizon_s) -> FollowerGains:
                           f"(Assumption 1 fails; residual {res:.3g})")
     B_bar, B_hat = left_inverse(B), left_null(B)
     feas, feas_t = feasibility(B_hat, X, A0, f.formation, horizon_s)
+    if not math.isfinite(feas):  # NaN > tol is false: say it
+        raise DesignError(f"{who}: formation h or h' is not finite at t = {feas_t:.3f} s (Eq. 6)")
     if feas > FEASIBILITY_TOL:
         raise DesignError(f"{who}: formation infeasible, Eq. (6) residual {feas:.3g} at t = {feas_t:.3f} s")
     K1, k1_designed = f.K1, False
     if K1 is None:
-        K1, k1_designed = lqr(A, B, f.lqr_Q, f.lqr_R), True
+        _check_weight(who, "lqr_Q", f.lqr_Q, f.model.n, definite=False)
+        _check_weight(who, "lqr_R", f.lqr_R, f.model.m, definite=True)
+        try:
+            K1, k1_designed = lqr(A, B, f.lqr_Q, f.lqr_R), True
+        except (np.linalg.LinAlgError, ValueError) as e:
+            raise DesignError(f"{who}: the LQR Riccati equation has no stabilizing solution for "
+                              f"lqr_Q, lqr_R (Step 5): {e}") from None
     elif K1.shape != (f.model.m, f.model.n):
         raise DesignError(f"{who}: K1 must be {f.model.m}x{f.model.n}, got {K1.shape}")
     if not is_hurwitz(A + B @ K1):
@@ -232,8 +267,9 @@ def design(problem: Problem) -> Design:
     ------
     DesignError
         Naming the follower and the equation: Eq. (1) conditions, Assumption 1 (Eq. 4),
-        Eq. (6), Step 4's bound on ``μ``, the Riccati equation (8), Step 5's Hurwitz conditions,
-        or the topology conditions of SPEC §1.
+        Eq. (6) (or a formation that is not finite), Step 4's bound on ``μ``, the Riccati
+        equation (8), Step 5's Hurwitz conditions and LQR weights, or the topology conditions of
+        SPEC §1; for :attr:`Problem.leaders`, naming the leader.
     """
     A0, C0 = np.asarray(problem.A0, float), np.asarray(problem.C0, float)
     n0 = A0.shape[0]
@@ -258,6 +294,8 @@ def design(problem: Problem) -> Design:
         raise DesignError(f"the Riccati equation (8) has no solution: {e}") from None
     K0 = P0 @ C0.T
     followers = [_design_follower(f, A0, C0, problem.horizon_s) for f in problem.followers]
+    for f in problem.leaders:
+        _design_follower(f, A0, C0, 1.0, role="leader")
     return Design(A0=A0, C0=C0, Q=Q, lambda_min=lam_min, mu=mu, P0=P0, K0=K0,
                   followers=followers, topology=problem.topology, L_F=problem.topology.laplacian())
 
@@ -279,7 +317,4 @@ def design_tracker(vehicle_id: str, model: LinearModel, A0: np.ndarray, C0: np.n
     spec = FollowerSpec(id=vehicle_id, model=model,
                         formation=ExpressionFormation.parse(["0"] * A0.shape[0]),
                         K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R)
-    try:
-        return _design_follower(spec, np.asarray(A0, float), np.asarray(C0, float), 1.0)
-    except DesignError as e:
-        raise DesignError(str(e).replace(f"follower {vehicle_id}", f"leader {vehicle_id}", 1)) from None
+    return _design_follower(spec, np.asarray(A0, float), np.asarray(C0, float), 1.0, role="leader")

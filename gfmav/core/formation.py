@@ -15,8 +15,16 @@ import numpy as np
 
 __all__ = [
     "Formation", "RotatingPolygon", "ExpressionFormation", "Expr", "parse_expression",
-    "ExpressionError", "FormationSet",
+    "ExpressionError", "FormationSet", "check_bounded",
+    "MAX_EXPRESSION_CHARS", "MAX_EXPRESSION_DEPTH", "MAX_EXPRESSION_NODES",
 ]
+
+MAX_EXPRESSION_CHARS = 1000
+"""Longest expression text, characters (Python's parser needs memory in the nesting depth)."""
+MAX_EXPRESSION_DEPTH = 32
+"""Deepest expression tree (the tree is built and differentiated recursively)."""
+MAX_EXPRESSION_NODES = 256
+"""Most nodes of an expression tree (each sample evaluates every node of ``h`` and ``h'``)."""
 
 
 class ExpressionError(ValueError):
@@ -122,31 +130,61 @@ _BINOPS = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.Pow: "**
 _NAMES = {"pi": math.pi, "e": math.e, "tau": 2 * math.pi}
 
 
+def _quote(text: str) -> str:
+    return repr(text) if len(text) <= 60 else f"{text[:40]!r}... ({len(text)} characters)"
+
+
+def _check_size(tree: ast.AST, text: str) -> None:
+    """Bound the tree's depth and node count without recursing (the builder below recurses)."""
+    stack, nodes = [(tree, 1)], 0
+    while stack:
+        node, depth = stack.pop()
+        nodes += 1
+        if depth > MAX_EXPRESSION_DEPTH:
+            raise ExpressionError(f"{_quote(text)} is nested deeper than {MAX_EXPRESSION_DEPTH} levels")
+        if nodes > MAX_EXPRESSION_NODES:
+            raise ExpressionError(f"{_quote(text)} has more than {MAX_EXPRESSION_NODES} nodes")
+        stack.extend((child, depth + 1) for child in ast.iter_child_nodes(node))
+
+
 def parse_expression(text: str, constants: dict[str, float] | None = None) -> Expr:
     """Parse ``text`` (numbers, ``t``, ``pi``, ``e``, named constants, ``+ - * / **``, and
     sin cos tan exp log sqrt tanh sinh cosh atan) into a differentiable :class:`Expr`.
 
+    At most :data:`MAX_EXPRESSION_CHARS` characters, :data:`MAX_EXPRESSION_DEPTH` levels and
+    :data:`MAX_EXPRESSION_NODES` nodes; numbers finite and of magnitude below ``1e300``.
+
     Raises
     ------
     ExpressionError
-        Anything else: attribute access, other names or calls, comparisons, ...
+        Anything else: attribute access, other names or calls, comparisons, too long or too
+        deep an expression, a number out of range, ...
     """
+    if not isinstance(text, str):
+        raise ExpressionError(f"expected an expression (a string), got {type(text).__name__}")
+    if len(text) > MAX_EXPRESSION_CHARS:
+        raise ExpressionError(f"{_quote(text)} is longer than {MAX_EXPRESSION_CHARS} characters")
     consts = dict(_NAMES, **(constants or {}))
     try:
         tree = ast.parse(text, mode="eval")
     except SyntaxError as e:
-        raise ExpressionError(f"cannot parse {text!r}: {e.msg}") from None
+        raise ExpressionError(f"cannot parse {_quote(text)}: {e.msg}") from None
+    except (ValueError, MemoryError, RecursionError):  # null bytes; the parser's own stack
+        raise ExpressionError(f"cannot parse {_quote(text)}") from None
+    _check_size(tree, text)
 
     def build(node) -> Expr:
         if isinstance(node, ast.Constant) and isinstance(node.value, int | float) \
                 and not isinstance(node.value, bool):
+            if not abs(node.value) < 1e300:  # also refuses inf and nan; an int never hits float()
+                raise ExpressionError(f"number out of range in {_quote(text)}")
             return _Const(float(node.value))
         if isinstance(node, ast.Name):
             if node.id == "t":
                 return _T()
             if node.id in consts:
                 return _Const(float(consts[node.id]))
-            raise ExpressionError(f"unknown name {node.id!r} in {text!r} (only t, pi, e, tau)")
+            raise ExpressionError(f"unknown name {_quote(node.id)} in {_quote(text)} (only t, pi, e, tau)")
         if isinstance(node, ast.BinOp) and type(node.op) in _BINOPS:
             return _Bin(_BINOPS[type(node.op)], build(node.left), build(node.right))
         if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.UAdd):
@@ -155,9 +193,34 @@ def parse_expression(text: str, constants: dict[str, float] | None = None) -> Ex
         if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
                 and node.func.id in _FUNCS and len(node.args) == 1 and not node.keywords):
             return _Fn(node.func.id, build(node.args[0]))
-        raise ExpressionError(f"{ast.unparse(node)!r} is not allowed in {text!r}")
+        raise ExpressionError(f"{_quote(ast.unparse(node))} is not allowed in {_quote(text)}")
 
     return build(tree.body)
+
+
+def check_bounded(formation: Formation, horizon_s: float, bound: float, samples: int = 4001) -> None:
+    """Refuse a formation whose ``h`` or ``h'`` is not finite, or exceeds ``bound`` in
+    magnitude, anywhere on the grid Eq. (6) is checked on (``samples`` points on ``[0, horizon_s]``).
+
+    Raises
+    ------
+    ExpressionError
+        Naming the component (``h[k]`` or ``h'[k]``), the value and the first time it fails.
+    """
+    ts = np.linspace(0.0, horizon_s, samples)
+    with np.errstate(all="ignore"):  # t**t, log(t), 1/t: the values are checked just below
+        values = [np.asarray(v, dtype=float).reshape(formation.n0, -1) + np.zeros((1, samples))
+                  for v in (formation.h(ts), formation.hdot(ts))]
+    bad = [~(np.abs(v) <= bound) for v in values]  # NaN compares false: bad
+    when = [np.flatnonzero(b.any(axis=0)) for b in bad]
+    if any(w.size for w in when):
+        d = min((w[0], d) for d, w in enumerate(when) if w.size)[1]  # the earliest, h before h'
+        k = int(when[d][0])
+        i = int(np.flatnonzero(bad[d][:, k])[0])
+        v = values[d][i, k]
+        what = "is not finite" if not np.isfinite(v) else f"= {v:.3g} exceeds ±{bound:g}"
+        name = ("h", "h'")[d]
+        raise ExpressionError(f"{name}[{i}] {what} at t = {ts[k]:.4g} s")
 
 
 # ---------------------------------------------------------------------------- formations
