@@ -90,18 +90,22 @@ def for_mission(mission, agents, samples: int = 400) -> dict[str, Plausibility]:
     import numpy as np
     import scipy.linalg as sla
 
+    # cheap: it runs while every agent of a mission starts at once
     t = np.linspace(0.0, mission.horizon_s, samples)
     A0, C0 = mission.A0, mission.C0
+    step = sla.expm(A0 * (t[1] - t[0]))
     ref_speed = {}
     for g in mission.groups:
-        lead = mission.agent(g.leader)
-        x = np.stack([sla.expm(A0 * tk) @ lead.x0 for tk in t])
+        x = np.empty((samples, A0.shape[0]))
+        x[0] = mission.agent(g.leader).x0
+        for k in range(1, samples):
+            x[k] = step @ x[k - 1]
         ref_speed[g.id] = float(np.max(np.linalg.norm(x @ (C0 @ A0).T, axis=1)))
     speed = {}
     for a in mission.agents:
         v = ref_speed[a.group]
-        if not a.is_leader and a.formation is not None:
-            v += max(float(np.linalg.norm(C0 @ a.formation.hdot(tk))) for tk in t)
+        if not a.is_leader and a.formation is not None and a.id in agents:
+            v += max(float(np.linalg.norm(C0 @ a.formation.hdot(tk))) for tk in t[::8])
         speed[a.id] = max(a.vehicle.limits.speed_m_s, 1.5 * v)
     start = max(float(np.linalg.norm((C0 @ a.x0) if a.is_leader else (a.vehicle.model.C @ a.x0)))
                 for a in mission.agents)

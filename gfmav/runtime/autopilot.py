@@ -18,6 +18,8 @@ from gfmav.runtime.vehicle import VehicleClient
 
 __all__ = ["Autopilot", "Px4", "ArduCopter", "ArduRover", "strategy_for", "READY_TIMEOUT_S"]
 
+ARMED_WAIT_S = 10.0
+"""How long an accepted arming may take to show in the heartbeat."""
 READY_TIMEOUT_S = 120.0
 """How long a vehicle may take to become armable (a real SITL needs 40-60 s after boot)."""
 
@@ -88,7 +90,8 @@ class Autopilot:
             t0 = time.time()
             res = await v.command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
             if res == ml.MAV_RESULT_ACCEPTED:
-                await v.wait_for(lambda: v.armed, 3.0, "armed state in the heartbeat")
+                # heartbeats come at 1 Hz, later when the machine is busy
+                await v.wait_for(lambda: v.armed, ARMED_WAIT_S, "armed state in the heartbeat")
                 return
             texts = v.texts_since(t0 - 0.5)
             if time.time() - shown > 5.0:
