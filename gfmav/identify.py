@@ -476,16 +476,7 @@ async def _home(url: str, system_id: int | None, profile: VehicleProfile, plan: 
 
 
 async def _request_streams(v, log) -> None:
-    from gfmav.mavlink.codec import mavlink2 as ml
-
-    for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, TELEMETRY_HZ),
-                    (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
-                    (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
-                    (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)):
-        try:
-            await v.set_message_interval(mid, hz)
-        except LinkError as e:
-            log(f"warning: {e}")
+    await v.request_streams(TELEMETRY_HZ, log)
 
 
 def default_amplitude(profile: VehicleProfile) -> float:

@@ -415,17 +415,8 @@ class AgentProcess:
         return s.t_vehicle if self.vehicle_clock else s.t_wall
 
     async def _request_streams(self) -> None:
-        v = self.vehicle
-        for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                         self.opt.telemetry_rate_hz or 2 * self.mission.rate_hz),
-                        (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
-                        (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
-                        (ml.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
-                        (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)):
-            try:
-                await v.set_message_interval(mid, hz)
-            except LinkError as e:
-                self.log(f"warning: {e}")
+        await self.vehicle.request_streams(self.opt.telemetry_rate_hz or 2 * self.mission.rate_hz,
+                                           self.log)
 
     def _hold_command(self, hold_ne: np.ndarray) -> np.ndarray:
         """A command of the profile's input kind that keeps the vehicle near ``hold_ne``:

@@ -262,6 +262,20 @@ class VehicleClient:
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
         return await self.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz)
 
+    async def request_streams(self, position_rate_hz: float, log=print) -> None:
+        """Ask for what a controller reads (ArduPilot sends nothing unasked): LOCAL_POSITION_NED
+        at ``position_rate_hz``, GLOBAL_POSITION_INT (the mission frame), EXTENDED_SYS_STATE,
+        SYS_STATUS and HOME_POSITION; a refusal is logged, not fatal."""
+        for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_rate_hz),
+                        (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
+                        (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+                        (ml.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+                        (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)):
+            try:
+                await self.set_message_interval(mid, hz)
+            except LinkError as e:
+                log(f"warning: {e}")
+
     async def wait_heartbeat(self, timeout_s: float) -> Heartbeat:
         deadline = self.clock() + timeout_s
         while self.heartbeat is None:
