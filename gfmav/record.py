@@ -4,50 +4,66 @@ Every run — ``gfmav simulate``, ``gfmav run``, ``gfmav demo`` — is stored th
 ``gfmav report`` reads them all with the same code. A run folder holds the file as
 ``DIR/run.mcap`` (:data:`RUN_FILE`).
 
-Format ``gfmav.run`` version 1
+Format ``gfmav.run`` version 2
 ------------------------------
-An `MCAP <https://mcap.dev>`_ file. Every channel has ``message_encoding = "json"`` and a
-schema with ``encoding = "jsonschema"`` (:data:`SCHEMAS`), so any MCAP tool decodes it
-without gfmav. The header's ``library`` field starts with ``gfmav/``. Chunks are
-zstd-compressed, at most :data:`CHUNK_SIZE` bytes before compression; a live recorder
-also closes one at least every :data:`FLUSH_PERIOD_S` of mission time, so a recorder that
-is killed leaves a file whose complete chunks can still be read. Messages appear in sample
-order: every follower, then every leader, of sample ``k`` before sample ``k + 1``.
+An `MCAP <https://mcap.dev>`_ file. The samples are typed ROS 2 messages (``message_encoding
+= "cdr"``, schema ``encoding = "ros2msg"``, :data:`ROS2_SCHEMAS`), one message per sample
+and group carrying every follower of the group as flat arrays, so Foxglove and PlotJuggler
+decode and plot them without gfmav, and gfmav reads a whole channel back with one
+``numpy.frombuffer`` (every message of a channel has the same layout). The run description
+and the end record are JSON (``jsonschema``). The header's ``library`` field starts with
+``gfmav/``. Chunks are zstd-compressed, at most :data:`CHUNK_SIZE` bytes before
+compression; a live recorder also closes one at least every :data:`FLUSH_PERIOD_S` of
+mission time, so a recorder that is killed leaves a file whose complete chunks can still be
+read. Messages appear in sample order: every group, then the leaders, of sample ``k``
+before sample ``k + 1``.
 
 ``log_time`` and ``publish_time`` of every message are the mission time in nanoseconds
 (``max(0, round(t · 1e9))``); the exact float is in the payload's ``t``.
 
-``/gfmav/meta`` — one message, first in the file (schema ``gfmav.RunMeta``):
+``/gfmav/meta`` — one JSON message, first in the file (schema ``gfmav.RunMeta``):
 
-    ``format`` (``"gfmav.run"``), ``version`` (1), ``mission`` (name), ``source``
+    ``format`` (``"gfmav.run"``), ``version`` (2), ``mission`` (name), ``source``
     (``simulate`` / ``run`` / ``demo``), ``safety`` (true: law (21), false: law (5)),
     ``follower_ids``, ``follower_group`` (group id of each follower), ``leader_ids``,
     ``leader_group``, ``pairs`` (follower index pairs ``[i, j]`` that carry potential
     fields, indices into ``follower_ids``), ``D_CA_min_m``, ``D_CM_max_m`` (the safe band),
-    ``extra`` (free-form run information).
+    ``widths`` (``p``, ``n0``, ``n``, ``m``: the row length of each array below), ``groups``
+    (per group: ``id``, ``topic`` and ``followers``, indices into ``follower_ids`` in the
+    order of the message's rows), ``extra`` (free-form run information).
 
-``/gfmav/follower/<id>`` — one message per sample and follower (schema ``gfmav.FollowerSample``):
+``/gfmav/group/<group id>`` — one message per sample (``gfmav/msg/GroupSample``)::
 
-    ``k`` sample index (0, 1, ...), ``t`` mission time [s], ``y`` output = horizontal
-    position ``[north, east]`` [m], ``h_y`` output formation offset ``C0 h_i`` [m],
-    ``eta`` leader-observer state ``η̂_i`` (leader state order ``[p_x, v_x, p_y, v_y]``,
-    m and m/s), ``x`` follower state, ``xhat`` state-observer state ``x̂_i`` (both in the
-    vehicle profile's state order; padded with null to the widest follower), ``u`` control
-    input of the law before any bound (the profile's input meaning, e.g. m/s for a velocity
-    setpoint; null-padded), ``F`` potential-field force sum ``F_i``, ``alt_m`` altitude [m].
+    uint32 k          # sample index (0, 1, ...)
+    float64 t         # mission time [s]
+    float64[] y       # (M_g, p) row-major: output = horizontal position [north, east] [m]
+    float64[] h_y     # (M_g, p) output formation offset C0 h_i [m]
+    float64[] eta     # (M_g, n0) leader-observer state (leader order [p_x, v_x, p_y, v_y])
+    float64[] x       # (M_g, n) follower state in the profile's order, NaN-padded
+    float64[] xhat    # (M_g, n) state-observer state, NaN-padded
+    float64[] u       # (M_g, m) law output before any bound (profile's input), NaN-padded
+    float64[] force   # (M_g, p) potential-field force sum F_i
+    float64[] alt_m   # (M_g,) altitude [m]
 
-``/gfmav/leader/<id>`` — one message per sample and leader (schema ``gfmav.LeaderSample``):
+``/gfmav/leaders`` — one message per sample (``gfmav/msg/LeaderSample``)::
 
-    ``k``, ``t`` as above, ``x0`` leader state, ``y0`` leader output [m], ``alt_m`` [m].
+    uint32 k
+    float64 t
+    float64[] x0      # (N, n0) leader state
+    float64[] y0      # (N, p) leader output [north, east] [m]
+    float64[] alt_m   # (N,) [m]
 
-``/gfmav/end`` — one message when the recorder is closed (schema ``gfmav.RunEnd``):
+``/gfmav/end`` — one JSON message when the recorder is closed (schema ``gfmav.RunEnd``):
 
     ``samples`` (count written), ``wall_time_s`` (wall-clock duration of the run [s]),
     ``extra`` (merged over the meta's ``extra``: loop statistics known only at the end).
 
-JSON has no NaN or infinity: NaN (padding, missing values) is written as ``null``, ±∞ as
-the strings ``"inf"`` / ``"-inf"``. Every other number is a float written with Python's
-``repr``, so a run read back is bit-for-bit the run written.
+Numbers are IEEE doubles (NaN marks padding and missing values), so a run read back is
+bit-for-bit the run written. JSON has no NaN or infinity: in the JSON records NaN is
+``null`` and ±∞ the strings ``"inf"`` / ``"-inf"``.
+
+Version 1 (one JSON message per sample and agent on ``/gfmav/follower/<id>`` and
+``/gfmav/leader/<id>``) is still read.
 
 Reading
 -------
@@ -85,7 +101,9 @@ __all__ = [
 ]
 
 FORMAT = "gfmav.run"
-VERSION = 1
+VERSION = 2
+"""The version written; version 1 files are still read (:data:`READ_VERSIONS`)."""
+READ_VERSIONS = (1, 2)
 RUN_FILE = "run.mcap"
 """Name of the recording inside a run folder."""
 FLUSH_PERIOD_S = 0.5
@@ -98,6 +116,72 @@ TOPIC_META = "/gfmav/meta"
 TOPIC_END = "/gfmav/end"
 TOPIC_FOLLOWER = "/gfmav/follower/"
 TOPIC_LEADER = "/gfmav/leader/"
+TOPIC_GROUP = "/gfmav/group/"
+TOPIC_LEADERS = "/gfmav/leaders"
+
+_GROUP_FIELDS = ("y", "h_y", "eta", "x", "xhat", "u", "force", "alt_m")
+_LEADERS_FIELDS = ("x0", "y0", "alt_m")
+ROS2_SCHEMAS: dict[str, str] = {
+    "gfmav/msg/GroupSample": "\n".join([
+        "# One sample of every follower of one group; arrays are row-major (followers, width)",
+        "# with the widths and row order in the run description (/gfmav/meta).",
+        "uint32 k  # sample index",
+        "float64 t  # mission time, s",
+        "float64[] y  # (M_g, p) output [north, east], m",
+        "float64[] h_y  # (M_g, p) output formation offset C0 h_i, m",
+        "float64[] eta  # (M_g, n0) leader-observer state",
+        "float64[] x  # (M_g, n) follower state, NaN-padded",
+        "float64[] xhat  # (M_g, n) state-observer state, NaN-padded",
+        "float64[] u  # (M_g, m) law output before bounds, NaN-padded",
+        "float64[] force  # (M_g, p) potential-field force sum",
+        "float64[] alt_m  # (M_g,) altitude, m"]),
+    "gfmav/msg/LeaderSample": "\n".join([
+        "# One sample of every leader, rows in the order of leader_ids (/gfmav/meta).",
+        "uint32 k  # sample index",
+        "float64 t  # mission time, s",
+        "float64[] x0  # (N, n0) leader state",
+        "float64[] y0  # (N, p) leader output [north, east], m",
+        "float64[] alt_m  # (N,) altitude, m"]),
+}
+"""The typed sample messages (ROS 2 ``.msg`` syntax; CDR little-endian on the wire)."""
+_CDR_LE = b"\x00\x01\x00\x00"
+
+
+def cdr_dtype(sizes: dict[str, int]) -> np.dtype:
+    """The byte layout of one CDR message ``uint32 k, float64 t, float64[] <name>...`` whose
+    arrays have the given lengths: a numpy structured dtype (little-endian, encapsulation
+    header included), so whole channels encode and decode as arrays.
+
+    CDR aligns each primitive to its size, counted from the end of the 4-byte header; a
+    sequence is a ``uint32`` length and its elements.
+    """
+    names, formats, offsets = ["cdr_header", "k", "t"], ["V4", "<u4", "<f8"], [0, 4, 12]
+    off = 16  # body offset: k at 0, t at 8 (aligned), next at 16
+    for name, n in sizes.items():
+        off += -off % 4
+        names.append(f"{name}_len"), formats.append("<u4"), offsets.append(4 + off)
+        off += 4
+        if n:
+            off += -off % 8
+            names.append(name), formats.append((np.float64, (n,))), offsets.append(4 + off)
+            off += 8 * n
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                     "itemsize": 4 + off})
+
+
+def _cdr_records(dtype: np.dtype, k0: int, t: np.ndarray, arrays: dict[str, np.ndarray]
+                 ) -> np.ndarray:
+    """(K,) messages of ``dtype``: samples ``k0...`` at times ``t`` with arrays (K, ...)."""
+    rec = np.zeros(len(t), dtype=dtype)
+    rec["cdr_header"] = np.frombuffer(_CDR_LE, dtype="V4")[0]
+    rec["k"] = np.arange(k0, k0 + len(t))
+    rec["t"] = t
+    for name, a in arrays.items():
+        a = np.asarray(a, dtype=float).reshape(len(t), -1)
+        rec[f"{name}_len"] = a.shape[1]
+        if a.shape[1]:
+            rec[name] = a
+    return rec
 
 _NUM = {"anyOf": [{"type": "number"}, {"type": "null"}, {"enum": ["inf", "-inf"]}]}
 _VEC = {"type": "array", "items": _NUM}
@@ -172,6 +256,9 @@ class RunMeta:
     D_CM_max: float
     """m"""
     extra: dict = field(default_factory=dict)
+    widths: dict[str, int] | None = None
+    """Row lengths ``p``, ``n0``, ``n`` (widest state), ``m`` (widest input); None: taken
+    from the first sample (the description is then written with it)."""
 
     @classmethod
     def from_run(cls, run: RunData) -> RunMeta:
@@ -179,7 +266,16 @@ class RunMeta:
                    follower_ids=list(run.follower_ids), leader_ids=list(run.leader_ids),
                    follower_group=list(run.follower_group),
                    leader_group=list(run.leader_group), pairs=np.asarray(run.pairs),
-                   D_CA_min=run.D_CA_min, D_CM_max=run.D_CM_max, extra=dict(run.extra))
+                   D_CA_min=run.D_CA_min, D_CM_max=run.D_CM_max, extra=dict(run.extra),
+                   widths={"p": run.y.shape[2], "n0": run.x0.shape[2], "n": run.x.shape[2],
+                           "m": run.u.shape[2]})
+
+    def groups(self) -> dict[str, list[int]]:
+        """Follower indices of each group, groups in order of first appearance."""
+        out: dict[str, list[int]] = {}
+        for i, g in enumerate(self.follower_group):
+            out.setdefault(g, []).append(i)
+        return out
 
 
 def _num(v: float):
@@ -241,8 +337,22 @@ def _ns(t: float) -> int:
     return max(0, int(round(t * 1e9)))
 
 
+def _padded(rows, width: int) -> np.ndarray:
+    """(A, width) from per-agent vectors of their own sizes (NaN-padded) or an array."""
+    if isinstance(rows, np.ndarray) and rows.ndim == 2 and rows.shape[1] == width:
+        return rows.astype(float, copy=False)
+    out = np.full((len(rows), width), np.nan)
+    for i, v in enumerate(rows):
+        v = np.asarray(v, dtype=float).reshape(-1)
+        if len(v) > width:
+            raise ValueError(f"row {i} has {len(v)} values; the recording's width is {width}")
+        out[i, : len(v)] = v
+    return out
+
+
 class RunRecorder:
-    """Streaming writer of a recording: one :meth:`add_sample` per sample, then :meth:`close`.
+    """Streaming writer of a recording: one :meth:`add_sample` per sample (or
+    :meth:`add_samples` for many), then :meth:`close`.
 
     Samples reach the file in chunks closed at least every ``flush_period_s`` of mission
     time (and whenever a chunk exceeds ``chunk_size`` bytes), so a process killed without
@@ -262,40 +372,60 @@ class RunRecorder:
         self._t_last = 0.0
         self._closed = False
         self._wall0 = time.perf_counter()
+        self._groups = meta.groups()
+        self._layout: dict | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size)
-            self._writer.start(profile="", library=f"{_LIBRARY}; mcap-python")
-            sid = {name: self._writer.register_schema(name, "jsonschema", _dumps(s))
-                   for name, s in SCHEMAS.items()}
-            ch = self._writer.register_channel
-
-            def channel(topic: str, schema: str) -> int:
-                return ch(topic, "json", sid[schema])
-
-            self._ch_meta = channel(TOPIC_META, "gfmav.RunMeta")
-            self._ch_f = [channel(TOPIC_FOLLOWER + i, "gfmav.FollowerSample")
-                          for i in meta.follower_ids]
-            self._ch_l = [channel(TOPIC_LEADER + i, "gfmav.LeaderSample")
-                          for i in meta.leader_ids]
-            self._ch_end = channel(TOPIC_END, "gfmav.RunEnd")
-            pairs = np.asarray(meta.pairs, dtype=int).reshape(-1, 2)
-            self._writer.add_message(self._ch_meta, 0, _dumps({
-                "format": FORMAT, "version": VERSION, "mission": meta.mission,
-                "source": meta.source, "safety": bool(meta.safety),
-                "follower_ids": list(meta.follower_ids),
-                "follower_group": list(meta.follower_group),
-                "leader_ids": list(meta.leader_ids), "leader_group": list(meta.leader_group),
-                "pairs": pairs.tolist(), "D_CA_min_m": float(meta.D_CA_min),
-                "D_CM_max_m": float(meta.D_CM_max), "extra": _clean_extra(meta.extra),
-            }), 0)
-            # The run description gets a chunk of its own: a file cut anywhere after it is
-            # still recognisable as this run.
-            self._writer.flush()
+            self._writer.start(profile="ros2", library=f"{_LIBRARY}; mcap-python")
+            w = self._writer
+            sid = {name: w.register_schema(name, "jsonschema", _dumps(SCHEMAS[name]))
+                   for name in ("gfmav.RunMeta", "gfmav.RunEnd")}
+            sid.update({name: w.register_schema(name, "ros2msg", text.encode())
+                        for name, text in ROS2_SCHEMAS.items()})
+            self._ch_meta = w.register_channel(TOPIC_META, "json", sid["gfmav.RunMeta"])
+            self._ch_g = {g: w.register_channel(TOPIC_GROUP + g, "cdr",
+                                                sid["gfmav/msg/GroupSample"])
+                          for g in self._groups}
+            self._ch_l = w.register_channel(TOPIC_LEADERS, "cdr", sid["gfmav/msg/LeaderSample"])
+            self._ch_end = w.register_channel(TOPIC_END, "json", sid["gfmav.RunEnd"])
+            if meta.widths is not None:
+                self._describe(meta.widths)
         except BaseException:
             self._file.close()
             raise
+
+    def _describe(self, widths: dict[str, int]) -> None:
+        """Write the run description and fix the message layouts."""
+        meta = self.meta
+        widths = {k: int(widths[k]) for k in ("p", "n0", "n", "m")}
+        p, n0, n, m = (widths[k] for k in ("p", "n0", "n", "m"))
+        group_sizes = {"y": p, "h_y": p, "eta": n0, "x": n, "xhat": n, "u": m, "force": p,
+                       "alt_m": 1}
+        self._layout = {
+            "widths": widths,
+            "group": {g: cdr_dtype({k: len(idx) * w for k, w in group_sizes.items()})
+                      for g, idx in self._groups.items()},
+            "leaders": cdr_dtype({k: len(meta.leader_ids) * w
+                                  for k, w in {"x0": n0, "y0": p, "alt_m": 1}.items()}),
+        }
+        pairs = np.asarray(meta.pairs, dtype=int).reshape(-1, 2)
+        self._writer.add_message(self._ch_meta, 0, _dumps({
+            "format": FORMAT, "version": VERSION, "mission": meta.mission,
+            "source": meta.source, "safety": bool(meta.safety),
+            "follower_ids": list(meta.follower_ids),
+            "follower_group": list(meta.follower_group),
+            "leader_ids": list(meta.leader_ids), "leader_group": list(meta.leader_group),
+            "pairs": pairs.tolist(), "D_CA_min_m": float(meta.D_CA_min),
+            "D_CM_max_m": float(meta.D_CM_max), "widths": widths,
+            "groups": [{"id": g, "topic": TOPIC_GROUP + g, "followers": idx}
+                       for g, idx in self._groups.items()],
+            "extra": _clean_extra(meta.extra),
+        }), 0)
+        # The run description gets a chunk of its own: a file cut anywhere after it is
+        # still recognisable as this run.
+        self._writer.flush()
 
     def add_sample(self, t: float, *, y, h_y, eta, x, xhat, u, F, follower_alt_m,
                    x0, y0, leader_alt_m) -> None:
@@ -305,22 +435,51 @@ class RunRecorder:
         ``h_y``, ``F`` (M, p), ``eta`` (M, n0), ``x``, ``xhat`` (M, n_max), ``u`` (M, m_max)
         — or, for ``x``, ``xhat`` and ``u``, a list of per-follower vectors of their own
         sizes —, ``follower_alt_m`` (M,). Leader arrays: ``x0`` (N, n0), ``y0`` (N, p),
-        ``leader_alt_m`` (N,). NaN is allowed anywhere (recorded as null).
+        ``leader_alt_m`` (N,). NaN is allowed anywhere.
         """
         if self._closed:
             raise ValueError(f"{self.path}: recorder is closed")
-        t = float(t)
-        k, ns = self.samples, _ns(t)
-        w = self._writer
-        for i, ch in enumerate(self._ch_f):
-            w.add_message(ch, ns, _dumps({
-                "k": k, "t": t, "y": _vec(y[i]), "h_y": _vec(h_y[i]), "eta": _vec(eta[i]),
-                "x": _vec(x[i]), "xhat": _vec(xhat[i]), "u": _vec(u[i]), "F": _vec(F[i]),
-                "alt_m": _num(float(follower_alt_m[i]))}), ns)
-        for j, ch in enumerate(self._ch_l):
-            w.add_message(ch, ns, _dumps({
-                "k": k, "t": t, "x0": _vec(x0[j]), "y0": _vec(y0[j]),
-                "alt_m": _num(float(leader_alt_m[j]))}), ns)
+        if self._layout is None:
+            self._describe({"p": np.shape(y)[1], "n0": np.shape(x0)[1],
+                            "n": max(len(np.ravel(v)) for v in x) if len(x) else 0,
+                            "m": max(len(np.ravel(v)) for v in u) if len(u) else 0})
+        wd = self._layout["widths"]
+        self.add_samples(np.array([float(t)]), y=np.asarray(y, float)[None],
+                         h_y=np.asarray(h_y, float)[None], eta=np.asarray(eta, float)[None],
+                         x=_padded(x, wd["n"])[None], xhat=_padded(xhat, wd["n"])[None],
+                         u=_padded(u, wd["m"])[None], F=np.asarray(F, float)[None],
+                         follower_alt_m=np.asarray(follower_alt_m, float).reshape(1, -1),
+                         x0=np.asarray(x0, float)[None], y0=np.asarray(y0, float)[None],
+                         leader_alt_m=np.asarray(leader_alt_m, float).reshape(1, -1))
+
+    def add_samples(self, t, *, y, h_y, eta, x, xhat, u, F, follower_alt_m, x0, y0,
+                    leader_alt_m) -> None:
+        """Append K samples at once: the arrays of :class:`~gfmav.run.RunData` (K leading)."""
+        if self._closed:
+            raise ValueError(f"{self.path}: recorder is closed")
+        t = np.asarray(t, dtype=float).reshape(-1)
+        if self._layout is None:
+            self._describe({"p": y.shape[2], "n0": x0.shape[2], "n": x.shape[2],
+                            "m": u.shape[2]})
+        K, k0 = len(t), self.samples
+        ns = np.maximum(0, np.round(t * 1e9)).astype(np.int64).tolist()
+        msgs = []
+        for g, idx in self._groups.items():
+            rec = _cdr_records(self._layout["group"][g], k0, t, {
+                "y": y[:, idx], "h_y": h_y[:, idx], "eta": eta[:, idx], "x": x[:, idx],
+                "xhat": xhat[:, idx], "u": u[:, idx], "force": F[:, idx],
+                "alt_m": follower_alt_m[:, idx]})
+            msgs.append((self._ch_g[g], rec.tobytes(), rec.dtype.itemsize))
+        rec = _cdr_records(self._layout["leaders"], k0, t,
+                           {"x0": x0, "y0": y0, "alt_m": leader_alt_m})
+        msgs.append((self._ch_l, rec.tobytes(), rec.dtype.itemsize))
+        add = self._writer.add_message
+        for k in range(K):
+            for ch, buf, size in msgs:
+                add(ch, ns[k], buf[k * size:(k + 1) * size], ns[k], sequence=k0 + k)
+            self._sampled(float(t[k]))
+
+    def _sampled(self, t: float) -> None:
         self.samples += 1
         self._t_last = t
         if self._t_flush is None:
@@ -365,11 +524,9 @@ def write_run(run: RunData, path: str | Path) -> Path:
     """Write ``run`` as a recording at ``path`` (a ``.mcap`` file). Returns the path."""
     path = Path(path)
     with RunRecorder(path, RunMeta.from_run(run), flush_period_s=math.inf) as rec:
-        for k in range(len(run.t)):
-            rec.add_sample(run.t[k], y=run.y[k], h_y=run.h_y[k], eta=run.eta[k], x=run.x[k],
-                           xhat=run.xhat[k], u=run.u[k], F=run.F[k],
-                           follower_alt_m=run.follower_alt_m[k], x0=run.x0[k], y0=run.y0[k],
-                           leader_alt_m=run.leader_alt_m[k])
+        rec.add_samples(run.t, y=run.y, h_y=run.h_y, eta=run.eta, x=run.x, xhat=run.xhat,
+                        u=run.u, F=run.F, follower_alt_m=run.follower_alt_m, x0=run.x0,
+                        y0=run.y0, leader_alt_m=run.leader_alt_m)
         rec.close(wall_time_s=run.wall_time_s)
     return path
 
@@ -441,18 +598,45 @@ def _parse_meta(file: Path, data: bytes) -> dict:
         meta = json.loads(data)
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise RecordingError(f"{file}: {TOPIC_META} is not a {FORMAT} description")
-        if meta.get("version") != VERSION:
+        if meta.get("version") not in READ_VERSIONS:
             raise RecordingError(f"{file}: {FORMAT} version {meta.get('version')!r} is not "
-                                 f"supported (this gfmav reads version {VERSION})")
-        for key in ("mission", "source", "safety", "follower_ids", "follower_group",
-                    "leader_ids", "leader_group", "pairs", "D_CA_min_m", "D_CM_max_m"):
+                                 f"supported (this gfmav reads versions "
+                                 f"{', '.join(map(str, READ_VERSIONS))})")
+        keys = ["mission", "source", "safety", "follower_ids", "follower_group",
+                "leader_ids", "leader_group", "pairs", "D_CA_min_m", "D_CM_max_m"]
+        if meta["version"] >= 2:
+            keys += ["widths", "groups"]
+        for key in keys:
             if key not in meta:
                 raise RecordingError(f"{file}: {TOPIC_META} has no field {key!r}")
+        if meta["version"] >= 2:
+            meta["_layout"] = _layout_of(file, meta)
         return meta
     except ValueError as exc:
         if isinstance(exc, RecordingError):
             raise
         raise RecordingError(f"{file}: {TOPIC_META} is not valid JSON ({exc})") from None
+
+
+def _layout_of(file: Path, meta: dict) -> dict:
+    """The byte layout of each sample channel of a version-2 recording, from its description."""
+    try:
+        w = {k: int(meta["widths"][k]) for k in ("p", "n0", "n", "m")}
+        M, N = len(meta["follower_ids"]), len(meta["leader_ids"])
+        groups = {str(g["topic"]): [int(i) for i in g["followers"]] for g in meta["groups"]}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RecordingError(f"{file}: {TOPIC_META} 'widths' or 'groups' is malformed "
+                             f"({type(exc).__name__} {exc})") from None
+    if sorted(i for idx in groups.values() for i in idx) != list(range(M)) or min(w.values()) < 0:
+        raise RecordingError(f"{file}: {TOPIC_META} 'groups' do not cover the {M} followers "
+                             f"once each")
+    sizes = {"y": w["p"], "h_y": w["p"], "eta": w["n0"], "x": w["n"], "xhat": w["n"],
+             "u": w["m"], "force": w["p"], "alt_m": 1}
+    out = {topic: (idx, cdr_dtype({k: len(idx) * v for k, v in sizes.items()}))
+           for topic, idx in groups.items()}
+    out[TOPIC_LEADERS] = (list(range(N)), cdr_dtype({"x0": N * w["n0"], "y0": N * w["p"],
+                                                     "alt_m": N}))
+    return {"widths": w, "channels": out}
 
 
 def _array(file: Path, rows: list, name: str) -> np.ndarray:
@@ -501,6 +685,7 @@ def read_recording(path: str | Path) -> Recording:
     topics: dict[int, str] = {}
     fmsgs: dict[str, list] = {}
     lmsgs: dict[str, list] = {}
+    blobs: dict[str, list[bytes]] = {}
     footer = False
     problem: str | None = None
     last_end = 0
@@ -523,8 +708,22 @@ def read_recording(path: str | Path) -> Recording:
                         meta = _parse_meta(file, rec.data)
                         fmsgs = {i: [] for i in meta["follower_ids"]}
                         lmsgs = {i: [] for i in meta["leader_ids"]}
+                        if "_layout" in meta:
+                            blobs = {c: [] for c in meta["_layout"]["channels"]}
                     elif meta is None:
                         continue
+                    elif "_layout" in meta:
+                        lst = blobs.get(topic)
+                        if lst is not None:
+                            want = meta["_layout"]["channels"][topic][1].itemsize
+                            if len(rec.data) != want:
+                                raise ValueError(f"{topic}: message {len(lst)} has "
+                                                 f"{len(rec.data)} bytes, not {want}")
+                            lst.append(rec.data)
+                        elif topic == TOPIC_END:
+                            end = json.loads(rec.data)
+                            if not isinstance(end, dict):
+                                raise ValueError(f"{TOPIC_END} is not a JSON object")
                     elif topic.startswith(TOPIC_FOLLOWER):
                         lst = fmsgs.get(topic[len(TOPIC_FOLLOWER):])
                         if lst is not None:
@@ -555,7 +754,10 @@ def read_recording(path: str | Path) -> Recording:
             raise RecordingError(f"{file}: gfmav recording cut off before its run "
                                  f"description ({problem or 'no data'})")
         raise RecordingError(f"{file}: not a gfmav recording (no {TOPIC_META} message)")
-    counts = [len(v) for v in (*fmsgs.values(), *lmsgs.values())]
+    if "_layout" in meta:
+        counts = [len(v) for v in blobs.values()]
+    else:
+        counts = [len(v) for v in (*fmsgs.values(), *lmsgs.values())]
     K = min(counts, default=0)
     if K == 0:
         raise RecordingError(f"{file}: recording holds no complete sample"
@@ -566,7 +768,10 @@ def read_recording(path: str | Path) -> Recording:
         elif end.get("samples") != K or max(counts) != K:
             problem = (f"{end.get('samples')} samples announced, {K} complete for every "
                        f"agent")
-    run = _build_run(file, meta, end, fmsgs, lmsgs, K)
+    if "_layout" in meta:
+        run = _build_run_v2(file, meta, end, blobs, K)
+    else:
+        run = _build_run(file, meta, end, fmsgs, lmsgs, K)
     return Recording(path=file, run=run, complete=problem is None, problem=problem)
 
 
@@ -592,11 +797,7 @@ def _build_run(file: Path, meta: dict, end: dict | None, fmsgs: dict, lmsgs: dic
             raise RecordingError(f"{file}: field 'alt_m' holds a value that is not a "
                                  f"number ({exc})") from None
 
-    extra = dict(meta.get("extra") or {})
-    wall = 0.0
-    if isinstance(end, dict):
-        extra.update(end.get("extra") or {})
-        wall = float(end.get("wall_time_s") or 0.0)
+    extra, wall = _run_info(meta, end)
     return RunData(
         mission=str(meta["mission"]), source=str(meta["source"]), safety=bool(meta["safety"]),
         follower_ids=[str(i) for i in fids], leader_ids=[str(j) for j in lids],
@@ -605,6 +806,62 @@ def _build_run(file: Path, meta: dict, end: dict | None, fmsgs: dict, lmsgs: dic
         t=t, y=fol("y"), h_y=fol("h_y"), x0=lea("x0"), y0=lea("y0"), eta=fol("eta"),
         x=fol("x"), xhat=fol("xhat"), u=fol("u"), F=fol("F"),
         follower_alt_m=alt(F), leader_alt_m=alt(L),
+        pairs=np.array(meta["pairs"], dtype=int).reshape(-1, 2),
+        D_CA_min=float(meta["D_CA_min_m"]), D_CM_max=float(meta["D_CM_max_m"]),
+        wall_time_s=wall, extra=extra,
+    )
+
+
+def _run_info(meta: dict, end: dict | None) -> tuple[dict, float]:
+    extra = dict(meta.get("extra") or {})
+    wall = 0.0
+    if isinstance(end, dict):
+        extra.update(end.get("extra") or {})
+        wall = float(end.get("wall_time_s") or 0.0)
+    return extra, wall
+
+
+def _field(rec: np.ndarray, name: str, K: int, A: int, width: int) -> np.ndarray:
+    """(K, A, width) view of one array field of K decoded messages."""
+    if width * A == 0:
+        return np.empty((K, A, width))
+    return rec[name].reshape(K, A, width)
+
+
+def _build_run_v2(file: Path, meta: dict, end: dict | None, blobs: dict, K: int) -> RunData:
+    """The run from the sample channels' bytes: one ``frombuffer`` per channel."""
+    w, channels = meta["_layout"]["widths"], meta["_layout"]["channels"]
+    M = len(meta["follower_ids"])
+    out = {"t": None}
+    shapes = {"y": w["p"], "h_y": w["p"], "eta": w["n0"], "x": w["n"], "xhat": w["n"],
+              "u": w["m"], "F": w["p"]}
+    fol = {k: np.empty((K, M, n)) for k, n in shapes.items()}
+    fol["follower_alt_m"] = np.empty((K, M))
+    for topic, (idx, dtype) in channels.items():
+        rec = np.frombuffer(b"".join(blobs[topic][:K]), dtype=dtype)
+        if not np.array_equal(rec["k"], np.arange(K)):
+            raise RecordingError(f"{file}: {topic} samples are not numbered 0..{K - 1}")
+        if out["t"] is None:
+            out["t"] = rec["t"].copy()
+        elif not np.array_equal(rec["t"], out["t"]):
+            raise RecordingError(f"{file}: {topic} sample times differ from the other channels'")
+        A = len(idx)
+        if topic == TOPIC_LEADERS:
+            out["x0"] = _field(rec, "x0", K, A, w["n0"]).copy()
+            out["y0"] = _field(rec, "y0", K, A, w["p"]).copy()
+            out["leader_alt_m"] = _field(rec, "alt_m", K, A, 1).reshape(K, A).copy()
+            continue
+        for name, width in shapes.items():
+            fol[name][:, idx] = _field(rec, "force" if name == "F" else name, K, A, width)
+        fol["follower_alt_m"][:, idx] = _field(rec, "alt_m", K, A, 1).reshape(K, A)
+    extra, wall = _run_info(meta, end)
+    return RunData(
+        mission=str(meta["mission"]), source=str(meta["source"]), safety=bool(meta["safety"]),
+        follower_ids=[str(i) for i in meta["follower_ids"]],
+        leader_ids=[str(j) for j in meta["leader_ids"]],
+        follower_group=[str(g) for g in meta["follower_group"]],
+        leader_group=[str(g) for g in meta["leader_group"]],
+        t=out["t"], x0=out["x0"], y0=out["y0"], leader_alt_m=out["leader_alt_m"], **fol,
         pairs=np.array(meta["pairs"], dtype=int).reshape(-1, 2),
         D_CA_min=float(meta["D_CA_min_m"]), D_CM_max=float(meta["D_CM_max_m"]),
         wall_time_s=wall, extra=extra,

@@ -5,6 +5,7 @@ import shutil
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +15,6 @@ from mcap.writer import Writer
 from gfmav.errors import RecordingError
 from gfmav.record import (
     RUN_FILE,
-    SCHEMAS,
     RecordingWarning,
     RunMeta,
     RunRecorder,
@@ -90,23 +90,72 @@ def test_round_trip_keeps_nan_padding_and_infinities(padded_run, tmp_path):
     assert back.extra == padded_run.extra
 
 
-def test_recording_is_plain_mcap_with_json_schemas(recorded, run):
+def test_recording_is_plain_mcap_with_typed_ros2_messages(recorded, run):
+    """Any MCAP tool decodes the samples: the ROS 2 decoder of mcap-ros2-support (what
+    Foxglove and PlotJuggler implement) reads every group message from its schema alone."""
+    from mcap_ros2.decoder import DecoderFactory
+
     with open(recorded, "rb") as f:
-        reader = make_reader(f)
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         topics = {c.topic: c for c in summary.channels.values()}
-        assert {"/gfmav/meta", "/gfmav/end"} <= set(topics)
-        assert {f"/gfmav/follower/{i}" for i in run.follower_ids} <= set(topics)
-        assert {f"/gfmav/leader/{j}" for j in run.leader_ids} <= set(topics)
-        assert all(c.message_encoding == "json" for c in topics.values())
-        assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
-        assert {s.name for s in summary.schemas.values()} == set(SCHEMAS)
+        groups = sorted(set(run.follower_group))
+        assert set(topics) == {"/gfmav/meta", "/gfmav/end", "/gfmav/leaders",
+                               *(f"/gfmav/group/{g}" for g in groups)}
+        assert topics["/gfmav/meta"].message_encoding == "json"
+        assert topics["/gfmav/leaders"].message_encoding == "cdr"
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+        assert schemas == {"gfmav.RunMeta": "jsonschema", "gfmav.RunEnd": "jsonschema",
+                           "gfmav/msg/GroupSample": "ros2msg",
+                           "gfmav/msg/LeaderSample": "ros2msg"}
+        g = groups[0]
+        idx = [i for i, gg in enumerate(run.follower_group) if gg == g]
         n = 0
-        for _, _channel, msg in reader.iter_messages(topics=["/gfmav/follower/1"]):
-            d = json.loads(msg.data)
-            assert msg.log_time == round(d["t"] * 1e9)
+        for _, _channel, msg, dec in reader.iter_decoded_messages(topics=[f"/gfmav/group/{g}"]):
+            k = dec.k
+            assert k == n and msg.log_time == round(run.t[k] * 1e9) and dec.t == run.t[k]
+            assert np.array_equal(np.reshape(dec.y, (len(idx), -1)), run.y[k, idx])
+            assert np.array_equal(np.reshape(dec.force, (len(idx), -1)), run.F[k, idx])
+            assert np.array_equal(dec.alt_m, run.follower_alt_m[k, idx])
             n += 1
         assert n == len(run.t)
+        for _, _channel, _msg, dec in reader.iter_decoded_messages(topics=["/gfmav/leaders"]):
+            assert np.array_equal(np.reshape(dec.x0, run.x0.shape[1:]), run.x0[dec.k])
+
+
+def test_version_1_recordings_still_read():
+    """A JSON recording written by gfmav before the typed format (tests/data/run-v1.mcap,
+    with its arrays saved beside it) reads back bit for bit."""
+    data = Path(__file__).parent / "data"
+    rec = read_recording(data / "run-v1.mcap")
+    ref = np.load(data / "run-v1.npz")
+    assert rec.complete
+    for name in ARRAYS:
+        assert np.array_equal(getattr(rec.run, name), ref[name], equal_nan=True), name
+    assert rec.run.extra["note"] == "version 1" and rec.run.F[5, 1, 0] == np.inf
+
+
+def test_a_large_group_round_trips_with_fixed_size_messages(tmp_path):
+    """200 followers in two groups with NaN padding: messages of one channel all have the
+    layout's size, and the run reads back exactly."""
+    rng = np.random.default_rng(7)
+    T, M, N = 30, 200, 2
+    r = dict(t=np.arange(T) * 0.02, y=rng.normal(size=(T, M, 2)), h_y=rng.normal(size=(T, M, 2)),
+             x0=rng.normal(size=(T, N, 4)), y0=rng.normal(size=(T, N, 2)),
+             eta=rng.normal(size=(T, M, 4)), x=rng.normal(size=(T, M, 5)),
+             xhat=rng.normal(size=(T, M, 5)), u=rng.normal(size=(T, M, 2)),
+             F=rng.normal(size=(T, M, 2)), follower_alt_m=rng.normal(size=(T, M)),
+             leader_alt_m=rng.normal(size=(T, N)))
+    r["x"][:, ::3, 4] = np.nan
+    from gfmav.run import RunData
+
+    run = RunData(mission="big", source="simulate", safety=True,
+                  follower_ids=[f"F{i}" for i in range(M)], leader_ids=["L1", "L2"],
+                  follower_group=["1" if i % 2 else "2" for i in range(M)],
+                  leader_group=["1", "2"], pairs=np.array([[0, 2], [1, 3]]), D_CA_min=1.0,
+                  D_CM_max=50.0, **r)
+    back = read_run(write_run(run, tmp_path / "big.mcap"))
+    assert_same(run, back)
 
 
 def test_find_recording_resolves_a_run_folder(recorded):
@@ -118,7 +167,11 @@ def _cut_offsets(size):
     return sorted({*range(0, 400, 37), *np.linspace(400, size - 1, 25).astype(int), size - 1})
 
 
-def test_truncated_file_gives_the_prefix_with_a_warning(run, recorded, tmp_path):
+def test_truncated_file_gives_the_prefix_with_a_warning(run, tmp_path):
+    # small chunks, as a live recorder flushes them: most cuts leave samples to read
+    recorded = tmp_path / "chunked.mcap"
+    with RunRecorder(recorded, RunMeta.from_run(run), chunk_size=16 * 1024) as rec:
+        _feed(rec, run, len(run.t))
     data = recorded.read_bytes()
     recovered = 0
     for off in _cut_offsets(len(data)):
@@ -263,7 +316,6 @@ def test_recorder_refuses_samples_after_close(run, tmp_path):
 
 
 def test_metrics_of_a_run_whose_final_window_is_empty_are_null_with_a_reason():
-    import json
     import warnings
 
     import numpy as np
