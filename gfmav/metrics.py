@@ -14,23 +14,31 @@ FINAL_WINDOW_S = 5.0
 
 def safety_events(run: RunData) -> list[dict]:
     """Every excursion of a safety pair out of ``(D_CA,min, D_CM,max)``: one event per
-    entry into the violated region, with the pair, the time and the worst distance."""
-    D = run.pair_distances()
+    entry into the violated region, with the pair, the time and the worst distance.
+
+    The distances are taken in blocks of pairs (:meth:`RunData.pair_distance_chunks`), and
+    only pairs that leave the band are walked sample by sample."""
     out = []
-    for k, (i, j) in enumerate(run.pairs):
+    for s, D in run.pair_distance_chunks():
         with np.errstate(invalid="ignore"):
-            bad = (D[:, k] <= run.D_CA_min) | (D[:, k] >= run.D_CM_max)
-        starts = np.flatnonzero(bad & ~np.concatenate([[False], bad[:-1]]))
-        for s in starts:
-            e = s
-            while e + 1 < len(bad) and bad[e + 1]:
-                e += 1
-            seg = D[s:e + 1, k]
-            worst = float(seg.min() if seg.min() <= run.D_CA_min else seg.max())
-            out.append({"pair": [run.follower_ids[i], run.follower_ids[j]],
-                        "t_start_s": float(run.t[s]), "t_end_s": float(run.t[e]),
-                        "kind": "collision" if worst <= run.D_CA_min else "connectivity",
-                        "distance_m": worst})
+            bad = (D <= run.D_CA_min) | (D >= run.D_CM_max)
+        for c in np.flatnonzero(bad.any(axis=0)):
+            out += _excursions(run, s + c, D[:, c], bad[:, c])
+    return out
+
+
+def _excursions(run: RunData, k: int, d: np.ndarray, bad: np.ndarray) -> list[dict]:
+    i, j = run.pairs[k]
+    starts = np.flatnonzero(bad & ~np.concatenate([[False], bad[:-1]]))
+    ends = np.flatnonzero(bad & ~np.concatenate([bad[1:], [False]]))
+    out = []
+    for s, e in zip(starts, ends, strict=True):
+        seg = d[s:e + 1]
+        worst = float(seg.min() if seg.min() <= run.D_CA_min else seg.max())
+        out.append({"pair": [run.follower_ids[i], run.follower_ids[j]],
+                    "t_start_s": float(run.t[s]), "t_end_s": float(run.t[e]),
+                    "kind": "collision" if worst <= run.D_CA_min else "connectivity",
+                    "distance_m": worst})
     return out
 
 
@@ -68,8 +76,13 @@ def metrics(run: RunData) -> dict:
         if len(gp) == 0:
             groups[g] = {"min_distance": None, "max_distance": None}
             continue
-        D = np.linalg.norm(run.y[:, gp[:, 0]] - run.y[:, gp[:, 1]], axis=2)
-        groups[g] = {"min_distance": _nanmin(D), "max_distance": _nanmax(D)}
+        lo, hi = [], []
+        for _, D in run.pair_distance_chunks(gp):
+            D = _finite(D)
+            if D.size:
+                lo.append(float(D.min())), hi.append(float(D.max()))
+        groups[g] = {"min_distance": min(lo) if lo else None,
+                     "max_distance": max(hi) if hi else None}
         if groups[g]["min_distance"] is None:
             missing[f"groups.{g}"] = "no sample with every follower of the group measured"
     out = {}

@@ -95,13 +95,26 @@ class RunData:
 
     def pair_distances(self) -> np.ndarray:
         """(T, P) distances of the safety pairs."""
-        I, J = self.pairs[:, 0], self.pairs[:, 1]
-        return np.linalg.norm(self.y[:, I] - self.y[:, J], axis=2)
+        return np.concatenate([D for _, D in self.pair_distance_chunks()], axis=1) \
+            if len(self.pairs) else np.zeros((len(self.t), 0))
+
+    def pair_distance_chunks(self, pairs: np.ndarray | None = None, values: int = 1 << 22):
+        """``(start, D)`` for consecutive blocks of ``pairs`` (default: the safety pairs),
+        ``D`` (T, block) their distances, each block at most about ``values`` numbers: the
+        distances of a large swarm without holding all of them at once."""
+        pairs = self.pairs if pairs is None else np.asarray(pairs, dtype=int).reshape(-1, 2)
+        block = max(1, values // max(1, len(self.t)))
+        coords = [np.ascontiguousarray(self.y[:, :, c]) for c in range(self.y.shape[2])]
+        for s in range(0, len(pairs), block):
+            I, J = pairs[s:s + block, 0], pairs[s:s + block, 1]
+            sq = sum((np.take(c, I, axis=1) - np.take(c, J, axis=1)) ** 2 for c in coords)
+            yield s, np.sqrt(sq)
 
     def group_pairs(self, group: str) -> np.ndarray:
         """(K, 2) indices of every same-group follower pair of ``group``."""
-        idx = [k for k, g in enumerate(self.follower_group) if g == group]
-        return np.array([(a, b) for n, a in enumerate(idx) for b in idx[n + 1:]], dtype=int).reshape(-1, 2)
+        idx = np.array([k for k, g in enumerate(self.follower_group) if g == group], dtype=int)
+        a, b = np.triu_indices(len(idx), 1)
+        return np.stack([idx[a], idx[b]], axis=1).reshape(-1, 2)
 
     def groups(self) -> list[str]:
         return list(dict.fromkeys(self.leader_group))
