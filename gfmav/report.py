@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 from gfmav.metrics import FINAL_WINDOW_S, metrics
-from gfmav.plots import draw_figures
 from gfmav.record import RUN_FILE, Recording, find_recording, read_recording
 
 __all__ = ["report", "compare_metrics", "flatten_metrics", "format_summary",
@@ -107,6 +106,8 @@ def report(run_path: str | Path, out_dir: str | Path | None = None,
     cp = read_recording(find_recording(counterpart_path)) if counterpart_path else None
     cmp = read_recording(compare_path) if compare_path is not None else None
     warn = [r.warning() for r in (rec, cp, cmp) if r is not None and not r.complete]
+    from gfmav.plots import draw_figures  # matplotlib only when figures are drawn
+
     figures = draw_figures(rec.run, out, counterpart=cp.run if cp else None,
                            compare=cmp.run if cmp else None)
     m = metrics(rec.run)

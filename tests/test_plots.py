@@ -104,3 +104,68 @@ print("ok")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_decimation_keeps_every_extreme_per_column_and_short_series_whole():
+    """A 100,000-sample series with isolated spikes: reduced to 2 x 1000 samples whose
+    per-block minima and maxima are those of the full series (spikes survive), NaN-only
+    blocks stay NaN; a series of at most 2,000 samples is returned unchanged."""
+    rng = np.random.default_rng(1)
+    T = 100_000
+    t = np.linspace(0.0, 100.0, T)
+    Y = np.stack([np.sin(t), rng.normal(size=T)], axis=1)
+    Y[12_345, 0], Y[77_777, 1] = 50.0, -40.0
+    Y[30_000:30_200, 1] = np.nan  # a whole block missing (blocks are 100 samples)
+    td, Yd = plots.decimate(t, Y, columns=1000)
+    assert len(td) == 2000 and Yd.shape == (2000, 2)
+    assert np.nanmax(Yd[:, 0]) == 50.0 and np.nanmin(Yd[:, 1]) == -40.0
+    blocks = Y.reshape(1000, 100, 2)
+    with np.errstate(invalid="ignore"), pytest.warns(RuntimeWarning):
+        lo, hi = np.nanmin(blocks, axis=1), np.nanmax(blocks, axis=1)
+    np.testing.assert_array_equal(Yd[0::2], lo)
+    np.testing.assert_array_equal(Yd[1::2], hi)
+    assert np.isnan(Yd[600:602, 1]).all() and np.isfinite(Yd[598:600, 1]).all()
+    assert td[0] == t[0] and td[-1] == t[-1] and np.all(np.diff(td) >= 0)
+    short_t, short_Y = plots.decimate(t[:2000], Y[:2000], columns=1000)
+    assert short_t is not None and np.array_equal(short_Y, Y[:2000])
+
+
+@pytest.fixture(scope="module")
+def large_run(runs):
+    """240 followers in two groups (28,680 pairs): the default run's followers tiled and
+    shifted, so that the figures switch to envelopes and group legends."""
+    a, _ = runs
+    k = 240 // a.M + 1
+    idx = np.tile(np.arange(a.M), k)[:240]
+    shift = np.repeat(np.arange(k), a.M)[:240] * 0.3
+    y = a.y[:, idx] + shift[None, :, None]
+    groups = ["1" if i < 120 else "2" for i in range(240)]
+    return dataclasses.replace(
+        a, follower_ids=[f"f{i}" for i in range(240)], follower_group=groups, y=y,
+        h_y=a.h_y[:, idx], eta=a.eta[:, idx], x=a.x[:, idx], xhat=a.xhat[:, idx],
+        u=a.u[:, idx], F=a.F[:, idx], follower_alt_m=a.follower_alt_m[:, idx],
+        pairs=np.zeros((0, 2), dtype=int))
+
+
+def test_large_groups_are_drawn_as_envelopes_with_bounded_legends(large_run):
+    """Above 45 pairs a distance figure holds an envelope per run (min, max, median and a
+    band), not a line per pair; above 12 followers the error figures hold envelopes per
+    group; legends name groups. The envelope's extremes are the pairs' extremes."""
+    r = large_run
+    fig = plots._fig_distances(r, "1", None, None)
+    ax = fig.axes[0]
+    assert len(ax.get_lines()) == 3 + 2  # min, max, median; the two limits
+    assert len(ax.collections) == 1  # the 5-95 % band
+    gp = r.group_pairs("1")
+    D = np.linalg.norm(r.y[:, gp[:, 0]] - r.y[:, gp[:, 1]], axis=2)
+    lo_line, hi_line = ax.get_lines()[:2]
+    assert np.nanmin(lo_line.get_ydata()) == D.min() and np.nanmax(hi_line.get_ydata()) == D.max()
+    assert sum(len(lg.get_texts()) for lg in fig.legends + [ax.get_legend()] if lg) <= 6
+    fig8 = plots._fig_tracking(r, None)
+    assert len(fig8.axes[0].get_lines()) == 3 * 2  # per group: min, max, median
+    assert len(fig8.axes[0].get_legend().get_texts()) == 2
+
+
+def test_a_large_run_draws_all_seven_figures(large_run, tmp_path):
+    files = draw_figures(large_run, tmp_path, workers=1)
+    assert len(files) == 7 and all(f.read_bytes().startswith(PNG) for f in files)
