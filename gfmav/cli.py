@@ -117,9 +117,24 @@ def _progress(total: float, description: str, enabled: bool):
 
 
 def cmd_simulate(args) -> int:
+    if args.no_figures:
+        return _simulate(args, None)
+    from gfmav.plots import FigureWorkers
+
+    # figure workers start now and load matplotlib while the mission is simulated
+    with FigureWorkers() as workers:
+        return _simulate(args, workers)
+
+
+def _simulate(args, workers) -> int:
+    t0 = time.perf_counter()
+    phases: dict[str, float] = {}
+
+    def lap(name: str) -> None:
+        phases[name] = round(time.perf_counter() - t0 - sum(phases.values()), 4)
+
     m, d = _load(args.mission)
     from gfmav.metrics import metrics
-    from gfmav.plots import draw_figures
     from gfmav.record import write_run
     from gfmav.report import format_summary
     from gfmav.sim import simulate
@@ -127,6 +142,7 @@ def cmd_simulate(args) -> int:
     t_end = args.t_end if args.t_end is not None else m.horizon_s
     if not t_end > 0:
         raise GfmavError(f"--t-end must be > 0, got {t_end:g}")
+    lap("design_s")
     show = not args.json and sys.stderr.isatty()
     safety = not args.no_safety
     if args.sampled:
@@ -136,19 +152,44 @@ def cmd_simulate(args) -> int:
             return simulate_sampled(m, d, safety=safety, t_end=t_end, progress=progress)
     with _progress(t_end, f"simulate {m.name} ({'law 21' if safety else 'law 5'})", show) as upd:
         run = simulate(m, d, safety=safety, t_end=t_end, progress=upd)
-    counterpart = simulate(m, d, safety=not safety, t_end=t_end)
+    lap("simulate_s")
+    counterpart = (None if args.no_counterpart
+                   else simulate(m, d, safety=not safety, t_end=t_end))
+    lap("counterpart_s")
     out = Path(args.out) if args.out else default_out("simulate", m.name)
     out.mkdir(parents=True, exist_ok=True)
-    write_run(run, out / "run.mcap")
-    write_run(counterpart, out / f"counterpart-{'no-safety' if safety else 'safety'}.mcap")
-    summary = metrics(run)
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
-    figures = draw_figures(run, out, counterpart=counterpart)
+    # the figures are drawn in worker processes while the recordings and metrics are written
+    drawing = None
+    if workers is not None:
+        from gfmav.plots import FigureDrawing
+
+        drawing = FigureDrawing(run, out, counterpart=counterpart, started=workers)
+    lap("figures_start_s")
+    try:
+        write_run(run, out / "run.mcap")
+        if counterpart is not None:
+            write_run(counterpart, out / f"counterpart-{'no-safety' if safety else 'safety'}.mcap")
+        lap("record_s")
+        summary = metrics(run)
+        (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+        lap("metrics_s")
+    finally:
+        figures = drawing.result() if drawing is not None else []
+    lap("figures_wait_s")
+    phases["total_s"] = round(time.perf_counter() - t0, 4)
+    size = (out / "run.mcap").stat().st_size
+    (out / "timings.json").write_text(json.dumps({
+        **phases, "followers": run.M, "samples": len(run.t),
+        "recording_bytes": size,
+        "recording_bytes_per_follower_s": round(size / max(run.M, 1) / max(t_end, 1e-9), 1),
+    }, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
-        print(f"run written to {out}/ (run.mcap, metrics.json, {len(figures)} figures)")
+        drawn = (f"{len(figures)} figures" if drawing is not None
+                 else f"no figures: gfmav report {out} draws them")
+        print(f"run written to {out}/ (run.mcap, metrics.json, timings.json, {drawn})")
     return 0
 
 
@@ -170,6 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sampled", action="store_true",
                    help="the sampled-data loop a live run flies (mission rate, one tick of latency)")
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    s.add_argument("--no-figures", action="store_true",
+                   help="record only; `gfmav report DIR` draws the figures later")
+    s.add_argument("--no-counterpart", action="store_true",
+                   help="skip the run under the other law (drawn dashed on Figs. 4-5)")
     s.set_defaults(func=cmd_simulate)
 
     for _module, add in _EXTRA:

@@ -1,3 +1,6 @@
+import json
+from pathlib import Path
+
 import pytest
 
 from gfmav.errors import RecordingError
@@ -130,3 +133,34 @@ def test_gfmav_report_command_on_a_cut_off_run_warns_and_compares(folders, tmp_p
     assert (tmp_path / "figs" / "fig8_tracking_errors.png").is_file()
     assert main(["report", str(folders["safe"] / "missing")]) == 2
     assert "no such recording" in capsys.readouterr().err
+
+
+def test_simulate_without_figures_then_report_draws_them(tmp_path, capsys):
+    """`gfmav simulate --no-figures` records and measures only; `gfmav report` draws the
+    figures later from the recording and its counterpart, with the same metrics."""
+    from gfmav.cli import main
+
+    out = tmp_path / "run"
+    assert main(["simulate", "--t-end", "3", "--no-figures", "--json", "--out", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert not list(out.glob("*.png"))
+    assert {p.name for p in out.iterdir()} == {"run.mcap", "counterpart-no-safety.mcap",
+                                               "metrics.json", "timings.json"}
+    tm = json.loads((out / "timings.json").read_text())
+    assert tm["followers"] == 7 and tm["samples"] == 151
+    assert tm["recording_bytes"] == (out / "run.mcap").stat().st_size
+    phases = [tm[k] for k in ("design_s", "simulate_s", "counterpart_s", "record_s",
+                              "metrics_s")]
+    assert all(v >= 0 for v in phases) and sum(phases) <= tm["total_s"] + 1e-3
+    result = report(out)
+    assert len(result["figures"]) == 7 and all(Path(f).is_file() for f in result["figures"])
+    assert result["metrics"]["final_tracking_error_max"] == printed["final_tracking_error_max"]
+
+
+def test_simulate_without_counterpart_writes_one_recording(tmp_path):
+    from gfmav.cli import main
+
+    out = tmp_path / "run"
+    assert main(["simulate", "--t-end", "1", "--no-counterpart", "--no-figures", "--json",
+                 "--out", str(out)]) == 0
+    assert not list(out.glob("counterpart*"))
