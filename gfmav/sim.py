@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.integrate import solve_ivp
 
 from gfmav.core.design import Design
 from gfmav.core.formation import FormationSet
@@ -49,6 +48,9 @@ DENSE_PAIRS_MAX = 64
 """Up to this many safety pairs, pair differences and force sums are dense matrix products."""
 PAIR_LIST_MIN = 2000
 """From this many safety pairs on, only the pairs that can carry a force are evaluated."""
+TREE_PAIRS_MIN = 200_000
+"""From this many safety pairs on (``group`` or ``all`` pairs), the pair list is rebuilt by
+neighbour search (a k-d tree) instead of from every pair's distance."""
 
 
 @dataclass(frozen=True)
@@ -322,8 +324,11 @@ class _PairList:
     rebuilt. A formation that translates or rotates as a whole never triggers a rebuild.
     """
 
-    def __init__(self, I, J, params, group, mode):
+    def __init__(self, I, J, params, group, mode, tree: bool | None = None):
         self.I, self.J, self.params = I, J, params
+        self.mode = mode
+        self.tree = (mode in ("group", "all") and len(I) >= TREE_PAIRS_MIN) if tree is None \
+            else bool(tree)
         # both fields vanish on (lo, hi] (for the ordered distances of SPEC §1,
         # (D_CA,max,exp, D_CM,min,exp])
         self.lo = max(params.D_CA_max, params.D_CA_max_exp)
@@ -362,14 +367,53 @@ class _PairList:
         if not self.skin > 0:  # the fields leave no gap between them: every pair counts
             return pair_forces(Y, self.I, self.J, self.params)[0]
         if self.Y_ref is None or not self._off_rigid(Y) < self.tol2:
-            d = Y[self.I] - Y[self.J]
-            D = np.sqrt(np.einsum("ij,ij->i", d, d))
-            keep = ~((D >= self.lo + self.skin) & (D <= self.hi - self.skin))
-            self.Ia, self.Ja = self.I[keep], self.J[keep]
+            if self.tree:
+                self.Ia, self.Ja = self._search(Y)
+            else:
+                D = _distances(Y, self.I, self.J)
+                keep = ~((D >= self.lo + self.skin) & (D <= self.hi - self.skin))
+                self.Ia, self.Ja = self.I[keep], self.J[keep]
             self.Y_ref = Y.copy()
             self.R_ref = self._centred(Y)
             self.rebuilds += 1
         return pair_forces(Y, self.Ia, self.Ja, self.params)[0]
+
+    def _search(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pairs the distance rule keeps, by neighbour search: those closer than
+        ``lo + skin`` from a k-d tree (per class), and those not closer than ``hi - skin``
+        only in a class wide enough to hold one (else none: a class whose every follower is
+        within ``(hi - skin) / 2`` of its centroid has none). In the order of (I, J), so
+        the force sums add the same terms in the same order as the full list."""
+        from scipy.spatial import cKDTree
+
+        near_r, far_r = self.lo + self.skin, self.hi - self.skin
+        found = []
+        members = [np.flatnonzero(self.cls == c) for c in range(self.ncls)]
+        for idx in members:
+            if len(idx) < 2:
+                continue
+            P = Y[idx]
+            # D < near_r (strictly, as the rule keeps D < lo + skin)
+            ab = cKDTree(P).query_pairs(np.nextafter(near_r, 0), output_type="ndarray")
+            if len(ab):
+                found.append(np.sort(idx[ab], axis=1))
+            reach = np.sqrt(np.einsum("ij,ij->i", P - P.mean(axis=0), P - P.mean(axis=0)).max())
+            if 2 * reach > far_r:  # pairs as far as hi - skin may exist: measure them all
+                a, b = np.triu_indices(len(idx), 1)
+                i, j = idx[a], idx[b]
+                D = _distances(Y, i, j)
+                far = D > far_r
+                found.append(np.stack([i[far], j[far]], axis=1))
+        if not found:
+            return self.I[:0], self.J[:0]
+        ij = np.unique(np.concatenate(found), axis=0)  # sorted as (I, J) are
+        return ij[:, 0].astype(self.I.dtype), ij[:, 1].astype(self.J.dtype)
+
+
+def _distances(Y: np.ndarray, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """``‖Y_I − Y_J‖`` gathered one coordinate at a time (faster than gathering rows)."""
+    cols = [np.ascontiguousarray(Y[:, k]) for k in range(Y.shape[1])]
+    return np.sqrt(sum((np.take(c, I) - np.take(c, J)) ** 2 for c in cols))
 
 
 # ---------------------------------------------------------------------------- DOP853
@@ -690,6 +734,8 @@ def simulate(mission: Mission, d: Design, safety: bool = True, t_end: float | No
             def fun(t, z):
                 progress(t)
                 return loop(t, z)
+        from scipy.integrate import solve_ivp  # only for methods other than DOP853
+
         sol = solve_ivp(fun, (0.0, t_end), z0, method=options.method, t_eval=t_eval,
                         rtol=options.rtol, atol=options.atol)
         if sol.status != 0:

@@ -121,12 +121,16 @@ def test_pair_list_keeps_every_force(mission, paper_design, monkeypatch):
     np.testing.assert_array_equal(listed.F, plain.F)
 
 
+@pytest.mark.parametrize("tree", [False, True], ids=["distances", "kd-tree"])
 @pytest.mark.parametrize("mode", ["group", "all"])
-def test_pair_list_forces_equal_all_pairs_under_motion(mode):
+def test_pair_list_forces_equal_all_pairs_under_motion(mode, tree):
+    """Rings 37 m across (pairs on both sides of the fields' gap) that turn, drift and
+    deform: the pair list, rebuilt from every distance or by k-d tree search, gives the
+    all-pairs force sums bit for bit."""
     rng = np.random.default_rng(11)
     group = np.repeat(np.arange(3), 40)
     I, J = pair_indices(group, mode)
-    plist = sim._PairList(I, J, PAPER, group, mode)
+    plist = sim._PairList(I, J, PAPER, group, mode, tree=tree)
     phi = np.linspace(0, 2 * np.pi, 40, endpoint=False)
     ring = np.stack([18.5 * np.sin(phi), 18.5 * np.cos(phi)], axis=1)
     base = np.concatenate([ring + [100.0 * g, 0.0] for g in range(3)])
@@ -140,6 +144,28 @@ def test_pair_list_forces_equal_all_pairs_under_motion(mode):
         rebuilds.append(plist.rebuilds)
     assert rebuilds[100] == 1  # a rigid motion never rebuilds the list
     assert 3 <= rebuilds[-1] < 100
+
+
+def test_kd_tree_pair_list_is_the_distance_rule_on_large_compact_and_spread_groups():
+    """Two groups of 400 followers (159,600 pairs): a compact disc (no pair as far as the
+    connectivity field) and a spread grid (pairs on both sides of the gap): the neighbour
+    search keeps the pairs the distance rule keeps, in the same order."""
+    rng = np.random.default_rng(5)
+    group = np.repeat([0, 1], 400)
+    I, J = pair_indices(group, "group")
+    r = 15.0 * np.sqrt(rng.uniform(size=400))
+    a = rng.uniform(0, 2 * np.pi, 400)
+    disc = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+    grid = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), axis=-1).reshape(-1, 2) * 2.6
+    Y = np.concatenate([disc, grid + [200.0, 0.0] + rng.normal(scale=0.2, size=(400, 2))])
+    by_rule = sim._PairList(I, J, PAPER, group, "group", tree=False)
+    by_tree = sim._PairList(I, J, PAPER, group, "group", tree=True)
+    F_rule, F_tree = by_rule.forces(Y), by_tree.forces(Y)
+    np.testing.assert_array_equal(by_tree.Ia, by_rule.Ia)
+    np.testing.assert_array_equal(by_tree.Ja, by_rule.Ja)
+    np.testing.assert_array_equal(F_tree, F_rule)
+    np.testing.assert_array_equal(F_tree, pair_forces(Y, I, J, PAPER)[0])
+    assert 0 < len(by_tree.Ia) < len(I) // 4 and np.abs(F_tree).max() > 0
 
 
 def test_formation_set_at_many_times_is_the_set_at_each_time():

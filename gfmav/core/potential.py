@@ -78,11 +78,22 @@ def force_magnitude(D: np.ndarray, s: SafetyParams) -> np.ndarray:
     including ``D <= D_CA,min`` and ``D > D_CM,max`` (the definition; leaving the safe band
     is reported by the caller, never hidden here)."""
     D = np.asarray(D, dtype=float)
-    if D.size > _FEW_DISTANCES:
-        return _force_magnitude_masks(D, s)
     bands = _bands(s)
     if bands is None or D.size == 0:
         return _force_magnitude_masks(D, s)
+    if D.size > _FEW_DISTANCES:
+        # Most pairs sit between the fields, (D_CA,max,exp, D_CM,min,exp]: two comparisons
+        # find the others, which are evaluated as a few distances (NaN is in neither field).
+        active = np.flatnonzero((D <= bands[2]) | (D > bands[3]))
+        f = np.zeros(D.shape)
+        if active.size:
+            f.reshape(-1)[active] = _few(D.reshape(-1)[active], s, bands)
+        return f
+    return _few(D, s, bands)
+
+
+def _few(D: np.ndarray, s: SafetyParams, bands: np.ndarray) -> np.ndarray:
+    """:func:`force_magnitude` band by band, for strictly increasing breakpoints."""
     # For a few distances the cost is the number of array operations: one search finds every
     # distance's band (bp[k-1], bp[k]] and only the bands that hold one are evaluated. NaN
     # sorts last, into the band without force.
@@ -243,12 +254,32 @@ def pair_forces(Y: np.ndarray, I: np.ndarray, J: np.ndarray, s: SafetyParams
     D : (P,) array of pair distances
     """
     M, p = Y.shape
-    d = Y[I] - Y[J]
-    D = np.sqrt(np.einsum("ij,ij->i", d, d))
+    # one coordinate at a time: gathering from a contiguous vector is several times faster
+    # than gathering rows of Y
+    cols = [np.ascontiguousarray(Y[:, k]) for k in range(p)]
+    d = [np.take(c, I) - np.take(c, J) for c in cols]
+    D2 = d[0] * d[0]
+    for dk in d[1:]:
+        D2 += dk * dk
+    D = np.sqrt(D2)
     f = force_magnitude(D, s)
     F = np.zeros((M, p))
-    if not f.any():  # no pair in a field: every term of the sums is zero
+    nz = np.flatnonzero(f)
+    if nz.size == 0:  # no pair in a field: every term of the sums is zero
         return F, D
+    if nz.size < D.size:  # most pairs sit between the fields: sum only the others
+        I, J, f, Dn, d = I[nz], J[nz], f[nz], D[nz], [dk[nz] for dk in d]
+    else:
+        Dn = D
+    if Dn.min() > 0:
+        w = f / Dn
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where(Dn > 0, f / Dn, 0.0)
+    for k in range(p):
+        fe = d[k] * w
+        F[:, k] = np.bincount(I, fe, M) - np.bincount(J, fe, M)
+    return F, D
     if D.min() > 0:
         fe = d * (f / D)[:, None]
     else:
