@@ -40,8 +40,8 @@ _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 
 # Ranges of the mission's numbers: wide enough for any formation flown, narrow enough that
 # no value can overflow, stall the integrator or a plot.
-MAX_AGENTS = 2048
-"""Most leaders plus followers (the Laplacian is dense: M x M)."""
+MAX_AGENTS = 20_000
+"""Most leaders plus followers (the adjacency is dense, M x M: 3.2 GB at the limit)."""
 MAX_HORIZON_S = 3600.0
 """Longest horizon, s (an hour: longer than a multirotor's battery)."""
 MAX_RATE_HZ = 1000.0

@@ -28,8 +28,8 @@ __all__ = [
     "MAX_FILE_BYTES", "MAX_NESTING", "MAX_MATRIX_SIDE", "MAX_ENTRY", "MAX_STRING", "MAX_ITEMS",
 ]
 
-MAX_FILE_BYTES = 1 << 20
-"""Largest mission or profile file, bytes (1 MiB: a thousand-agent mission is ~150 KiB)."""
+MAX_FILE_BYTES = 32 << 20
+"""Largest mission or profile file, bytes (32 MiB: a 10,000-follower mission is ~1.5 MiB)."""
 MAX_NESTING = 16
 """Deepest nesting of tables and arrays below the top level (a compact matrix needs 4)."""
 MAX_MATRIX_SIDE = 64
@@ -91,7 +91,7 @@ def _read_bounded(path: Path) -> bytes:
         except OSError as e:
             raise ConfigError(f"{path}: cannot read: {e.strerror}") from None
     if len(data) > MAX_FILE_BYTES:
-        raise ConfigError(f"{path}: larger than {MAX_FILE_BYTES // 1024} KiB, too large for a mission or profile")
+        raise ConfigError(f"{path}: larger than {MAX_FILE_BYTES >> 20} MiB, too large for a mission or profile")
     return data
 
 

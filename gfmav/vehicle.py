@@ -150,7 +150,7 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
     Raises
     ------
     ConfigError
-        One line naming the file and key: not a regular ``.toml`` file of at most 1 MiB,
+        One line naming the file and key: not a regular ``.toml`` file of at most 32 MiB,
         malformed TOML, unknown keys, wrong shapes, numbers out of their stated range,
         LQR weights that are not symmetric positive (semi)definite, ``rank B < m``.
     """

@@ -306,9 +306,11 @@ def test_named_pipe_does_not_block(tmp_path, capsys):
 
 
 def test_oversized_file(mission_copy, capsys):
-    path = mission_copy(append="#" + "x" * (1 << 20) + "\n")
+    from gfmav.tomlkit import MAX_FILE_BYTES
+
+    path = mission_copy(append="#" + "x" * MAX_FILE_BYTES + "\n")
     assert main(["design", str(path)]) == 2
-    assert "mission.toml: larger than 1024 KiB" in one_line(capsys.readouterr().err)
+    assert "mission.toml: larger than 32 MiB" in one_line(capsys.readouterr().err)
 
 
 def test_folder(tmp_path, capsys):

@@ -40,10 +40,32 @@ class Topology:
         return follower_laplacian(self.adjacency, self.pinning)
 
 
+def _min_real_eigenvalue(L: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> float:
+    """``min Re λ(L)`` from the diagonal blocks of its block-triangular form.
+
+    Ordered by the strongly connected components of its nonzero pattern, ``L`` is block
+    triangular, so its eigenvalues are those of the components' blocks: a mission of many
+    groups costs the eigenvalues of many small matrices instead of one large one."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    M = L.shape[0]
+    if M <= 64:
+        return float(np.linalg.eigvals(L).real.min())
+    pattern = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(M, M))
+    n, label = connected_components(pattern, directed=True, connection="strong")
+    order = np.argsort(label, kind="stable")
+    bounds = np.searchsorted(label[order], np.arange(n + 1))
+    return float(min(np.linalg.eigvals(L[np.ix_(idx, idx)]).real.min()
+                     for idx in (order[bounds[k]:bounds[k + 1]] for k in range(n))))
+
+
 def follower_laplacian(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
     """``L_F = diag(A 1) − A + diag(ω_i0)``."""
     adjacency = np.asarray(adjacency, dtype=float)
-    return np.diag(adjacency.sum(axis=1)) - adjacency + np.diag(np.asarray(pinning, dtype=float))
+    L = -adjacency
+    L[np.diag_indices_from(L)] += adjacency.sum(axis=1) + np.asarray(pinning, dtype=float)
+    return L
 
 
 def check_topology(topology: Topology, names: list[str]) -> float:
@@ -61,38 +83,46 @@ def check_topology(topology: Topology, names: list[str]) -> float:
     if np.any(w0 < 0):
         i = int(np.flatnonzero(w0 < 0)[0])
         raise DesignError(f"follower {names[i]}: pinning weight {w0[i]:g} < 0")
-    same = g[:, None] == g[None, :]
-    if np.any(A[same] < 0):
-        i, j = (int(v[0]) for v in np.nonzero((A < 0) & same))
+    G = int(g.max()) + 1 if M else 0
+    # every weight with its (receiver, sender); a dense M x M mask would cost M^2 booleans
+    rows, cols = np.nonzero(A)
+    vals = A[rows, cols]
+    intra = g[rows] == g[cols]
+    bad = np.flatnonzero(intra & (vals < 0))
+    if bad.size:
+        i, j = int(rows[bad[0]]), int(cols[bad[0]])
         raise DesignError(f"follower {names[i]}: weight from {names[j]} is {A[i, j]:g} < 0 "
                           "(intra-group weights must be >= 0)")
-    for i in range(M):
-        for other in np.unique(g):
-            if other == g[i]:
-                continue
-            s = A[i, g == other].sum()
-            if abs(s) > 1e-9:
-                raise DesignError(
-                    f"follower {names[i]}: inter-group weights to group {int(other) + 1} sum to "
-                    f"{s:g}, not 0 (SPEC §1: needed for the compact error system (9)-(10))")
-    # Reachability: a directed path leader -> ... -> i over intra-group edges (j -> i when a_ij > 0).
-    for grp in np.unique(g):
-        members = np.flatnonzero(g == grp)
-        seen = {int(i) for i in members if w0[i] > 0}
-        queue = deque(seen)
-        while queue:
-            j = queue.popleft()
-            for i in members:
-                if int(i) not in seen and A[i, j] > 0:
-                    seen.add(int(i))
-                    queue.append(int(i))
-        missing = [names[i] for i in members if int(i) not in seen]
-        if missing:
-            raise DesignError(
-                f"follower {missing[0]}: not reachable from the leader of its group "
-                f"(no directed path from the leader; Re λ(L_F) > 0 needs one)")
-    lam = np.linalg.eigvals(topology.laplacian())
-    lam_min = float(lam.real.min())
+    # each follower's summed weight per group of senders (M, G)
+    S = np.zeros((M, G))
+    np.add.at(S, (rows, g[cols]), vals)
+    S[np.arange(M), g] = 0.0
+    off = np.argwhere(np.abs(S) > 1e-9)
+    if off.size:
+        i, other = (int(v) for v in off[0])
+        raise DesignError(
+            f"follower {names[i]}: inter-group weights to group {other + 1} sum to "
+            f"{S[i, other]:g}, not 0 (SPEC §1: needed for the compact error system (9)-(10))")
+    # Reachability: a directed path leader -> ... -> i over intra-group edges (j -> i when
+    # a_ij > 0), searched from every pinned follower at once.
+    keep = intra & (vals > 0)
+    senders = [[] for _ in range(M)]
+    for i, j in zip(rows[keep].tolist(), cols[keep].tolist(), strict=True):
+        senders[j].append(i)
+    seen = w0 > 0
+    queue = deque(np.flatnonzero(seen).tolist())
+    while queue:
+        j = queue.popleft()
+        for i in senders[j]:
+            if not seen[i]:
+                seen[i] = True
+                queue.append(i)
+    if not seen.all():
+        i = int(np.flatnonzero(~seen)[0])
+        raise DesignError(
+            f"follower {names[i]}: not reachable from the leader of its group "
+            f"(no directed path from the leader; Re λ(L_F) > 0 needs one)")
+    lam_min = _min_real_eigenvalue(topology.laplacian(), rows, cols)
     if lam_min <= 1e-12:
         raise DesignError(f"L_F has an eigenvalue with Re λ = {lam_min:.3g} <= 0")
     return lam_min

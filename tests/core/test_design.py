@@ -115,3 +115,33 @@ def test_designs_gains_when_profile_has_none(mission_copy):
     A, B, C = f.model.A, f.model.B, f.model.C
     assert is_hurwitz(A + B @ f.K1) and is_hurwitz(A + f.L0 @ C)
     np.testing.assert_allclose(f.X @ d.A0, A @ f.X + B @ f.U, atol=1e-9)
+
+
+def test_eigenvalue_bound_by_components_equals_the_full_eigenvalues():
+    """150 followers in 6 directed rings with random extra edges and zero-sum inter-group
+    weights: min Re λ(L_F) from the strongly connected components' blocks is the one of the
+    whole matrix."""
+    from gfmav.core.graph import Topology, check_topology
+
+    rng = np.random.default_rng(3)
+    M, G = 150, 6
+    g = np.repeat(np.arange(G), M // G)
+    A = np.zeros((M, M))
+    for grp in range(G):
+        idx = np.flatnonzero(g == grp)
+        for k, i in enumerate(idx):
+            A[i, idx[k - 1]] = rng.uniform(0.5, 2.0)
+            j = rng.choice(idx)
+            if j != i:
+                A[i, j] += rng.uniform(0.0, 1.0)
+    for i in rng.choice(M, 20, replace=False):  # a +w, -w pair into another group
+        other = np.flatnonzero(g == (g[i] + 1) % G)
+        a, b = rng.choice(other, 2, replace=False)
+        w = rng.uniform(0.1, 0.5)
+        A[i, a] += w
+        A[i, b] -= w
+    w0 = np.where(np.arange(M) % 7 == 0, 1.0, 0.0)
+    top = Topology(A, w0, g)
+    lam = check_topology(top, [f"f{i}" for i in range(M)])
+    full = float(np.linalg.eigvals(top.laplacian()).real.min())
+    assert lam == pytest.approx(full, rel=1e-9, abs=1e-12) and lam > 0
