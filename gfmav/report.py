@@ -152,11 +152,32 @@ _LABELS = {
 }
 
 
+SUMMARY_GROUPS = 12
+"""A summary lists the groups one by one up to this many, then only the extremes."""
+
+
+def _groups_overall(groups: dict) -> list[tuple[str, str]]:
+    """The smallest and largest same-group distances over many groups, and where."""
+    lo = {g: gm["min_distance"] for g, gm in groups.items() if gm["min_distance"] is not None}
+    hi = {g: gm["max_distance"] for g, gm in groups.items() if gm["max_distance"] is not None}
+    rows = [(f"{len(groups)} groups: same-group pair distance",
+             f"min {_fmt(min(lo.values()), ' m')} (group {min(lo, key=lo.get)}), "
+             f"max {_fmt(max(hi.values()), ' m')} (group {max(hi, key=hi.get)})"
+             if lo and hi else "none measured")]
+    if len(lo) < len(groups):
+        rows.append(("groups without a measured pair", str(len(groups) - len(lo))))
+    return rows
+
+
 def format_summary(m: dict) -> str:
     """A readable multi-line summary of :func:`gfmav.metrics.metrics` (for the CLI)."""
     rows: list[tuple[str, str]] = []
     for key, v in m.items():
-        if key == "groups" and isinstance(v, dict):
+        if key == "groups" and isinstance(v, dict) and len(v) > SUMMARY_GROUPS \
+                and all(isinstance(gm, dict) and set(gm) >= {"min_distance", "max_distance"}
+                        for gm in v.values()):
+            rows += _groups_overall(v)
+        elif key == "groups" and isinstance(v, dict):
             for g, gm in v.items():
                 if isinstance(gm, dict) and set(gm) >= {"min_distance", "max_distance"}:
                     rows.append((f"group {g}: same-group pair distance",

@@ -164,3 +164,15 @@ def test_simulate_without_counterpart_writes_one_recording(tmp_path):
     assert main(["simulate", "--t-end", "1", "--no-counterpart", "--no-figures", "--json",
                  "--out", str(out)]) == 0
     assert not list(out.glob("counterpart*"))
+
+
+def test_summary_of_many_groups_gives_the_extremes_and_where():
+    from gfmav.report import format_summary
+
+    groups = {f"g{k}": {"min_distance": 1.0 + k, "max_distance": 40.0 - k} for k in range(30)}
+    groups["g7"]["min_distance"] = 0.7
+    text = format_summary({"groups": groups, "safety_violations": 0})
+    lines = text.splitlines()
+    assert len(lines) == 2
+    assert "30 groups" in lines[0] and "min 0.7 m (group g7)" in lines[0] \
+        and "max 40 m (group g0)" in lines[0]
