@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from gfmav.mavlink.codec import PositionTarget, copter_guided_target, rover_guided_target
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.modes import (
@@ -31,6 +33,8 @@ from gfmav.mavlink.modes import (
     ModeTable,
     px4_custom_mode,
 )
+from sim_stub.mission import ARDUPILOT_MISSION_RULES, PX4_MISSION_RULES, MissionRules
+from sim_stub.navigator import Plan, copter_rtl_legs, mission_legs, px4_rtl_legs
 
 if TYPE_CHECKING:
     from sim_stub.vehicle import StubVehicle
@@ -60,6 +64,9 @@ class Behaviour(Enum):
     """Climb to the takeoff altitude over the takeoff point, then switch to the hold mode."""
     LAND = "land"
     """Descend at the landing speed over the current point, then stay landed."""
+    AUTO = "auto"
+    """Fly the autopilot's own plan (:class:`sim_stub.navigator.Plan`): a mission or a
+    return to launch."""
 
 
 @dataclass(frozen=True)
@@ -121,11 +128,19 @@ STREAMABLE = (
     ml.MAVLINK_MSG_ID_HEARTBEAT, ml.MAVLINK_MSG_ID_SYS_STATUS, ml.MAVLINK_MSG_ID_ATTITUDE,
     ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, ml.MAVLINK_MSG_ID_HOME_POSITION,
-    ml.MAVLINK_MSG_ID_GPS_RAW_INT,
+    ml.MAVLINK_MSG_ID_GPS_RAW_INT, ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    ml.MAVLINK_MSG_ID_ALTITUDE, ml.MAVLINK_MSG_ID_VFR_HUD, ml.MAVLINK_MSG_ID_BATTERY_STATUS,
+    ml.MAVLINK_MSG_ID_SYSTEM_TIME, ml.MAVLINK_MSG_ID_MISSION_CURRENT,
 )
+PX4_ONLY_STREAMABLE = (ml.MAVLINK_MSG_ID_ODOMETRY,)
+"""ArduPilot Copter and Rover have no ODOMETRY stream (it is an input to them)."""
 
 _RESULT_ACCEPTED = ml.MAV_RESULT_ACCEPTED
 _RESULT_FAILED = ml.MAV_RESULT_FAILED
+_RESULT_DENIED = ml.MAV_RESULT_DENIED
+_RESULT_UNSUPPORTED = ml.MAV_RESULT_UNSUPPORTED
+_RESULT_TEMPORARILY_REJECTED = ml.MAV_RESULT_TEMPORARILY_REJECTED
+_INT32_MAX = 2**31 - 1
 
 
 @dataclass(frozen=True)
@@ -167,7 +182,9 @@ class Flavour:
         caps = (ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | ml.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | ml.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | ml.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | ml.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+                | ml.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | ml.MAV_PROTOCOL_CAPABILITY_MISSION_INT | ml.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | ml.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
         if self.param_bytewise:
             caps |= ml.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
         else:
@@ -177,7 +194,8 @@ class Flavour:
     def base_mode(self, v: StubVehicle) -> int:
         flags = (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
                  | MAV_MODE_FLAG_GUIDED_ENABLED)
-        if v.behaviour in (Behaviour.EXTERNAL, Behaviour.TAKEOFF, Behaviour.LAND):
+        if v.behaviour in (Behaviour.EXTERNAL, Behaviour.TAKEOFF, Behaviour.LAND,
+                           Behaviour.AUTO):
             flags |= MAV_MODE_FLAG_AUTO_ENABLED
         if v.armed:
             flags |= MAV_MODE_FLAG_SAFETY_ARMED
@@ -282,6 +300,55 @@ class Flavour:
         return False
 
 
+    # automatic flight ---------------------------------------------------------------------
+    mission_rules: MissionRules = PX4_MISSION_RULES
+    streamable = STREAMABLE + PX4_ONLY_STREAMABLE
+    """Message ids SET_MESSAGE_INTERVAL and REQUEST_MESSAGE may name."""
+    rtl_mode: str | None = None
+    """The return-to-launch mode (MAV_CMD_NAV_RETURN_TO_LAUNCH enters it)."""
+    mode_rejected_result = ml.MAV_RESULT_TEMPORARILY_REJECTED
+    """COMMAND_ACK of a mode-changing command whose mode cannot be entered now (PX4
+    ``printRejectMode`` paths; ArduPilot's ``set_mode`` failing is FAILED)."""
+
+    def plan(self, v: StubVehicle, name: str) -> Plan | None:
+        """The plan flown in the AUTO mode ``name``, entered now."""
+        return None
+
+    def mission_rtl(self, v: StubVehicle) -> None:
+        """A NAV_RETURN_TO_LAUNCH mission item was reached."""
+        v.set_mode(self.rtl_mode, user=False)
+
+    def change_speed(self, v: StubVehicle, params) -> tuple[int, str | None]:
+        """MAV_CMD_DO_CHANGE_SPEED."""
+        return _RESULT_UNSUPPORTED, None
+
+    def reposition(self, v: StubVehicle, params, frame: int | None) -> tuple[int, str | None]:
+        """MAV_CMD_DO_REPOSITION (``frame`` None: COMMAND_LONG, degrees in param5/6)."""
+        return _RESULT_UNSUPPORTED, None
+
+
+def _reposition_target(v: StubVehicle, params, frame: int | None):
+    """``(north_east, alt_above_home)`` of a DO_REPOSITION, the current ones where a field is
+    unset: NaN, or INT32_MAX in COMMAND_INT's x/y (MAVLink: "INT32_MAX: not set"), or
+    0/0 (ArduPilot's ``Location::sanitize``). ``z`` is AMSL unless the frame is relative."""
+    lat, lon, alt = params[4], params[5], params[6]
+    if frame is not None:
+        unset = lat >= _INT32_MAX or lon >= _INT32_MAX or (lat == 0 and lon == 0)
+        lat, lon = (math.nan, math.nan) if unset else (lat * 1e-7, lon * 1e-7)
+    if math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180:
+        n, e, _ = v.plane.to_ned(lat, lon)
+        ne = np.array([n, e], dtype=float)
+    else:
+        ne = v.position_ne_m
+    if not math.isfinite(alt):
+        alt_m = v.alt_target_m
+    elif frame in (ml.MAV_FRAME_GLOBAL_RELATIVE_ALT, ml.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+        alt_m = alt
+    else:
+        alt_m = alt - v.home.alt_m
+    return ne, max(0.0, float(alt_m))
+
+
 class Px4Flavour(Flavour):
     """PX4 v1.14-like (multirotor and rover).
 
@@ -307,6 +374,13 @@ class Px4Flavour(Flavour):
       ``ROMFS/px4fmu_common/init.d-posix/px4-rc.mavlink``). SET_MESSAGE_INTERVAL as
       ``src/modules/mavlink/mavlink_receiver.cpp``; PROTOCOL_VERSION on request; integer
       parameters are encoded bytewise.
+    - Multirotor AUTO modes (:mod:`sim_stub.navigator`): AUTO.RTL (mode or
+      NAV_RETURN_TO_LAUNCH) climbs to RTL_RETURN_ALT (cone RTL_CONE_ANG within
+      RTL_MIN_DIST), flies home at MPC_XY_CRUISE, descends to RTL_DESCEND_ALT, waits
+      RTL_LAND_DELAY, lands and disarms (COM_DISARM_LAND); it prevents arming, so the disarm
+      returns to the last armable mode. AUTO.MISSION flies the uploaded mission (refused
+      without one). DO_REPOSITION moves AUTO.LOITER's point; DO_CHANGE_SPEED sets the cruise
+      speed of AUTO.LOITER/AUTO.*.
     """
 
     name = "px4"
@@ -335,7 +409,23 @@ class Px4Flavour(Flavour):
                   doc="Auto-disarm after landing, s (< 0: never)"),
         ParamSpec("MIS_TAKEOFF_ALT", 2.5, _REAL32, 0.0, 80.0, doc="Takeoff altitude, m"),
         ParamSpec("MPC_LAND_SPEED", 0.7, _REAL32, 0.1, 5.0, doc="Landing speed, m/s"),
+        ParamSpec("RTL_RETURN_ALT", 60.0, _REAL32, 0.0, 150.0,
+                  doc="Return altitude above home, m"),
+        ParamSpec("RTL_DESCEND_ALT", 30.0, _REAL32, 2.0, 100.0,
+                  doc="Altitude above home RTL descends to before landing, m"),
+        ParamSpec("RTL_LAND_DELAY", 0.0, _REAL32, -1.0, 300.0,
+                  doc="Loiter at RTL_DESCEND_ALT before landing, s (< 0: no landing)"),
+        ParamSpec("RTL_CONE_ANG", 45, _INT32, 0, 90, allowed=(0, 25, 45, 65, 80, 90),
+                  doc="Half angle of the return cone, deg (0: no cone)"),
+        ParamSpec("RTL_MIN_DIST", 10.0, _REAL32, 0.5, 100.0,
+                  doc="Within this of home the cone lowers the return altitude, m"),
+        ParamSpec("MPC_XY_CRUISE", 5.0, _REAL32, 3.0, 20.0,
+                  doc="Cruise speed of the automatic modes, m/s"),
+        ParamSpec("NAV_ACC_RAD", 2.0, _REAL32, 0.05, 200.0,
+                  doc="Default acceptance radius, m (rc.mc_defaults: 2 m)"),
     )
+    alt_acceptance_m = 0.8
+    """NAV_MC_ALT_RAD: altitude acceptance of a multicopter, m."""
 
     def __init__(self, frame: str):
         super().__init__(frame)
@@ -345,8 +435,11 @@ class Px4Flavour(Flavour):
             "OFFBOARD": Behaviour.EXTERNAL,
         }
         if frame != "rover":
-            self.behaviours |= {"AUTO.TAKEOFF": Behaviour.TAKEOFF, "AUTO.LAND": Behaviour.LAND}
-        self.armable = frozenset({"POSCTL", "AUTO.LOITER", "AUTO.TAKEOFF", "OFFBOARD"})
+            self.behaviours |= {"AUTO.TAKEOFF": Behaviour.TAKEOFF, "AUTO.LAND": Behaviour.LAND,
+                                "AUTO.MISSION": Behaviour.AUTO, "AUTO.RTL": Behaviour.AUTO}
+            self.rtl_mode = "AUTO.RTL"
+        self.armable = frozenset({"POSCTL", "AUTO.LOITER", "AUTO.TAKEOFF", "OFFBOARD",
+                                  "AUTO.MISSION"} & set(self.behaviours))
         self.prevents_arming = frozenset(self.behaviours) - self.armable
         """AUTO.LAND (``mode_req_prevent_arming`` in
         ``src/modules/commander/ModeUtil/mode_requirements.cpp``)."""
@@ -358,6 +451,10 @@ class Px4Flavour(Flavour):
             ml.MAVLINK_MSG_ID_HOME_POSITION: 2.0,
             ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED: fast, ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: fast,
             ml.MAVLINK_MSG_ID_ATTITUDE: fast, ml.MAVLINK_MSG_ID_GPS_RAW_INT: self.gps_interval_s,
+            ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: fast, ml.MAVLINK_MSG_ID_ALTITUDE: fast,
+            ml.MAVLINK_MSG_ID_VFR_HUD: fast, ml.MAVLINK_MSG_ID_ODOMETRY: fast,
+            ml.MAVLINK_MSG_ID_BATTERY_STATUS: 2.0, ml.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+            ml.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
         }
 
     def set_message_interval(self, v, msg_id, interval_us):
@@ -366,7 +463,7 @@ class Px4Flavour(Flavour):
         stream, > 0 sets it, 0 restores the link's default rate (``rate = -2`` ->
         ``Mavlink::configure_streams_to_default(name)`` in ``mavlink_main.cpp``; a stream
         that is not in the default set is disabled)."""
-        if msg_id == ml.MAVLINK_MSG_ID_HEARTBEAT or msg_id not in STREAMABLE:
+        if msg_id == ml.MAVLINK_MSG_ID_HEARTBEAT or msg_id not in self.streamable:
             return _RESULT_FAILED
         if interval_us < -0.00001:
             v.set_stream(msg_id, 0.0)
@@ -397,6 +494,8 @@ class Px4Flavour(Flavour):
                 and not self.offboard_signal(v):
             why = (f"Offboard denied: no setpoint in the last COM_OF_LOSS_T "
                    f"({v.param('COM_OF_LOSS_T'):g} s)")
+        if why is None and name == "AUTO.MISSION" and not v.missions.items():
+            why = "Mission denied: no valid mission"  # commander's mode_req_mission
         return why
 
     def arm_refusal(self, v):
@@ -434,6 +533,65 @@ class Px4Flavour(Flavour):
             alt = amsl - v.home.alt_m
         v.set_mode("AUTO.TAKEOFF", takeoff_alt_m=alt)
         return None
+
+    def plan(self, v, name):
+        """AUTO.RTL: ``src/modules/navigator/rtl.cpp`` / ``rtl_direct.cpp`` to home (no
+        rally points or mission landing; landed: stays landed). AUTO.MISSION:
+        ``mission.cpp``/``mission_block.cpp`` from the current item; on the ground it first
+        climbs to max(MIS_TAKEOFF_ALT, the first item's altitude), as PX4 inserts a takeoff;
+        a finished mission starts again from item 0."""
+        v.cruise_m_s = v.param("MPC_XY_CRUISE")
+        if name == "AUTO.RTL":
+            if not v.in_air:
+                return Plan([], name=name)
+            return Plan(px4_rtl_legs(
+                v.position_ne_m, v.alt_m, v.home_ne, return_alt_m=v.param("RTL_RETURN_ALT"),
+                descend_alt_m=v.param("RTL_DESCEND_ALT"), cone_deg=v.param("RTL_CONE_ANG"),
+                min_dist_m=v.param("RTL_MIN_DIST"), acc_rad_m=v.param("NAV_ACC_RAD"),
+                land_delay_s=v.param("RTL_LAND_DELAY")), self.alt_acceptance_m, name)
+        items = v.missions.items()
+        start = v.mission_start_seq()
+        takeoff = None
+        if not v.in_air:
+            first_alt = next((it.z for it in items[start:] if it.is_global), 0.0)
+            takeoff = max(v.param("MIS_TAKEOFF_ALT"), first_alt)
+        return Plan(mission_legs(items, start, v.to_ne, v.home.alt_m,
+                                 default_acceptance_m=v.param("NAV_ACC_RAD"),
+                                 takeoff_alt_m=takeoff), self.alt_acceptance_m, name)
+
+    def change_speed(self, v, params):
+        """``src/modules/navigator/navigator_main.cpp``, VEHICLE_CMD_DO_CHANGE_SPEED: param2
+        > 0 sets the cruise speed of the navigator's current setpoint, otherwise the default
+        (MPC_XY_CRUISE) again; it has no effect outside the navigator's modes. (The stub keeps
+        it until the next mode change.)"""
+        if not math.isfinite(params[1]):
+            return _RESULT_DENIED, "Change speed denied: param2 not a number"
+        if v.behaviour in (Behaviour.HOLD, Behaviour.AUTO) and v.mode != "POSCTL":
+            v.cruise_m_s = params[1] if params[1] > 0 else v.param("MPC_XY_CRUISE")
+        return _RESULT_ACCEPTED, None
+
+    def reposition(self, v, params, frame):
+        """Commander (``src/modules/commander/Commander.cpp``, VEHICLE_CMD_DO_REPOSITION):
+        param2 must be exactly MAV_DO_REPOSITION_FLAGS_CHANGE_MODE (else UNSUPPORTED); the
+        mode becomes AUTO.LOITER (TEMPORARILY_REJECTED when it cannot). The navigator then
+        flies to the point (unset fields: the current ones) at param1 m/s when > 0, else
+        MPC_XY_CRUISE, and yaws to param4 when finite. The stub moves the loiter point only
+        in the air."""
+        flags = int(params[1]) if math.isfinite(params[1]) else 0
+        if flags != ml.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
+            return _RESULT_UNSUPPORTED, "Reposition unsupported: param2 must be 1 (change mode)"
+        if "AUTO.LOITER" not in self.behaviours or self.mode_refusal(v, "AUTO.LOITER"):
+            return _RESULT_TEMPORARILY_REJECTED, "Reposition rejected: cannot enter AUTO.LOITER"
+        ne, alt_m = _reposition_target(v, params, frame)
+        if v.mode != "AUTO.LOITER":
+            v.set_mode("AUTO.LOITER")
+        if v.in_air:
+            v.hold_ne = ne
+            v.alt_target_m = alt_m
+            v.cruise_m_s = params[0] if params[0] > 0 else v.param("MPC_XY_CRUISE")
+        if math.isfinite(params[3]):
+            v.yaw_rad = params[3]
+        return _RESULT_ACCEPTED, None
 
     def land_speed_m_s(self, v):
         return v.param("MPC_LAND_SPEED")
@@ -487,6 +645,9 @@ class _ArduPilotFlavour(Flavour):
 
     autopilot_type = ml.MAV_AUTOPILOT_ARDUPILOTMEGA
     param_bytewise = False
+    mission_rules = ARDUPILOT_MISSION_RULES
+    streamable = STREAMABLE
+    mode_rejected_result = _RESULT_FAILED
     ports = ARDUPILOT_PORTS
     flight_sw_version = (4 << 24) | (5 << 16) | (0 << 8) | ml.FIRMWARE_VERSION_TYPE_OFFICIAL
     deny_prefix = "PreArm: "
@@ -500,14 +661,21 @@ class _ArduPilotFlavour(Flavour):
     stream_groups = {
         ml.MAV_DATA_STREAM_EXTENDED_STATUS: (ml.MAVLINK_MSG_ID_SYS_STATUS,
                                              ml.MAVLINK_MSG_ID_GPS_RAW_INT,
-                                             ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+                                             ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                                             ml.MAVLINK_MSG_ID_MISSION_CURRENT),
         ml.MAV_DATA_STREAM_POSITION: (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                                       ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
         ml.MAV_DATA_STREAM_EXTRA1: (ml.MAVLINK_MSG_ID_ATTITUDE,),
+        ml.MAV_DATA_STREAM_EXTRA2: (ml.MAVLINK_MSG_ID_VFR_HUD,),
+        ml.MAV_DATA_STREAM_EXTRA3: (ml.MAVLINK_MSG_ID_SYSTEM_TIME,
+                                    ml.MAVLINK_MSG_ID_BATTERY_STATUS),
     }
     """The stub's messages by stream group (``STREAM_EXTENDED_STATUS_msgs`` lists MSG_SYS_STATUS
     and MSG_GPS_RAW, ``STREAM_POSITION_msgs`` MSG_LOCATION and MSG_LOCAL_POSITION,
-    ``STREAM_EXTRA1_msgs`` MSG_ATTITUDE in ``ArduCopter/GCS_Mavlink.cpp``; ArduPilot streams
+    ``STREAM_EXTRA1_msgs`` MSG_ATTITUDE, ``STREAM_EXTRA2_msgs`` MSG_VFR_HUD, ``STREAM_EXTRA3_msgs``
+    MSG_SYSTEM_TIME and MSG_BATTERY_STATUS, EXTENDED_STATUS also MSG_CURRENT_WAYPOINT
+    (MISSION_CURRENT) in ``ArduCopter/GCS_Mavlink.cpp``; ATTITUDE_QUATERNION and ALTITUDE are
+    in no group, so they come only by SET_MESSAGE_INTERVAL; ArduPilot streams
     EXTENDED_SYS_STATE in no group, the stub keeps it with SYS_STATUS)."""
 
     def sys_status_flags(self, v):
@@ -533,7 +701,7 @@ class _ArduPilotFlavour(Flavour):
         message's stream group, FAILED when it is in none); -1 is "stop sending"; other values
         below 1000 us are 1 ms ("don't squash sub-ms times to zero"), above 60 s are 60 s;
         otherwise whole milliseconds. An id without an ``ap_message`` is FAILED."""
-        if msg_id not in STREAMABLE:
+        if msg_id not in self.streamable:
             return _RESULT_FAILED
         us = int(max(-2.0**31, min(2.0**31 - 1, interval_us)))   # the C cast truncates
         if us == 0:
@@ -608,7 +776,12 @@ class ArduCopterFlavour(_ArduPilotFlavour):
     - NAV_LAND enters LAND (LAND_SPEED, cm/s); after touchdown it disarms at once.
     - SET_POSITION_TARGET_LOCAL_NED is read as ArduCopter reads it
       (:func:`gfmav.mavlink.codec.copter_guided_target`): a combination it does not support
-      makes it hold where it is.
+      makes it hold where it is; SET_POSITION_TARGET_GLOBAL_INT as the same local target.
+    - RTL (mode or NAV_RETURN_TO_LAUNCH; not armable) climbs to RTL_ALT (cm; cone
+      RTL_CONE_SLOPE), returns at RTL_SPEED or WPNAV_SPEED, loiters RTL_LOIT_TIME, lands
+      (RTL_ALT_FINAL 0) and disarms. AUTO flies the mission from item 1 (item 0 is home;
+      refused without items), waypoints reached within WPNAV_RADIUS. DO_REPOSITION
+      (COMMAND_INT) is a GUIDED position target; DO_CHANGE_SPEED applies in GUIDED/AUTO/RTL.
     """
 
     name = "ardupilot"
@@ -617,16 +790,104 @@ class ArduCopterFlavour(_ArduPilotFlavour):
         ParamSpec("GUID_TIMEOUT", 3.0, _REAL32, 0.1, 5.0, doc="Guided mode timeout, s"),
         ParamSpec("DISARM_DELAY", 10, _INT8, 0, 127, doc="Auto-disarm delay, s (0: never)"),
         ParamSpec("LAND_SPEED", 50, _INT16, 30, 200, doc="Landing speed, cm/s"),
+        ParamSpec("RTL_ALT", 1500, _INT32, 30, 300000, doc="RTL return altitude, cm"),
+        ParamSpec("RTL_ALT_FINAL", 0, _INT16, 0, 1000,
+                  doc="RTL final altitude, cm (0: land)"),
+        ParamSpec("RTL_LOIT_TIME", 5000, _INT32, 0, 60000,
+                  doc="RTL loiter time over home before descending, ms"),
+        ParamSpec("RTL_CONE_SLOPE", 3.0, _REAL32, 0.0, 10.0,
+                  doc="RTL cone slope (< 0.5: no cone)"),
+        ParamSpec("RTL_SPEED", 0, _INT16, 0, 2000, doc="RTL speed, cm/s (0: WPNAV_SPEED)"),
+        ParamSpec("WPNAV_SPEED", 1000.0, _REAL32, 20.0, 2000.0,
+                  doc="Horizontal speed of AUTO, GUIDED position targets and RTL, cm/s"),
+        ParamSpec("WPNAV_RADIUS", 200.0, _REAL32, 5.0, 1000.0,
+                  doc="Waypoint radius, cm"),
     )
+    rtl_mode = "RTL"
+    alt_acceptance_m = 0.8
+    """Stub value (ArduCopter's wp_nav reaches a 3D point within WPNAV_RADIUS)."""
 
     def __init__(self, frame: str):
         super().__init__(frame)
         self.modes = ARDUCOPTER
         self.behaviours = {
             "STABILIZE": Behaviour.LAND, "LOITER": Behaviour.LAND, "BRAKE": Behaviour.HOLD,
-            "GUIDED": Behaviour.EXTERNAL, "LAND": Behaviour.LAND,
+            "GUIDED": Behaviour.EXTERNAL, "LAND": Behaviour.LAND, "AUTO": Behaviour.AUTO,
+            "RTL": Behaviour.AUTO,
         }
         self.armable = frozenset({"STABILIZE", "LOITER", "GUIDED"})
+
+    def _rtl_plan(self, v, name):
+        speed = v.param("RTL_SPEED") or v.param("WPNAV_SPEED")
+        v.cruise_m_s = speed / 100.0
+        if not v.in_air:
+            return Plan([], name=name)
+        return Plan(copter_rtl_legs(
+            v.position_ne_m, v.alt_m, v.home_ne, rtl_alt_m=v.param("RTL_ALT") / 100.0,
+            cone_slope=v.param("RTL_CONE_SLOPE"), loiter_s=v.param("RTL_LOIT_TIME") / 1000.0,
+            alt_final_m=v.param("RTL_ALT_FINAL") / 100.0,
+            radius_m=v.param("WPNAV_RADIUS") / 100.0), self.alt_acceptance_m, name)
+
+    def plan(self, v, name):
+        """RTL: ``ArduCopter/mode_rtl.cpp`` (RTL_SPEED, else WPNAV_SPEED). AUTO:
+        ``ArduCopter/mode_auto.cpp`` from the current item (item 0 is home and not flown),
+        every waypoint reached within WPNAV_RADIUS, at WPNAV_SPEED."""
+        if name == "RTL":
+            return self._rtl_plan(v, name)
+        v.cruise_m_s = v.param("WPNAV_SPEED") / 100.0
+        return Plan(mission_legs(v.missions.items(), max(1, v.mission_start_seq()), v.to_ne,
+                                 v.home.alt_m, default_acceptance_m=v.param("WPNAV_RADIUS") / 100,
+                                 takeoff_alt_m=None, use_item_acceptance=False),
+                    self.alt_acceptance_m, name)
+
+    def mission_rtl(self, v):
+        """``ModeAuto::do_RTL``: the return is flown inside AUTO (sub mode RTL)."""
+        v.plan = self._rtl_plan(v, "AUTO")
+
+    def mode_refusal(self, v, name):
+        why = super().mode_refusal(v, name)
+        if why is None and name == "AUTO" and v.missions.count(0) <= 1:
+            why = "AUTO denied: no mission"  # ModeAuto::init: mission.num_commands() > 1
+        return why
+
+    def change_speed(self, v, params):
+        """``GCS_MAVLINK_Copter::handle_MAV_CMD_DO_CHANGE_SPEED``: ``param2`` must be
+        positive; an air or ground speed (param1 0/1) is ``flightmode->set_speed_xy``, which
+        only GUIDED, AUTO and RTL take (otherwise FAILED); climb/descent speeds (2/3) are
+        accepted and not simulated."""
+        if not (math.isfinite(params[1]) and params[1] > 0):
+            return _RESULT_FAILED, "Change speed failed: param2 must be > 0"
+        if int(params[0]) in (2, 3):
+            return _RESULT_ACCEPTED, None
+        if v.behaviour not in (Behaviour.EXTERNAL, Behaviour.AUTO):
+            return _RESULT_FAILED, f"Change speed failed: not in {v.mode}"
+        v.cruise_m_s = params[1]
+        return _RESULT_ACCEPTED, None
+
+    def reposition(self, v, params, frame):
+        """``GCS_MAVLINK_Copter::handle_command_int_do_reposition``
+        (``ArduCopter/GCS_MAVLink_Copter.cpp``): outside GUIDED without the change-mode flag
+        DENIED; a bad latitude/longitude DENIED; else GUIDED (FAILED if it cannot be
+        entered) with the point as its position target, flown at WPNAV_SPEED. (MAVSDK's
+        ``goto_location`` on ArduPilot sets GUIDED first, then sends this COMMAND_INT in
+        MAV_FRAME_GLOBAL_INT with the change-mode flag: ``action_impl.cpp``.)"""
+        flags = int(params[1]) if math.isfinite(params[1]) else 0
+        change = flags & ml.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        if v.behaviour is not Behaviour.EXTERNAL and not change:
+            return _RESULT_DENIED, "Reposition denied: not in GUIDED"
+        lat = params[4] * 1e-7 if frame is not None else params[4]
+        lon = params[5] * 1e-7 if frame is not None else params[5]
+        if math.isfinite(lat) and not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            return _RESULT_DENIED, "Reposition denied: bad latitude/longitude"
+        if v.behaviour is not Behaviour.EXTERNAL:
+            why = self.mode_refusal(v, "GUIDED")
+            if why is not None:
+                return _RESULT_FAILED, why
+            v.set_mode("GUIDED")
+        ne, alt_m = _reposition_target(v, params, frame)
+        v.guided_position(ne, alt_m)
+        v.cruise_m_s = v.param("WPNAV_SPEED") / 100.0
+        return _RESULT_ACCEPTED, None
 
     def position_target(self, pt):
         submode, target = copter_guided_target(pt)
@@ -648,12 +909,13 @@ class ArduCopterFlavour(_ArduPilotFlavour):
         return None
 
     def land_speed_m_s(self, v):
-        if v.mode != "LAND":
+        if v.mode not in ("LAND", "RTL", "AUTO"):
             return PILOT_SPEED_UP_M_S  # throttle at minimum, no pilot
         return v.param("LAND_SPEED") / 100.0
 
     def auto_disarm_delay_s(self, v):
-        if v.has_flown and v.behaviour is Behaviour.LAND:
+        # LAND, and the landings of RTL and AUTO, disarm on touchdown
+        if v.has_flown and v.behaviour in (Behaviour.LAND, Behaviour.AUTO):
             return 0.0
         delay = v.param("DISARM_DELAY")
         return None if delay <= 0 else delay

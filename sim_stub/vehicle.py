@@ -32,6 +32,13 @@ The altitude is not part of the model: it follows its target with a first-order 
 whenever armed. Setpoint fields beyond the profile's limits are clamped, counted and
 reported by STATUSTEXT (at most one every 2 s per kind); NaN/inf setpoints are refused.
 
+The autopilot's own flights (PX4 AUTO.MISSION/AUTO.RTL, ArduCopter AUTO/RTL) fly a
+:class:`sim_stub.navigator.Plan` the flavour builds on entering the mode: the tracker flies
+the current leg's point at the cruise speed (``cruise_m_s``: MPC_XY_CRUISE, WPNAV_SPEED,
+DO_CHANGE_SPEED, which also limits DO_REPOSITION targets), the altitude follows the leg's,
+a landing leg descends at the landing speed. Missions, fences and rally points are stored
+and transferred by :class:`sim_stub.mission.MissionServer`.
+
 Frames: LOCAL_POSITION_NED is relative to the vehicle's home (where it was switched on:
 ``C x0``); GLOBAL_POSITION_INT is the mission-frame position converted around the
 mission origin with :class:`gfmav.mavlink.geo.LocalTangentPlane`.
@@ -40,6 +47,7 @@ mission origin with :class:`gfmav.mavlink.geo.LocalTangentPlane`.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -58,8 +66,11 @@ from gfmav.mavlink.codec import (
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
 from gfmav.vehicle import GRAVITY_M_S2, VehicleProfile
+from sim_stub import telemetry
 from sim_stub.flavours import FORCE_MAGIC, Behaviour, Flavour, flavour_for
 from sim_stub.mavlink_extras import MAVLINK_MSG_ID_PROTOCOL_VERSION, ProtocolVersionMessage, ftp_reply
+from sim_stub.mission import MISSION, MissionItem, MissionServer
+from sim_stub.navigator import Plan
 
 __all__ = ["StubVehicle", "Counters", "Setpoint", "DEFAULT_ORIGIN", "AIR_M"]
 
@@ -76,6 +87,8 @@ _ACK = ml.MAV_RESULT_ACCEPTED
 _DENIED = ml.MAV_RESULT_DENIED
 _UNSUPPORTED = ml.MAV_RESULT_UNSUPPORTED
 _FAILED = ml.MAV_RESULT_FAILED
+_STREAMED_ONLY = (ml.MAVLINK_MSG_ID_ODOMETRY,)
+"""Messages REQUEST_MESSAGE may ask for only where the flavour streams them."""
 
 
 @dataclass
@@ -88,6 +101,9 @@ class Counters:
     rx_truncated: int = 0
     """Datagrams ending in an unfinished frame."""
     rx_unknown_id: int = 0
+    rx_signing_rejected: int = 0
+    """Frames dropped by MAVLink 2 signing: unsigned, badly signed, replayed (the endpoint's
+    ``signing.counts`` has them by reason; :mod:`sim_stub.signing`)."""
     rx_other_target: int = 0
     """Messages addressed to another system or component."""
     rx_ignored: int = 0
@@ -115,6 +131,8 @@ class Counters:
     """Stamped setpoints older than one already taken (lockstep; not applied)."""
     lockstep_releases: int = 0
     """Times lockstep stopped waiting for this vehicle's controller (it fell silent)."""
+    lockstep_repeats: int = 0
+    """Latest position samples sent again while lockstep waited for this controller."""
     nonfinite_state: int = 0
     """Physics steps discarded because the state would have become NaN/inf."""
     internal_errors: int = 0
@@ -245,6 +263,23 @@ class StubVehicle:
         self._last_text_t: dict[str, float] = {}
         self.outbox: list = []
         self._after_ack: list = []
+        self._cmd_frame: int | None = None
+        """The frame of the COMMAND_INT being handled (``None``: a COMMAND_LONG)."""
+
+        self.missions = MissionServer(self.flavour.mission_rules, self._home_item)
+        self.plan: Plan | None = None
+        """What the vehicle flies in an AUTO mode (mission, return to launch)."""
+        self.cruise_m_s: float | None = None
+        """Speed limit of the position tracker in the autopilot's own modes (MPC_XY_CRUISE,
+        WPNAV_SPEED, DO_CHANGE_SPEED); ``None``: the profile's limit."""
+        self.mission_seq = 0
+        """The current mission item (MISSION_CURRENT.seq)."""
+        self.mission_reached: list[tuple[float, int]] = []
+        """``(t, seq)`` of every MISSION_ITEM_REACHED sent."""
+        self.mission_complete = False
+        self._mission_version = 0
+        self.unix_boot_s = time.time()
+        """UNIX time at simulated time 0 (SYSTEM_TIME); the server may set it."""
 
     # model -------------------------------------------------------------------------------
     def _prepare_model(self, profile: VehicleProfile) -> None:
@@ -395,10 +430,13 @@ class StubVehicle:
         old = self.alt_m
         if not self.armed:
             self.alt_m = self.alt_target_m = 0.0
-        elif self.behaviour is Behaviour.LAND:
+        elif self.behaviour is Behaviour.LAND or self._plan_lands():
             self.alt_target_m = 0.0
             self.alt_m = max(0.0, old - self.flavour.land_speed_m_s(self) * h)
         else:
+            if self.behaviour is Behaviour.AUTO and self.plan is not None \
+                    and (leg := self.plan.leg) is not None and leg.alt_m is not None:
+                self.alt_target_m = leg.alt_m
             if self.behaviour is Behaviour.TAKEOFF:
                 self.alt_target_m = self.takeoff_alt_m
             elif self.behaviour is Behaviour.EXTERNAL and self.target is not None:
@@ -422,6 +460,10 @@ class StubVehicle:
         if self.behaviour is Behaviour.TAKEOFF and self.armed \
                 and self.alt_m >= 0.95 * self.takeoff_alt_m:
             self.set_mode(self.flavour.modes.hold)
+        if self.behaviour is Behaviour.AUTO and self.plan is not None and self.armed:
+            self._fly_plan()
+        if self.missions.upload is not None:
+            self._send_mission(self.missions.tick(self.t))
         if self.armed and not self.in_air and self.ground_since is not None \
                 and self.alt_target_m <= AIR_M and self.behaviour is not Behaviour.TAKEOFF:
             delay = self.flavour.auto_disarm_delay_s(self)
@@ -436,6 +478,9 @@ class StubVehicle:
 
     def _control(self) -> np.ndarray:
         sp = self.target if self.behaviour is Behaviour.EXTERNAL else None
+        if self.behaviour is Behaviour.AUTO and self.plan is not None:
+            sp = Setpoint(t=self.t, pos_ne=self.plan.target_ne(self.position_ne_m),
+                          vel_ne=np.zeros(2))
         if sp is None:
             sp = self._hold_setpoint()
         if sp.u is not None:
@@ -444,6 +489,8 @@ class StubVehicle:
 
     def _track(self, sp: Setpoint) -> np.ndarray:
         lim = self.profile.limits
+        # position targets of the autopilot's own modes fly at its cruise speed
+        speed = lim.speed_m_s if self.cruise_m_s is None else min(lim.speed_m_s, self.cruise_m_s)
         y = self._C @ self.x
         v_ff = sp.vel_ne if sp.vel_ne is not None else np.zeros(2)
         a_ff = sp.acc_ne if sp.acc_ne is not None else np.zeros(2)
@@ -454,10 +501,11 @@ class StubVehicle:
                 v_ref = v_ff
             else:
                 v_ref = self._CA @ self.x + self._CB @ self.u + a_ff * self.dt
-            return self._inv @ (_clip_norm(v_ref, lim.speed_m_s) - self._CA @ self.x)
+            limit = speed if sp.pos_ne is not None else lim.speed_m_s
+            return self._inv @ (_clip_norm(v_ref, limit) - self._CA @ self.x)
         v = self._CA @ self.x
         if sp.pos_ne is not None:
-            v_ref = _clip_norm(v_ff + self._kp * (sp.pos_ne - y), lim.speed_m_s)
+            v_ref = _clip_norm(v_ff + self._kp * (sp.pos_ne - y), speed)
             a = a_ff + self._kv * (v_ref - v)
         elif sp.vel_ne is not None:
             a = a_ff + self._kv * (_clip_norm(v_ff, lim.speed_m_s) - v)
@@ -489,6 +537,13 @@ class StubVehicle:
         if self.behaviour is Behaviour.TAKEOFF:
             self.takeoff_alt_m = (takeoff_alt_m if takeoff_alt_m is not None
                                   else self.params.get("MIS_TAKEOFF_ALT", 2.5))
+        self.cruise_m_s = None
+        self.plan = None
+        if self.behaviour is Behaviour.AUTO:
+            self.plan = self.flavour.plan(self, name)
+            if name != self.flavour.rtl_mode:
+                self.mission_complete = False
+                self.outbox.append(self._msg_mission_current())
 
     def failsafe(self, mode: str, text: str) -> None:
         self.counters.failsafes += 1
@@ -506,6 +561,59 @@ class StubVehicle:
     def guided_takeoff(self, alt_m: float) -> None:
         self.target = Setpoint(t=self.t, pos_ne=self.position_ne_m, vel_ne=np.zeros(2),
                                alt_m=float(alt_m))
+
+    def guided_position(self, pos_ne: np.ndarray, alt_m: float) -> None:
+        """A position target of the external mode (ArduPilot GUIDED), as a setpoint."""
+        self.target = Setpoint(t=self.t, pos_ne=np.asarray(pos_ne, dtype=float),
+                               vel_ne=np.zeros(2), alt_m=float(alt_m))
+        self.last_setpoint_t = self.t
+
+    def to_ne(self, lat_deg: float, lon_deg: float) -> np.ndarray:
+        """Mission-frame north/east of a geodetic point."""
+        n, e, _ = self.plane.to_ned(lat_deg, lon_deg)
+        return np.array([n, e], dtype=float)
+
+    def mission_start_seq(self) -> int:
+        """Where an AUTO mission starts: the current item, or 0 after a finished mission."""
+        n = self.missions.count(MISSION)
+        return 0 if self.mission_complete or self.mission_seq >= n else self.mission_seq
+
+    def _home_item(self) -> MissionItem:
+        # AP_Mission's item 0: home, absolute altitude
+        return MissionItem(0, ml.MAV_FRAME_GLOBAL_INT, ml.MAV_CMD_NAV_WAYPOINT,
+                           x=int(round(self.home.lat_deg * 1e7)),
+                           y=int(round(self.home.lon_deg * 1e7)), z=float(self.home.alt_m))
+
+    def _plan_lands(self) -> bool:
+        return (self.behaviour is Behaviour.AUTO and self.plan is not None
+                and (leg := self.plan.leg) is not None and leg.land)
+
+    def _fly_plan(self) -> None:
+        """One step of the plan: report items reached and the current item, hand over to
+        the flavour at an RTL item, hold where the plan ends."""
+        plan = self.plan
+        for event, value in plan.step(self.t, self.position_ne_m, self.alt_m, not self.in_air):
+            if event == "speed":
+                self.cruise_m_s = value
+            elif event == "current" and plan.name != self.flavour.rtl_mode:
+                self.mission_seq = value
+                self.outbox.append(self._msg_mission_current())
+            elif event == "reached" and plan.name != self.flavour.rtl_mode:
+                self.mission_reached.append((self.t, value))
+                self.outbox.append(ml.MAVLink_mission_item_reached_message(value))
+            elif event == "rtl":
+                self.flavour.mission_rtl(self)
+                return
+            elif event == "done" and plan.name != self.flavour.rtl_mode:
+                self.mission_complete = True
+                self.outbox.append(self._msg_mission_current())
+        if plan.done:
+            self.hold_ne = plan.target_ne(self.position_ne_m)
+
+    def _send_mission(self, replies: list) -> None:
+        self.outbox.extend(replies)
+        for text in self.missions.texts:
+            self.statustext(text, ml.MAV_SEVERITY_CRITICAL, key="mission")
 
     def arm(self) -> None:
         self.armed = True
@@ -568,11 +676,13 @@ class StubVehicle:
     def _on_command_long(self, msg) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
                   msg.param7)
+        self._cmd_frame = None
         self._command(msg.command, params, msg)
 
     def _on_command_int(self, msg) -> None:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y),
                   msg.z)
+        self._cmd_frame = msg.frame
         self._command(msg.command, params, msg)
 
     def _command(self, command: int, params: tuple, msg) -> None:
@@ -665,6 +775,29 @@ class StubVehicle:
                       climb_m_s=climb, yaw_rad=pt.yaw_rad,
                       times_out=pt.pos_ne is None and (vel is not None or acc is not None))
         self._take_setpoint(sp, clamped, msg.time_boot_ms)
+
+    def _on_position_target_global(self, msg) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT, read as the LOCAL_NED target at the same point
+        (ArduCopter ``handle_message_set_position_target_global_int``, PX4
+        ``MavlinkReceiver::handle_message_set_position_target_global_int``): lat/lon in
+        degrees x 1e7; ``alt`` AMSL (GLOBAL_INT) or above home (RELATIVE_ALT_INT, and
+        TERRAIN_ALT_INT over the stub's flat ground); velocities NED as in LOCAL_NED."""
+        frames = {ml.MAV_FRAME_GLOBAL_INT: self.home.alt_m,
+                  ml.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: 0.0,
+                  ml.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: 0.0}
+        if msg.coordinate_frame not in frames:
+            return self._reject_setpoint(f"Setpoint refused: frame {msg.coordinate_frame} "
+                                         f"(use GLOBAL_INT or GLOBAL_RELATIVE_ALT_INT)", "frame")
+        lat, lon = msg.lat_int * 1e-7, msg.lon_int * 1e-7
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            return self._reject_setpoint("Setpoint refused: latitude/longitude out of range",
+                                         "nan")
+        north, east = self.to_ne(lat, lon) - self.home_ne
+        local = ml.MAVLink_set_position_target_local_ned_message(
+            msg.time_boot_ms, msg.target_system, msg.target_component, ml.MAV_FRAME_LOCAL_NED,
+            msg.type_mask, float(north), float(east), -(msg.alt - frames[msg.coordinate_frame]),
+            msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz, msg.yaw, msg.yaw_rate)
+        self._on_position_target(local)
 
     def _on_attitude_target(self, msg) -> None:
         if msg.type_mask & AttitudeTargetMask.ATTITUDE_IGNORE:
@@ -771,9 +904,51 @@ class StubVehicle:
                                                 float(msg.req_message_rate), bool(msg.start_stop)):
             self.counters.rx_ignored += 1
 
+    # mission protocol (sim_stub.mission) ------------------------------------------------
     def _on_mission_request_list(self, msg) -> None:
-        self.outbox.append(ml.MAVLink_mission_count_message(
-            msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
+        self._send_mission(self.missions.on_request_list(msg, self.t))
+
+    def _on_mission_count(self, msg) -> None:
+        self._send_mission(self.missions.on_count(msg, self.t))
+        self._mission_changed()
+
+    def _on_mission_item_int(self, msg) -> None:
+        self._send_mission(self.missions.on_item(msg, self.t))
+        self._mission_changed()
+
+    def _on_mission_request_int(self, msg) -> None:
+        self._send_mission(self.missions.on_request_int(msg, self.t))
+
+    def _on_mission_clear_all(self, msg) -> None:
+        self._send_mission(self.missions.on_clear_all(msg, self.t))
+        self._mission_changed()
+
+    def _on_mission_ack(self, msg) -> None:
+        pass  # the end of a download; nothing is pending on the vehicle's side
+
+    def _on_mission_set_current(self, msg) -> None:
+        self._set_mission_current(msg.seq)
+
+    def _set_mission_current(self, seq: int) -> bool:
+        """PX4 ``handle_mission_set_current`` / ArduPilot ``handle_mission_set_current``:
+        a stored seq becomes current (in AUTO the vehicle flies on from it)."""
+        if not 0 <= seq < self.missions.count(MISSION):
+            self.statustext("WPM: WP CURR CMD: Not in list", ml.MAV_SEVERITY_CRITICAL,
+                            key="mission")
+            return False
+        self.mission_seq = int(seq)
+        self.mission_complete = False
+        if self.behaviour is Behaviour.AUTO and self.mode != self.flavour.rtl_mode:
+            self.plan = self.flavour.plan(self, self.mode)
+        self.outbox.append(self._msg_mission_current())
+        return True
+
+    def _mission_changed(self) -> None:
+        version = self.missions.version[MISSION]
+        if version != self._mission_version:
+            self._mission_version = version
+            self.mission_seq = 0
+            self.mission_complete = False
 
     def _on_heartbeat(self, msg) -> None:
         pass
@@ -789,6 +964,7 @@ class StubVehicle:
         ml.MAVLINK_MSG_ID_COMMAND_INT: _on_command_int,
         ml.MAVLINK_MSG_ID_SET_MODE: _on_set_mode,
         ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _on_position_target,
+        ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _on_position_target_global,
         ml.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: _on_attitude_target,
         ml.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: _on_param_request_list,
         ml.MAVLINK_MSG_ID_PARAM_REQUEST_READ: _on_param_request_read,
@@ -796,6 +972,12 @@ class StubVehicle:
         ml.MAVLINK_MSG_ID_TIMESYNC: _on_timesync,
         ml.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: _on_request_data_stream,
         ml.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _on_mission_request_list,
+        ml.MAVLINK_MSG_ID_MISSION_COUNT: _on_mission_count,
+        ml.MAVLINK_MSG_ID_MISSION_ITEM_INT: _on_mission_item_int,
+        ml.MAVLINK_MSG_ID_MISSION_REQUEST_INT: _on_mission_request_int,
+        ml.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: _on_mission_clear_all,
+        ml.MAVLINK_MSG_ID_MISSION_ACK: _on_mission_ack,
+        ml.MAVLINK_MSG_ID_MISSION_SET_CURRENT: _on_mission_set_current,
         ml.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: _on_file_transfer_protocol,
     }
 
@@ -857,7 +1039,7 @@ class StubVehicle:
         if mid == MAVLINK_MSG_ID_PROTOCOL_VERSION and self.flavour.answers_protocol_version:
             return self._cmd_request_protocol_version(p)
         build = self._BUILDERS.get(mid)
-        if build is None:
+        if build is None or (mid not in self.flavour.streamable and mid in _STREAMED_ONLY):
             return self.flavour.request_unknown_result, None
         self._after_ack.append(build(self))
         return _ACK, None
@@ -879,6 +1061,28 @@ class StubVehicle:
         self._after_ack.append(self._msg_home_position())
         return _ACK, None
 
+    def _cmd_return_to_launch(self, p):
+        """PX4 Commander (VEHICLE_CMD_NAV_RETURN_TO_LAUNCH: AUTO.RTL, TEMPORARILY_REJECTED
+        when it cannot); ArduCopter ``GCS_MAVLINK_Copter`` (``set_mode(RTL)``, FAILED)."""
+        mode = self.flavour.rtl_mode
+        if mode is None:
+            return _UNSUPPORTED, None
+        result, text = self._enter_mode(self.flavour.modes.custom_mode(mode))
+        if result == _ACK:
+            return _ACK, None
+        return self.flavour.mode_rejected_result, text
+
+    def _cmd_reposition(self, p):
+        return self.flavour.reposition(self, p, self._cmd_frame)
+
+    def _cmd_change_speed(self, p):
+        return self.flavour.change_speed(self, p)
+
+    def _cmd_set_mission_current(self, p):
+        if not math.isfinite(p[0]):
+            return _DENIED, None
+        return (_ACK, None) if self._set_mission_current(int(p[0])) else (_DENIED, None)
+
     _COMMANDS = {
         ml.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm_disarm,
         ml.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
@@ -890,6 +1094,10 @@ class StubVehicle:
         ml.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_autopilot_capabilities,
         ml.MAV_CMD_GET_HOME_POSITION: _cmd_get_home,
         ml.MAV_CMD_REQUEST_PROTOCOL_VERSION: _cmd_request_protocol_version,
+        ml.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_return_to_launch,
+        ml.MAV_CMD_DO_REPOSITION: _cmd_reposition,
+        ml.MAV_CMD_DO_CHANGE_SPEED: _cmd_change_speed,
+        ml.MAV_CMD_DO_SET_MISSION_CURRENT: _cmd_set_mission_current,
     }
 
     # telemetry ---------------------------------------------------------------------------
@@ -960,7 +1168,7 @@ class StubVehicle:
             if self.armed and self.behaviour is Behaviour.TAKEOFF:
                 return ml.MAV_LANDED_STATE_TAKEOFF
             return ml.MAV_LANDED_STATE_ON_GROUND
-        if self.behaviour is Behaviour.LAND:
+        if self.behaviour is Behaviour.LAND or self._plan_lands():
             return ml.MAV_LANDED_STATE_LANDING
         if self.behaviour is Behaviour.TAKEOFF:
             return ml.MAV_LANDED_STATE_TAKEOFF
@@ -1007,6 +1215,9 @@ class StubVehicle:
         return ml.MAVLink_attitude_message(self._time_boot_ms(), float(tilt_e), float(-tilt_n),
                                            _wrap_pi(self.yaw_rad), 0.0, 0.0, 0.0)
 
+    def _msg_mission_current(self):
+        return telemetry.mission_current(self)
+
     def _msg_home_position(self):
         return ml.MAVLink_home_position_message(
             int(round(self.home.lat_deg * 1e7)), int(round(self.home.lon_deg * 1e7)),
@@ -1029,6 +1240,13 @@ class StubVehicle:
         ml.MAVLINK_MSG_ID_HOME_POSITION: _msg_home_position,
         ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _msg_autopilot_version,
         ml.MAVLINK_MSG_ID_GPS_RAW_INT: _msg_gps_raw_int,
+        ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: telemetry.attitude_quaternion,
+        ml.MAVLINK_MSG_ID_ALTITUDE: telemetry.altitude,
+        ml.MAVLINK_MSG_ID_VFR_HUD: telemetry.vfr_hud,
+        ml.MAVLINK_MSG_ID_BATTERY_STATUS: telemetry.battery_status,
+        ml.MAVLINK_MSG_ID_SYSTEM_TIME: telemetry.system_time,
+        ml.MAVLINK_MSG_ID_ODOMETRY: telemetry.odometry,
+        ml.MAVLINK_MSG_ID_MISSION_CURRENT: telemetry.mission_current,
     }
 
 
