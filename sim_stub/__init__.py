@@ -17,7 +17,8 @@ Each prints the line ``stub 'NAME' sysid S (FLAVOUR): listening on udp H:L, stre
 H:R``. Options: ``--base-port``, ``--host`` (where the stream goes), ``--bind`` (default
 127.0.0.1; 0.0.0.0 to serve another machine), ``--sysid``, ``--speedup K``, ``--lockstep``
 (``--control-hz HZ``), ``--home LAT,LON,ALT``, ``--x0 ...``, ``--boot-delay S``, ``--rate-hz``,
-``--duration S``.
+``--duration S``, ``--mavlink-key FILE`` (signing, below), ``--gcs-port``/``--gcs-local-base``/
+``--no-gcs-link`` and ``--tcp-base-port``/``--no-tcp`` (the swarm's other ports, below).
 
 Ports
 -----
@@ -35,6 +36,26 @@ The PX4 row is PX4's multi-vehicle SITL (instance ``i`` streams to 14540+i from 
 fit on one network. Replies go to whoever sent a command (and to R); a client that sends to L
 first (``udpout:127.0.0.1:14580``) also gets the stream, as with PX4. ``--base-port``
 moves R (and L with it).
+
+``python -m sim_stub`` with the standard layout also serves the other ports of a SITL swarm
+(:mod:`sim_stub.ports`, from PX4's ``px4-rc.mavlink`` and ArduPilot's ``SITL_cmdline.cpp``):
+a PX4/stub instance from 10 on streams to 14549 (shared, as PX4 SITL); a PX4/stub vehicle
+has a GCS link on udp 18570+i streaming to 14550 (QGroundControl), off with
+``--no-gcs-link``; an ArduPilot vehicle serves MAVLink on tcp 5760+10*i (SITL's SERIAL0,
+``tcp:127.0.0.1:5760``), off with ``--no-tcp``. With ``--base-port`` (a private layout, as in
+tests) only the extra ports named by ``--gcs-port``/``--tcp-base-port`` are served; in Python
+(``add_vehicle``) they are off unless asked for, and ``gfmav stub`` serves them with
+``--gcs-port``/``--tcp-base-port`` (each PX4 vehicle keeps its own stream port there, since
+every agent binds one).
+
+Signing
+-------
+``--mavlink-key FILE`` (32 bytes as 64 hex digits, mode 0600; ``python -m
+gfmav.mavlink.signing new FILE`` writes one), or a SETUP_SIGNING sent to the vehicle, turns on
+MAVLink 2 signing as ArduPilot does it (:mod:`sim_stub.signing`): everything the stub sends
+is signed, and unsigned, wrongly signed or replayed frames are dropped before the vehicle sees
+them (``Counters.rx_signing_rejected``), except RADIO_STATUS and RADIO. ``gfmav agent
+--mavlink-key FILE`` and ``gfmav run --mavlink-key FILE`` sign on the controller's side.
 
 Clients
 -------
@@ -138,7 +159,8 @@ rate (``gfmav stub MISSION --lockstep`` takes the mission's).
 
 Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies),
 :mod:`sim_stub.mavlink_extras` (PROTOCOL_VERSION, MAVLink FTP replies), :mod:`sim_stub.server`
-(asyncio UDP), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`, :mod:`sim_stub.cli`.
+(asyncio UDP and TCP), :mod:`sim_stub.ports` (SITL swarm port rules), :mod:`sim_stub.signing`
+(MAVLink 2 signing), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`, :mod:`sim_stub.cli`.
 """
 
 __all__ = ["StubVehicle", "StubServer", "StubThread", "ManualClock", "RealTimeClock"]

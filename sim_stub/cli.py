@@ -20,9 +20,19 @@ from dataclasses import replace
 
 from gfmav.errors import ConfigError, GfmavError
 from gfmav.mavlink.geo import GeoPoint
+from gfmav.mavlink.signing import load_key
 from gfmav.vehicle import VehicleProfile, load_vehicle
+from sim_stub.faults import LossyLink
 from sim_stub.flavours import flavour_for
+from sim_stub.ports import (
+    ARDUPILOT_TCP_BASE,
+    MAVLINK_GCS_PORT,
+    PX4_GCS_LOCAL_BASE,
+    ardupilot_sitl_tcp_port,
+    px4_sitl_ports,
+)
 from sim_stub.server import EndpointInfo, StubServer
+from sim_stub.signing import VehicleSigning, rules_for
 from sim_stub.vehicle import DEFAULT_ORIGIN, StubVehicle
 
 __all__ = ["stub_main", "run_mission_stubs", "mission_server", "add_vehicle", "build_parser"]
@@ -33,16 +43,33 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
                 system_id: int | None = None, base_port: int | None = None,
                 host: str = "127.0.0.1", bind: str = "127.0.0.1",
                 boot_delay_s: float | None = None, telemetry_rate_hz: float = 10.0,
-                physics_rate_hz: float = 100.0, link=None) -> StubVehicle:
+                physics_rate_hz: float = 100.0, link=None,
+                mavlink_key: bytes | None = None, gcs_port: int | None = None,
+                gcs_local_base: int = PX4_GCS_LOCAL_BASE, tcp_base_port: int | None = None,
+                px4_shared_port: bool = False) -> StubVehicle:
     """Create a vehicle at the flavour's port layout for ``instance`` and register it.
 
-    ``link`` optionally wraps its endpoint (e.g. ``sim_stub.faults.LossyLink(...).wrap``).
+    ``link`` optionally wraps its endpoint (e.g. ``sim_stub.faults.LossyLink(...).wrap``);
+    ``mavlink_key`` (32 bytes) makes it sign and demand signed messages from the start.
+    The other ports of a SITL swarm (:mod:`sim_stub.ports`), off unless asked for: a PX4
+    vehicle's GCS link on udp ``gcs_local_base + i`` streaming to ``gcs_port`` (PX4: 18570+i
+    to 14550); an ArduPilot vehicle's SERIAL0 on tcp ``tcp_base_port + 10 i`` (5760+10 i);
+    ``px4_shared_port``: a PX4 instance from 10 on streams to base+9 (14549), as PX4 SITL.
     """
     if instance < 0:
         raise ConfigError(f"instance must be >= 0, got {instance}")
     flavour = flavour_for(profile.autopilot, profile.frame)
     layout = flavour.ports if base_port is None else replace(flavour.ports, base_port=base_port)
     remote, local = layout.remote_port(instance), layout.local_port(instance)
+    px4_like = flavour.name in ("px4", "stub")
+    if px4_shared_port and px4_like:
+        remote = px4_sitl_ports(instance, offboard_base=layout.base_port).offboard_remote
+    gcs = tcp = None
+    if gcs_port is not None and px4_like:
+        p = px4_sitl_ports(instance, gcs_local_base=gcs_local_base, gcs_remote=gcs_port)
+        gcs = ((bind, p.gcs_local), (host, p.gcs_remote))
+    if tcp_base_port is not None and flavour.name == "ardupilot":
+        tcp = (bind, ardupilot_sitl_tcp_port(instance, tcp_base_port))
     if not (0 < remote < 65536 and 0 < local < 65536):
         raise ConfigError(f"instance {instance} with base port {layout.base_port} gives "
                           f"ports {remote}/{local} outside 1..65535")
@@ -50,7 +77,8 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
                           origin=origin, x0=x0, flavour=flavour, boot_delay_s=boot_delay_s,
                           telemetry_rate_hz=telemetry_rate_hz, physics_rate_hz=physics_rate_hz,
                           name=name)
-    server.add(vehicle, remote=(host, remote), local=(bind, local), link=link)
+    server.add(vehicle, remote=(host, remote), local=(bind, local), link=link,
+               signing=VehicleSigning(mavlink_key, rules_for(flavour.name)), gcs=gcs, tcp=tcp)
     return vehicle
 
 
@@ -67,12 +95,21 @@ def _origin(origin) -> GeoPoint:
 def mission_server(mission, *, base_port: int | None = None, host: str = "127.0.0.1",
                    bind: str = "127.0.0.1", speedup: float = 1.0, lockstep: bool = False,
                    boot_delay_s: float | None = None, telemetry_rate_hz: float = 10.0,
-                   physics_rate_hz: float = 100.0, clock=None) -> StubServer:
+                   physics_rate_hz: float = 100.0, clock=None,
+                   mavlink_key: bytes | None = None, gcs_port: int | None = None,
+                   gcs_local_base: int = PX4_GCS_LOCAL_BASE,
+                   tcp_base_port: int | None = None, mavlink_loss: float = 0.0,
+                   loss_seed: int = 1) -> StubServer:
     """A server with one stub per agent of ``mission`` (not started).
+
+    ``mavlink_loss``: fault injection, every vehicle's link drops this fraction of the
+    datagrams in each direction (:class:`sim_stub.faults.LossyLink`, seeded per vehicle).
 
     Each agent is placed at the mission origin plus the output ``C x0`` of its initial
     state; its system id is its instance + 1. With ``lockstep`` the clock waits for the
-    controllers' stamped setpoints, one per tick of the mission's rate.
+    controllers' stamped setpoints, one per tick of the mission's rate. ``gcs_port`` and
+    ``tcp_base_port``: the SITL swarm's extra ports (:func:`add_vehicle`); every PX4 vehicle
+    keeps its own stream port (agents bind one each), even from instance 10 on.
     """
     hold = 1.0 / float(mission.rate_hz) if lockstep and hasattr(mission, "rate_hz") else None
     server = StubServer(clock, speedup=speedup, lockstep=lockstep, hold_s=hold)
@@ -82,7 +119,11 @@ def mission_server(mission, *, base_port: int | None = None, host: str = "127.0.
         add_vehicle(server, agent.vehicle, instance, origin=origin, x0=agent.x0,
                     name=str(agent.id), base_port=base_port, host=host, bind=bind,
                     boot_delay_s=boot_delay_s, telemetry_rate_hz=telemetry_rate_hz,
-                    physics_rate_hz=physics_rate_hz)
+                    physics_rate_hz=physics_rate_hz, mavlink_key=mavlink_key,
+                    link=LossyLink(loss=mavlink_loss, seed=loss_seed + index).wrap
+                    if mavlink_loss else None,
+                    gcs_port=gcs_port, gcs_local_base=gcs_local_base,
+                    tcp_base_port=tcp_base_port)
     _check_ports(server)
     return server
 
@@ -123,14 +164,17 @@ def _run(server: StubServer, duration_s: float | None, out: Callable[[str], None
             f"{c.rx_bad_frames} bad frames, {c.setpoints} setpoints "
             f"({c.setpoints_clamped} clamped, {c.setpoints_rejected} refused), "
             f"{c.failsafes} failsafes"
-            + (f", {c.lockstep_releases} lockstep releases" if server.hold_s else ""))
+            + (f", {c.lockstep_releases} lockstep releases" if server.hold_s else "")
+            + (f", {c.rx_signing_rejected} dropped by signing" if c.rx_signing_rejected else ""))
 
 
 def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127.0.0.1",
                       bind: str = "127.0.0.1", speedup: float = 1.0, lockstep: bool = False,
                       boot_delay_s: float | None = None, telemetry_rate_hz: float = 10.0,
                       duration_s: float | None = None,
-                      out: Callable[[str], None] = lambda s: print(s, flush=True)) -> None:
+                      out: Callable[[str], None] = lambda s: print(s, flush=True),
+                      mavlink_key: bytes | None = None, gcs_port: int | None = None,
+                      tcp_base_port: int | None = None, mavlink_loss: float = 0.0) -> None:
     """Run one stub per agent of ``mission`` until interrupted (``gfmav stub [MISSION]``).
 
     Raises
@@ -140,7 +184,11 @@ def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127
     """
     server = mission_server(mission, base_port=base_port, host=host, bind=bind,
                             speedup=speedup, lockstep=lockstep, boot_delay_s=boot_delay_s,
-                            telemetry_rate_hz=telemetry_rate_hz)
+                            telemetry_rate_hz=telemetry_rate_hz, mavlink_key=mavlink_key,
+                            gcs_port=gcs_port, tcp_base_port=tcp_base_port,
+                            mavlink_loss=mavlink_loss)
+    if mavlink_loss:
+        out(f"fault injection: every vehicle drops {mavlink_loss:.0%} of its datagrams each way")
     if lockstep:
         out(f"lockstep: the clock waits for stamped setpoints every {server.hold_s:g} s "
             f"(at most {server.gate_timeout_s:g} s per controller)")
@@ -191,6 +239,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="physics step rate (default 100)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S real seconds (default: run until interrupted)")
+    p.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
+                   help=f"PX4: the GCS link (udp {PX4_GCS_LOCAL_BASE}+instance) streams here "
+                        f"(default {MAVLINK_GCS_PORT}, as PX4 SITL; with --base-port only when "
+                        "given)")
+    p.add_argument("--gcs-local-base", type=int, default=PX4_GCS_LOCAL_BASE, metavar="PORT",
+                   help=f"PX4: the GCS link listens on PORT+instance (default "
+                        f"{PX4_GCS_LOCAL_BASE})")
+    p.add_argument("--no-gcs-link", action="store_true", help="PX4: no GCS link")
+    p.add_argument("--tcp-base-port", type=int, default=None, metavar="PORT",
+                   help=f"ArduPilot: serve MAVLink on tcp PORT+10*instance (default "
+                        f"{ARDUPILOT_TCP_BASE}, SITL's SERIAL0; with --base-port only when given)")
+    p.add_argument("--no-tcp", action="store_true", help="ArduPilot: no TCP port")
+    p.add_argument("--mavlink-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key file (64 hex digits, mode 0600): sign every "
+                        "message, drop unsigned ones (default: off until SETUP_SIGNING)")
     return p
 
 
@@ -201,16 +264,28 @@ def stub_main(argv: list[str] | None = None) -> int:
         if not args.speedup > 0:
             raise ConfigError(f"--speedup must be > 0, got {args.speedup:g}")
         profile = load_vehicle(args.profile)
+        key = None if args.mavlink_key is None else load_key(args.mavlink_key)
         origin = DEFAULT_ORIGIN if args.home is None else GeoPoint(*args.home)
         if args.control_hz is not None and not (args.lockstep and args.control_hz > 0):
             raise ConfigError(f"--control-hz needs --lockstep and must be > 0, "
                               f"got {args.control_hz:g}")
         server = StubServer(speedup=args.speedup, lockstep=args.lockstep,
                             hold_s=None if args.control_hz is None else 1.0 / args.control_hz)
+        # The standard layout is a SITL swarm's, extra ports included; a private one
+        # (--base-port, e.g. tests) gets only the ports it names.
+        sitl = args.base_port is None
+        gcs_port = args.gcs_port if args.gcs_port is not None or not sitl else MAVLINK_GCS_PORT
+        tcp_base = (args.tcp_base_port if args.tcp_base_port is not None or not sitl
+                    else ARDUPILOT_TCP_BASE)
         add_vehicle(server, profile, args.instance, origin=origin, x0=args.x0,
                     system_id=args.sysid, base_port=args.base_port, host=args.host,
                     bind=args.bind, boot_delay_s=args.boot_delay,
-                    telemetry_rate_hz=args.rate_hz, physics_rate_hz=args.physics_hz)
+                    telemetry_rate_hz=args.rate_hz, physics_rate_hz=args.physics_hz,
+                    mavlink_key=key, gcs_port=None if args.no_gcs_link else gcs_port,
+                    gcs_local_base=args.gcs_local_base,
+                    tcp_base_port=None if args.no_tcp else tcp_base, px4_shared_port=sitl)
+        if key is not None:
+            print("signing: MAVLink 2 messages are signed; unsigned ones are dropped", flush=True)
         _run(server, args.duration, lambda s: print(s, flush=True))
     except (GfmavError, ValueError) as e:
         print(f"sim_stub: error: {e}", file=sys.stderr)

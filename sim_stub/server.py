@@ -12,6 +12,16 @@ steps up to one simulated second, or in ``lockstep`` advancing exactly one tick 
 simulated time per tick, so that a slow machine slows simulated time down instead of
 skipping it. Without :meth:`run`, :meth:`StubServer.step` advances a
 :class:`~sim_stub.clock.ManualClock` by whole physics steps (tests, deterministic runs).
+
+With a :class:`sim_stub.signing.VehicleSigning` (``--mavlink-key``, or a key set by
+SETUP_SIGNING) an endpoint signs what it sends and drops unsigned, badly signed and replayed
+frames before the vehicle sees them (``Counters.rx_signing_rejected``).
+
+Besides its UDP port a vehicle may serve the other ports of a SITL swarm
+(:mod:`sim_stub.ports`): PX4's GCS link (a second UDP port that streams to 14550) and
+ArduPilot's SERIAL0 on TCP (``tcp:127.0.0.1:5760+10 i``). Each is one more link of the same
+vehicle: what it receives goes to the vehicle, what the vehicle sends goes out on every link.
+
 :class:`StubThread` runs a server on a loop in a background thread for synchronous callers.
 """
 
@@ -32,6 +42,7 @@ from dataclasses import dataclass
 from gfmav.errors import ConfigError, LinkError
 from gfmav.mavlink.codec import Codec
 from sim_stub.clock import Clock, ManualClock, RealTimeClock
+from sim_stub.signing import VehicleSigning, rules_for
 from sim_stub.vehicle import StubVehicle
 
 __all__ = ["VehicleEndpoint", "StubServer", "StubThread", "PEER_TTL_S", "EndpointInfo"]
@@ -39,7 +50,14 @@ __all__ = ["VehicleEndpoint", "StubServer", "StubThread", "PEER_TTL_S", "Endpoin
 PEER_TTL_S = 10.0
 """A client that sent nothing for this long (real seconds) gets no more messages."""
 _MAX_PEERS = 8
+_TCP_BACKLOG = 1 << 20
+"""Bytes queued for a TCP client beyond which its messages are dropped."""
 
+
+REPEAT_S = 0.02
+"""Lockstep: while a gate waits this long (real s) without a datagram, the gated vehicles
+repeat their latest position sample."""
+_LOCAL_POSITION_NED = 32
 
 CATCH_UP_S = 0.05
 """A lockstep clock late by up to this catches up (a timer that woke late); beyond, it
@@ -55,24 +73,42 @@ class EndpointInfo:
     autopilot: str
     local: tuple[str, int]
     remote: tuple[str, int]
+    gcs: tuple[tuple[str, int], tuple[str, int]] | None = None
+    """The GCS link's ``(local, remote)`` UDP addresses, if served."""
+    tcp: tuple[str, int] | None = None
+    """The TCP address it serves MAVLink on, if any."""
 
     def describe(self) -> str:
         lh, lp = self.local
         rh, rp = self.remote
-        return (f"stub {self.name!r} sysid {self.system_id} ({self.autopilot}): listening on "
+        text = (f"stub {self.name!r} sysid {self.system_id} ({self.autopilot}): listening on "
                 f"udp {lh}:{lp}, streaming to {rh}:{rp} - connect with udpin:0.0.0.0:{rp} "
                 f"(MAVSDK udpin://0.0.0.0:{rp})")
+        if self.gcs is not None:
+            (gh, gp), (qh, qp) = self.gcs
+            text += f"; GCS link udp {gh}:{gp} streaming to {qh}:{qp}"
+        if self.tcp is not None:
+            text += f"; tcp:{self.tcp[0]}:{self.tcp[1]}"
+        return text
 
 
 class VehicleEndpoint(asyncio.DatagramProtocol):
     """The datagram protocol of one vehicle: decode, hand to the vehicle, send its outbox."""
 
     def __init__(self, vehicle: StubVehicle, remote: tuple[str, int],
-                 local: tuple[str, int] = ("127.0.0.1", 0)):
+                 local: tuple[str, int] = ("127.0.0.1", 0), signing: VehicleSigning | None = None):
         self.vehicle = vehicle
         self.codec = Codec(vehicle.system_id, 1)
+        self.signing = VehicleSigning(rules=rules_for(vehicle.flavour.name)) \
+            if signing is None else signing
+        """The vehicle's signing (off until a key or SETUP_SIGNING), shared by its links."""
+        self.signing.attach(self.codec)
+        self.links: list[_GcsLink | _TcpServer] = []
+        """The vehicle's other links (PX4's GCS link, a TCP port), bound by the server."""
         self.remote = (remote[0], int(remote[1]))
         self.local = (local[0], int(local[1]))
+        self.last_position: bytes | None = None
+        """The latest LOCAL_POSITION_NED frame sent (:meth:`repeat_position`)."""
         self.transport = None
         self._peers: dict[tuple, float] = {}
         self._time = None
@@ -94,21 +130,32 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
 
     def info(self) -> EndpointInfo:
         v = self.vehicle
-        return EndpointInfo(v.name, v.system_id, v.flavour.name, self.local_address, self.remote)
+        gcs = next((ln for ln in self.links if isinstance(ln, _GcsLink)), None)
+        tcp = next((ln for ln in self.links if isinstance(ln, _TcpServer)), None)
+        return EndpointInfo(v.name, v.system_id, v.flavour.name, self.local_address, self.remote,
+                            gcs=None if gcs is None else (gcs.local_address, gcs.remote),
+                            tcp=None if tcp is None else tcp.local_address)
 
     def datagram_received(self, data: bytes, addr) -> None:
-        c = self.vehicle.counters
         decoded = self.codec.decode(data)
-        c.rx_bad_frames += decoded.bad_frames
-        c.rx_unknown_id += len(decoded.unknown)
-        c.rx_truncated += decoded.truncated > 0
         if addr[:2] != self.remote and (decoded.messages or addr in self._peers):
             self._peers[addr] = self._time()
             if len(self._peers) > _MAX_PEERS:
                 del self._peers[min(self._peers, key=self._peers.get)]
+        self.deliver(decoded)
+
+    def deliver(self, decoded) -> None:
+        """Hand what one of the vehicle's links decoded to the vehicle and send its replies."""
+        c = self.vehicle.counters
+        c.rx_bad_frames += decoded.bad_frames
+        c.rx_unknown_id += len(decoded.unknown)
+        c.rx_truncated += decoded.truncated > 0
+        c.rx_signing_rejected += len(decoded.rejected)
         if decoded.messages and self.clock is not None:
             self.vehicle.sync_to(self._arrival_time())
         for msg in decoded.messages:
+            if self.signing.handle(msg, self.vehicle.system_id):
+                continue
             try:
                 self.vehicle.handle(msg)
             except Exception:  # a bug must cost one message, not the endpoint
@@ -134,6 +181,18 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             return now
         return now - max(0.0, time.time() - rx) * speedup
 
+    def repeat_position(self) -> None:
+        """Send the latest LOCAL_POSITION_NED again (lockstep: a controller waiting for the
+        sample that a lost datagram carried would otherwise hold the clock)."""
+        if self.last_position is None or self.transport is None or self.transport.is_closing():
+            return
+        for addr in [self.remote, *self._peers]:
+            try:
+                self.transport.sendto(self.last_position, addr)
+            except OSError:
+                self.vehicle.counters.tx_errors += 1
+        self.vehicle.counters.lockstep_repeats += 1
+
     def flush(self) -> None:
         """Encode and send everything the vehicle queued."""
         msgs = self.vehicle.drain()
@@ -150,11 +209,126 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             except Exception:  # a field out of its wire range: drop that message only
                 self.vehicle.counters.tx_errors += 1
                 continue
+            if msg.get_msgId() == _LOCAL_POSITION_NED:
+                self.last_position = buf
             for addr in targets:
                 try:
                     self.transport.sendto(buf, addr)
                 except OSError:
                     self.vehicle.counters.tx_errors += 1
+        for link in self.links:
+            link.send(msgs)
+
+
+class _GcsLink(asyncio.DatagramProtocol):
+    """PX4's GCS link of one vehicle: its own UDP port, streaming to the GCS port (and to
+    whoever sent it something), with its own sequence numbers (a MAVLink instance of PX4's)."""
+
+    def __init__(self, ep: VehicleEndpoint, local: tuple[str, int], remote: tuple[str, int]):
+        self.ep = ep
+        self.local, self.remote = local, remote
+        self.codec = Codec(ep.vehicle.system_id, 1)
+        ep.signing.attach(self.codec)
+        self.transport = None
+        self._peers: dict[tuple, float] = {}
+
+    async def open(self, loop) -> None:
+        self.remote = (socket.gethostbyname(self.remote[0]), int(self.remote[1]))
+        await loop.create_datagram_endpoint(lambda: self, local_addr=self.local)
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self.transport.get_extra_info("sockname")[:2] if self.transport else self.local
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        decoded = self.codec.decode(data)
+        if addr[:2] != self.remote and decoded.messages:
+            self._peers[addr] = time.monotonic()
+            if len(self._peers) > _MAX_PEERS:
+                del self._peers[min(self._peers, key=self._peers.get)]
+        self.ep.deliver(decoded)
+
+    def error_received(self, exc) -> None:
+        self.ep.vehicle.counters.tx_errors += 1
+
+    def send(self, msgs: list) -> None:
+        if self.transport is None or self.transport.is_closing():
+            return
+        now = time.monotonic()
+        for a in [a for a, t in self._peers.items() if now - t > PEER_TTL_S]:
+            del self._peers[a]
+        for msg in msgs:
+            try:
+                buf = self.codec.encode(msg)
+            except Exception:  # a field out of its wire range: drop that message only
+                continue
+            for addr in (self.remote, *self._peers):
+                self.transport.sendto(buf, addr)
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+
+class _TcpServer:
+    """MAVLink on a TCP port of one vehicle (ArduPilot SITL's SERIAL0): every connected
+    client gets the vehicle's messages and may command it; each connection has its own codec."""
+
+    def __init__(self, ep: VehicleEndpoint, local: tuple[str, int]):
+        self.ep = ep
+        self.local = local
+        self.server: asyncio.AbstractServer | None = None
+        self.connections: list[_TcpConnection] = []
+
+    async def open(self, loop) -> None:
+        self.server = await loop.create_server(lambda: _TcpConnection(self), *self.local)
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        if self.server is None or not self.server.sockets:
+            return self.local
+        return self.server.sockets[0].getsockname()[:2]
+
+    def send(self, msgs: list) -> None:
+        for conn in list(self.connections):
+            conn.send(msgs)
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.close()
+        for conn in list(self.connections):
+            conn.transport.close()
+
+
+class _TcpConnection(asyncio.Protocol):
+    def __init__(self, owner: _TcpServer):
+        self.owner = owner
+        self.codec = Codec(owner.ep.vehicle.system_id, 1)
+        owner.ep.signing.attach(self.codec)
+        self.transport = None
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        self.owner.connections.append(self)
+
+    def connection_lost(self, exc) -> None:
+        with contextlib.suppress(ValueError):
+            self.owner.connections.remove(self)
+
+    def data_received(self, data: bytes) -> None:
+        self.owner.ep.deliver(self.codec.decode(data, datagram=False))
+
+    def send(self, msgs: list) -> None:
+        if self.transport.is_closing() or self.transport.get_write_buffer_size() > _TCP_BACKLOG:
+            return  # a client that does not read loses messages, as on a full serial port
+        for msg in msgs:
+            try:
+                self.transport.write(self.codec.encode(msg))
+            except Exception:  # a field out of its wire range: drop that message only
+                continue
 
 
 class StubServer:
@@ -204,10 +378,19 @@ class StubServer:
     def add(self, vehicle: StubVehicle, remote: tuple[str, int],
             local: tuple[str, int] = ("127.0.0.1", 0),
             link: Callable[[asyncio.DatagramProtocol], asyncio.DatagramProtocol] | None = None,
-            ) -> VehicleEndpoint:
+            signing: VehicleSigning | None = None,
+            gcs: tuple[tuple[str, int], tuple[str, int]] | None = None,
+            tcp: tuple[str, int] | None = None) -> VehicleEndpoint:
         """Register a vehicle; ``link`` wraps its protocol (e.g. a
-        :class:`sim_stub.faults.LossyLink`)."""
-        ep = VehicleEndpoint(vehicle, remote, local)
+        :class:`sim_stub.faults.LossyLink`); ``signing`` holds its MAVLink 2 key (default:
+        none until a SETUP_SIGNING); ``gcs`` = ``(local, remote)`` adds a GCS link on a
+        second UDP port (PX4), ``tcp`` = ``(host, port)`` a TCP port (ArduPilot SERIAL0)."""
+        ep = VehicleEndpoint(vehicle, remote, local, signing)
+        if gcs is not None:
+            ep.links.append(_GcsLink(ep, (gcs[0][0], int(gcs[0][1])),
+                                     (gcs[1][0], int(gcs[1][1]))))
+        if tcp is not None:
+            ep.links.append(_TcpServer(ep, (tcp[0], int(tcp[1]))))
         ep.clock = self.clock
         ep.server = self
         if self.hold_s is not None:
@@ -246,6 +429,15 @@ class StubServer:
                 host, port = ep.local
                 raise LinkError(f"cannot listen on udp {host}:{port} for "
                                 f"{ep.vehicle.name!r}: {e.strerror or e}") from None
+            for link in ep.links:
+                try:
+                    await link.open(loop)
+                except OSError as e:
+                    await self.close()
+                    kind = "tcp" if isinstance(link, _TcpServer) else "udp (GCS link)"
+                    host, port = link.local
+                    raise LinkError(f"cannot listen on {kind} {host}:{port} for "
+                                    f"{ep.vehicle.name!r}: {e.strerror or e}") from None
         self.advance_to(self.clock.now())
         return [ep.info() for ep in self.endpoints]
 
@@ -284,6 +476,7 @@ class StubServer:
         ``gate_timeout_s`` is released (its vehicle flies on what it last received)."""
         loop = asyncio.get_running_loop()
         since = loop.time()
+        repeat_at = since + REPEAT_S
         while blocked := self._blocking(now_ns):
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
@@ -295,9 +488,15 @@ class StubServer:
                                  f"for {self.gate_timeout_s:g} s at t = {now_ns * 1e-9:.2f} s; "
                                  f"its clock runs on without it")
                 return
+            if loop.time() >= repeat_at:
+                # still waiting: the controller may be waiting for a sample that was lost
+                for ep in blocked:
+                    ep.repeat_position()
+                repeat_at = loop.time() + REPEAT_S
             self._arrived.clear()
             try:
-                await asyncio.wait_for(self._arrived.wait(), left)
+                await asyncio.wait_for(self._arrived.wait(),
+                                       max(0.0, min(left, repeat_at - loop.time())))
             except TimeoutError:
                 pass
 
@@ -356,6 +555,8 @@ class StubServer:
         for ep in self.endpoints:
             if ep.transport is not None:
                 ep.transport.close()
+            for link in ep.links:
+                link.close()
         await asyncio.sleep(0)
 
 

@@ -6,6 +6,8 @@
 - :mod:`gfmav.mavlink.modes`: flight-mode numbers of PX4 (``main << 16 | sub << 24``) and
   ArduPilot Copter/Rover, by name and by role (:class:`~gfmav.mavlink.modes.ModeTable`).
 - :mod:`gfmav.mavlink.geo`: geodetic <-> local NED on a flat-earth tangent plane.
+- :mod:`gfmav.mavlink.signing`: MAVLink 2 signing (key files, time stamps, the incoming
+  check), which :class:`~gfmav.mavlink.codec.Codec` applies when given a ``signing``.
 
 The package does no I/O; transports live beside it (``sim_stub.server`` for the stub).
 """

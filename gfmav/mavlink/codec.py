@@ -19,6 +19,8 @@ from enum import IntFlag
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from gfmav.mavlink.signing import Signing
+
 __all__ = [
     "mavlink2", "Codec", "Decoded", "PositionTargetMask", "AttitudeTargetMask",
     "PositionTarget", "position_target_fields", "position_target_type_mask",
@@ -45,6 +47,9 @@ class Decoded:
     """Message ids that passed framing but are not in the dialect."""
     truncated: int = 0
     """Bytes of an unfinished frame left at the end of a datagram (then discarded)."""
+    rejected: list = field(default_factory=list)
+    """``(reason, message)`` of well-formed frames the codec's signing refused
+    (:data:`gfmav.mavlink.signing.REJECTS`)."""
 
 
 class Codec:
@@ -54,14 +59,34 @@ class Codec:
     ----------
     system_id, component_id : int
         Source ids stamped on every encoded message.
+    signing : gfmav.mavlink.signing.Signing, optional
+        Sign every encoded frame and pass on only frames that :meth:`Signing.check` accepts
+        (the others are in :attr:`Decoded.rejected`). Settable later (SETUP_SIGNING).
     """
 
-    def __init__(self, system_id: int, component_id: int = MAV_COMP_ID_AUTOPILOT1):
+    def __init__(self, system_id: int, component_id: int = MAV_COMP_ID_AUTOPILOT1,
+                 signing: Signing | None = None):
         if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError(f"system id must be 1..255 and component id 0..255, "
                              f"got {system_id}/{component_id}")
         self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self.mav.robust_parsing = True
+        # a parser of its own that never holds the key: pymavlink's signature check would
+        # run before ours, in the wrong order (gfmav.mavlink.signing)
+        self._rx = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._rx.robust_parsing = True
+        self.signing = signing
+
+    @property
+    def signing(self) -> Signing | None:
+        return self._signing
+
+    @signing.setter
+    def signing(self, signing: Signing | None) -> None:
+        self._signing = signing
+        s = self.mav.signing
+        s.secret_key = None if signing is None else signing.key
+        s.sign_outgoing = signing is not None
+        s.link_id = 0 if signing is None else signing.link_id
 
     @property
     def system_id(self) -> int:
@@ -72,7 +97,10 @@ class Codec:
         return self.mav.srcComponent
 
     def encode(self, msg) -> bytes:
-        """Pack one message as a MAVLink 2 frame and advance the sequence number."""
+        """Pack one message as a MAVLink 2 frame (signed with :attr:`signing`) and advance the
+        sequence number."""
+        if self._signing is not None:
+            self.mav.signing.timestamp = self._signing.next_timestamp()
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.mav.total_packets_sent += 1
@@ -87,7 +115,7 @@ class Codec:
         """
         out = Decoded()
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = self._rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises assorted errors on hostile input
             out.bad_frames += 1
             self._reset()
@@ -98,18 +126,21 @@ class Codec:
                 out.bad_frames += 1
             elif mid == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
                 out.unknown.append(_unknown_id(m))
+            elif self._signing is not None and \
+                    (reason := self._signing.check(bytes(m.get_msgbuf()), mid)) is not None:
+                out.rejected.append((reason, m))
             else:
                 out.messages.append(m)
-        if datagram and self.mav.buf_len() > 0:
-            out.truncated = self.mav.buf_len()
+        if datagram and self._rx.buf_len() > 0:
+            out.truncated = self._rx.buf_len()
             self._reset()
         return out
 
     def _reset(self) -> None:
-        self.mav.buf = bytearray()
-        self.mav.buf_index = 0
-        self.mav.expected_length = _HEADER_LEN_V1 + 2
-        self.mav.have_prefix_error = False
+        self._rx.buf = bytearray()
+        self._rx.buf_index = 0
+        self._rx.expected_length = _HEADER_LEN_V1 + 2
+        self._rx.have_prefix_error = False
 
 
 def _unknown_id(m) -> int:

@@ -4,11 +4,19 @@
 vehicle streams to the port), ``udpout:HOST:PORT`` sends first, ``tcp:HOST:PORT`` connects,
 and a device path (``/dev/ttyACM0[,BAUD]``) opens a serial port. The codec is
 :class:`gfmav.mavlink.codec.Codec` (sans-I/O); this module only moves bytes.
+
+Signing (MAVLink 2, :mod:`gfmav.mavlink.signing`): a link given a key signs everything it
+sends and hands on only frames signed with that key, fresh and not replayed; the rest are
+counted (:attr:`MavlinkLink.signing`) and the first one is reported as one line.
+``gfmav agent --mavlink-key FILE`` sets the key for every link the command opens
+(:func:`link_signing`), so that the agent's code between the CLI and the link needs no key.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import contextvars
 import os
 import socket
 import termios
@@ -19,11 +27,37 @@ from dataclasses import dataclass
 
 from gfmav.errors import LinkError
 from gfmav.mavlink.codec import Codec
+from gfmav.mavlink.signing import Signing
 
-__all__ = ["LinkAddress", "parse_url", "MavlinkLink"]
+__all__ = ["LinkAddress", "parse_url", "MavlinkLink", "LinkKey", "link_signing"]
 
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
+
+
+@dataclass(frozen=True)
+class LinkKey:
+    """The signing key links use, and where a link reports its first refused frame."""
+
+    key: bytes
+    """The 32-byte secret (:func:`gfmav.mavlink.signing.load_key`)."""
+    link_id: int = 0
+    """MAVLink link id written in each signature (one link per vehicle: 0)."""
+    log: Callable[[str], None] | None = None
+
+
+_LINK_KEY: contextvars.ContextVar[LinkKey | None] = contextvars.ContextVar(
+    "gfmav_link_key", default=None)
+
+
+@contextlib.contextmanager
+def link_signing(key: LinkKey | None):
+    """Within the block (and the asyncio tasks started in it), new links sign with ``key``."""
+    token = _LINK_KEY.set(key)
+    try:
+        yield key
+    finally:
+        _LINK_KEY.reset(token)
 
 
 @dataclass(frozen=True)
@@ -92,13 +126,19 @@ class MavlinkLink:
         pymavlink connection string.
     on_message : callable(msg, t_rx)
         Called for each decoded message with its arrival time (``time.time()``).
+    key : LinkKey, optional
+        Sign and check frames with it (default: the one :func:`link_signing` set, if any).
     """
 
-    def __init__(self, url: str, on_message: Callable):
+    def __init__(self, url: str, on_message: Callable, key: LinkKey | None = None):
         self.address = parse_url(url)
         self.url = url
         self.on_message = on_message
-        self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+        key = key if key is not None else _LINK_KEY.get()
+        self._key_log = None if key is None else key.log
+        self.signing = None if key is None else Signing(key.key, link_id=key.link_id)
+        """Signing state: ``signing.counts`` has the frames accepted and refused, by reason."""
+        self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=self.signing)
         self.transport = None
         self.peer = None
         self.connected = False
@@ -166,11 +206,21 @@ class MavlinkLink:
         dec = self.codec.decode(data, datagram=datagram)
         self.bad_frames += dec.bad_frames
         self.unknown += len(dec.unknown)
+        if dec.rejected:
+            self._report_rejected(dec.rejected)
         for m in dec.messages:
             try:
                 self.on_message(m, t)
             except Exception:  # a handler bug must not stop the link
                 self.errors += 1
+
+    def _report_rejected(self, rejected: list) -> None:
+        if self._key_log is None or self.signing.rejected > len(rejected):
+            return  # reported already: the rest are counted only
+        reason, m = rejected[0]
+        self._key_log(f"MAVLink link {self.url}: dropped a {reason.replace('_', ' ')} "
+                      f"{m.get_type()} from system {m.get_srcSystem()} (signing is on; further "
+                      f"drops are counted, not reported)")
 
     def send(self, msg) -> bool:
         """Encode and send; False when there is nobody to send to yet."""
