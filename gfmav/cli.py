@@ -230,7 +230,7 @@ def _register_extras():
     import importlib
 
     for module in ("sim_stub.cli", "gfmav.runtime.cli", "gfmav.monitor", "gfmav.report",
-                   "gfmav.identify", "gfmav.sitl"):
+                   "gfmav.identify", "gfmav.sitl", "gfmav.security"):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:

@@ -26,6 +26,7 @@ _HOST = r"(?:\d{1,3}(?:\.\d{1,3}){3}|\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9
 _ENDPOINT = re.compile(rf"(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>{_HOST}):(?P<port>\d{{1,5}})")
 _UNIX = re.compile(r"unixsock-stream/\S+")
 _ZENOH_LOCATION = re.compile(r" at /\S+\.rs:\d+\.?")
+_ROUTER_WAIT_BEFORE_DROP_US = 10_000
 
 
 def check_endpoint(endpoint: str, *, listen: bool = False) -> str:
@@ -72,12 +73,14 @@ def make_config(
     listen: Iterable[str] = (),
     config_file: str | Path | None = None,
     mode: str = "peer",
+    tls=None,
+    access_control: dict | None = None,
 ) -> zenoh.Config:
     """Build the Zenoh configuration :func:`open_session` uses.
 
     Parameters
     ----------
-    connect, listen, config_file, mode
+    connect, listen, config_file, mode, tls, access_control
         As for :func:`open_session`.
 
     Returns
@@ -85,12 +88,15 @@ def make_config(
     zenoh.Config
         With ``mode``, ``scouting/multicast/enabled = false``,
         ``open/return_conditions/connect_scouted = false`` and, where given,
-        ``connect/endpoints`` and ``listen/endpoints`` set over the file's values.
+        ``connect/endpoints`` and ``listen/endpoints`` set over the file's values; with
+        `tls`, ``transport/link/tls`` (:func:`gfmav.security.tls_settings`: mutual TLS
+        against the mission CA) and, with `access_control`, Zenoh's ``access_control``.
 
     Raises
     ------
     LinkError
-        On a bad endpoint or mode, or a configuration file Zenoh cannot read.
+        On a bad endpoint or mode, a configuration file Zenoh cannot read, or a non-``tls/``
+        endpoint with `tls`.
     """
     connect = [check_endpoint(e) for e in _as_list(connect, "connect")]
     listen = [check_endpoint(e, listen=True) for e in _as_list(listen, "listen")]
@@ -109,6 +115,27 @@ def make_config(
     # zenoh.open (up to scouting/delay, 500 ms) buys nothing, since gfmav waits for its
     # peers where it matters (start barrier, matching status, presence).
     config.insert_json5("open/return_conditions/connect_scouted", "false")
+    if mode == "router":
+        # A router forwards every agent's state to every other agent. On a loaded machine its
+        # link queue can stay busy for longer than Zenoh's default 1 ms, after which samples
+        # of CongestionControl.DROP publishers are dropped: measured on the default mission
+        # over `gfmav run --zenoh-tls` (2 cores), 120-290 neighbour states lost per 4 s
+        # with the default, 0-1 with 10 ms. Still well under a 50 Hz tick.
+        config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                            str(_ROUTER_WAIT_BEFORE_DROP_US))
+    if tls is not None:
+        from gfmav.security import tls_settings
+
+        plain = [e for e in connect + listen if not e.startswith("tls/")]
+        if plain:
+            raise LinkError(f"Zenoh endpoint {plain[0]!r}: with a TLS identity every endpoint "
+                            "must be tls/<host>:<port>")
+        # only TLS links: a plain tcp/ listener would bypass the mutual authentication
+        config.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        for path, value in tls_settings(tls, listen=bool(listen)).items():
+            config.insert_json5(path, json.dumps(value))
+    if access_control is not None:
+        config.insert_json5("access_control", json.dumps(access_control))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:
@@ -121,6 +148,8 @@ def open_session(
     listen: Iterable[str] = (),
     config_file: str | Path | None = None,
     mode: str = "peer",
+    tls=None,
+    access_control: dict | None = None,
 ) -> zenoh.Session:
     """Open a Zenoh session on explicit endpoints, multicast scouting off.
 
@@ -139,6 +168,12 @@ def open_session(
         A Zenoh JSON5 configuration to start from; the arguments above override it.
     mode : {"peer", "client", "router"}
         Zenoh mode, peer by default.
+    tls : gfmav.security.Identity, optional
+        Open TLS links only, presenting this identity's certificate and accepting only peers
+        whose certificate the mission CA signed (mutual TLS; a listening session requires a
+        client certificate). Every endpoint must then be ``tls/...``.
+    access_control : dict, optional
+        Zenoh's ``access_control`` (:func:`gfmav.security.access_control`), for the router.
 
     Returns
     -------
@@ -152,7 +187,7 @@ def open_session(
         and with Zenoh's reason otherwise.
     """
     listen = _as_list(listen, "listen")
-    config = make_config(connect, listen, config_file, mode)
+    config = make_config(connect, listen, config_file, mode, tls, access_control)
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
