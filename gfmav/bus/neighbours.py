@@ -12,6 +12,7 @@ different machines need not share a clock for staleness to be judged. The messag
 ``stamp_s`` travels for the control law's use.
 """
 
+import random
 import threading
 import time
 from collections import deque
@@ -95,6 +96,8 @@ class NeighbourStats:
     """Well-formed states refused as physically impossible (:mod:`gfmav.bus.plausibility`)."""
     last_refusal: str | None = None
     """Why the latest of those was refused."""
+    dropped: int = 0
+    """Arrivals dropped on purpose by the table's fault injection (``loss``)."""
 
 
 class _Track:
@@ -114,6 +117,7 @@ class _Track:
         "refused",
         "last_refusal",
         "reference",
+        "dropped",
     )
 
     def __init__(self) -> None:
@@ -130,6 +134,7 @@ class _Track:
         self.refused = 0
         self.last_refusal: str | None = None
         self.reference: StateMsg | None = None
+        self.dropped = 0
 
 
 class NeighbourTable:
@@ -153,6 +158,9 @@ class NeighbourTable:
     plausibility : mapping of str to Plausibility, optional
         Per neighbour, what its states may be; an impossible one is refused and counted
         (see :mod:`gfmav.bus.plausibility`).
+    loss : float, optional
+        Fault injection: each arrival is dropped with this probability (seeded by
+        ``loss_seed``), as a lossy network would, and counted as ``dropped``.
 
     Raises
     ------
@@ -175,10 +183,16 @@ class NeighbourTable:
         clock: Callable[[], float] = time.monotonic,
         dim: int | None = None,
         plausibility: dict[str, Plausibility] | None = None,
+        loss: float = 0.0,
+        loss_seed: int | str = 0,
     ) -> None:
         agents = tuple(dict.fromkeys(check_name(a) for a in agents))
         if not max_age_s > 0:
             raise ValueError(f"max_age_s must be positive, got {max_age_s}")
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError(f"loss must be in [0, 1], got {loss}")
+        self.loss = float(loss)
+        self._loss_rng = random.Random(str(loss_seed))  # used on Zenoh's thread only
         self.mission = check_name(mission, "mission")
         self.agents = agents
         self.max_age_s = float(max_age_s)
@@ -199,6 +213,9 @@ class NeighbourTable:
     def _hand_over(self, agent: str, sample: zenoh.Sample) -> None:
         # Runs on Zenoh's thread: store and return. deque.append is thread-safe.
         if sample.kind == zenoh.SampleKind.PUT:
+            if self.loss and self._loss_rng.random() < self.loss:
+                self._tracks[agent].dropped += 1  # one writer: this thread
+                return
             self._inbox[agent].append((sample.payload.to_bytes(), self._clock()))
 
     def _drain(self) -> None:
@@ -219,7 +236,11 @@ class NeighbourTable:
                 bounds = self.plausibility.get(agent)
                 if bounds is not None:
                     ref = self._mission_ref
-                    now = None if ref is None else ref[1] + (received_s - ref[0])
+                    # the latest mission time the arrival can have had: a state that waited
+                    # in the inbox arrived at the latest snapshot's mission time or before
+                    # (a lockstep clock may have stood still meanwhile), a later one at most
+                    # as much later as the real time since (mission time never runs faster)
+                    now = None if ref is None else ref[1] + max(0.0, received_s - ref[0])
                     # a degraded sender's position is its last measurement: no reference for
                     # how far it may move next
                     why = bounds.refusal(msg, track.reference, now)
@@ -332,6 +353,7 @@ class NeighbourTable:
                     last_error=t.last_error,
                     refused=t.refused,
                     last_refusal=t.last_refusal,
+                    dropped=t.dropped,
                 )
                 for agent, t in self._tracks.items()
             }

@@ -74,6 +74,12 @@ HOLD_STAMP_AHEAD_S = 0.5
 """A hold setpoint is stamped with the start when that is this close (the stub accepts
 stamps within 1 s of its clock)."""
 TELEMETRY_EVERY = 5
+HEARTBEAT_LOST_S = 5.0
+"""With fresh telemetry, a vehicle is lost only after this long without a heartbeat (four
+lost in a row at 1 Hz: one in 600 on a link losing 20 %)."""
+RESEND_S = 0.02
+"""On the vehicle's clock, the last setpoint is repeated this often (real s) while the
+vehicle's next sample is awaited: a lost setpoint would hold a lockstep clock."""
 """Telemetry goes out every 5th tick (10 Hz at 50 Hz)."""
 
 
@@ -85,6 +91,17 @@ def default_mavlink_url(agent: AgentSpec) -> str:
     return f"udpin:127.0.0.1:{14540 + agent.instance}"
 
 
+def _tls_session(mission: str, agent_id: str, folder) -> dict:
+    """Extra :func:`gfmav.bus.session.open_session` arguments for ``--zenoh-tls``: the
+    agent's checked identity and client mode (every message passes the router's access
+    control); none without a key folder."""
+    if folder is None:
+        return {}
+    from gfmav.security import load_keys
+
+    return {"tls": load_keys(folder, mission).identity(agent_id), "mode": "client"}
+
+
 @dataclass
 class AgentOptions:
     mavlink_url: str | None = None
@@ -93,6 +110,9 @@ class AgentOptions:
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     zenoh_config: str | None = None
+    zenoh_tls: str | Path | None = None
+    """A key folder of ``gfmav keys``: connect over mutual TLS as this agent's identity, as a
+    client of the mission router (whose access control lets it put on its own keys only)."""
     safety: bool = True
     on_exit: str = "hold"
     """``hold`` (hover where it is), ``brake``, ``land`` or ``rtl``
@@ -117,6 +137,9 @@ class AgentOptions:
     """Rate requested for LOCAL_POSITION_NED (default: twice the mission's tick rate)."""
     plausibility: bool = True
     """Refuse neighbours' states that are physically impossible (:mod:`gfmav.bus.plausibility`)."""
+    zenoh_loss: float = 0.0
+    """Fault injection: drop this fraction of the neighbours' states on arrival (a lossy
+    network between agents; ``gfmav demo --zenoh-loss``)."""
     handle_signals: bool = True
     """Stop on SIGINT/SIGTERM (off when several agents share a process: its owner stops them)."""
     clock: str = "wall"
@@ -137,6 +160,8 @@ class LoopStats:
     clipped: int = 0
     degraded_ticks: int = 0
     skipped: int = 0
+    resent: int = 0
+    """Setpoints repeated while waiting for the vehicle's clock (lost datagrams)."""
     t_first: float | None = None
     t_last: float | None = None
 
@@ -157,6 +182,7 @@ class LoopStats:
             "clipped_ticks": self.clipped,
             "degraded_ticks": self.degraded_ticks,
             "skipped_ticks": self.skipped,
+            "resent_setpoints": self.resent,
             "cpu_s": time.process_time(),
         }
 
@@ -188,6 +214,8 @@ class AgentProcess:
         self._in_violation: set[str] = set()
         self._stop = asyncio.Event()
         self._last_setpoint_wall: float | None = None
+        self._last_frame = None
+        """The last setpoint message sent (repeated while a vehicle's clock waits for it)."""
         self._seq = 0
         self._tseq = 0
         self.epoch: float | None = None
@@ -262,7 +290,8 @@ class AgentProcess:
         logf = open(self.opt.log_path, "w") if self.opt.log_path else None
         try:
             session = open_session(self.opt.zenoh_connect, self.opt.zenoh_listen,
-                                   self.opt.zenoh_config)
+                                   self.opt.zenoh_config, **_tls_session(m.name, a.id,
+                                                                         self.opt.zenoh_tls))
             try:
                 token = declare_presence(session, m.name, a.id)
                 try:
@@ -326,7 +355,8 @@ class AgentProcess:
         tele_pub = TelemetryPublisher(session, m.name, a.id)
         bounds = plausibility_for(m, self.watch) if self.opt.plausibility and self.watch else None
         table = NeighbourTable(session, m.name, self.watch, self.opt.max_neighbour_age_s,
-                               plausibility=bounds) if self.watch else None
+                               plausibility=bounds, loss=self.opt.zenoh_loss,
+                               loss_seed=a.id) if self.watch else None
         self._state_pub, self._tele_pub, self._table = state_pub, tele_pub, table
         hb = await self._until(v.wait_heartbeat(60.0))
         expected = {"px4": ml.MAV_AUTOPILOT_PX4, "stub": ml.MAV_AUTOPILOT_PX4,
@@ -404,10 +434,12 @@ class AgentProcess:
         """Until ``t`` on the agent's clock."""
         if not self.vehicle_clock:
             return await self._sleep_until(t)
+        v = self.vehicle
         for _ in range(int(PRESTART_SILENCE_S / SAMPLE_STALE_S)):
-            if await self.vehicle.wait_vehicle_time(t, SAMPLE_STALE_S):
+            if await v.wait_vehicle_time(t, SAMPLE_STALE_S):
                 return
-            self.log("waiting for the vehicle's clock (no telemetry)")
+            if v.sample is None or time.time() - v.sample.t_rx > SAMPLE_STALE_S:
+                self.log("waiting for the vehicle's clock (no telemetry)")
         raise LinkError(f"vehicle {self.vehicle.sysid}: no telemetry for {PRESTART_SILENCE_S:g} s "
                         f"before the start")
 
@@ -449,6 +481,23 @@ class AgentProcess:
         stamp = self.epoch - self.period
         return stamp if 0 < stamp - self._now() < HOLD_STAMP_AHEAD_S else None
 
+    async def _wait_vehicle_resending(self, t: float, timeout_s: float) -> bool:
+        """Wait for the vehicle's sample at ``t``; meanwhile repeat the last setpoint every
+        :data:`RESEND_S` of real time. A lockstep vehicle's clock waits for that setpoint,
+        so one lost datagram would otherwise cost the stub's whole gate timeout (and every
+        other vehicle's clock with it)."""
+        v = self.vehicle
+        waited = 0.0
+        while waited < timeout_s:
+            step = min(RESEND_S, timeout_s - waited)
+            if await v.wait_vehicle_time(t, step):
+                return True
+            waited += step
+            if self._last_frame is not None:
+                v.send(self._last_frame)
+                self.stats.resent += 1
+        return False
+
     def _send(self, u: np.ndarray, stamp: float | None = None) -> None:
         """Stream ``u``; ``stamp`` (vehicle time, s) marks it as the command from then on."""
         v = self.vehicle
@@ -459,7 +508,9 @@ class AgentProcess:
         self._cmd_hist.append((self._now() if stamp is None else stamp,
                                np.asarray(u, float).copy()))
         ms = 0 if stamp is None else int(round(stamp * 1e3)) & 0xFFFFFFFF
-        v.send(self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m, ms))
+        self._last_frame = self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m,
+                                                  ms)
+        v.send(self._last_frame)
 
     def _hold_kind(self) -> str:
         return ("holding the last measured position (position target)"
@@ -554,7 +605,7 @@ class AgentProcess:
                 # a tick is the sample at its time: wait for it (the vehicle may wait for us)
                 # without samples: check the link (and publish degraded state) at 10 Hz
                 wait = self.period * TELEMETRY_EVERY
-                if not await self._until(v.wait_vehicle_time(self.epoch + t, wait)):
+                if not await self._until(self._wait_vehicle_resending(self.epoch + t, wait)):
                     wall = time.time()
                     s = v.sample
                     self._check_link(wall, 0.0 if s is None else self.epoch + t - s.t_vehicle)
@@ -615,12 +666,22 @@ class AgentProcess:
                                    "neighbours": self._neighbour_counters()}) + "\n")
         self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
 
+    def _heartbeat_age(self, wall: float) -> float:
+        """Since the latest heartbeat: on the vehicle's clock in its time (a lockstep clock
+        slowed by lost datagrams spaces its 1 Hz heartbeats out in real time), else real."""
+        v = self.vehicle
+        if self.vehicle_clock and (age := v.heartbeat_vehicle_age()) is not None:
+            return age
+        return v.heartbeat_age(wall)
+
     def _check_link(self, wall: float, clock_behind_s: float = 0.0) -> None:
         """Degraded while the vehicle is silent (or, on its clock, when fresh samples come
         from a clock far behind the mission: a restarted vehicle)."""
         v = self.vehicle
         s = v.sample
-        silent = (not v.alive) or s is None or \
+        # fresh telemetry is the vehicle's pulse; heartbeats (1 Hz) only count once several
+        # in a row are missing, so that a lossy link is not taken for a lost vehicle
+        silent = self._heartbeat_age(wall) > HEARTBEAT_LOST_S or s is None or \
             wall - (s.t_rx if self.vehicle_clock else s.t_wall) > SAMPLE_STALE_S
         lost = silent or clock_behind_s > CLOCK_SPREAD_S
         if lost and not self.degraded:
@@ -764,7 +825,8 @@ class AgentProcess:
         if self._table is None:
             return {}
         return {name: {"received": st.received, "malformed": st.malformed, "refused": st.refused,
-                       "lost": st.lost, "last_refusal": st.last_refusal}
+                       "lost": st.lost, "last_refusal": st.last_refusal,
+                       **({"dropped_injected": st.dropped} if st.dropped else {})}
                 for name, st in self._table.stats().items()}
 
     def _report_refusals(self) -> None:
@@ -840,7 +902,7 @@ def _silence_cause(v: VehicleClient, wall: float, vehicle_clock: bool) -> str:
     if s is None:
         return f"no position telemetry, heartbeat age {hb:.1f} s"
     age = wall - (s.t_rx if vehicle_clock else s.t_wall)
-    if not v.alive:
+    if hb > HEARTBEAT_LOST_S:
         return f"no heartbeat for {hb:.1f} s, telemetry {age:.1f} s old"
     return f"telemetry {age:.1f} s old while heartbeats arrive (age {hb:.1f} s)"
 

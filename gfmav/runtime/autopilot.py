@@ -46,6 +46,11 @@ def climb_for(alt_target_m: float, alt_m: float) -> float:
                          ALT_MAX_CLIMB_M_S))
 
 
+MODE_CONFIRM_S = 8.0
+"""How long an accepted mode change may take to show in a heartbeat: heartbeats come at
+1 Hz of the vehicle's time, several may be lost, and a lockstep clock may run slow."""
+
+
 class Autopilot:
     """Common sequence: wait for a position estimate, arm (retrying while the autopilot
     refuses, showing its pre-arm messages), take off to the altitude, stream setpoints, then
@@ -67,13 +72,27 @@ class Autopilot:
     def in_mode(self, v: VehicleClient, name: str) -> bool:
         return v.heartbeat is not None and v.heartbeat.custom_mode == self.table.custom_mode(name)
 
-    async def set_mode(self, v: VehicleClient, name: str, timeout_s: float = 3.0) -> None:
+    async def set_mode(self, v: VehicleClient, name: str, timeout_s: float = MODE_CONFIRM_S
+                       ) -> None:
         p1, p2, p3 = self.table.command_params(name)
-        res = await v.command(ml.MAV_CMD_DO_SET_MODE, p1, p2, p3)
+        res = await v.command(ml.MAV_CMD_DO_SET_MODE, p1, p2, p3,
+                              done=lambda: self.in_mode(v, name))
         if res != ml.MAV_RESULT_ACCEPTED:
             raise LinkError(f"vehicle {v.sysid}: mode {name} refused (result {res}): "
                             + "; ".join(v.texts_since(time.time() - 2)[-2:]))
-        await v.wait_for(lambda: self.in_mode(v, name), timeout_s, f"mode {name} in the heartbeat")
+        asked = time.time()
+        try:
+            await v.wait_for(lambda: self.in_mode(v, name), timeout_s,
+                             f"mode {name} in the heartbeat")
+        except LinkError:
+            hb = v.heartbeat
+            if hb is not None and hb.t_rx > asked:
+                raise  # a heartbeat since the change shows another mode
+            # accepted, and no heartbeat since to say otherwise (a lockstep clock parked at
+            # the start barrier sends none): the ACK stands; a later heartbeat in another
+            # mode makes the agent re-engage
+            self.log(f"vehicle {v.sysid}: mode {name} accepted, not yet confirmed by a "
+                     f"heartbeat")
 
     @property
     def external(self) -> str:
@@ -88,7 +107,13 @@ class Autopilot:
         shown = 0.0
         while True:
             t0 = time.time()
-            res = await v.command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            try:
+                res = await v.command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1.0,
+                                      done=lambda: v.armed)
+            except LinkError:
+                if time.time() > deadline:
+                    raise
+                res = None  # unanswered on a lossy link: ask again
             if res == ml.MAV_RESULT_ACCEPTED:
                 # heartbeats come at 1 Hz, later when the machine is busy
                 await v.wait_for(lambda: v.armed, ARMED_WAIT_S, "armed state in the heartbeat")
@@ -105,6 +130,16 @@ class Autopilot:
 
     async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
         raise NotImplementedError
+
+    def _climbing(self, v: VehicleClient, alt0_m: float | None):
+        """A predicate: the vehicle has started its takeoff (it says so, or it rose 0.3 m)."""
+        def done() -> bool:
+            if not v.armed:
+                return False
+            if v.landed_state in (ml.MAV_LANDED_STATE_TAKEOFF, ml.MAV_LANDED_STATE_IN_AIR):
+                return True
+            return v.sample is not None and alt0_m is not None and v.sample.alt_m > alt0_m + 0.3
+        return done
 
     async def prepare(self, v: VehicleClient, alt_m: float) -> None:
         """From boot to hovering (or standing) at ``alt_m`` above the mission origin; a
@@ -212,8 +247,9 @@ class Px4(Autopilot):
 
     async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
         amsl = v.origin.alt_m + alt_m
+        alt0 = v.sample.alt_m if v.sample is not None else None
         res = await v.command(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"),
-                              float("nan"), amsl)
+                              float("nan"), amsl, done=self._climbing(v, alt0))
         if res != ml.MAV_RESULT_ACCEPTED:
             raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res})")
 
@@ -252,7 +288,9 @@ class ArduCopter(Autopilot):
 
     async def takeoff(self, v: VehicleClient, alt_m: float) -> None:
         rel = alt_m - ((v.home.alt_m - v.origin.alt_m) if v.home is not None else 0.0)
-        res = await v.command(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, rel)
+        alt0 = v.sample.alt_m if v.sample is not None else None
+        res = await v.command(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, rel,
+                              done=self._climbing(v, alt0))
         if res != ml.MAV_RESULT_ACCEPTED:
             raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res})")
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
+import math
+import re
 import subprocess
 import sys
 import time
@@ -39,26 +42,52 @@ def cmd_stub(args) -> int:
     from gfmav.runtime.priority import raise_priority
     from sim_stub.cli import run_mission_stubs
 
+    key = _link_key(args)
     m = load_mission(args.mission)
     raise_priority(lambda s: print(s, flush=True))
     run_mission_stubs(m, base_port=args.base_port, speedup=args.speedup, lockstep=args.lockstep,
-                      boot_delay_s=args.boot_delay, duration_s=args.duration)
+                      boot_delay_s=args.boot_delay, duration_s=args.duration,
+                      mavlink_key=None if key is None else key.key, gcs_port=args.gcs_port,
+                      tcp_base_port=args.tcp_base_port, mavlink_loss=args.mavlink_loss)
     return 0
+
+
+def _link_key(args):
+    """The ``--mavlink-key`` of a command as a :class:`gfmav.runtime.link.LinkKey` (or None)."""
+    from gfmav.mavlink.signing import load_key
+    from gfmav.runtime.link import LinkKey
+
+    if args.mavlink_key is None:
+        return None
+    return LinkKey(load_key(args.mavlink_key), log=lambda s: print(s, file=sys.stderr, flush=True))
 
 
 def cmd_agent(args) -> int:
     from gfmav.runtime.agent import AgentOptions, AgentProcess
+    from gfmav.runtime.link import link_signing
 
+    key = _link_key(args)
     m, d = _mission_and_design(args.mission)
     m.agent(args.id)  # a one-line error for an unknown id
+    if args.zenoh_tls is not None:
+        if args.zenoh_listen:
+            raise GfmavError("--zenoh-listen: with --zenoh-tls an agent is a client of the "
+                             "mission router and listens on nothing")
+        plain = [e for e in args.zenoh_connect if not e.startswith("tls/")]
+        if plain or not args.zenoh_connect:
+            raise GfmavError(f"--zenoh-connect {plain[0] if plain else '(none)'}: with "
+                             "--zenoh-tls connect to the mission router's tls/<host>:<port>")
+        check_tls(m, args.zenoh_tls, [args.id])
     opt = AgentOptions(
         mavlink_url=args.mavlink, system_id=args.sysid, zenoh_connect=tuple(args.zenoh_connect),
         zenoh_listen=tuple(args.zenoh_listen), zenoh_config=args.zenoh_config,
         safety=not args.no_safety, on_exit=args.on_exit,
         log_path=Path(args.log) if args.log else None, t_end=args.t_end, clock=args.clock,
-        barrier_hold_s=args.barrier_hold, plausibility=not args.no_plausibility)
+        barrier_hold_s=args.barrier_hold, plausibility=not args.no_plausibility,
+        zenoh_loss=args.zenoh_loss, zenoh_tls=args.zenoh_tls)
     agent = AgentProcess(m, args.id, opt, log=lambda s: print(s, flush=True), d=d)
-    return asyncio.run(agent.run())
+    with link_signing(key):
+        return asyncio.run(agent.run())
 
 
 def _finish(m, d, result, args, offline=None) -> dict:
@@ -117,6 +146,20 @@ def run_until_stopped(coro):
     return asyncio.run(main())
 
 
+def check_tls(m, folder, agent_ids=None) -> None:
+    """One-line errors, before anything starts, for a ``--zenoh-tls`` folder that is missing,
+    for another mission, or holds a missing, expired, foreign or misnamed identity."""
+    from gfmav.security import SUPERVISOR, load_keys
+
+    keys = load_keys(folder, m.name)
+    for name in agent_ids if agent_ids is not None else [a.id for a in m.agents] + [SUPERVISOR]:
+        keys.identity(name)
+
+
+_TLS_HELP = ("key folder of gfmav keys: Zenoh over mutual TLS with the mission's certificates "
+             "and access control (each agent may put on its own keys only)")
+
+
 def _progress_bar(total: float, enabled: bool):
     from gfmav.cli import _progress
 
@@ -125,9 +168,13 @@ def _progress_bar(total: float, enabled: bool):
 
 def cmd_run(args) -> int:
     from gfmav.cli import default_out
+    from gfmav.runtime.link import link_signing
     from gfmav.runtime.supervisor import run_mission
 
+    key = _link_key(args)  # a bad key file fails here, before any agent starts
     m, d = _mission_and_design(args.mission)
+    if args.zenoh_tls is not None:
+        check_tls(m, args.zenoh_tls)
     out = Path(args.out) if args.out else default_out("run", m.name)
     t_end = args.t_end if args.t_end is not None else m.horizon_s
     quiet = args.json
@@ -135,12 +182,13 @@ def cmd_run(args) -> int:
     show = sys.stderr.isatty() and not args.verbose
     t0 = time.time()
     urls = mavlink_urls(m, args.mavlink)
-    with _progress_bar(t_end, show) as bar:
+    with _progress_bar(t_end, show) as bar, link_signing(key):
         result = run_until_stopped(run_mission(
             m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
             zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t),
             log=log if not show else (lambda s: None), clock=args.clock, mavlink_urls=urls,
-            on_exit=args.on_exit))
+            on_exit=args.on_exit, zenoh_tls=args.zenoh_tls,
+            agent_extra=["--mavlink-key", args.mavlink_key] if args.mavlink_key else None))
     result.loop["wall_time_s"] = time.time() - t0
     summary = _finish(m, d, result, args)
     _report(summary, result, out, args.json)
@@ -148,6 +196,26 @@ def cmd_run(args) -> int:
 
 
 ON_EXIT = ("hold", "brake", "land", "rtl")
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a fraction in [0, 1]")
+    return v
+
+
+def _stall(text: str) -> tuple[str, float, float]:
+    """``AGENT@T:DUR``: stop agent AGENT's process at mission time T for DUR s."""
+    m = re.fullmatch(r"([^@]+)@([0-9.]+):([0-9.]+)", text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not AGENT@T:DURATION (e.g. 3@10:3)")
+    return m.group(1), float(m.group(2)), float(m.group(3))
+_KEY_HELP = ("MAVLink 2 signing key (64 hex digits, mode 0600; python -m gfmav.mavlink.signing "
+             "new FILE writes one): sign every message and accept only signed ones")
 
 
 def mavlink_urls(m, specs: list[str]) -> dict[str, str]:
@@ -230,10 +298,12 @@ def initial_states(mission, run) -> list | None:
 def cmd_demo(args) -> int:
     from gfmav.cli import default_out
     from gfmav.runtime.agent import FREE_RUNNING_HOLD_S
-    from gfmav.runtime.supervisor import run_mission, wait_for_ports
+    from gfmav.runtime.supervisor import Faults, run_mission, wait_for_ports
     from gfmav.sampled_sim import simulate_sampled
 
     m, d = _mission_and_design(args.mission)
+    if args.zenoh_tls is not None:
+        check_tls(m, args.zenoh_tls)  # before the stubs start
     out = Path(args.out) if args.out else default_out("demo", m.name)
     out.mkdir(parents=True, exist_ok=True)
     t_end = args.t_end if args.t_end is not None else m.horizon_s
@@ -244,7 +314,14 @@ def cmd_demo(args) -> int:
         f"run folder {out}/")
     stub_log = open(out / "stubs.log", "w")
     argv = [sys.executable, "-m", "gfmav", "stub"] + ([args.mission] if args.mission else []) \
-        + ([] if args.realtime else ["--lockstep"])
+        + ([] if args.realtime else ["--lockstep"]) \
+        + (["--mavlink-loss", repr(args.mavlink_loss)] if args.mavlink_loss else [])
+    faults = Faults(zenoh_loss=args.zenoh_loss, stalls=tuple(args.stall))
+    for name, value in (("MAVLink loss", args.mavlink_loss), ("Zenoh loss", args.zenoh_loss)):
+        if value:
+            say(f"fault injection: {name} {value:.0%}")
+    for agent, t, dur in faults.stalls:
+        say(f"fault injection: agent {agent} stopped at t = {t:g} s for {dur:g} s")
     # its own session: a Ctrl-C at the terminal reaches the agents (which leave their
     # vehicles holding) but not the vehicles, which this process stops once the agents are done
     stubs = subprocess.Popen(argv, stdout=stub_log, stderr=subprocess.STDOUT,
@@ -266,7 +343,7 @@ def cmd_demo(args) -> int:
             result = run_until_stopped(run_mission(
                 m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
                 zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log,
-                clock=clock))
+                clock=clock, faults=faults, zenoh_tls=args.zenoh_tls))
         agent_log.close()
         result.loop["wall_time_s"] = time.time() - t0
         # the twin predicts the barrier over the horizon the agents used
@@ -304,6 +381,16 @@ def add_subcommands(sub) -> None:
                    help="simulated time waits for every controller's stamped setpoint (one per "
                         "tick of the mission's rate) and never runs ahead of real time; for "
                         "agents with --clock vehicle")
+    s.add_argument("--mavlink-key", metavar="FILE", help=_KEY_HELP)
+    s.add_argument("--mavlink-loss", type=_fraction, default=0.0, metavar="P",
+                   help="fault injection: every vehicle drops this fraction of its datagrams "
+                        "in each direction")
+    s.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
+                   help="PX4 vehicles also stream to PORT (e.g. 14550, QGroundControl) from a "
+                        "GCS link on udp 18570+instance, as PX4 SITL")
+    s.add_argument("--tcp-base-port", type=int, default=None, metavar="PORT",
+                   help="ArduPilot vehicles also serve MAVLink on tcp PORT+10*instance (e.g. "
+                        "5760, as ArduPilot SITL's SERIAL0)")
     s.set_defaults(func=cmd_stub)
 
     s = sub.add_parser("agent", help="run one agent (follower or leader) against its vehicle")
@@ -312,12 +399,17 @@ def add_subcommands(sub) -> None:
     s.add_argument("--mavlink", metavar="URL",
                    help="pymavlink connection string (default: udpin:127.0.0.1:14540+instance)")
     s.add_argument("--sysid", type=int, default=None, help="expected system id (default instance+1)")
+    s.add_argument("--mavlink-key", metavar="FILE", help=_KEY_HELP)
     s.add_argument("--zenoh-connect", action="append", default=[], metavar="EP")
     s.add_argument("--zenoh-listen", action="append", default=[], metavar="EP")
     s.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
+    s.add_argument("--zenoh-tls", "--secure", metavar="DIR",
+                   help=_TLS_HELP + "; connect as this agent's identity (tls/ endpoints)")
     s.add_argument("--no-safety", action="store_true", help="law (5)")
     s.add_argument("--no-plausibility", action="store_true",
                    help="take neighbours' states as they come (default: refuse impossible ones)")
+    s.add_argument("--zenoh-loss", type=_fraction, default=0.0, metavar="P",
+                   help="fault injection: drop this fraction of the neighbours' states on arrival")
     s.add_argument("--on-exit", choices=ON_EXIT, default="hold",
                    help="what the vehicle is left doing at the end, on Ctrl-C or SIGTERM: hold "
                         "(hover in place: PX4 AUTO.LOITER, ArduCopter GUIDED position target), "
@@ -344,6 +436,8 @@ def add_subcommands(sub) -> None:
         s.add_argument("--t-end", type=float, default=None, metavar="S")
         s.add_argument("--in-process", action="store_true", help="all agents in one process")
         s.add_argument("--zenoh-listen", default=DEFAULT_ZENOH_LISTEN, metavar="EP")
+        s.add_argument("--zenoh-tls", "--secure", metavar="DIR",
+                       help=_TLS_HELP + "; the run listens on tls/ as the mission router")
         s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
         s.add_argument("--verbose", action="store_true", help="print every agent's log lines")
         if name == "run":
@@ -354,6 +448,7 @@ def add_subcommands(sub) -> None:
                                 "default: the stub's port layout, see gfmav agent --help)")
             s.add_argument("--on-exit", choices=ON_EXIT, default="hold",
                            help="what every vehicle is left doing (see gfmav agent --help)")
+            s.add_argument("--mavlink-key", metavar="FILE", help=_KEY_HELP)
         if name == "demo":
             s.add_argument("--realtime", action="store_true",
                            help="free-running stubs and agents on the wall clock, as with real "
@@ -361,4 +456,14 @@ def add_subcommands(sub) -> None:
             s.add_argument("--strict", action="store_true",
                            help="exit 1 when any fidelity criterion is not met (default: only "
                                 "when an agent failed or the safety band was left)")
+            s.add_argument("--mavlink-loss", type=_fraction, default=0.0, metavar="P",
+                           help="fault injection: every stub vehicle drops this fraction of "
+                                "its MAVLink datagrams in each direction")
+            s.add_argument("--zenoh-loss", type=_fraction, default=0.0, metavar="P",
+                           help="fault injection: every agent drops this fraction of its "
+                                "neighbours' states on arrival")
+            s.add_argument("--stall", type=_stall, action="append", default=[],
+                           metavar="AGENT@T:DUR",
+                           help="fault injection: stop agent AGENT's process (SIGSTOP) at "
+                                "mission time T for DUR s; repeatable")
         s.set_defaults(func=func)

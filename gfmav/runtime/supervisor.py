@@ -29,7 +29,7 @@ from gfmav.errors import GfmavError
 from gfmav.mission import Mission
 from gfmav.run import LEADER_MEASURED, RunData
 
-__all__ = ["free_port", "free_udp_base", "RunResult", "run_mission", "merge_logs", "loop_summary",
+__all__ = ["free_port", "free_udp_base", "RunResult", "run_mission", "Faults", "merge_logs", "loop_summary",
            "read_tick_log", "DEFAULT_ZENOH_LISTEN"]
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
@@ -80,16 +80,40 @@ class RunResult:
     """Stopped by Ctrl-C or SIGTERM before the horizon (``run`` holds what was flown)."""
 
 
-def _agent_argv(mission_path: str, agent_id: str, connect: str, listen: str, log: Path,
+def _agent_argv(mission_path: str, agent_id: str, connect: str, listen: str | None, log: Path,
                 safety: bool, t_end: float | None, extra: list[str], clock: str) -> list[str]:
     argv = [sys.executable, "-m", "gfmav", "agent", mission_path, "--id", agent_id,
-            "--zenoh-connect", connect, "--zenoh-listen", listen, "--log", str(log),
-            "--clock", clock]
+            "--zenoh-connect", connect, "--log", str(log), "--clock", clock]
+    if listen is not None:
+        argv += ["--zenoh-listen", listen]
     if not safety:
         argv.append("--no-safety")
     if t_end is not None:
         argv += ["--t-end", repr(float(t_end))]
     return argv + extra
+
+
+def _router(mission: Mission, listen: str, tls) -> tuple[str, dict]:
+    """The run's listen endpoint and extra :func:`gfmav.bus.session.open_session` arguments:
+    none on a plain bus; with a key folder ``tls/``, router mode, the supervisor's identity and
+    the mission's access control (every agent's identity is checked here, before any starts)."""
+    if tls is None:
+        return listen, {}
+    from gfmav.security import SUPERVISOR, access_control, load_keys
+
+    keys = load_keys(tls, mission.name)
+    for a in mission.agents:
+        keys.identity(a.id)
+    if listen.startswith("tcp/"):
+        listen = "tls/" + listen[len("tcp/"):]
+    return listen, {"mode": "router", "tls": keys.identity(SUPERVISOR),
+                    "access_control": access_control(mission.name, [a.id for a in mission.agents])}
+
+
+def _agent_listen(connect: str) -> str | None:
+    """Where an agent listens: a port of its own on a plain bus (the agents form a full mesh);
+    nowhere on a TLS bus, where every message passes the router's access control."""
+    return None if connect.startswith("tls/") else f"tcp/127.0.0.1:{free_port()}"
 
 
 async def _watch_progress(session, mission: Mission, t_end: float, update, done: asyncio.Event):
@@ -104,36 +128,108 @@ async def _watch_progress(session, mission: Mission, t_end: float, update, done:
             await asyncio.sleep(0.2)
 
 
+@dataclass(frozen=True)
+class Faults:
+    """Faults a run injects on the agents' side (``gfmav demo --zenoh-loss/--stall``; the
+    vehicles' MAVLink loss is the stub's, ``gfmav stub --mavlink-loss``)."""
+
+    zenoh_loss: float = 0.0
+    """Fraction of the neighbours' states every agent drops on arrival."""
+    stalls: tuple[tuple[str, float, float], ...] = ()
+    """``(agent, t, duration)``: the agent's process is stopped (SIGSTOP) when the mission
+    reaches ``t`` and continued ``duration`` real seconds later."""
+
+
+async def _stall_agents(stalls, procs: dict, session, mission: Mission, log) -> None:
+    """Stop and continue agent processes at mission times (the slowest agent's telemetry)."""
+    from gfmav.bus.telemetry import TelemetryTable
+
+    loop = asyncio.get_running_loop()
+    pending = sorted(stalls, key=lambda s: s[1])
+    with TelemetryTable(session, mission.name) as table:
+        while pending:
+            ts = [e.msg.stamp_s for e in table.snapshot().values()
+                  if getattr(e, "msg", None) is not None]
+            now = min(ts) if len(ts) == len(mission.agents) else -math.inf
+            while pending and now >= pending[0][1]:
+                agent, _, dur = pending.pop(0)
+                p = procs.get(agent)
+                if p is None or p.returncode is not None:
+                    log(f"fault: agent {agent} is not running, not stopped")
+                    continue
+                p.send_signal(signal.SIGSTOP)
+                log(f"fault: agent {agent} stopped (SIGSTOP) at t = {now:.2f} s for {dur:g} s")
+
+                def cont(p=p, agent=agent):
+                    if p.returncode is None:
+                        p.send_signal(signal.SIGCONT)
+                        log(f"fault: agent {agent} continued (SIGCONT)")
+                loop.call_later(dur, cont)
+            await asyncio.sleep(0.05)
+
+
 async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: bool = True,
                       t_end: float | None = None, in_process: bool = False,
                       zenoh_listen: str = DEFAULT_ZENOH_LISTEN, mavlink_urls: dict | None = None,
                       progress=None, log=print, agent_extra: list[str] | None = None,
-                      clock: str = "wall", on_exit: str = "hold") -> RunResult:
+                      clock: str = "wall", on_exit: str = "hold",
+                      faults: Faults | None = None,
+                      zenoh_tls: str | Path | None = None) -> RunResult:
     """Run every agent of ``mission`` against the vehicles that answer at their links
-    (``clock``: :attr:`gfmav.runtime.agent.AgentOptions.clock`)."""
+    (``clock``: :attr:`gfmav.runtime.agent.AgentOptions.clock`), injecting ``faults``.
+
+    With ``zenoh_tls`` (a ``gfmav keys`` folder) this session is the mission's Zenoh router on
+    ``tls/`` (a ``tcp/`` ``zenoh_listen`` becomes ``tls/`` on the same address), requiring a
+    certificate of the mission CA and enforcing :func:`gfmav.security.access_control`; every
+    agent is its client with its own identity and listens on nothing."""
     from gfmav.bus.session import open_session
+
+    faults = faults or Faults()
+    if faults.stalls and in_process:
+        raise GfmavError("stalling an agent needs agents in processes of their own "
+                         "(not --in-process)")
+    unknown = [a for a, _, _ in faults.stalls if a not in {x.id for x in mission.agents}]
+    if unknown:
+        raise GfmavError(f"--stall: mission {mission.name} has no agent {unknown[0]!r}")
 
     out_dir.mkdir(parents=True, exist_ok=True)
     logs = out_dir / "agents"
     logs.mkdir(exist_ok=True)
     horizon = mission.horizon_s if t_end is None else float(t_end)
     codes: dict[str, int] = {}
-    with open_session(listen=(zenoh_listen,)) as session:
+    zenoh_listen, router = _router(mission, zenoh_listen, zenoh_tls)
+    with open_session(listen=(zenoh_listen,), **router) as session:
         done = asyncio.Event()
         watcher = None
         if progress is not None:
             watcher = asyncio.create_task(_watch_progress(session, mission, horizon, progress, done))
         stopping = asyncio.Event()
         try:
+            procs: dict = {}
+            staller = None
             if in_process:
                 work = _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
-                                       mavlink_urls or {}, log, clock, on_exit, stopping)
+                                       mavlink_urls or {}, log, clock, on_exit, stopping,
+                                       faults.zenoh_loss, zenoh_tls=zenoh_tls)
             else:
+                extra = ["--on-exit", on_exit] + (agent_extra or [])
+                if zenoh_tls is not None:
+                    extra += ["--zenoh-tls", str(zenoh_tls)]
+                if faults.zenoh_loss:
+                    extra += ["--zenoh-loss", repr(faults.zenoh_loss)]
                 work = _run_processes(mission, logs, safety, t_end, zenoh_listen,
-                                      mavlink_urls or {}, log,
-                                      ["--on-exit", on_exit] + (agent_extra or []), clock,
-                                      stopping)
-            codes, interrupted = await _until_cancelled(work, stopping, log)
+                                      mavlink_urls or {}, log, extra, clock, stopping, procs)
+                if faults.stalls:
+                    staller = asyncio.create_task(
+                        _stall_agents(faults.stalls, procs, session, mission, log))
+            try:
+                codes, interrupted = await _until_cancelled(work, stopping, log)
+            finally:
+                if staller is not None:
+                    staller.cancel()
+                    for p in procs.values():  # never leave a stopped process behind
+                        if p.returncode is None:
+                            p.send_signal(signal.SIGCONT)
         finally:
             done.set()
             if watcher is not None:
@@ -173,11 +269,11 @@ def _flown(logs: Path, rate_hz: float) -> float:
 
 
 async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra,
-                         clock, stopping: asyncio.Event) -> dict[str, int]:
-    procs = {}
+                         clock, stopping: asyncio.Event, procs: dict) -> dict[str, int]:
+    """Each agent in a process of its own (``procs`` gets them as they start)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for a in mission.agents:
-        argv = _agent_argv(mission.path, a.id, connect, f"tcp/127.0.0.1:{free_port()}",
+        argv = _agent_argv(mission.path, a.id, connect, _agent_listen(connect),
                            logs / f"{a.id}.jsonl", safety, t_end, extra, clock)
         if a.id in urls:
             argv += ["--mavlink", urls[a.id]]
@@ -213,15 +309,17 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
 
 
 async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
-                          clock, on_exit, stopping: asyncio.Event) -> dict[str, int]:
+                          clock, on_exit, stopping: asyncio.Event,
+                          zenoh_loss: float = 0.0, zenoh_tls=None) -> dict[str, int]:
     from gfmav.runtime.agent import AgentOptions, AgentProcess
 
     agents = {}
     for a in mission.agents:
         opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
-                           zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), safety=safety,
+                           zenoh_listen=tuple(filter(None, [_agent_listen(connect)])),
+                           zenoh_tls=zenoh_tls, safety=safety,
                            log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock,
-                           on_exit=on_exit, handle_signals=False)
+                           on_exit=on_exit, handle_signals=False, zenoh_loss=zenoh_loss)
         agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
     runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))
     stop = asyncio.ensure_future(stopping.wait())

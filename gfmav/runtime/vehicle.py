@@ -108,6 +108,8 @@ class VehicleClient:
         self.heartbeat: Heartbeat | None = None
         self.sample: Sample | None = None
         self.landed_state: int | None = None
+        self.heartbeat_vehicle_t: float | None = None
+        """Time stamp of the latest sample when the latest heartbeat came."""
         self.home: GeoPoint | None = None
         self._offset = _Offset()
         self._last_global = None
@@ -140,6 +142,7 @@ class VehicleClient:
             if src != self.sysid:
                 self.foreign += 1
                 return
+            self.heartbeat_vehicle_t = None if self.sample is None else self.sample.t_vehicle
             self.heartbeat = Heartbeat(t_rx, m.autopilot, m.type, m.base_mode, m.custom_mode,
                                        m.system_status)
             return
@@ -204,6 +207,13 @@ class VehicleClient:
         self.new_sample.set()
 
     # ------------------------------------------------------------------ state
+    def heartbeat_vehicle_age(self) -> float | None:
+        """Vehicle time since the latest heartbeat came (its latest sample's time stamp then
+        and now): on a lockstep vehicle's clock, which may run slower than real time."""
+        if self.heartbeat_vehicle_t is None or self.sample is None:
+            return None
+        return self.sample.t_vehicle - self.heartbeat_vehicle_t
+
     def heartbeat_age(self, now: float | None = None) -> float:
         if self.heartbeat is None:
             return math.inf
@@ -243,19 +253,30 @@ class VehicleClient:
         return self.link.send(msg)
 
     async def command(self, command: int, *params: float, timeout_s: float = 1.5,
-                      retries: int = 3) -> int:
-        """COMMAND_LONG with retransmission; returns the MAV_RESULT (LinkError when unanswered)."""
+                      retries: int = 5, done=None) -> int:
+        """COMMAND_LONG with retransmission (the confirmation field counts the tries, as the
+        MAVLink command protocol says); returns the MAV_RESULT, LinkError when unanswered.
+
+        ``done``: a predicate on the vehicle's reported state telling that the command has
+        taken effect. On a lossy link an ACK can be lost while the command was carried out,
+        and the retry is then refused (already armed, already taking off): when ``done()``
+        holds, an unanswered try or a refused retry counts as accepted."""
         p = list(params) + [0.0] * (7 - len(params))
         for attempt in range(retries):
             fut = asyncio.get_running_loop().create_future()
             self._acks[command] = fut
             self.send(self.link.mav.command_long_encode(self.sysid or 1, 1, command, attempt, *p))
             try:
-                return await asyncio.wait_for(fut, timeout_s)
+                res = await asyncio.wait_for(fut, timeout_s)
             except TimeoutError:
+                if done is not None and done():
+                    return ml.MAV_RESULT_ACCEPTED
                 continue
             finally:
                 self._acks.pop(command, None)
+            if res != ml.MAV_RESULT_ACCEPTED and attempt > 0 and done is not None and done():
+                return ml.MAV_RESULT_ACCEPTED
+            return res
         raise LinkError(f"vehicle {self.sysid}: no COMMAND_ACK for command {command} "
                         f"after {retries} tries")
 
