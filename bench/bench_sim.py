@@ -13,15 +13,28 @@
    simulated second and per right-hand-side evaluation, and memory; one right-hand side of
    the 1,000-follower mission against the per-agent reference.
 
-Run: ``.venv/bin/python bench/bench_sim.py`` (about a minute).
+3. End to end, as a user runs it (a fresh process each, best of several, interleaved):
+   ``gfmav simulate --json`` on the default mission (recordings and figures included),
+   the same with ``--no-figures``, and without ``--json``, against the reference as a
+   script (``bench/reference_sim.py``: both laws, metrics printed); times, ratios and both
+   metrics side by side. Then ``gfmav simulate`` on generated missions of 1,000 followers
+   (40 s) and 10,000 followers (10 s): wall time, peak memory of the process, and its
+   phases (``timings.json``: simulation, recording, metrics, figures) on separate lines,
+   with the recording's size per follower-second.
+
+Run: ``.venv/bin/python bench/bench_sim.py`` (about 10 minutes; ``--quick`` skips the
+10,000-follower run, about 3 minutes).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -262,6 +275,89 @@ def bench_scaling(groups: int, sizes: list[int], horizon_s: float) -> None:
           f"{t_g * 1e3:.3f} ms, reference {t_r * 1e3:.1f} ms ({t_r / t_g:.0f}x)")
 
 
+# ---------------------------------------------------------------------------- end to end
+
+def _run_peak(cmd: list[str], cwd: Path) -> tuple[float, int, str]:
+    """As :func:`_timed`, with the peak memory read from the child's own rusage."""
+    t = time.perf_counter()
+    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # the child's rusage is only ours once we reap it ourselves
+    out = p.stdout.read()
+    err = p.stderr.read()
+    _, status, usage = os.wait4(p.pid, 0)
+    p.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.perf_counter() - t
+    if p.returncode:
+        raise SystemExit(f"{' '.join(cmd)} failed ({p.returncode}): {err.decode()[-2000:]}")
+    return wall, usage.ru_maxrss, out.decode()
+
+
+def bench_end_to_end(repeats: int) -> bool:
+    py = sys.executable
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cmds = {
+            "gfmav simulate --json": [py, "-m", "gfmav", "simulate", "--json", "--out",
+                                      str(tmp / "a")],
+            "gfmav simulate --json --no-figures": [py, "-m", "gfmav", "simulate", "--json",
+                                                   "--no-figures", "--out", str(tmp / "b")],
+            "gfmav simulate": [py, "-m", "gfmav", "simulate", "--out", str(tmp / "c")],
+            "reference script": [py, str(ROOT / "bench" / "reference_sim.py")],
+        }
+        best = {k: math.inf for k in cmds}
+        outs = {}
+        for _ in range(repeats):
+            for k, c in cmds.items():
+                wall, _, out = _run_peak(c, ROOT)
+                best[k], outs[k] = min(best[k], wall), out
+        timings = json.loads((tmp / "a" / "timings.json").read_text())
+    ref = best["reference script"]
+    print(f"\nEnd to end on the default mission, a fresh process each (best of {repeats}, "
+          "interleaved); both laws in every command")
+    for k, v in best.items():
+        ratio = "" if k == "reference script" else f"  {ref / v:5.1f}x faster than the reference"
+        print(f"  {k:36} {v:7.3f} s{ratio}")
+    print("  gfmav simulate --json phases (timings.json, s): "
+          + ", ".join(f"{k[:-2]} {v:.3f}" for k, v in timings.items() if k.endswith("_s") and "bytes" not in k))
+    mg = _flat(json.loads(outs["gfmav simulate --json"].strip().splitlines()[-1]))
+    mr = _flat(json.loads(outs["reference script"].strip().splitlines()[-1]))
+    print(f"  {'metric':34} {'gfmav simulate':>22} {'reference script':>22}")
+    ok = True
+    for k in mg:
+        agree = _agree(mg[k], mr[k], k)
+        ok &= agree
+        print(f"  {k:34} {mg[k]!s:>22} {mr[k]!s:>22}{'' if agree else '  <-- more than 1 %'}")
+    return ok
+
+
+def bench_large(groups: int, per_group: int, t_end: float) -> None:
+    """``gfmav simulate`` on a generated mission, as a user runs it, with its phases."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        shutil.copytree(ROOT / "vehicles", tmp / "vehicles")
+        path = tmp / "large.toml"
+        path.write_text(scaling_mission_toml(groups, per_group, horizon_s=t_end))
+        wall, peak_kib, out = _run_peak([sys.executable, "-m", "gfmav", "simulate", str(path),
+                                         "--json", "--out", str(tmp / "run")], ROOT)
+        tm = json.loads((tmp / "run" / "timings.json").read_text())
+        m = json.loads(out.strip().splitlines()[-1])
+        figures = len(list((tmp / "run").glob("*.png")))
+    M = groups * per_group
+    print(f"\n{M:,} followers ({groups} groups of {per_group}) x {t_end:g} s, "
+          f"gfmav simulate --json end to end: {wall:.1f} s, peak memory {peak_kib / 2**20:.2f} GiB "
+          f"(the process; figure workers are forks sharing its pages)")
+    print(f"  design {tm['design_s']:.2f} s | simulation {tm['simulate_s']:.2f} s | counterpart "
+          f"(law 5) {tm['counterpart_s']:.2f} s")
+    print(f"  recording {tm['record_s']:.2f} s (both runs; "
+          f"{tm['record_s'] / wall * 100:.1f} % of the command), "
+          f"{tm['recording_bytes'] / 2**20:.1f} MiB, {tm['recording_bytes_per_follower_s']:.0f} "
+          f"bytes per follower-second")
+    print(f"  metrics {tm['metrics_s']:.2f} s | figures: {figures} files, "
+          f"{tm['figures_wait_s']:.2f} s waited after the recording (drawn meanwhile)")
+    print(f"  final tracking error {m['final_tracking_error_max']:.3g} m, "
+          f"{m['safety_violations']} safety violations")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7, help="gfmav runs per law (best is kept)")
@@ -271,10 +367,16 @@ def main(argv=None) -> int:
                     help="followers per group, a comma-separated sweep (default 10,30,100)")
     ap.add_argument("--horizon", type=float, default=2.0, help="scaling horizon, s")
     ap.add_argument("--no-scaling", action="store_true")
+    ap.add_argument("--e2e-repeats", type=int, default=3, help="end-to-end runs per command")
+    ap.add_argument("--quick", action="store_true", help="skip the 10,000-follower run")
     args = ap.parse_args(argv)
     ok = bench_default(args.repeats, args.ref_repeats)
     if not args.no_scaling:
         bench_scaling(args.groups, [int(v) for v in args.per_group.split(",")], args.horizon)
+    ok &= bench_end_to_end(args.e2e_repeats)
+    bench_large(10, 100, 40.0)
+    if not args.quick:
+        bench_large(100, 100, 10.0)
     if not ok:
         print("\nFAIL: gfmav and the reference disagree by more than 1 %", file=sys.stderr)
         return 1

@@ -189,3 +189,29 @@ def reference_simulate(mission, d, safety: bool = True, t_end: float | None = No
         extra={"solver": method, "nfev": int(sol.nfev), "rtol": rtol, "atol": atol,
                "integrate_s": t_int},
     )
+
+
+def main(argv=None) -> int:
+    """What a user's first script does: the mission under both laws, the metrics printed as
+    JSON (nothing recorded, nothing drawn)."""
+    import argparse
+    import json
+
+    from gfmav.core.design import design
+    from gfmav.metrics import metrics
+    from gfmav.mission import load_mission
+
+    ap = argparse.ArgumentParser(description="the plain per-agent reference, as a script")
+    ap.add_argument("mission", nargs="?")
+    ap.add_argument("--t-end", type=float)
+    args = ap.parse_args(argv)
+    m = load_mission(args.mission)
+    d = design(m.problem())
+    run = reference_simulate(m, d, safety=True, t_end=args.t_end)
+    reference_simulate(m, d, safety=False, t_end=args.t_end)  # as gfmav simulate: both laws
+    print(json.dumps(metrics(run)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

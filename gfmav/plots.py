@@ -540,12 +540,14 @@ def _draw_sent(job, runs) -> Path:
 def _warm() -> None:
     """A worker's first figure costs its imports, font loading and the parsing of the
     mathematical labels; pay them while the caller still simulates."""
+    import io
+
     fig = _new((4, 3))
     ax = fig.add_subplot()
-    ax.plot([0.0, 1.0], [1e-3, 10.0])
-    ax.set_yscale("log")
+    ax.plot([0.0, 1.0], [1e-16, 1e4])
+    ax.set_yscale("log")  # every power-of-ten tick label an error figure can show
     ax.set_ylabel("$\\|y_i - y_j\\|$ $\\hat\\eta_i$ $x_{0g}$ $D_{CA,\\min}$")
-    fig.canvas.draw()
+    fig.savefig(io.BytesIO(), dpi=_DPI)  # the text caches are per resolution
 
 
 def _fork_ok() -> bool:
