@@ -800,9 +800,17 @@ def cmd_monitor(args) -> int:
     refresh_hz = _positive(args.refresh_hz, "--refresh-hz")
     timeout_s = _positive(args.timeout, "--timeout", allow_zero=True)
     connect = list(args.zenoh_connect) or [DEFAULT_CONNECT]
+    secure = {}
+    if args.secure is not None:
+        # the read-only monitor identity of the mission's key folder, through its router
+        from gfmav.security import MONITOR, load_keys
+
+        secure = {"tls": load_keys(args.secure, info.name).identity(MONITOR)}
+        connect = [e.replace("tcp/", "tls/", 1) if e.startswith("tcp/") else e for e in connect]
     clock = time.monotonic
     # The session first: a bad endpoint must not leave an empty recording behind.
-    with open_session(connect, (), args.zenoh_config, mode=args.zenoh_mode) as session:
+    with open_session(connect, (), args.zenoh_config,
+                      mode="client" if secure else args.zenoh_mode, **secure) as session:
         recorder = NetRecorder(args.record, info, connect) if args.record else None
         try:
             inbox = _Inbox(session, info.name, clock)
@@ -868,6 +876,9 @@ def add_subcommands(sub) -> None:
     s.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                    help="Zenoh mode (client: through a zenohd router)")
     s.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
+    s.add_argument("--secure", metavar="DIR",
+                   help="key folder of gfmav keys: connect over mutual TLS as the mission's "
+                        "read-only monitor identity (tcp/ endpoints become tls/)")
     s.add_argument("--once", action="store_true", help="print one snapshot and exit")
     s.add_argument("--json", action="store_true", help="JSON snapshots instead of the dashboard")
     s.add_argument("--timeout", type=float, default=3.0, metavar="S",

@@ -276,3 +276,35 @@ def test_gfmav_keys_writes_a_folder_and_bad_input_is_one_line(tmp_path, capsys, 
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("gfmav: error: ") and "Traceback" not in err[0]
         assert str(out) in err[0] or "nowhere" in err[0], err
+
+
+def test_monitor_connects_with_its_identity_and_plain_is_refused(router, keys, member, capsys):
+    """`gfmav monitor --secure DIR` reaches the TLS router as the monitor identity and sees an
+    agent's telemetry; the same command without the key folder sees nothing."""
+    from gfmav.bus.telemetry import TelemetryPublisher
+    from gfmav.cli import main
+    from tests.bus.test_telemetry import _telemetry as sample_telemetry
+
+    agent = member("A")
+    pub = TelemetryPublisher(agent, MISSION, "A")
+    stop = threading.Event()
+
+    def publish():
+        while not stop.is_set():
+            pub.publish(sample_telemetry("A"))
+            stop.wait(0.1)
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
+    try:
+        argv = ["monitor", "--mission", MISSION, "--zenoh-connect", router.replace("tls/", "tcp/"),
+                "--once", "--json", "--timeout", "5"]
+        assert main(argv + ["--secure", str(keys.folder)]) == 0
+        snap = json.loads(capsys.readouterr().out)
+        assert "A" in snap["agents"]
+        # a plain peer session cannot join the TLS router: it sees nothing
+        code = main(argv)
+        out = capsys.readouterr().out
+        assert code != 0 or json.loads(out)["agents"] == {}
+    finally:
+        stop.set()
+        t.join()
