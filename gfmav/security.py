@@ -56,6 +56,7 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
+from gfmav.argtypes import positive
 from gfmav.bus import keys as _keys
 from gfmav.errors import GfmavError
 
@@ -456,25 +457,12 @@ def cmd_keys(args) -> int:
     return 0
 
 
-def _days(text: str) -> float:
-    import argparse
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of days, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be > 0 days, got {text!r}")
-    return v
-
-
 def add_subcommands(sub) -> None:
     s = sub.add_parser("keys", help="write a mission CA and one TLS identity per agent, the "
                                     "supervisor and a read-only monitor (for --zenoh-tls)")
     s.add_argument("mission", nargs="?", help="mission file (default: the embedded default)")
     s.add_argument("--out", required=True, metavar="DIR", help="key folder to write")
-    s.add_argument("--days", type=_days, default=DEFAULT_DAYS, metavar="D",
+    s.add_argument("--days", type=positive("days"), default=DEFAULT_DAYS, metavar="D",
                    help=f"validity of the certificates (default {DEFAULT_DAYS:g} days)")
     s.add_argument("--force", action="store_true", help="replace an existing key folder's files")
     s.set_defaults(func=cmd_keys)

@@ -238,13 +238,21 @@ class MissionServer:
         self._store(up.mission_type, up.items)
         return [self._ack(partner, ml.MAV_MISSION_ACCEPTED, up.mission_type)]
 
-    def on_request_list(self, msg, t: float) -> list:
+    def _reading(self, msg) -> tuple[tuple[int, int], list]:
+        """A download request's partner, and the ACK refusing it: an unknown mission type
+        (UNSUPPORTED), or an upload in progress (DENIED); no ACK when it may go on."""
         self.texts = []
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         if msg.mission_type not in _TYPES:
-            return [self._ack(partner, ml.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+            return partner, [self._ack(partner, ml.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
         if self.upload is not None:
-            return [self._ack(partner, ml.MAV_MISSION_DENIED, msg.mission_type)]
+            return partner, [self._ack(partner, ml.MAV_MISSION_DENIED, msg.mission_type)]
+        return partner, []
+
+    def on_request_list(self, msg, t: float) -> list:
+        partner, refused = self._reading(msg)
+        if refused:
+            return refused
         return [ml.MAVLink_mission_count_message(*partner, self.count(msg.mission_type),
                                                  msg.mission_type)]
 
@@ -252,12 +260,9 @@ class MissionServer:
         """Both autopilots answer any stored seq (PX4 also re-sends the previous one);
         beyond the plan: MAV_MISSION_INVALID_SEQUENCE (ArduPilot ``get_item``) or
         MAV_MISSION_ERROR (PX4 ``handle_mission_request_both``)."""
-        self.texts = []
-        partner = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.mission_type not in _TYPES:
-            return [self._ack(partner, ml.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
-        if self.upload is not None:
-            return [self._ack(partner, ml.MAV_MISSION_DENIED, msg.mission_type)]
+        partner, refused = self._reading(msg)
+        if refused:
+            return refused
         items = self.items(msg.mission_type)
         if not 0 <= msg.seq < len(items):
             code = (ml.MAV_MISSION_INVALID_SEQUENCE if self.rules.home_at_zero

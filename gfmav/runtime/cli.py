@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import re
 import subprocess
 import sys
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gfmav.argtypes import fraction, positive
 from gfmav.errors import GfmavError
 
 __all__ = ["add_subcommands"]
@@ -25,16 +25,7 @@ def _mission_and_design(path):
     return _load(path)
 
 
-def _positive(text: str) -> float:
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (v > 0 and np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text!r}")
-    return v
+_positive = positive("s")
 
 
 def cmd_stub(args) -> int:
@@ -196,16 +187,6 @@ def cmd_run(args) -> int:
 
 
 ON_EXIT = ("hold", "brake", "land", "rtl")
-
-
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a fraction in [0, 1]")
-    return v
 
 
 def _stall(text: str) -> tuple[str, float, float]:
@@ -382,7 +363,7 @@ def add_subcommands(sub) -> None:
                         "tick of the mission's rate) and never runs ahead of real time; for "
                         "agents with --clock vehicle")
     s.add_argument("--mavlink-key", metavar="FILE", help=_KEY_HELP)
-    s.add_argument("--mavlink-loss", type=_fraction, default=0.0, metavar="P",
+    s.add_argument("--mavlink-loss", type=fraction, default=0.0, metavar="P",
                    help="fault injection: every vehicle drops this fraction of its datagrams "
                         "in each direction")
     s.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
@@ -408,7 +389,7 @@ def add_subcommands(sub) -> None:
     s.add_argument("--no-safety", action="store_true", help="law (5)")
     s.add_argument("--no-plausibility", action="store_true",
                    help="take neighbours' states as they come (default: refuse impossible ones)")
-    s.add_argument("--zenoh-loss", type=_fraction, default=0.0, metavar="P",
+    s.add_argument("--zenoh-loss", type=fraction, default=0.0, metavar="P",
                    help="fault injection: drop this fraction of the neighbours' states on arrival")
     s.add_argument("--on-exit", choices=ON_EXIT, default="hold",
                    help="what the vehicle is left doing at the end, on Ctrl-C or SIGTERM: hold "
@@ -456,10 +437,10 @@ def add_subcommands(sub) -> None:
             s.add_argument("--strict", action="store_true",
                            help="exit 1 when any fidelity criterion is not met (default: only "
                                 "when an agent failed or the safety band was left)")
-            s.add_argument("--mavlink-loss", type=_fraction, default=0.0, metavar="P",
+            s.add_argument("--mavlink-loss", type=fraction, default=0.0, metavar="P",
                            help="fault injection: every stub vehicle drops this fraction of "
                                 "its MAVLink datagrams in each direction")
-            s.add_argument("--zenoh-loss", type=_fraction, default=0.0, metavar="P",
+            s.add_argument("--zenoh-loss", type=fraction, default=0.0, metavar="P",
                            help="fault injection: every agent drops this fraction of its "
                                 "neighbours' states on arrival")
             s.add_argument("--stall", type=_stall, action="append", default=[],
