@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import random
 import socket
 import time
@@ -36,6 +37,18 @@ def free_ports(count: int = 1, stride: int = 1, span: int = 1) -> int:
         if all(udp_port_free(p) for p in ports):
             return base
     raise RuntimeError("no free UDP port range found")
+
+
+async def until(coro_fn, cond, timeout: float, what: str):
+    """Await ``coro_fn()`` until ``cond(value)``, failing after ``timeout`` real seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = await coro_fn()
+        if cond(value):
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what} (last: {value})")
+        await asyncio.sleep(0.02)
 
 
 def wait_for(cond, timeout: float = 5.0, interval: float = 0.01, what: str = "condition"):

@@ -27,7 +27,7 @@ from sim_stub.clock import ManualClock
 from sim_stub.server import StubServer
 from sim_stub.vehicle import DEFAULT_ORIGIN
 
-from .conftest import free_ports, wait_for
+from .conftest import free_ports, until, wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -399,17 +399,6 @@ from mavsdk.asyncio.plugins.mission import (  # noqa: E402
     MissionPlan,
 )
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-
-
-async def until(coro_fn, cond, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = await coro_fn()
-        if cond(value):
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what} (last: {value})")
-        await asyncio.sleep(0.02)
 
 
 async def state(fn, cond, timeout: float, what: str):

@@ -13,7 +13,7 @@ from sim_stub.cli import add_vehicle
 from sim_stub.faults import LossyLink
 from sim_stub.server import StubServer
 
-from .conftest import free_ports
+from .conftest import free_ports, until
 
 mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -31,16 +31,6 @@ pytestmark = pytest.mark.timeout(90)
 SPEEDUP = 2.0
 
 
-async def until(coro_fn, cond, timeout: float, what: str):
-    """Await ``coro_fn()`` until ``cond(value)``, failing after ``timeout`` real seconds."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = await coro_fn()
-        if cond(value):
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what} (last: {value})")
-        await asyncio.sleep(0.02)
 
 
 async def fly(port, vehicle, stub, link, kind, u):
