@@ -15,15 +15,11 @@ north/east), and follows ``x' = A x + B u`` exactly: ``u`` is held over each phy
 - the setpoint field named by the profile's input when the setpoint carries it and no
   position (velocity profile: ``vx, vy``; acceleration profile: ``afx, afy``; attitude
   profile: SET_ATTITUDE_TARGET's ``[tilt_n, tilt_e] = [-pitch, roll]``);
-- otherwise the output of the *tracker*, which inverts the model's output dynamics. For a
-  relative-degree-2 output (``C B = 0``, every shipped profile) it asks for the output
-  acceleration ``a = a_ff + kv (v_ref - y')`` with ``v_ref = v_ff + kp (p_sp - y)``
-  (speed-limited) and solves ``C A^2 x + C A B u = a`` for ``u``; for relative degree 1 it
-  solves ``C A x + C B u = v_ref``. ``kp = tracker_kp``, ``kv = tracker_kv`` of the
-  profile's ``[stub]`` table; terms whose setpoint field is absent are dropped. The loop on
-  the output is ``e'' + kv e' + kv kp e = 0`` (defaults 1 and 2: natural frequency
-  ``sqrt 2`` rad/s, damping 0.71). Attitude setpoints on a non-attitude profile enter as
-  ``a_ff = g tan(tilt)``. Holding, takeoff and landing track the point where they began.
+- otherwise the output of the autopilot's position tracker,
+  :class:`gfmav.core.tracker.OutputTracker`, which inverts the model's output dynamics
+  (gains ``tracker_kp``, ``tracker_kv`` of the profile's ``[stub]`` table; the offline twin
+  flies a failsafe hold with the same tracker). Attitude setpoints on a non-attitude
+  profile enter as ``a_ff = g tan(tilt)``. Holding, takeoff and landing track the point where they began.
 
 The altitude is not part of the model: it follows its target with a first-order lag
 (``alt_tau_s``), rate-limited to ``limits.climb_m_s``; targets come from takeoff, landing
@@ -53,6 +49,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from gfmav.core.dynamics import LinearPropagator, zoh
+from gfmav.core.tracker import OutputTracker, clip_norm
 from gfmav.errors import ConfigError
 from gfmav.mavlink.codec import (
     AttitudeTargetMask,
@@ -287,22 +284,9 @@ class StubVehicle:
         self._A, self._B, self._C = A, B, C
         self._Ad, self._Bd = zoh(A, B, self.dt)
         self._prop = LinearPropagator(A)
-        self._CA = C @ A
-        self._CB = C @ B
-        self._CAA = C @ A @ A
-        CAB = C @ A @ B
-        scale = max(1.0, float(np.abs(B).max()))
-        if np.linalg.matrix_rank(self._CB, tol=1e-9 * scale) == 2:
-            self._rel_degree = 1
-            self._inv = np.linalg.pinv(self._CB)
-        elif np.abs(self._CB).max() <= 1e-9 * scale and np.linalg.matrix_rank(CAB) == 2:
-            self._rel_degree = 2
-            self._inv = np.linalg.pinv(CAB)
-        else:
-            raise ConfigError(f"{profile.path}: the stub's position tracker needs C B or "
-                              f"(with C B = 0) C A B of rank 2")
-        self._kp = profile.stub.tracker_kp
-        self._kv = profile.stub.tracker_kv
+        self.tracker = OutputTracker(A, B, C, profile.stub.tracker_kp, profile.stub.tracker_kv,
+                                     where=str(profile.path))
+        self._CA, self._CB = self.tracker.CA, self.tracker.CB
         self._alt_decay = math.exp(-self.dt / profile.stub.alt_tau_s)
         self._is_rover = profile.frame == "rover"
 
@@ -491,35 +475,16 @@ class StubVehicle:
         lim = self.profile.limits
         # position targets of the autopilot's own modes fly at its cruise speed
         speed = lim.speed_m_s if self.cruise_m_s is None else min(lim.speed_m_s, self.cruise_m_s)
-        y = self._C @ self.x
-        v_ff = sp.vel_ne if sp.vel_ne is not None else np.zeros(2)
-        a_ff = sp.acc_ne if sp.acc_ne is not None else np.zeros(2)
-        if self._rel_degree == 1:
-            if sp.pos_ne is not None:
-                v_ref = v_ff + self._kp * (sp.pos_ne - y)
-            elif sp.vel_ne is not None:
-                v_ref = v_ff
-            else:
-                v_ref = self._CA @ self.x + self._CB @ self.u + a_ff * self.dt
-            limit = speed if sp.pos_ne is not None else lim.speed_m_s
-            return self._inv @ (_clip_norm(v_ref, limit) - self._CA @ self.x)
-        v = self._CA @ self.x
-        if sp.pos_ne is not None:
-            v_ref = _clip_norm(v_ff + self._kp * (sp.pos_ne - y), speed)
-            a = a_ff + self._kv * (v_ref - v)
-        elif sp.vel_ne is not None:
-            a = a_ff + self._kv * (_clip_norm(v_ff, lim.speed_m_s) - v)
-        else:
-            a = a_ff
-        return self._inv @ (a - self._CAA @ self.x)
+        return self.tracker.command(self.x, self.u, pos=sp.pos_ne, vel=sp.vel_ne, acc=sp.acc_ne,
+                                    speed_m_s=lim.speed_m_s, pos_speed_m_s=speed, dt=self.dt)
 
     def _clamp_u(self, u: np.ndarray) -> np.ndarray:
         lim = self.profile.limits
         kind = self.profile.input
         if kind == "velocity":
-            return _clip_norm(u, lim.speed_m_s)
+            return clip_norm(u, lim.speed_m_s)
         if kind == "acceleration":
-            return _clip_norm(u, lim.accel_m_s2)
+            return clip_norm(u, lim.accel_m_s2)
         return np.clip(u, -lim.tilt_rad, lim.tilt_rad)
 
     # actions the flavour calls -----------------------------------------------------------
@@ -1248,11 +1213,6 @@ class StubVehicle:
         ml.MAVLINK_MSG_ID_ODOMETRY: telemetry.odometry,
         ml.MAVLINK_MSG_ID_MISSION_CURRENT: telemetry.mission_current,
     }
-
-
-def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.hypot(v[0], v[1]))
-    return v * (limit / n) if n > limit else v
 
 
 def _clip_norm_flag(v: np.ndarray, limit: float) -> tuple[np.ndarray, bool]:
