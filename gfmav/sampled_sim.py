@@ -16,6 +16,7 @@ from gfmav.core.design import Design
 from gfmav.core.dynamics import zoh
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Bound, Peer, SampledFollower
+from gfmav.core.tracker import OutputTracker, clip_norm
 from gfmav.mission import Mission
 from gfmav.run import RunData
 from gfmav.vehicle import VehicleProfile
@@ -38,6 +39,16 @@ def follower_controllers(mission: Mission, d: Design, period_s: float, safety: b
             for k, (a, g) in enumerate(zip(mission.followers, d.followers, strict=True))]
 
 
+def _bounded(profile: VehicleProfile, u: np.ndarray) -> np.ndarray:
+    """``u`` within the profile's input limit, as the stub's physics applies it."""
+    lim = profile.limits
+    if profile.input == "velocity":
+        return clip_norm(u, lim.speed_m_s)
+    if profile.input == "acceleration":
+        return clip_norm(u, lim.accel_m_s2)
+    return np.clip(u, -lim.tilt_rad, lim.tilt_rad)
+
+
 def field_partners(mission: Mission, d: Design) -> list[list[int]]:
     """For every follower, the followers it shares a potential field with."""
     I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
@@ -54,7 +65,10 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                      actuation_delay_s: float = 0.0, lead_s: float | None = None,
                      stall_rate_hz: float = 0.0, stall_s: float = 0.08, seed: int = 0,
                      stalls: tuple[tuple[float, float], ...] = (),
-                     hold_s: float | None = None, plant_delays: bool = True) -> RunData:
+                     hold_s: float | None = None, plant_delays: bool = True,
+                     agent_stalls: tuple[tuple[int, float, float], ...] = (),
+                     loss_timeout_s: float = 1.0, silent_after_s: float = 0.5,
+                     silent_fields: str = "drop") -> RunData:
     """Simulate the sampled-data loop; ``initial_states`` (one per follower) replaces the
     mission's ``x0``, e.g. with the states a live run actually started from;
     ``actuation_delay_s`` makes every command reach its vehicle that much after its tick
@@ -67,8 +81,20 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     host's scheduling. ``stalls`` adds stalls at given times: ``((t_start, length), ...)``.
     ``hold_s`` is the controllers' barrier horizon (:attr:`SampledFollower.hold_s`).
     With ``plant_delays`` each vehicle also applies its profile's inner-loop ``delay_s``
-    (what the real autopilot does; the controllers do not know it)."""
+    (what the real autopilot does; the controllers do not know it).
+
+    ``agent_stalls`` stops single agents: ``((follower index, t_start, length), ...)`` (a
+    process stopped, ``gfmav demo --stall``). Its vehicle flies on its last command for
+    ``loss_timeout_s`` (the autopilot's setpoint-loss timeout), then holds where it is with the
+    autopilot's position tracker (:class:`gfmav.core.tracker.OutputTracker`); its neighbours
+    see its last published state age. A state older than ``silent_after_s`` leaves the
+    observer sums and the potential fields (``silent_fields="drop"``, what the live agents
+    do after ``max_neighbour_age_s``), or it stays in the fields as
+    :meth:`gfmav.core.sampled.Peer.held` (``"hold"``: a what-if, its vehicle is still there).
+    Lockstep needs none of this: the stub's clock waits for a stopped agent."""
     t_end = mission.horizon_s if t_end is None else float(t_end)
+    if silent_fields not in ("hold", "drop"):
+        raise ValueError(f"silent_fields must be 'hold' or 'drop', got {silent_fields!r}")
     rate = mission.rate_hz if rate_hz is None else float(rate_hz)
     dt = 1.0 / rate
     K = int(round(t_end * rate))
@@ -80,6 +106,14 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     for c in ctl:
         c.hold_s = hold_s
     planned = {int(round(t0 / dt)): int(round(length / dt)) for t0, length in stalls}
+    own_stalls = [(int(i), int(round(t0 / dt)), int(round((t0 + length) / dt)))
+                  for i, t0, length in agent_stalls]
+    trackers = [OutputTracker(a.vehicle.model.A, a.vehicle.model.B, a.vehicle.model.C,
+                              a.vehicle.stub.tracker_kp, a.vehicle.stub.tracker_kv,
+                              where=a.id) if any(i == k for k, _, _ in own_stalls) else None
+                for i, a in enumerate(fol)]
+    last_tick = [0.0] * len(fol)
+    hold_at: list[np.ndarray | None] = [None] * len(fol)
     adj = d.topology.adjacency
     groups = [g.id for g in mission.groups]
     leader_of = [groups.index(a.group) for a in fol]
@@ -132,9 +166,33 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         for i, c in enumerate(ctl):
             if stalled:
                 break
-            peers = [(adj[i, j], published[j]) for j in np.flatnonzero(adj[i])
-                     if published[j] is not None]
-            others = [published[j] for j in partners[i] if published[j] is not None]
+            if any(j == i and k0 <= k < k1 for j, k0, k1 in own_stalls):
+                # this agent's process is stopped: no tick, its last state stays published;
+                # its vehicle flies the last command until the loss timeout, then holds
+                new_pub.append(published[i])
+                if t - last_tick[i] >= loss_timeout_s - 1e-9:
+                    m_i = fol[i].vehicle.model
+                    if hold_at[i] is None:
+                        hold_at[i] = m_i.C @ x[i]
+                    lim = fol[i].vehicle.limits
+                    us[i] = _bounded(fol[i].vehicle, trackers[i].command(
+                        x[i], us[i], pos=hold_at[i], vel=np.zeros(2), speed_m_s=lim.speed_m_s))
+                continue
+            hold_at[i] = None
+            last_tick[i] = t
+            fresh = [j for j in np.flatnonzero(adj[i]) if published[j] is not None
+                     and t - published[j].stamp_s <= silent_after_s + 1e-9]
+            peers = [(adj[i, j], published[j]) for j in fresh]
+            others = []
+            for j in partners[i]:
+                pj = published[j]
+                if pj is None:
+                    continue
+                if t - pj.stamp_s <= silent_after_s + 1e-9:
+                    others.append(pj)
+                elif silent_fields == "hold":
+                    others.append(pj.held(t, loss_timeout_s))
+
             res = c.tick(t, ys[i], vs[i], peers, leaders_now[leader_of[i]], others)
             us[i] = res.u
             rec["u"][k, i, :len(res.u_law)] = res.u_law

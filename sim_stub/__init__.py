@@ -150,7 +150,8 @@ most, and not past ``stamp + 1/HZ`` of any armed vehicle in OFFBOARD/GUIDED whos
 setpoint carried a stamp (its ``time_boot_ms`` within 1 s of the vehicle's clock; a
 controller on the vehicle's clock stamps each command with the sample time it was computed
 for). A busy machine then slows simulated time instead of flying vehicles on old commands.
-A controller that sends no newer stamp for ``gate_timeout_s`` (0.25 s) is released (a line
+A controller that sends no newer stamp for ``gate_timeout_s`` (5 s, longer than a stalled
+host: the world waits for a stopped agent as for a slow tick) is released (a line
 on the stub's output, ``Counters.lockstep_releases``) until it stamps again; a stamp older
 than the one in force is not applied (``Counters.setpoints_stale``), one whose interval is
 over is applied but holds nothing, and a new OFFBOARD/GUIDED engagement forgets the old

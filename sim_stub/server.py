@@ -45,7 +45,8 @@ from sim_stub.clock import Clock, ManualClock, RealTimeClock
 from sim_stub.signing import VehicleSigning, rules_for
 from sim_stub.vehicle import StubVehicle
 
-__all__ = ["VehicleEndpoint", "StubServer", "StubThread", "PEER_TTL_S", "EndpointInfo"]
+__all__ = ["VehicleEndpoint", "StubServer", "StubThread", "PEER_TTL_S", "EndpointInfo",
+           "GATE_TIMEOUT_S"]
 
 PEER_TTL_S = 10.0
 """A client that sent nothing for this long (real seconds) gets no more messages."""
@@ -55,9 +56,16 @@ _TCP_BACKLOG = 1 << 20
 
 
 REPEAT_S = 0.02
-"""Lockstep: while a gate waits this long (real s) without a datagram, the gated vehicles
-repeat their latest position sample."""
+"""Lockstep: while a gate waits this long (real s) without a datagram, every vehicle repeats
+its latest position sample."""
 _LOCAL_POSITION_NED = 32
+
+GATE_TIMEOUT_S = 5.0
+"""Lockstep: a controller that sends no newer stamp for this long (real s) is released. Longer
+than a host stall the simulation absorbs (an agent's process stopped for 3 s: the whole
+simulated world waits for it, as it waits for a slow tick), short enough that a dead
+controller costs seconds; a lost setpoint is repeated within :data:`REPEAT_S` by its
+controller and never comes near it."""
 
 CATCH_UP_S = 0.05
 """A lockstep clock late by up to this catches up (a timer that woke late); beyond, it
@@ -351,7 +359,8 @@ class StubServer:
     """
 
     def __init__(self, clock: Clock | None = None, *, speedup: float = 1.0, lockstep: bool = False,
-                 tick_s: float = 0.01, hold_s: float | None = None, gate_timeout_s: float = 0.25):
+                 tick_s: float = 0.01, hold_s: float | None = None,
+                 gate_timeout_s: float = GATE_TIMEOUT_S):
         if clock is None:
             clock = ManualClock() if lockstep else RealTimeClock(speedup)
         if hold_s is not None and not (lockstep and hold_s > 0 and isinstance(clock, ManualClock)):
@@ -489,8 +498,10 @@ class StubServer:
                                  f"its clock runs on without it")
                 return
             if loop.time() >= repeat_at:
-                # still waiting: the controller may be waiting for a sample that was lost
-                for ep in blocked:
+                # still waiting: the controller may be waiting for a sample that was lost;
+                # every other vehicle's controller sees its vehicle alive (a frozen clock
+                # sends no telemetry) instead of taking it for lost
+                for ep in self.endpoints:
                     ep.repeat_position()
                 repeat_at = loop.time() + REPEAT_S
             self._arrived.clear()

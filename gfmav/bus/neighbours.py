@@ -316,6 +316,14 @@ class NeighbourTable:
                     out[agent] = Neighbour(agent, msg, received_s, age_s)
             return out
 
+    def latest_stamp(self) -> float | None:
+        """The latest mission time any neighbour's valid state carries, fresh or not (None:
+        none heard): how far the mission has got, as far as this agent can tell."""
+        with self._lock:
+            self._drain()
+            stamps = [t.latest.stamp_s for t in self._tracks.values() if t.latest is not None]
+        return max(stamps, default=None)
+
     def ages(self, now: float | None = None) -> dict[str, float]:
         """Age of every neighbour's latest valid state, stale or not, in s.
 

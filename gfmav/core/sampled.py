@@ -57,6 +57,18 @@ class Peer:
     def position_at(self, t: float) -> np.ndarray:
         return self.y if self.vel is None else self.y + self.vel * (t - self.stamp_s)
 
+    def held(self, t: float, loss_timeout_s: float) -> Peer:
+        """This agent as its vehicle flies once its controller has fallen silent: on at its
+        last velocity until the autopilot's setpoint-loss timeout (PX4 ``COM_OF_LOSS_T``,
+        ArduPilot ``GUID_TIMEOUT``), then holding where that left it (the failsafe's hold).
+        The offline twin's ``silent_fields="hold"`` keeps a silent agent in the potential
+        fields as this (its vehicle is still in the air); the live agents leave it out."""
+        t_hold = self.stamp_s + max(0.0, float(loss_timeout_s))
+        if t < t_hold:
+            return self
+        return Peer(y=self.position_at(t_hold), vel=np.zeros_like(self.y), eta=None,
+                    yhat=self.yhat, stamp_s=t_hold)
+
 
 @dataclass(frozen=True)
 class Bound:

@@ -525,7 +525,9 @@ class AgentProcess:
         if s is None:
             return
         self._last_setpoint_wall = time.time()
-        v.send(self.strategy.position_setpoint(v, s.pos_ne, self.spec.altitude_m))
+        # what a wait for the vehicle repeats from now on: never an old command
+        self._last_frame = self.strategy.position_setpoint(v, s.pos_ne, self.spec.altitude_m)
+        v.send(self._last_frame)
 
     @property
     def started(self) -> bool:
@@ -614,10 +616,7 @@ class AgentProcess:
                                  f"{wall - give_up + self.t_end:.0f} s after the start; stopping")
                         break
                     if self.degraded:
-                        # no vehicle time: the mission time is the last sample's plus the
-                        # real time since it came
-                        s = v.sample
-                        tm = t if s is None else s.t_vehicle - self.epoch + wall - s.t_rx
+                        tm = self._mission_time_without_vehicle(t, wall)
                         rec = self._tick(tm, wall, k, wall)
                         if logf is not None:
                             logf.write(json.dumps(rec) + "\n")
@@ -665,6 +664,17 @@ class AgentProcess:
                                    "follows": self.follow.following,
                                    "neighbours": self._neighbour_counters()}) + "\n")
         self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
+
+    def _mission_time_without_vehicle(self, t_tick: float, wall: float) -> float:
+        """On the vehicles' clock with the own vehicle silent: the latest mission time a
+        neighbour has published (a lockstep clock that waits for a stalled agent stops for
+        everybody, and real time would run ahead of it), never less than the last sample's;
+        with no neighbour heard, the last sample's plus the real time since it came."""
+        s = self.vehicle.sample
+        latest = self._table.latest_stamp() if self._table is not None else None
+        if latest is not None:
+            return max(latest, t_tick if s is None else self._sample_time(s) - self.epoch)
+        return t_tick if s is None else s.t_vehicle - self.epoch + wall - s.t_rx
 
     def _heartbeat_age(self, wall: float) -> float:
         """Since the latest heartbeat: on the vehicle's clock in its time (a lockstep clock

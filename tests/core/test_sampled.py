@@ -82,3 +82,27 @@ def test_a_barrier_horizon_as_long_as_a_stall_keeps_the_band(mission, paper_desi
     assert long["groups"]["1"]["max_distance"] < 55.0 and long["safety_violations"] == 0
     nominal = metrics(simulate_sampled(mission, paper_design, hold_s=0.2))
     assert nominal["final_tracking_error_max"] < 0.06 and nominal["safety_violations"] == 0
+
+
+def test_one_agent_stopped_on_the_wall_clock_leaves_the_band_after_2_s(mission, paper_design):
+    """One follower's process stopped (agent 3, index 2) at 10 s, free-running: its vehicle
+    flies the last command for the autopilot's setpoint-loss timeout (1 s), then holds with
+    the autopilot's tracker, while the formation turns on at ~45 m/s. Up to 2 s the others'
+    fields keep the band; at 3 s group 1 spreads past D_CM,max = 55 m, as in the live run
+    (`bench/bench_faults.py --only stall --clock realtime`: ~120 m, 3 violations). Keeping the
+    silent agent in the fields at its predicted hold does not save it: the paper's guarantee
+    needs every agent running the law; lockstep waits for the stopped agent instead."""
+    t_end = 20.0
+    two = metrics(simulate_sampled(mission, paper_design, t_end=t_end,
+                                   agent_stalls=((2, 10.0, 2.0),)))
+    assert two["safety_violations"] == 0 and two["groups"]["1"]["max_distance"] < 55.0
+    for fields in ("drop", "hold"):
+        three = metrics(simulate_sampled(mission, paper_design, t_end=t_end,
+                                         agent_stalls=((2, 10.0, 3.0),), silent_fields=fields))
+        assert three["safety_violations"] >= 1, fields
+        assert three["groups"]["1"]["max_distance"] > 80.0, fields
+    # the vehicle held: once back, the agent brings it into the formation again
+    r = simulate_sampled(mission, paper_design, t_end=t_end, agent_stalls=((2, 10.0, 3.0),))
+    te = r.tracking_error()
+    k_hold = int(round(12.9 * 50))
+    assert te[k_hold, 2] > 20.0 and te[-1, 2] < 0.5 * te[k_hold, 2]

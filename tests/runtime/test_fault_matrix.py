@@ -78,3 +78,34 @@ def test_twenty_percent_loss_on_mavlink_and_zenoh_keeps_the_band(mission, paper_
     print(f"tracking error at t = {result.run.t[k]:.2f} s: {te:.3f} m, twin {te_twin:.3f} m")
     assert result.run.t[k] > t_end - 1.0 and te <= 2 * te_twin + 1.0
     assert not any("lost (" in ln for ln in lines), [ln for ln in lines if "lost (" in ln]
+
+
+def test_an_agent_stopped_for_3_s_in_lockstep_changes_nothing(mission, paper_design, tmp_path):
+    """SIGSTOP of one agent's process for 3 s: the lockstep clock waits for it as for a slow
+    tick (the stub's gate waits 5 s before giving a controller up), every other vehicle
+    keeps reporting while the world stands still, so nobody is taken for lost and the run is
+    the twin's own. With the earlier 0.25 s release it left the band (121 m, 3 violations)."""
+    import numpy as np
+
+    t_end = 8.0
+    result, lines, releases, _ = _fly(mission, paper_design, tmp_path, t_end,
+                                      Faults(stalls=(("3", 3.0, 3.0),)))
+    failed = [a for a, c in result.exit_codes.items() if c != 0]
+    assert not failed, [ln for ln in lines if any(ln.startswith(f"[{a}]") for a in failed)]
+    stalled = [ln for ln in lines if ln.startswith("[3] done:")]
+    assert stalled and '"period_max_ms": ' in stalled[0]
+    import json
+    summary = json.loads(stalled[0].split("ticks, ", 1)[1])
+    assert summary["period_max_ms"] > 2500, summary   # the stall happened
+    assert releases == 0
+    assert not any("lost (" in ln for ln in lines), [ln for ln in lines if "lost (" in ln]
+    live = metrics(result.run)
+    twin_run = simulate_sampled(mission, paper_design, t_end=t_end,
+                                initial_states=initial_states(mission, result.run))
+    k = int(np.flatnonzero(np.isfinite(result.run.y).all(axis=(1, 2)))[-1])
+    off = float(np.abs(result.run.y[k] - twin_run.y[k]).max())
+    print(f"agent 3 stopped 3 s at t = 3 s: group 1 max "
+          f"{live['groups']['1']['max_distance']:.2f} m, at t = {result.run.t[k]:.2f} s every "
+          f"follower within {off:.3f} m of its twin, lockstep releases {releases}")
+    _check_band(mission, live)
+    assert result.run.t[k] > t_end - 1.0 and off < 1.0

@@ -34,7 +34,8 @@ def _accel(c, a, stamp_ms: int = 0) -> None:
 def test_a_slow_controller_gets_exactly_the_hold_it_computed(profile, client, stub_thread):
     base = free_ports(1, span=41)
     prof = profile("paper_follower_b")
-    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD)
+    # a short release (the default waits 5 s for a stalled controller)
+    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD, gate_timeout_s=0.25)
     vehicle = add_vehicle(server, prof, 0, base_port=base)
     stub = stub_thread(server)
     c = client(base)
