@@ -154,3 +154,39 @@ def test_mavsdk_connects_reads_position_and_health_arms_takes_off_and_lands(back
             await _until(tel.armed, lambda a: not a, wall, "disarmed after landing")
 
     asyncio.run(fly())
+
+
+def test_qgroundcontrol_handshake_capabilities_parameters_and_home(vehicle, observe):
+    """What QGroundControl asks of a vehicle it has just heard: AUTOPILOT_VERSION (it needs
+    MAVLink 2, MISSION_INT, COMMAND_INT and the fence and rally plan types), the protocol
+    version, every parameter (all indices of PARAM_VALUE.param_count) and HOME_POSITION.
+    (The plan downloads are tested per flavour in ``tests/stub/test_stub_flows.py``.)"""
+    mav = vehicle.mav
+    ack = vehicle.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert ack.result == ml.MAV_RESULT_ACCEPTED
+    ver = vehicle.recv("AUTOPILOT_VERSION")
+    need = (ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | ml.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | ml.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | ml.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+            | ml.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+            | ml.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+    assert ver.capabilities & need == need, hex(ver.capabilities)
+    # ArduPilot answers no PROTOCOL_VERSION request (QGroundControl then stays on MAVLink 2,
+    # which the capabilities announce)
+    assert vehicle.command(ml.MAV_CMD_REQUEST_PROTOCOL_VERSION).result != ml.MAV_RESULT_ACCEPTED
+
+    mav.param_request_list_send(vehicle.sysid, 1)
+    first = vehicle.recv("PARAM_VALUE")
+    count, seen = first.param_count, {first.param_index}
+    deadline = time.monotonic() + vehicle.wall(60)
+    while len(seen) < count:
+        assert time.monotonic() < deadline, f"{len(seen)} of {count} parameters"
+        m = vehicle.recv("PARAM_VALUE", 20)
+        assert m.param_count == count
+        seen.add(m.param_index)
+    assert count >= 10 and seen == set(range(count))
+
+    ack = vehicle.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_HOME_POSITION)
+    assert ack.result == ml.MAV_RESULT_ACCEPTED
+    home = vehicle.recv("HOME_POSITION")
+    assert abs(home.latitude * 1e-7 - (-35.363262)) < 1e-3
+    observe(params=count, capabilities=hex(ver.capabilities))
