@@ -150,7 +150,6 @@ class Vehicle:
         self.sysid = backend.system_id
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{backend.port}",
                                                source_system=GCS_SYSID, source_component=190)
-        self.mav = self.conn.mav
         self.t_s: float | None = None
         self.seen: list = []
         self.texts: list[str] = []
@@ -160,6 +159,13 @@ class Vehicle:
 
     def wall(self, vehicle_s: float) -> float:
         return vehicle_s / self.backend.speedup * 2.0 + 5.0
+
+    @property
+    def mav(self):
+        """The connection's MAVLink object, read each time: pymavlink replaces it when the
+        first MAVLink 2 frame arrives (a copy taken before would still send MAVLink 1,
+        without extension fields such as ``mission_type``)."""
+        return self.conn.mav
 
     def recv(self, types, timeout_s: float = 10.0, cond=None):
         """The next message of ``types`` (meeting ``cond``) within ``timeout_s`` vehicle seconds."""

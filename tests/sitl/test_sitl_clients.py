@@ -156,11 +156,12 @@ def test_mavsdk_connects_reads_position_and_health_arms_takes_off_and_lands(back
     asyncio.run(fly())
 
 
-def test_qgroundcontrol_handshake_capabilities_parameters_and_home(vehicle, observe):
+def test_qgroundcontrol_handshake_capabilities_parameters_plans_and_home(vehicle, observe):
     """What QGroundControl asks of a vehicle it has just heard: AUTOPILOT_VERSION (it needs
     MAVLink 2, MISSION_INT, COMMAND_INT and the fence and rally plan types), the protocol
-    version, every parameter (all indices of PARAM_VALUE.param_count) and HOME_POSITION.
-    (The plan downloads are tested per flavour in ``tests/stub/test_stub_flows.py``.)"""
+    version, every parameter (all indices of PARAM_VALUE.param_count), the plan of each type
+    (MISSION_REQUEST_LIST for missions 0, fences 1 and rally points 2, each item read; the
+    ArduPilot mission holds home as item 0) and HOME_POSITION."""
     mav = vehicle.mav
     ack = vehicle.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     assert ack.result == ml.MAV_RESULT_ACCEPTED
@@ -185,8 +186,22 @@ def test_qgroundcontrol_handshake_capabilities_parameters_and_home(vehicle, obse
         seen.add(m.param_index)
     assert count >= 10 and seen == set(range(count))
 
+    counts = {}
+    for kind in (ml.MAV_MISSION_TYPE_MISSION, ml.MAV_MISSION_TYPE_FENCE, ml.MAV_MISSION_TYPE_RALLY):
+        mav.mission_request_list_send(vehicle.sysid, 1, kind)
+        c = vehicle.recv("MISSION_COUNT", cond=lambda m, kind=kind: m.mission_type == kind)
+        counts[kind] = c.count
+        for seq in range(c.count):
+            mav.mission_request_int_send(vehicle.sysid, 1, seq, kind)
+            item = vehicle.recv("MISSION_ITEM_INT",
+                                cond=lambda m, kind=kind: m.mission_type == kind)
+            assert item.seq == seq
+        mav.mission_ack_send(vehicle.sysid, 1, ml.MAV_MISSION_ACCEPTED, kind)
+    assert counts[ml.MAV_MISSION_TYPE_MISSION] >= 1   # home
+    assert counts[ml.MAV_MISSION_TYPE_FENCE] == 0 and counts[ml.MAV_MISSION_TYPE_RALLY] == 0
+
     ack = vehicle.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_HOME_POSITION)
     assert ack.result == ml.MAV_RESULT_ACCEPTED
     home = vehicle.recv("HOME_POSITION")
     assert abs(home.latitude * 1e-7 - (-35.363262)) < 1e-3
-    observe(params=count, capabilities=hex(ver.capabilities))
+    observe(params=count, capabilities=hex(ver.capabilities), mission_items=counts[0])

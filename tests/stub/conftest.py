@@ -105,8 +105,14 @@ class Client:
 
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}",
                                                source_system=GCS_SYSID, source_component=190)
-        self.mav = self.conn.mav
         self.seen: list = []
+
+    @property
+    def mav(self):
+        """The connection's MAVLink object, read each time: pymavlink replaces it when the
+        first MAVLink 2 frame arrives (a copy taken before would still send MAVLink 1,
+        without extension fields such as ``mission_type``)."""
+        return self.conn.mav
 
     def recv(self, types, timeout: float = 5.0, cond=None):
         """The next message of ``types`` (satisfying ``cond``) within ``timeout`` s."""

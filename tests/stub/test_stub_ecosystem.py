@@ -20,7 +20,7 @@ from sim_stub.cli import add_vehicle
 from sim_stub.flavours import ArduCopterFlavour, ArduRoverFlavour
 from sim_stub.mavlink_extras import FTP_ACK, FTP_NAK
 from sim_stub.server import StubServer
-from sim_stub.vehicle import StubVehicle
+from sim_stub.vehicle import DEFAULT_ORIGIN, StubVehicle
 
 from .conftest import free_ports
 
@@ -299,6 +299,43 @@ def test_px4_answers_protocol_version_requests_with_mavlink2(profile, client, st
     assert _protocol_version(c.recv("UNKNOWN_300")) == (200, 100, 200)
     assert c.command(ml.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1).result == ml.MAV_RESULT_ACCEPTED
     assert _protocol_version(c.recv("UNKNOWN_300")) == (200, 100, 200)
+
+
+def test_px4_qgroundcontrol_handshake_capabilities_version_parameters_plans_and_home(
+        profile, client, stub_thread):
+    """QGroundControl's first requests to a PX4 vehicle (the ArduPilot flavour's are in
+    ``tests/sitl/test_sitl_clients.py``, run against real ArduCopter SITL as well):
+    AUTOPILOT_VERSION with MAVLink 2, MISSION_INT, COMMAND_INT, fence and rally (PX4
+    ``mavlink_main.cpp`` ``get_capabilities``), PROTOCOL_VERSION 2.0, every parameter, an
+    empty plan of each type (PX4 keeps home out of the mission) and HOME_POSITION."""
+    server, vehicle, base = udp_stub(profile)
+    stub_thread(server)
+    c = client(base)
+    c.recv("HEARTBEAT")
+    assert c.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result \
+        == ml.MAV_RESULT_ACCEPTED
+    caps = c.recv("AUTOPILOT_VERSION").capabilities
+    need = (ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | ml.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | ml.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | ml.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+            | ml.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+    assert caps & need == need, hex(caps)
+    assert c.command(ml.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1).result == ml.MAV_RESULT_ACCEPTED
+    assert _protocol_version(c.recv("UNKNOWN_300"))[0] == 200
+    c.mav.param_request_list_send(1, 1)
+    first = c.recv("PARAM_VALUE")
+    seen = {first.param_index}
+    while len(seen) < first.param_count:
+        m = c.recv("PARAM_VALUE")
+        assert m.param_count == first.param_count
+        seen.add(m.param_index)
+    assert seen == set(range(first.param_count)) and first.param_count >= 10
+    for kind in (ml.MAV_MISSION_TYPE_MISSION, ml.MAV_MISSION_TYPE_FENCE, ml.MAV_MISSION_TYPE_RALLY):
+        c.mav.mission_request_list_send(1, 1, kind)
+        assert c.recv("MISSION_COUNT", cond=lambda m, kind=kind: m.mission_type == kind).count == 0
+    assert c.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_HOME_POSITION).result \
+        == ml.MAV_RESULT_ACCEPTED
+    home = c.recv("HOME_POSITION")
+    assert abs(home.latitude * 1e-7 - DEFAULT_ORIGIN.lat_deg) < 1e-4
 
 
 def test_ardupilot_has_no_protocol_version_and_fails_the_request(profile, feeder):

@@ -57,7 +57,7 @@ def mavlink2_client(client, port: int):
     from pymavlink.dialects.v20 import ardupilotmega as v20
 
     c = client(port)
-    c.conn.mav = c.mav = v20.MAVLink(c.conn, srcSystem=255, srcComponent=190)
+    c.conn.mav = v20.MAVLink(c.conn, srcSystem=255, srcComponent=190)
     return c
 
 
