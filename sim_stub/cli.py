@@ -286,6 +286,10 @@ def stub_main(argv: list[str] | None = None) -> int:
                     tcp_base_port=None if args.no_tcp else tcp_base, px4_shared_port=sitl)
         if key is not None:
             print("signing: MAVLink 2 messages are signed; unsigned ones are dropped", flush=True)
+        # as gfmav stub and the agents do (one line when not permitted): a stub starved by
+        # controllers at a raised priority would stall a lockstep clock, or skip steps
+        from gfmav.runtime.priority import raise_priority
+        raise_priority(lambda s: print(s, flush=True))
         _run(server, args.duration, lambda s: print(s, flush=True))
     except (GfmavError, ValueError) as e:
         print(f"sim_stub: error: {e}", file=sys.stderr)

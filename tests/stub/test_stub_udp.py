@@ -267,3 +267,27 @@ def test_cli_prints_where_it_listens_and_serves(client):
         p.wait()
         p.stdout.close()
         p.stderr.close()
+
+
+@pytest.mark.parametrize("command", [["-m", "sim_stub", "--profile", "vehicles/multirotor_velocity.toml"],
+                                     ["-m", "gfmav", "stub", "mission/sitl_quad.toml"]])
+def test_both_stub_commands_raise_their_priority_as_the_agents_do(command):
+    """A stub at normal priority beside agents at SCHED_RR (or nice -10) is starved and stalls
+    a lockstep clock: ``python -m sim_stub`` raises its priority as ``gfmav stub`` does."""
+    import os
+
+    base = free_ports(4, span=41)
+    p = subprocess.Popen([sys.executable, *command, "--base-port", str(base), "--duration", "4"],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env={k: v for k, v in os.environ.items() if k != "GFMAV_PRIORITY"})
+    try:
+        time.sleep(2.0)
+        assert p.poll() is None, p.stdout.read()
+        policy, nice = os.sched_getscheduler(p.pid), os.getpriority(os.PRIO_PROCESS, p.pid)
+        out, _ = p.communicate(timeout=20)
+    finally:
+        p.kill()
+    if "normal priority (no permission" in out:
+        assert policy == os.SCHED_OTHER
+        pytest.skip("no permission to raise the priority here")
+    assert policy == os.SCHED_RR or nice <= -10, (policy, nice, out)
