@@ -7,10 +7,15 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test lint bench clean
 
-$(STAMP): pyproject.toml
+# MAVProxy (a client the tests drive) without its declared map and camera dependencies (vtk,
+# opencv, ~200 MB): its console needs only what the test extra lists.
+MAVPROXY := MAVProxy==1.8.75
+
+$(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet --no-deps '$(MAVPROXY)'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -205,3 +205,112 @@ def test_qgroundcontrol_handshake_capabilities_parameters_plans_and_home(vehicle
     home = vehicle.recv("HOME_POSITION")
     assert abs(home.latitude * 1e-7 - (-35.363262)) < 1e-3
     observe(params=count, capabilities=hex(ver.capabilities), mission_items=counts[0])
+
+
+class _Console:
+    """MAVProxy as a user runs it, driven through its console (stdin), its output read line
+    by line; its ``--out`` copy of the vehicle's stream goes to a pymavlink monitor."""
+
+    def __init__(self, backend, workdir):
+        import queue
+        import shutil
+        import subprocess
+        import sys
+        import threading
+        from pathlib import Path
+
+        from pymavlink import mavutil
+
+        from tests.stub.conftest import free_ports
+
+        exe = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
+        if not Path(exe).exists():
+            pytest.skip("MAVProxy is not installed (make test installs it)")
+        mon = free_ports(1, span=1)
+        self.monitor = mavutil.mavlink_connection(f"udpin:127.0.0.1:{mon}")
+        self.t0 = time.monotonic()
+        self.proc = subprocess.Popen(
+            [sys.executable, exe, f"--master=udpin:127.0.0.1:{backend.port}",
+             f"--out=udp:127.0.0.1:{mon}", "--nowait", "--default-modules=link,param,wp,mode,arm,"
+             "cmdlong,misc,ftp,fence,rally,signing,log,terrain,battery,relay",
+             f"--state-basedir={workdir}"],
+            cwd=workdir, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True, bufsize=1)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.log: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+        self.backend = backend
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.put(line.rstrip())
+
+    def send(self, command: str) -> None:
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+
+    def expect(self, pattern: str, vehicle_s: float = 20.0):
+        import queue
+        import re
+
+        deadline = time.monotonic() + vehicle_s / self.backend.speedup * 2.0 + 10.0
+        while True:
+            try:
+                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(f"MAVProxy never printed {pattern!r}; last: {self.log[-8:]}") from None
+            self.log.append(line)
+            if m := re.search(pattern, line):
+                return m
+
+    def close(self) -> None:
+        import contextlib
+
+        with contextlib.suppress(OSError):
+            self.send("exit")
+        try:
+            self.proc.wait(timeout=10)
+        except Exception:
+            self.proc.kill()
+        self.monitor.close()
+
+
+def test_mavproxy_downloads_parameters_lists_waypoints_changes_mode_arms_takes_off_and_lands(
+        backend, reset_after, observe, tmp_path):
+    """MAVProxy (ArduPilot's own ground station) driven through its console: it finds the
+    vehicle, downloads every parameter (by MAVLink FTP on ArduCopter; the stub NAKs FTP and
+    MAVProxy falls back at once to PARAM_REQUEST_LIST), lists the mission (home as item 0),
+    switches to GUIDED, arms, takes off to 10 m and lands; the vehicle disarms on the ground."""
+    c = _Console(backend, tmp_path)
+    try:
+        c.expect(r"Detected vehicle \d+:1 on link")
+        t_found = time.monotonic()
+        n = int(c.expect(r"Received (\d+) parameters", 60).group(1))
+        t_params = time.monotonic() - t_found
+        assert n >= 10
+        c.send("wp list")
+        assert int(c.expect(r"Requesting (\d+) waypoints").group(1)) >= 1   # home
+        c.expect(r"Saved \d+ waypoints")
+        c.send("mode GUIDED")
+        c.expect(r"GUIDED>|Mode GUIDED")
+        deadline = time.monotonic() + 30
+        while True:
+            c.send("arm throttle")
+            try:
+                c.expect(r"^ARMED|COMPONENT_ARM_DISARM: ACCEPTED", 5)
+                break
+            except AssertionError:
+                assert time.monotonic() < deadline, c.log[-8:]
+        c.send("takeoff 10")
+        c.expect(r"NAV_TAKEOFF: ACCEPTED")
+        alt = c.monitor.recv_match(type="GLOBAL_POSITION_INT", blocking=True,
+                                   timeout=40 / backend.speedup * 2 + 10,
+                                   condition="GLOBAL_POSITION_INT.relative_alt > 9000")
+        assert alt is not None, c.log[-8:]
+        c.send("mode LAND")
+        c.expect(r"DISARMED", 60)
+        observe(params=n, params_wall_s=t_params)
+        # the parameter download took no FTP timeout (MAVProxy waits seconds for one)
+        assert t_params < 10.0
+    finally:
+        c.close()
