@@ -212,6 +212,9 @@ class Flavour:
         return 0, 0, 0
 
     # message protocol ------------------------------------------------------------------
+    external_entry_forgets_target = False
+    """Whether entering the external mode drops the last setpoint (the vehicle holds until a
+    new one); PX4's OFFBOARD flies the latest setpoint it has."""
     answers_protocol_version = False
     """Whether MAV_CMD_REQUEST_MESSAGE(PROTOCOL_VERSION) is answered."""
     request_unknown_result = ml.MAV_RESULT_DENIED
@@ -642,6 +645,11 @@ class _ArduPilotFlavour(Flavour):
       with FENCE_ENABLE = 0 and the default FENCE_TYPE (which includes the circle).
     - Parameters use the C-cast encoding.
     """
+
+    external_entry_forgets_target = True
+    """ArduCopter ``ModeGuided::init`` (``ArduCopter/mode_guided.cpp``) starts velocity-
+    acceleration control with zero targets: a target sent before GUIDED was entered (or in an
+    earlier GUIDED) is gone, the vehicle holds."""
 
     autopilot_type = ml.MAV_AUTOPILOT_ARDUPILOTMEGA
     param_bytewise = False

@@ -349,6 +349,8 @@ class StubVehicle(VehiclePhysics, MavlinkProtocol, TelemetryStreams):
         behaviour = self.flavour.behaviours[name]
         if behaviour is Behaviour.EXTERNAL and self.behaviour is not Behaviour.EXTERNAL:
             self.stamp_t = None  # lockstep waits only for stamps taken in this engagement
+            if self.flavour.external_entry_forgets_target:
+                self.target = None  # holds where it is until a new target comes
         self.mode = name
         self.behaviour = behaviour
         self.hold_ne = self.position_ne_m

@@ -281,6 +281,14 @@ def test_mavproxy_downloads_parameters_lists_waypoints_changes_mode_arms_takes_o
     vehicle, downloads every parameter (by MAVLink FTP on ArduCopter; the stub NAKs FTP and
     MAVProxy falls back at once to PARAM_REQUEST_LIST), lists the mission (home as item 0),
     switches to GUIDED, arms, takes off to 10 m and lands; the vehicle disarms on the ground."""
+    from tests.sitl.conftest import Vehicle
+
+    v = Vehicle(backend)   # on the ground and disarmed, whatever an earlier test left
+    try:
+        v.reset()
+        v.recv("HEARTBEAT", cond=lambda m: not m.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED)
+    finally:
+        v.close()
     c = _Console(backend, tmp_path)
     try:
         c.expect(r"Detected vehicle \d+:1 on link")
@@ -297,7 +305,7 @@ def test_mavproxy_downloads_parameters_lists_waypoints_changes_mode_arms_takes_o
         while True:
             c.send("arm throttle")
             try:
-                c.expect(r"^ARMED|COMPONENT_ARM_DISARM: ACCEPTED", 5)
+                c.expect(r"^ARMED", 5)   # MAVProxy's line when a heartbeat shows it armed
                 break
             except AssertionError:
                 assert time.monotonic() < deadline, c.log[-8:]

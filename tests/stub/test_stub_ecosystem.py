@@ -429,3 +429,44 @@ def test_arducopter_stays_in_land_after_disarm_and_refuses_arming_there(profile,
     f.send(cmd(ml.MAV_CMD_DO_SET_MODE, *ARDUCOPTER.command_params("LAND")))
     assert v.mode == "LAND"
     assert acks(f.send(cmd(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1)), 400) == [ml.MAV_RESULT_DENIED]
+
+
+def test_arducopter_guided_entry_forgets_the_last_target_px4_offboard_keeps_it(profile, feeder):
+    """ArduCopter ``ModeGuided::init`` restarts guided control with zero targets: a position
+    target sent in an earlier GUIDED engagement is not flown on re-entry, the copter holds.
+    PX4's OFFBOARD flies the latest setpoint it received (the MAVSDK example relies on it)."""
+    v = StubVehicle(profile("multirotor_velocity"), flavour=ArduCopterFlavour("multirotor"),
+                    boot_delay_s=0.0)
+    f = feeder(v)
+    f.send(cmd(ml.MAV_CMD_DO_SET_MODE, *ARDUCOPTER.command_params("GUIDED")))
+    assert acks(f.send(cmd(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1)), 400) == [ml.MAV_RESULT_ACCEPTED]
+    f.send(cmd(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10))
+    v.advance(15.0)
+    assert v.alt_m > 9.0
+    from gfmav.mavlink.codec import position_target_type_mask
+
+    pos_mask = position_target_type_mask(pos_ne=True, pos_d=True)
+    target = ml.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, ml.MAV_FRAME_LOCAL_NED, pos_mask, 30.0, 0.0, -10.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    f.send(target)
+    v.advance(0.5)
+    f.send(cmd(ml.MAV_CMD_DO_SET_MODE, *ARDUCOPTER.command_params("BRAKE")))
+    v.advance(3.0)
+    held = v.local_position_ne_m.copy()
+    f.send(cmd(ml.MAV_CMD_DO_SET_MODE, *ARDUCOPTER.command_params("GUIDED")))
+    assert v.mode == "GUIDED"
+    v.advance(10.0)
+    assert float(math.hypot(*(v.local_position_ne_m - held))) < 0.5   # not on to 30 m north
+    # PX4: OFFBOARD entered after one setpoint flies it
+    px4 = StubVehicle(profile("multirotor_velocity"), boot_delay_s=0.0)
+    g = feeder(px4)
+    assert acks(g.send(cmd(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1)), 400) == [ml.MAV_RESULT_ACCEPTED]
+    g.send(cmd(ml.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7))
+    px4.advance(15.0)
+    g.send(ml.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, ml.MAV_FRAME_LOCAL_NED, pos_mask, 30.0, 0.0, -10.0, 0, 0, 0, 0, 0, 0, 0, 0))
+    g.send(cmd(ml.MAV_CMD_DO_SET_MODE, 1, 6, 0))   # OFFBOARD
+    assert px4.mode == "OFFBOARD"
+    start = px4.local_position_ne_m[0]
+    px4.advance(0.9)   # within COM_OF_LOSS_T: it flies the one setpoint it has
+    assert px4.local_position_ne_m[0] - start > 0.3
