@@ -22,6 +22,8 @@ from gfmav.sampled_sim import simulate_sampled
 pytestmark = [pytest.mark.timeout(240)]
 
 T_END = {"vehicle": 40.0, "wall": 15.0}
+SPEEDUP = {"vehicle": 2.0, "wall": 1.0}
+"""Lockstep runs the stubs at up to twice real time (the clock waits for slow agents)."""
 """Lockstep flies the whole mission (the fidelity criteria are about its end); free-running a
 shorter horizon."""
 
@@ -33,7 +35,8 @@ def live(request, mission, paper_design, tmp_path_factory):
     base = free_udp_base(len(mission.agents))
     out = tmp_path_factory.mktemp(f"live-{clock}")
     stub = subprocess.Popen([sys.executable, "-m", "gfmav", "stub", "--base-port", str(base)]
-                            + (["--lockstep"] if clock == "vehicle" else []),
+                            + (["--lockstep", "--speedup", str(SPEEDUP[clock])]
+                               if clock == "vehicle" else []),
                             stdout=open(out / "stubs.log", "w"), stderr=subprocess.STDOUT)
     lines: list[str] = []
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -171,7 +174,8 @@ def test_monitor_snapshot_of_the_running_mission(live, mission):
         assert got["mode"] == "OFFBOARD" and got["armed"]
         # taken at the start, over the first few ticks: a late first tick (then on time
         # again) gives more than the nominal rate, a stall less
-        assert got["loop_rate_hz"] is not None and 5.0 < got["loop_rate_hz"] < 2 * mission.rate_hz
+        assert got["loop_rate_hz"] is not None \
+            and 5.0 < got["loop_rate_hz"] < 2 * mission.rate_hz * SPEEDUP[result.clock]
     for f in mission.followers:
         assert agents[f.id]["tracking_error_m"] is not None
     # all followers in range of each other: lambda2 of the 4-ring is 2, of the triangle 3
