@@ -13,7 +13,10 @@ lagged behind real time. N = 1 is the baseline measured in the same run. A fleet
 setpoints are taken, no vehicle falls into the offboard-loss failsafe and the stub keeps
 real time.
 
-    .venv/bin/python bench/bench_stub.py [--sizes 1,25,50,100,150] [--seconds 5]
+    .venv/bin/python bench/bench_stub.py [--sizes 1,25,50,100,150] [--seconds 5] [--no-sitl]
+
+Then, when an ArduCopter SITL binary is at hand, one SITL instance's CPU with the same three
+streams at 50 Hz, beside the stub's CPU per vehicle.
 """
 
 from __future__ import annotations
@@ -167,10 +170,70 @@ def run_fleet(n: int, seconds: float, warmup_s: float = 1.5) -> dict:
     }
 
 
+def sitl_baseline(seconds: float) -> dict | None:
+    """One real ArduCopter SITL (``../shared/sitl``, found as ``gfmav sitl`` finds it) at
+    ``--speedup 1``, armable and on the ground, streaming LOCAL_POSITION_NED,
+    GLOBAL_POSITION_INT and ATTITUDE at 50 Hz to this process: its CPU (``/proc``, % of one
+    core) and the rates received. None when no SITL binary is at hand."""
+    import tempfile
+
+    from pymavlink import mavutil
+
+    from gfmav.errors import GfmavError
+    from gfmav.mavlink.geo import GeoPoint
+    from gfmav.sitl import SitlFleet, SitlInstance, find_binary
+
+    try:
+        binary = find_binary(None)
+    except GfmavError:
+        return None
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    tick = os.sysconf("SC_CLK_TCK")
+
+    def cpu_s(pid: int) -> float:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / tick
+
+    with tempfile.TemporaryDirectory() as tmp:
+        inst = SitlInstance("bench", instance=47, system_id=1,
+                            home=GeoPoint(47.397742, 8.545594, 488.0), serial0_port=port,
+                            workdir=Path(tmp) / "sitl")
+        with SitlFleet([inst], binary=binary, detach=False) as fleet:
+            fleet.wait_armable(180.0)
+            pid = fleet.pids["bench"]
+            conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+            conn.wait_heartbeat(timeout=10)
+            for _ in range(3):
+                for mid in (LPN, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                            mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+                    conn.mav.command_long_send(1, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               mid, 1e6 / RATE_HZ, 0, 0, 0, 0, 0)
+                time.sleep(0.3)
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                conn.recv_match(blocking=True, timeout=0.1)
+            counts: dict[str, int] = {}
+            c0, w0 = cpu_s(pid), time.monotonic()
+            while time.monotonic() - w0 < seconds:
+                m = conn.recv_match(blocking=True, timeout=0.1)
+                if m is not None:
+                    counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+            c1, w1 = cpu_s(pid), time.monotonic()
+            conn.close()
+    wall = w1 - w0
+    return {"cpu_pct": 100.0 * (c1 - c0) / wall,
+            "hz": {k: v / wall for k, v in sorted(counts.items()) if v / wall >= 1.0}}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="1,25,50,100,150")
     p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--no-sitl", action="store_true",
+                   help="skip the ArduCopter SITL baseline (run when a SITL binary is found)")
     args = p.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     if sizes[0] != 1:
@@ -181,8 +244,10 @@ def main(argv=None) -> int:
           f"{'sent/s':>7} {'taken %':>8} {'lag s':>6} {'fs':>3} holds")
     base = None
     held = 0
+    results = []
     for n in sizes:
         r = run_fleet(n, args.seconds)
+        results.append(r)
         ok = (r["lpn_hz_min"] >= 0.95 * RATE_HZ and r["lag_s"] < 0.5 and r["failsafes"] == 0
               and r["taken_pct"] >= 99.0)
         if ok:
@@ -195,6 +260,17 @@ def main(argv=None) -> int:
         if base is None:
             base = r
     print(f"baseline (N=1): {base['cpu_pct']:.1f} % CPU; largest fleet holding 50 Hz: {held}")
+    if not args.no_sitl:
+        sitl = sitl_baseline(args.seconds)
+        if sitl is None:
+            print("ArduCopter SITL: no binary at hand (../shared/sitl/arducopter or $GFMAV_SITL)")
+        else:
+            rates = ", ".join(f"{k} {v:.0f} Hz" for k, v in sitl["hz"].items())
+            largest = max((r for r in results if r["n"] == held), key=lambda r: r["n"], default=None)
+            per = "" if largest is None else (f"; the stub: {largest['cpu_pct'] / largest['n']:.2f} % "
+                                              f"per vehicle at N = {held}, flying with setpoints")
+            print(f"one ArduCopter SITL (--speedup 1, on the ground, streams asked at 50 Hz: "
+                  f"{rates}): {sitl['cpu_pct']:.1f} % CPU{per}")
     return 0
 
 
