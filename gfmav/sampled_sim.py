@@ -16,7 +16,7 @@ from gfmav.core.design import Design
 from gfmav.core.dynamics import zoh
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Bound, Peer, SampledFollower
-from gfmav.core.tracker import OutputTracker, clip_norm
+from gfmav.core.tracker import OutputTracker
 from gfmav.mission import Mission
 from gfmav.run import RunData
 from gfmav.vehicle import VehicleProfile
@@ -37,16 +37,6 @@ def follower_controllers(mission: Mission, d: Design, period_s: float, safety: b
     return [SampledFollower(g, d, a.formation, float(d.topology.pinning[k]), period_s,
                             bound_for(a.vehicle), params, lead_s=lead_s)
             for k, (a, g) in enumerate(zip(mission.followers, d.followers, strict=True))]
-
-
-def _bounded(profile: VehicleProfile, u: np.ndarray) -> np.ndarray:
-    """``u`` within the profile's input limit, as the stub's physics applies it."""
-    lim = profile.limits
-    if profile.input == "velocity":
-        return clip_norm(u, lim.speed_m_s)
-    if profile.input == "acceleration":
-        return clip_norm(u, lim.accel_m_s2)
-    return np.clip(u, -lim.tilt_rad, lim.tilt_rad)
 
 
 def field_partners(mission: Mission, d: Design) -> list[list[int]]:
@@ -112,6 +102,7 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                               a.vehicle.stub.tracker_kp, a.vehicle.stub.tracker_kv,
                               where=a.id) if any(i == k for k, _, _ in own_stalls) else None
                 for i, a in enumerate(fol)]
+    bounds = [bound_for(a.vehicle) for a in fol]
     last_tick = [0.0] * len(fol)
     hold_at: list[np.ndarray | None] = [None] * len(fol)
     adj = d.topology.adjacency
@@ -174,9 +165,9 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                     m_i = fol[i].vehicle.model
                     if hold_at[i] is None:
                         hold_at[i] = m_i.C @ x[i]
-                    lim = fol[i].vehicle.limits
-                    us[i] = _bounded(fol[i].vehicle, trackers[i].command(
-                        x[i], us[i], pos=hold_at[i], vel=np.zeros(2), speed_m_s=lim.speed_m_s))
+                    u_hold = trackers[i].command(x[i], us[i], pos=hold_at[i], vel=np.zeros(2),
+                                                 speed_m_s=fol[i].vehicle.limits.speed_m_s)
+                    us[i] = bounds[i].apply(u_hold)[0]
                 continue
             hold_at[i] = None
             last_tick[i] = t
