@@ -116,7 +116,13 @@ def _client(base: int, n: int, warmup_s: float, seconds: float, ready, go, resul
     results.put(([counts[i] for i in sorted(sampled)], received, round_times))
 
 
-def run_fleet(n: int, seconds: float, warmup_s: float = 1.5) -> dict:
+EXTRA_FAST = (mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink2.MAVLINK_MSG_ID_ALTITUDE,
+              mavlink2.MAVLINK_MSG_ID_VFR_HUD, mavlink2.MAVLINK_MSG_ID_ODOMETRY)
+"""The PX4 flavour's other streams at the telemetry rate, off unless ``--all-streams`` (as a
+controller's SET_MESSAGE_INTERVAL -1 would turn them off)."""
+
+
+def run_fleet(n: int, seconds: float, warmup_s: float = 1.5, all_streams: bool = False) -> dict:
     prof = load_vehicle(Path(__file__).resolve().parent.parent / "vehicles"
                         / "multirotor_velocity.toml")
     import random
@@ -138,6 +144,9 @@ def run_fleet(n: int, seconds: float, warmup_s: float = 1.5) -> dict:
         v.arm()
         v.alt_m = v.alt_target_m = 10.0
         v.set_mode("OFFBOARD")
+        if not all_streams:
+            for mid in EXTRA_FAST:
+                v.set_stream(mid, 0)
         v.last_setpoint_t = 0.0
         server.add(v, remote=("127.0.0.1", base + i), local=("127.0.0.1", base + LOCAL_OFFSET + i))
         vehicles.append(v)
@@ -232,13 +241,17 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="1,25,50,100,150")
     p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--all-streams", action="store_true",
+                   help="keep every PX4 stream at 50 Hz (ATTITUDE_QUATERNION, ALTITUDE, VFR_HUD, "
+                        "ODOMETRY too: ~365 messages/s per vehicle)")
     p.add_argument("--no-sitl", action="store_true",
                    help="skip the ArduCopter SITL baseline (run when a SITL binary is found)")
     args = p.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     if sizes[0] != 1:
         sizes.insert(0, 1)
-    print(f"stub fleet benchmark: {os.cpu_count()} CPUs, telemetry {RATE_HZ:g} Hz x 3 streams, "
+    streams = "7 streams (--all-streams)" if args.all_streams else "3 streams"
+    print(f"stub fleet benchmark: {os.cpu_count()} CPUs, telemetry {RATE_HZ:g} Hz x {streams}, "
           f"setpoints {RATE_HZ:g} Hz, physics 100 Hz, {args.seconds:g} s per size")
     print(f"{'N':>5} {'CPU %':>7} {'LPN Hz mean':>12} {'LPN Hz min':>11} {'msgs/s':>8} "
           f"{'sent/s':>7} {'taken %':>8} {'lag s':>6} {'fs':>3} holds")
@@ -246,7 +259,7 @@ def main(argv=None) -> int:
     held = 0
     results = []
     for n in sizes:
-        r = run_fleet(n, args.seconds)
+        r = run_fleet(n, args.seconds, all_streams=args.all_streams)
         results.append(r)
         ok = (r["lpn_hz_min"] >= 0.95 * RATE_HZ and r["lag_s"] < 0.5 and r["failsafes"] == 0
               and r["taken_pct"] >= 99.0)
