@@ -11,6 +11,7 @@ Starting
 ::
 
     python -m sim_stub --profile vehicles/multirotor_velocity.toml --instance 0
+    python -m sim_stub --profile vehicles/multirotor_velocity.toml --count 20   # instances 0-19
     gfmav stub [MISSION]          # one stub per agent, leaders then followers
 
 Each prints the line ``stub 'NAME' sysid S (FLAVOUR): listening on udp H:L, streaming to

@@ -18,6 +18,8 @@ import sys
 from collections.abc import Callable
 from dataclasses import replace
 
+import numpy as np
+
 from gfmav.errors import ConfigError, GfmavError
 from gfmav.mavlink.geo import GeoPoint
 from gfmav.mavlink.signing import load_key
@@ -206,13 +208,42 @@ def _floats(text: str, n: int | None = None) -> list[float]:
     return vals
 
 
+COUNT_SPACING_M = 3.0
+"""``--count``: vehicle k starts this far east of vehicle k-1 (a stub choice: no two start on
+top of each other)."""
+MAX_COUNT = 1000
+
+
+def fleet_states(profile: VehicleProfile, count: int, x0, system_id: int | None) -> list:
+    """The initial states of ``--count`` vehicles: ``x0`` (default zeros) shifted by
+    ``COUNT_SPACING_M`` east per vehicle (the output ``C x`` moves, the rest stays)."""
+    if not 1 <= count <= MAX_COUNT:
+        raise ConfigError(f"--count must be 1..{MAX_COUNT}, got {count}")
+    if count > 1 and system_id is not None:
+        raise ConfigError("--sysid names one vehicle: with --count the system ids are "
+                          "instance + 1")
+    n = profile.model.n
+    base = np.zeros(n) if x0 is None else np.asarray(x0, float)
+    if base.shape != (n,):
+        raise ConfigError(f"--x0 must be {n} numbers for {profile.name}, got {len(base)}")
+    if count == 1:
+        return [None if x0 is None else base]
+    shift = np.linalg.pinv(profile.model.C) @ np.array([0.0, COUNT_SPACING_M])
+    return [base + k * shift for k in range(count)]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m sim_stub",
-        description="One MAVLink stub vehicle (see the sim_stub module docstring).")
+        description="MAVLink stub vehicles of one profile: one, or --count N (see the sim_stub "
+                    "module docstring).")
     p.add_argument("--profile", required=True, help="vehicle profile: a .toml path or a name")
     p.add_argument("--instance", type=int, default=0,
                    help="0-based instance: ports and system id (default 0)")
+    p.add_argument("--count", type=int, default=1, metavar="N",
+                   help=f"N vehicles of this profile in one process: instances INSTANCE to "
+                        f"INSTANCE+N-1, each on its own ports, {COUNT_SPACING_M:g} m apart "
+                        f"eastwards (default 1)")
     p.add_argument("--base-port", type=int, default=None,
                    help="first remote port (default 14540 for PX4/stub, 14550 for ArduPilot)")
     p.add_argument("--host", default="127.0.0.1", help="where the stream goes (default 127.0.0.1)")
@@ -277,13 +308,15 @@ def stub_main(argv: list[str] | None = None) -> int:
         gcs_port = args.gcs_port if args.gcs_port is not None or not sitl else MAVLINK_GCS_PORT
         tcp_base = (args.tcp_base_port if args.tcp_base_port is not None or not sitl
                     else ARDUPILOT_TCP_BASE)
-        add_vehicle(server, profile, args.instance, origin=origin, x0=args.x0,
-                    system_id=args.sysid, base_port=args.base_port, host=args.host,
-                    bind=args.bind, boot_delay_s=args.boot_delay,
-                    telemetry_rate_hz=args.rate_hz, physics_rate_hz=args.physics_hz,
-                    mavlink_key=key, gcs_port=None if args.no_gcs_link else gcs_port,
-                    gcs_local_base=args.gcs_local_base,
-                    tcp_base_port=None if args.no_tcp else tcp_base, px4_shared_port=sitl)
+        for k, x0 in enumerate(fleet_states(profile, args.count, args.x0, args.sysid)):
+            add_vehicle(server, profile, args.instance + k, origin=origin, x0=x0,
+                        system_id=args.sysid, base_port=args.base_port, host=args.host,
+                        bind=args.bind, boot_delay_s=args.boot_delay,
+                        telemetry_rate_hz=args.rate_hz, physics_rate_hz=args.physics_hz,
+                        mavlink_key=key, gcs_port=None if args.no_gcs_link else gcs_port,
+                        gcs_local_base=args.gcs_local_base,
+                        tcp_base_port=None if args.no_tcp else tcp_base, px4_shared_port=sitl,
+                        name=None if args.count == 1 else f"{profile.name}-{args.instance + k}")
         if key is not None:
             print("signing: MAVLink 2 messages are signed; unsigned ones are dropped", flush=True)
         # as gfmav stub and the agents do (one line when not permitted): a stub starved by

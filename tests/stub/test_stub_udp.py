@@ -291,3 +291,33 @@ def test_both_stub_commands_raise_their_priority_as_the_agents_do(command):
         assert policy == os.SCHED_OTHER
         pytest.skip("no permission to raise the priority here")
     assert policy == os.SCHED_RR or nice <= -10, (policy, nice, out)
+
+
+def test_count_starts_n_vehicles_of_one_profile_on_their_own_ports_3_m_apart():
+    """``python -m sim_stub --count 3``: instances 0..2 with system ids 1..3, each streaming to
+    its own port of the layout, vehicle k starting 3 m east of vehicle k-1 (GLOBAL_POSITION_INT
+    read by a pymavlink client on each port)."""
+    from pymavlink import mavutil
+
+    base = free_ports(3, span=41)
+    conns = [mavutil.mavlink_connection(f"udpin:127.0.0.1:{base + k}") for k in range(3)]
+    p = subprocess.Popen([sys.executable, "-m", "sim_stub", "--profile",
+                          "vehicles/multirotor_velocity.toml", "--count", "3", "--base-port",
+                          str(base), "--duration", "6"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        fixes = []
+        for k, c in enumerate(conns):
+            m = c.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
+            assert m is not None and m.get_srcSystem() == k + 1, (k, m)
+            fixes.append((m.lat * 1e-7, m.lon * 1e-7))
+        plane = LocalTangentPlane(GeoPoint(*fixes[0], 0.0))
+        east = [float(plane.to_ned(lat, lon, 0.0)[1]) for lat, lon in fixes]
+        north = [float(plane.to_ned(lat, lon, 0.0)[0]) for lat, lon in fixes]
+        assert east == pytest.approx([0.0, 3.0, 6.0], abs=0.05) and max(map(abs, north)) < 0.05
+        out, _ = p.communicate(timeout=20)
+    finally:
+        p.kill()
+        for c in conns:
+            c.close()
+    assert p.returncode == 0 and out.count("listening on udp") == 3, out
