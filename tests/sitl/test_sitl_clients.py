@@ -269,9 +269,10 @@ class _Console:
         with contextlib.suppress(OSError):
             self.send("exit")
         try:
-            self.proc.wait(timeout=10)
+            self.proc.wait(timeout=3)
         except Exception:
-            self.proc.kill()
+            self.proc.kill()   # it unloads its modules one by one: no need to wait for that
+            self.proc.wait(timeout=5)
         self.monitor.close()
 
 
@@ -280,7 +281,7 @@ def test_mavproxy_downloads_parameters_lists_waypoints_changes_mode_arms_takes_o
     """MAVProxy (ArduPilot's own ground station) driven through its console: it finds the
     vehicle, downloads every parameter (by MAVLink FTP on ArduCopter; the stub NAKs FTP and
     MAVProxy falls back at once to PARAM_REQUEST_LIST), lists the mission (home as item 0),
-    switches to GUIDED, arms, takes off to 10 m and lands; the vehicle disarms on the ground."""
+    switches to GUIDED, arms, takes off to 5 m and lands; the vehicle disarms on the ground."""
     from tests.sitl.conftest import Vehicle
 
     v = Vehicle(backend)   # on the ground and disarmed, whatever an earlier test left
@@ -309,11 +310,11 @@ def test_mavproxy_downloads_parameters_lists_waypoints_changes_mode_arms_takes_o
                 break
             except AssertionError:
                 assert time.monotonic() < deadline, c.log[-8:]
-        c.send("takeoff 10")
+        c.send("takeoff 5")
         c.expect(r"NAV_TAKEOFF: ACCEPTED")
         alt = c.monitor.recv_match(type="GLOBAL_POSITION_INT", blocking=True,
                                    timeout=40 / backend.speedup * 2 + 10,
-                                   condition="GLOBAL_POSITION_INT.relative_alt > 9000")
+                                   condition="GLOBAL_POSITION_INT.relative_alt > 4500")
         assert alt is not None, c.log[-8:]
         c.send("mode LAND")
         c.expect(r"DISARMED", 60)
