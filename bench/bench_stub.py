@@ -279,7 +279,7 @@ def main(argv=None) -> int:
             print("ArduCopter SITL: no binary at hand (../shared/sitl/arducopter or $GFMAV_SITL)")
         else:
             rates = ", ".join(f"{k} {v:.0f} Hz" for k, v in sitl["hz"].items())
-            largest = max((r for r in results if r["n"] == held), key=lambda r: r["n"], default=None)
+            largest = next((r for r in results if r["n"] == held), None)
             per = "" if largest is None else (f"; the stub: {largest['cpu_pct'] / largest['n']:.2f} % "
                                               f"per vehicle at N = {held}, flying with setpoints")
             print(f"one ArduCopter SITL (--speedup 1, on the ground, streams asked at 50 Hz: "

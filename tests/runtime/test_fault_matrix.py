@@ -92,9 +92,10 @@ def test_an_agent_stopped_for_3_s_in_lockstep_changes_nothing(mission, paper_des
                                       Faults(stalls=(("3", 3.0, 3.0),)))
     failed = [a for a, c in result.exit_codes.items() if c != 0]
     assert not failed, [ln for ln in lines if any(ln.startswith(f"[{a}]") for a in failed)]
-    stalled = [ln for ln in lines if ln.startswith("[3] done:")]
-    assert stalled and '"period_max_ms": ' in stalled[0]
     import json
+
+    stalled = [ln for ln in lines if ln.startswith("[3] done:")]
+    assert stalled, lines[-10:]
     summary = json.loads(stalled[0].split("ticks, ", 1)[1])
     assert summary["period_max_ms"] > 2500, summary   # the stall happened
     assert releases == 0

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from gfmav.mavlink.codec import mavlink2 as ml
+from tests.stub.conftest import until
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(120)]
 
@@ -97,16 +98,6 @@ def test_guided_velocity_decays_to_zero_after_3_s_of_setpoint_silence(vehicle, o
     vehicle.land()
 
 
-async def _until(get, cond, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = await get()
-        if cond(value):
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what} (last: {value})"
-        await asyncio.sleep(0.05)
-
-
 def test_mavsdk_connects_reads_position_and_health_arms_takes_off_and_lands(backend, reset_after, observe):
     pytest.importorskip("mavsdk.asyncio")
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -135,23 +126,23 @@ def test_mavsdk_connects_reads_position_and_health_arms_takes_off_and_lands(back
             assert json.loads(ack.fields_json)["result"] == ml.MAV_RESULT_ACCEPTED
             await tel.set_rate_position(10.0)
             await tel.set_rate_position_velocity_ned(10.0)
-            pos = await _until(tel.position, lambda p: abs(p.latitude_deg) > 1, wall, "position")
+            pos = await until(tel.position, lambda p: abs(p.latitude_deg) > 1, wall, "position")
             assert abs(pos.latitude_deg - (-35.363262)) < 1e-3 and abs(pos.longitude_deg - 149.165237) < 1e-3
-            await _until(tel.health_all_ok, bool, wall, "health all ok")
+            await until(tel.health_all_ok, bool, wall, "health all ok")
             ground = (await tel.position_velocity_ned()).position
             await action.set_takeoff_altitude(5.0)
             await action.arm()
-            await _until(tel.armed, bool, wall, "armed")
+            await until(tel.armed, bool, wall, "armed")
             await action.takeoff()
-            await _until(tel.in_air, bool, wall, "in air")
-            pv = await _until(tel.position_velocity_ned, lambda p: p.position.down_m < -4.0, wall, "5 m up")
+            await until(tel.in_air, bool, wall, "in air")
+            pv = await until(tel.position_velocity_ned, lambda p: p.position.down_m < -4.0, wall, "5 m up")
             observe(lat_deg=pos.latitude_deg, lon_deg=pos.longitude_deg, up_m=-pv.position.down_m,
                     drift_m=float(np.hypot(pv.position.north_m - ground.north_m, pv.position.east_m - ground.east_m)))
             drift = np.hypot(pv.position.north_m - ground.north_m, pv.position.east_m - ground.east_m)
             assert drift < 1.0, drift
             await action.land()
-            await _until(tel.in_air, lambda a: not a, wall * 2, "landed")
-            await _until(tel.armed, lambda a: not a, wall, "disarmed after landing")
+            await until(tel.in_air, lambda a: not a, wall * 2, "landed")
+            await until(tel.armed, lambda a: not a, wall, "disarmed after landing")
 
     asyncio.run(fly())
 
