@@ -5,6 +5,7 @@ measured on the vehicle's clock (``time_boot_ms``), which runs at the speedup.""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 
@@ -166,16 +167,8 @@ def test_qgroundcontrol_handshake_capabilities_parameters_plans_and_home(vehicle
     # which the capabilities announce)
     assert vehicle.command(ml.MAV_CMD_REQUEST_PROTOCOL_VERSION).result != ml.MAV_RESULT_ACCEPTED
 
-    mav.param_request_list_send(vehicle.sysid, 1)
-    first = vehicle.recv("PARAM_VALUE")
-    count, seen = first.param_count, {first.param_index}
-    deadline = time.monotonic() + vehicle.wall(60)
-    while len(seen) < count:
-        assert time.monotonic() < deadline, f"{len(seen)} of {count} parameters"
-        m = vehicle.recv("PARAM_VALUE", 20)
-        assert m.param_count == count
-        seen.add(m.param_index)
-    assert count >= 10 and seen == set(range(count))
+    count, rereads = download_parameters(vehicle)
+    assert count >= 10
 
     counts = {}
     for kind in (ml.MAV_MISSION_TYPE_MISSION, ml.MAV_MISSION_TYPE_FENCE, ml.MAV_MISSION_TYPE_RALLY):
@@ -195,7 +188,39 @@ def test_qgroundcontrol_handshake_capabilities_parameters_plans_and_home(vehicle
     assert ack.result == ml.MAV_RESULT_ACCEPTED
     home = vehicle.recv("HOME_POSITION")
     assert abs(home.latitude * 1e-7 - (-35.363262)) < 1e-3
-    observe(params=count, capabilities=hex(ver.capabilities), mission_items=counts[0])
+    observe(params=count, rereads=rereads, capabilities=hex(ver.capabilities),
+            mission_items=counts[0])
+
+
+def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[int, int]:
+    """Every parameter, as QGroundControl's parameter manager reads them: PARAM_REQUEST_LIST,
+    then, once the stream has been quiet for ``gap_s`` vehicle seconds, PARAM_REQUEST_READ by
+    index for whatever is missing (UDP drops datagrams, and the list is sent once). ArduPilot
+    queues at most 20 read requests and drops the rest
+    (``libraries/GCS_MAVLink/GCS_Param.cpp``, ``param_requests(20)``), so they go out in
+    batches of ``batch``. Fails when a whole round of requests brings nothing new. Returns
+    the parameter count and how many indices had to be read again."""
+    vehicle.mav.param_request_list_send(vehicle.sysid, 1)
+    first = vehicle.recv("PARAM_VALUE")
+    count, seen, rereads = first.param_count, {first.param_index}, 0
+    while len(seen) < count:
+        try:
+            m = vehicle.recv("PARAM_VALUE", gap_s)
+        except AssertionError:
+            missing = sorted(set(range(count)) - seen)[:batch]
+            before = len(seen)
+            for index in missing:
+                vehicle.mav.param_request_read_send(vehicle.sysid, 1, b"", index)
+            rereads += len(missing)
+            with contextlib.suppress(AssertionError):
+                while len(seen) - before < len(missing):
+                    seen.add(vehicle.recv("PARAM_VALUE", gap_s).param_index)
+            assert len(seen) > before, f"{len(seen)} of {count} parameters; re-reads unanswered"
+            continue
+        assert m.param_count == count
+        seen.add(m.param_index)
+    assert seen == set(range(count)), sorted(seen - set(range(count)))[:5]
+    return count, rereads
 
 
 class _Console:
