@@ -39,14 +39,13 @@ from sim_stub.server import StubServer, StubThread  # noqa: E402
 from sim_stub.vehicle import StubVehicle  # noqa: E402
 
 RATE_HZ = 50.0
-LOCAL_OFFSET = 500
 LPN = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 SAMPLE = 10
 """Vehicles whose telemetry the client counts."""
 
 
 def _ports_free(base: int, n: int) -> bool:
-    for port in [base + i for i in range(n)] + [base + LOCAL_OFFSET + i for i in range(n)]:
+    for port in [base + i for i in range(n)] + [base + n + i for i in range(n)]:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             s.bind(("127.0.0.1", port))
@@ -78,7 +77,7 @@ def _client(base: int, n: int, warmup_s: float, seconds: float, ready, go, resul
     for i in range(n):
         gcs = Codec(255, 190)
         frames.append([gcs.encode(mavlink2.MAVLink_set_position_target_local_ned_message(
-            0, i + 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0,
+            0, i % 255 + 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0,
             2.0 * math.cos(k / 8), 2.0 * math.sin(k / 8), 0, 0, 0, 0, 0, 0)) for k in range(50)])
     ready.set()
     go.wait(60)
@@ -96,7 +95,7 @@ def _client(base: int, n: int, warmup_s: float, seconds: float, ready, go, resul
             break
         if now >= next_send:
             for i, s in enumerate(socks):
-                s.sendto(frames[i][k % 50], ("127.0.0.1", base + LOCAL_OFFSET + i))
+                s.sendto(frames[i][k % 50], ("127.0.0.1", base + n + i))
             k += 1
             round_times.append(now)
             next_send += period
@@ -122,24 +121,25 @@ EXTRA_FAST = (mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink2.MAVLINK_MSG_
 controller's SET_MESSAGE_INTERVAL -1 would turn them off)."""
 
 
-def run_fleet(n: int, seconds: float, warmup_s: float = 1.5, all_streams: bool = False) -> dict:
+def run_fleet(n: int, seconds: float, warmup_s: float = 1.5, all_streams: bool = False,
+              fleet: bool = True) -> dict:
     prof = load_vehicle(Path(__file__).resolve().parent.parent / "vehicles"
                         / "multirotor_velocity.toml")
     import random
     rng = random.Random(n)
-    base = rng.randrange(20000, 39000 - LOCAL_OFFSET - n)
+    base = rng.randrange(20000, 39000 - 2 * n)
     while not _ports_free(base, n):
-        base = rng.randrange(20000, 39000 - LOCAL_OFFSET - n)
+        base = rng.randrange(20000, 39000 - 2 * n)
     ctx = mp.get_context("spawn")
     ready, go, results = ctx.Event(), ctx.Event(), ctx.Queue()
     client = ctx.Process(target=_client, args=(base, n, warmup_s, seconds, ready, go, results),
                          daemon=True)
     client.start()
     ready.wait(30)
-    server = StubServer(speedup=1.0)
+    server = StubServer(speedup=1.0, fleet=fleet)
     vehicles = []
     for i in range(n):
-        v = StubVehicle(prof, system_id=i + 1, telemetry_rate_hz=RATE_HZ)
+        v = StubVehicle(prof, system_id=i % 255 + 1, telemetry_rate_hz=RATE_HZ)
         # Flying in OFFBOARD from the start, so that every step runs the full model.
         v.arm()
         v.alt_m = v.alt_target_m = 10.0
@@ -147,8 +147,11 @@ def run_fleet(n: int, seconds: float, warmup_s: float = 1.5, all_streams: bool =
         if not all_streams:
             for mid in EXTRA_FAST:
                 v.set_stream(mid, 0)
-        v.last_setpoint_t = 0.0
-        server.add(v, remote=("127.0.0.1", base + i), local=("127.0.0.1", base + LOCAL_OFFSET + i))
+        # its setpoint stream already running: the first setpoint taken before the clock starts
+        v.handle(mavlink2.MAVLink_set_position_target_local_ned_message(
+            0, v.system_id, 1, mavlink2.MAV_FRAME_LOCAL_NED,
+            position_target_type_mask(vel_ne=True, vel_d=True), 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 0))
+        server.add(v, remote=("127.0.0.1", base + i), local=("127.0.0.1", base + n + i))
         vehicles.append(v)
     with StubThread(server) as stub:
         go.set()
@@ -156,14 +159,17 @@ def run_fleet(n: int, seconds: float, warmup_s: float = 1.5, all_streams: bool =
         cpu0, wall0 = time.process_time(), time.monotonic()
         time.sleep(seconds)
         cpu1, wall1 = time.process_time(), time.monotonic()
-        lag = stub.call(lambda: server.clock.now() - min(v.t for v in vehicles))
+        lag = stub.call(lambda: server.clock.now() - min(v.t for v in server.vehicles))
+        # at the end of the window: once the client stops, every vehicle fails safe 1 s later
+        failsafes = stub.call(lambda: sum(v.counters.failsafes for v in server.vehicles))
         counts, received, round_times = results.get(timeout=30)
         taken, before = -1, 0
         while taken != before:       # let the loop handle what is still queued
             before = taken
             time.sleep(0.1)
-            taken = stub.call(lambda: sum(v.counters.setpoints for v in vehicles))
-        failsafes = sum(v.counters.failsafes for v in vehicles)
+            taken = stub.call(lambda: sum(v.counters.setpoints for v in server.vehicles))
+        rows = stub.call(lambda: [(f.fast_steps, f.slow_steps, f.batched_setpoints)
+                                  for f in server.fleets])
         overruns = server.overruns
     client.join(10)
     wall = wall1 - wall0
@@ -176,6 +182,9 @@ def run_fleet(n: int, seconds: float, warmup_s: float = 1.5, all_streams: bool =
         "msgs_per_s": received / seconds * n / len(rates),
         "taken_pct": 100.0 * taken / (len(round_times) * n),
         "sent_per_s": sent_per_s, "lag_s": lag, "failsafes": failsafes, "overruns": overruns,
+        "row_pct": (100.0 * sum(r[0] for r in rows) / max(1, sum(r[0] + r[1] for r in rows))
+                    if rows else 0.0),
+        "batched_pct": 100.0 * sum(r[2] for r in rows) / max(1, taken),
     }
 
 
@@ -244,6 +253,11 @@ def main(argv=None) -> int:
     p.add_argument("--all-streams", action="store_true",
                    help="keep every PX4 stream at 50 Hz (ATTITUDE_QUATERNION, ALTITUDE, VFR_HUD, "
                         "ODOMETRY too: ~365 messages/s per vehicle)")
+    p.add_argument("--engine", choices=("fleet", "vehicles"), default="fleet",
+                   help="fleet: vehicles in steady flight stepped as array rows (sim_stub.fleet); "
+                        "vehicles: one Python step per vehicle")
+    p.add_argument("--baseline-n", type=int, default=100,
+                   help="also run this many vehicles one Python step each, as the baseline (0: no)")
     p.add_argument("--no-sitl", action="store_true",
                    help="skip the ArduCopter SITL baseline (run when a SITL binary is found)")
     args = p.parse_args(argv)
@@ -254,12 +268,20 @@ def main(argv=None) -> int:
     print(f"stub fleet benchmark: {os.cpu_count()} CPUs, telemetry {RATE_HZ:g} Hz x {streams}, "
           f"setpoints {RATE_HZ:g} Hz, physics 100 Hz, {args.seconds:g} s per size")
     print(f"{'N':>5} {'CPU %':>7} {'LPN Hz mean':>12} {'LPN Hz min':>11} {'msgs/s':>8} "
-          f"{'sent/s':>7} {'taken %':>8} {'lag s':>6} {'fs':>3} holds")
+          f"{'sent/s':>7} {'taken %':>8} {'lag s':>6} {'fs':>3} {'rows %':>6} {'batch %':>7} holds")
     base = None
     held = 0
     results = []
-    for n in sizes:
-        r = run_fleet(n, args.seconds, all_streams=args.all_streams)
+    runs = [(n, args.engine == "fleet") for n in sizes]
+    if args.baseline_n and args.engine == "fleet":
+        runs.append((args.baseline_n, False))
+    for n, fleet in runs:
+        r = run_fleet(n, args.seconds, all_streams=args.all_streams, fleet=fleet)
+        if not fleet and args.engine == "fleet":
+            print(f"baseline, one Python step per vehicle (StubServer(fleet=False)), N = {n}: "
+                  f"{r['cpu_pct']:.1f} % CPU, LPN {r['lpn_hz_min']:.1f} Hz min, "
+                  f"{r['failsafes']} failsafes")
+            continue
         results.append(r)
         ok = (r["lpn_hz_min"] >= 0.95 * RATE_HZ and r["lag_s"] < 0.5 and r["failsafes"] == 0
               and r["taken_pct"] >= 99.0)
@@ -269,7 +291,8 @@ def main(argv=None) -> int:
               f"{r['lpn_hz_min']:>11.1f} "
               f"{r['msgs_per_s']:>8.0f} {r['sent_per_s']:>7.0f} {r['taken_pct']:>8.1f} "
               f"{r['lag_s']:>6.2f} "
-              f"{r['failsafes']:>3} {'yes' if ok else 'no'}", flush=True)
+              f"{r['failsafes']:>3} {r['row_pct']:>6.1f} {r['batched_pct']:>7.1f} "
+              f"{'yes' if ok else 'no'}", flush=True)
         if base is None:
             base = r
     print(f"baseline (N=1): {base['cpu_pct']:.1f} % CPU; largest fleet holding 50 Hz: {held}")

@@ -75,7 +75,9 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
     if not (0 < remote < 65536 and 0 < local < 65536):
         raise ConfigError(f"instance {instance} with base port {layout.base_port} gives "
                           f"ports {remote}/{local} outside 1..65535")
-    vehicle = StubVehicle(profile, system_id=instance + 1 if system_id is None else system_id,
+    # MAVLink has 255 system ids; from instance 255 on they repeat (each vehicle has its own
+    # port, which is how a client of a large fleet tells them apart)
+    vehicle = StubVehicle(profile, system_id=instance % 255 + 1 if system_id is None else system_id,
                           origin=origin, x0=x0, flavour=flavour, boot_delay_s=boot_delay_s,
                           telemetry_rate_hz=telemetry_rate_hz, physics_rate_hz=physics_rate_hz,
                           name=name)
@@ -301,7 +303,8 @@ def stub_main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--control-hz needs --lockstep and must be > 0, "
                               f"got {args.control_hz:g}")
         server = StubServer(speedup=args.speedup, lockstep=args.lockstep,
-                            hold_s=None if args.control_hz is None else 1.0 / args.control_hz)
+                            hold_s=None if args.control_hz is None else 1.0 / args.control_hz,
+                            fleet=args.count > 1)
         # The standard layout is a SITL swarm's, extra ports included; a private one
         # (--base-port, e.g. tests) gets only the ports it names.
         sitl = args.base_port is None

@@ -293,6 +293,13 @@ class Flavour:
     def check_setpoint_loss(self, v: StubVehicle) -> None:
         """Called every physics step: react to a setpoint stream that stopped."""
 
+    def setpoint_timeout(self, v: StubVehicle) -> tuple[float, float] | None:
+        """``(t0, limit)``: :meth:`check_setpoint_loss` acts at the first step that starts at
+        ``v.t`` with ``v.t - t0 > limit``, unless a setpoint comes first; None: it does not
+        act. A flavour that overrides one overrides both (:mod:`sim_stub.fleet` steps a
+        vehicle as an array row until then)."""
+        return None
+
     def auto_disarm_delay_s(self, v: StubVehicle) -> float | None:
         """How long the vehicle stays armed on the ground before disarming itself."""
         return None
@@ -608,6 +615,11 @@ class Px4Flavour(Flavour):
                 target = "AUTO.LOITER"
             v.failsafe(target, f"Failsafe: offboard lost, switching to {target}")
 
+    def setpoint_timeout(self, v):
+        if v.armed and v.behaviour is Behaviour.EXTERNAL and v.last_setpoint_t is not None:
+            return v.last_setpoint_t, v.param("COM_OF_LOSS_T")
+        return None
+
     def auto_disarm_delay_s(self, v):
         if self.frame == "rover":
             return None
@@ -751,6 +763,12 @@ class _ArduPilotFlavour(Flavour):
         if v.behaviour is Behaviour.EXTERNAL and sp is not None and sp.times_out \
                 and v.t - sp.t > v.param("GUID_TIMEOUT"):
             v.stop_here("Guided: setpoint timeout, stopping")
+
+    def setpoint_timeout(self, v):
+        sp = v.target
+        if v.behaviour is Behaviour.EXTERNAL and sp is not None and sp.times_out:
+            return sp.t, v.param("GUID_TIMEOUT")
+        return None
 
     def request_data_stream(self, v, stream_id, rate_hz, start):
         """``GCS_MAVLINK::handle_request_data_stream``: the group's rate becomes

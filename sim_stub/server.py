@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from gfmav.errors import ConfigError, LinkError
 from gfmav.mavlink.codec import Codec
 from sim_stub.clock import Clock, ManualClock, RealTimeClock
+from sim_stub.fleet import Fleet
 from sim_stub.signing import VehicleSigning, rules_for
 from sim_stub.vehicle import StubVehicle
 
@@ -125,6 +126,9 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         self.rx_wall_s: float | None = None
         """Kernel receive time (unix s) of the datagram being handled, when known."""
         self.server: StubServer | None = None
+        self.fleet = None
+        """The :class:`sim_stub.fleet.Fleet` that steps this vehicle, if any."""
+        self.fleet_index = -1
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -159,8 +163,15 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         c.rx_unknown_id += len(decoded.unknown)
         c.rx_truncated += decoded.truncated > 0
         c.rx_signing_rejected += len(decoded.rejected)
+        fleet = self.fleet if decoded.messages else None
         if decoded.messages and self.clock is not None:
-            self.vehicle.sync_to(self._arrival_time())
+            t = self._arrival_time()
+            if fleet is not None:
+                fleet.advance_to(t)      # the whole fleet to the arrival, then this vehicle
+                fleet.leave(self.fleet_index)
+            self.vehicle.sync_to(t)
+        elif fleet is not None:
+            fleet.leave(self.fleet_index)
         for msg in decoded.messages:
             if self.signing.handle(msg, self.vehicle.system_id):
                 continue
@@ -169,6 +180,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             except Exception:  # a bug must cost one message, not the endpoint
                 c.internal_errors += 1
         self.flush()
+        if fleet is not None:
+            fleet.reconsider(self.fleet_index)
         if decoded.messages and self.server is not None:
             self.server.arrived()
 
@@ -201,16 +214,22 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
                 self.vehicle.counters.tx_errors += 1
         self.vehicle.counters.lockstep_repeats += 1
 
+    def targets(self) -> list[tuple]:
+        """Where what the vehicle sends goes: the stream address and every recent peer."""
+        if not self._peers:
+            return [self.remote]
+        now = self._time()
+        stale = [a for a, t in self._peers.items() if now - t > PEER_TTL_S]
+        for a in stale:
+            del self._peers[a]
+        return [self.remote, *self._peers]
+
     def flush(self) -> None:
         """Encode and send everything the vehicle queued."""
         msgs = self.vehicle.drain()
         if not msgs or self.transport is None or self.transport.is_closing():
             return
-        now = self._time()
-        stale = [a for a, t in self._peers.items() if now - t > PEER_TTL_S]
-        for a in stale:
-            del self._peers[a]
-        targets = [self.remote, *self._peers]
+        targets = self.targets()
         for msg in msgs:
             try:
                 buf = self.codec.encode(msg)
@@ -360,7 +379,7 @@ class StubServer:
 
     def __init__(self, clock: Clock | None = None, *, speedup: float = 1.0, lockstep: bool = False,
                  tick_s: float = 0.01, hold_s: float | None = None,
-                 gate_timeout_s: float = GATE_TIMEOUT_S):
+                 gate_timeout_s: float = GATE_TIMEOUT_S, fleet: bool = False):
         if clock is None:
             clock = ManualClock() if lockstep else RealTimeClock(speedup)
         if hold_s is not None and not (lockstep and hold_s > 0 and isinstance(clock, ManualClock)):
@@ -379,6 +398,10 @@ class StubServer:
         self.log: Callable[[str], None] | None = None
         """Where lockstep releases are reported (one line each)."""
         self.endpoints: list[VehicleEndpoint] = []
+        self.use_fleets = fleet
+        self.fleets: list[Fleet] = []
+        """With ``fleet``: the vehicles of each profile stepped as arrays (:mod:`sim_stub.fleet`),
+        formed by :meth:`start`."""
         self._wrappers: dict[int, Callable] = {}
         self.overruns = 0
         """Times :meth:`run` gave up simulated time it could not catch up with."""
@@ -414,7 +437,25 @@ class StubServer:
 
     @property
     def vehicles(self) -> list[StubVehicle]:
+        """The vehicles, their state current (a fleet writes its rows back first)."""
+        for fleet in self.fleets:
+            fleet.sync_all()
         return [ep.vehicle for ep in self.endpoints]
+
+    def _form_fleets(self) -> None:
+        """Group the endpoints by profile, physics rate and autopilot into fleets; a vehicle
+        behind a fault-injecting link stays on its own."""
+        groups: dict[tuple, list[VehicleEndpoint]] = {}
+        for ep in self.endpoints:
+            if ep.fleet is not None or id(ep) in self._wrappers:
+                continue
+            v = ep.vehicle
+            groups.setdefault((id(v.profile), v.dt, type(v.flavour), v.steps), []).append(ep)
+        loop = asyncio.get_running_loop()
+        for eps in groups.values():
+            fleet = Fleet(eps)
+            fleet.bind(loop)
+            self.fleets.append(fleet)
 
     async def start(self) -> list[EndpointInfo]:
         """Bind every endpoint; :class:`LinkError` (one line) when an address is taken."""
@@ -447,14 +488,23 @@ class StubServer:
                     host, port = link.local
                     raise LinkError(f"cannot listen on {kind} {host}:{port} for "
                                     f"{ep.vehicle.name!r}: {e.strerror or e}") from None
+        if self.use_fleets:
+            self._form_fleets()
+            if isinstance(self.clock, RealTimeClock) and self._sim_t() == 0.0:
+                # simulated time starts now, not when the server object was made: setting
+                # up a thousand vehicles takes seconds the fleet would otherwise run at once
+                self.clock.slip(self.clock.now())
         self.advance_to(self.clock.now())
         return [ep.info() for ep in self.endpoints]
 
     def advance_to(self, t: float) -> None:
         """Run every vehicle up to simulated time ``t`` and send what fell due."""
+        for fleet in self.fleets:
+            fleet.advance_to(t)
         for ep in self.endpoints:
-            ep.vehicle.advance_to(t)
-            ep.flush()
+            if ep.fleet is None:
+                ep.vehicle.advance_to(t)
+                ep.flush()
 
     def step(self, n: int = 1) -> float:
         """Lockstep: advance a :class:`ManualClock` by ``n`` physics steps; the new time."""
@@ -464,6 +514,13 @@ class StubServer:
         t = self.clock.advance(n * dt)
         self.advance_to(t)
         return t
+
+    def _sim_t(self) -> float:
+        """Simulated time the first vehicle has reached."""
+        if not self.endpoints:
+            return self.clock.now()
+        ep = self.endpoints[0]
+        return ep.fleet.steps * ep.fleet.dt if ep.fleet is not None else ep.vehicle.t
 
     def arrived(self) -> None:
         """A datagram was handled: a lockstep wait may be over."""
@@ -530,7 +587,7 @@ class StubServer:
                     if isinstance(self.clock, ManualClock):
                         await self._lockstep_tick(step_ns)
                 else:
-                    behind = self.clock.now() - self.endpoints[0].vehicle.t if self.endpoints else 0
+                    behind = self.clock.now() - self._sim_t()
                     if behind > 1.0 and isinstance(self.clock, RealTimeClock):
                         self.clock.slip(behind - dt)
                         self.overruns += 1
@@ -563,6 +620,8 @@ class StubServer:
 
     async def close(self) -> None:
         self._running = False
+        for fleet in self.fleets:
+            fleet.close()
         for ep in self.endpoints:
             if ep.transport is not None:
                 ep.transport.close()
