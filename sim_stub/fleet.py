@@ -233,6 +233,18 @@ class Fleet:
         self.SENT = np.zeros(N, dtype=np.int64)
         """Frames a row sent since its last sync (added to its counters then)."""
         self._sendto: list = [None] * N
+        self.TAKEN = np.zeros(N, dtype=np.int64)
+        """Setpoints a row took in batches since its last sync (added to its counters then)."""
+        self.TCLOCK = np.zeros(N)
+        """A row's ``_t_clock``: the latest arrival time of a datagram (TIMESYNC)."""
+        self.STAMP = np.full(N, math.nan)
+        """A row's latest controller stamp since its last sync (NaN: none)."""
+        self.STAMP0 = np.full(N, -math.inf)
+        """The vehicle's ``stamp_t`` when the row was last synced (-inf: none)."""
+        self.GATE_RESET = np.zeros(N, dtype=bool)
+        self.SEQ2 = np.zeros(N, dtype=np.uint8)
+        """The sequence number of a row's GCS link (its own MAVLink instance), if it has one."""
+        self._gcs: list = [None] * N
         self.SP_T = np.zeros(N)
         """Simulated time a row's latest batched setpoint was taken (``Setpoint.t``)."""
         self.SP_DIRTY = np.zeros(N, dtype=bool)
@@ -284,7 +296,7 @@ class Fleet:
         row)."""
         v, ep = self.vehicles[i], self.endpoints[i]
         if not (v.plan is None and v.missions.upload is None and v.lockstep_hold_s is None
-                and not ep.links and ep.codec.signing is None and self._socks[i] is not None
+                and self._links_ok(ep) and ep.codec.signing is None and self._socks[i] is not None
                 and v.steps == self.steps):
             return False
         if not v.armed:
@@ -292,6 +304,19 @@ class Fleet:
         sp = v.target
         return (v.behaviour is Behaviour.EXTERNAL and v.in_air and sp is not None
                 and sp.u is not None and sp.pos_ne is None)
+
+    @staticmethod
+    def _links_ok(ep) -> bool:
+        """A row sends on its UDP port and on at most one GCS link (PX4); a TCP port may be
+        served while no client is connected."""
+        gcs = 0
+        for link in ep.links:
+            if hasattr(link, "connections"):
+                if link.connections:
+                    return False
+            else:
+                gcs += 1
+        return gcs <= 1
 
     def enter(self, i: int) -> None:
         """Vehicle ``i`` becomes a row."""
@@ -313,8 +338,17 @@ class Fleet:
         loss = v.flavour.setpoint_timeout(v)
         self.LOSS_T0[i], self.LOSS_LIMIT[i] = (0.0, math.inf) if loss is None else loss
         self.ENTRY[i] = self.steps
-        self.SEQ[i] = self.endpoints[i].codec.mav.seq
+        ep = self.endpoints[i]
+        self.SEQ[i] = ep.codec.mav.seq
         self.SENT[i] = 0
+        self.TAKEN[i] = 0
+        self.TCLOCK[i] = v._t_clock
+        self.STAMP[i] = math.nan
+        self.STAMP0[i] = -math.inf if v.stamp_t is None else v.stamp_t
+        self.GATE_RESET[i] = False
+        self._gcs[i] = next((ln for ln in ep.links if not hasattr(ln, "connections")), None)
+        if self._gcs[i] is not None:
+            self.SEQ2[i] = self._gcs[i].codec.mav.seq
         for mid in VECTOR_STREAMS:
             if mid in v._next_due:
                 self.next_due[mid][i] = v._next_due.pop(mid)
@@ -344,10 +378,25 @@ class Fleet:
         self.ENTRY[i] = self.steps
         mav = self.endpoints[i].codec.mav
         mav.seq = int(self.SEQ[i])
+        if self._gcs[i] is not None:
+            self._gcs[i].codec.mav.seq = int(self.SEQ2[i])
         sent = int(self.SENT[i])
         mav.total_packets_sent += sent
         v.counters.tx_messages += sent
         self.SENT[i] = 0
+        taken = int(self.TAKEN[i])
+        if taken:
+            v.counters.rx_messages += taken
+            v.counters.setpoints += taken
+            self.TAKEN[i] = 0
+        v._t_clock = max(v._t_clock, float(self.TCLOCK[i]))
+        if not math.isnan(self.STAMP[i]):
+            if self.GATE_RESET[i]:
+                v._gate_released = False
+            v.stamp_t = float(self.STAMP[i])
+            self.STAMP0[i] = v.stamp_t
+            self.STAMP[i] = math.nan
+            self.GATE_RESET[i] = False
         v.steps = self.steps
         v.t = self.steps * self.dt
         v._t_requested = max(v._t_requested, v.t)
@@ -485,6 +534,8 @@ class Fleet:
             self.OTHER_DUE[i] = v._earliest_due
             self.endpoints[i].flush()
             self.SEQ[i] = self.endpoints[i].codec.mav.seq
+            if self._gcs[i] is not None:
+                self.SEQ2[i] = self._gcs[i].codec.mav.seq
 
     def _fields(self, mid: int, rows: np.ndarray, t: float) -> dict:
         X, U, alt, rate = self.X[rows], self.U[rows], self.ALT[rows], self.RATE[rows]
@@ -559,6 +610,19 @@ class Fleet:
                 pass  # a full send buffer drops the datagram, as UDP may
             except OSError:
                 self.vehicles[i].counters.tx_errors += 1
+        linked = [r for r, i in enumerate(rows.tolist()) if self._gcs[i] is not None]
+        if linked:
+            self._send_gcs(mid, rows, t, np.array(linked))
+
+    def _send_gcs(self, mid: int, rows: np.ndarray, t: float, linked: np.ndarray) -> None:
+        """The same messages on the rows' GCS links, each with its own sequence numbers."""
+        sub = rows[linked]
+        seq = self.SEQ2[sub]
+        frames, lengths = _ENCODERS[mid].encode(self._fields(mid, sub, t), seq, self.SYSID[sub])
+        self.SEQ2[sub] = seq + 1
+        for r, i in enumerate(sub.tolist()):
+            link = self._gcs[i]
+            link.send_frame(frames[r, :lengths[r]].tobytes())
 
     # setpoints -------------------------------------------------------------------------
     def _on_readable(self) -> None:
@@ -707,20 +771,16 @@ class Fleet:
         self.SP_T[rows] = t
         self.SP_DIRTY[rows] = True
         self.LOSS_T0[rows] = t
-        stamps = msg["time_boot_ms"][g]
-        for k, i in enumerate(rows.tolist()):
-            v = self.vehicles[i]
-            c = v.counters
-            c.rx_messages += 1
-            c.setpoints += 1
-            if ta[k] > v._t_clock:
-                v._t_clock = float(ta[k])
-            stamp_ms = int(stamps[k])
-            if stamp_ms > 0 and abs(stamp_ms * 1e-3 - t) <= _STAMP_WINDOW_S:
-                stamp = stamp_ms * 1e-3
-                if v.stamp_t is None or stamp > v.stamp_t:
-                    v._gate_released = False
-                v.stamp_t = stamp
+        self.TAKEN[rows] += 1
+        self.TCLOCK[rows] = np.maximum(self.TCLOCK[rows], ta)
+        stamp = msg["time_boot_ms"][g] * 1e-3
+        fresh = (stamp > 0) & (np.abs(stamp - t) <= _STAMP_WINDOW_S)
+        if fresh.any():
+            sr = rows[fresh]
+            st = stamp[fresh]
+            last = np.where(np.isnan(self.STAMP[sr]), self.STAMP0[sr], self.STAMP[sr])
+            self.GATE_RESET[sr] |= ~(st <= last)      # a newer stamp (or the first)
+            self.STAMP[sr] = st
         self.batched_setpoints += rows.size
         server = self.endpoints[0].server
         if server is not None:

@@ -284,16 +284,23 @@ class _GcsLink(asyncio.DatagramProtocol):
     def send(self, msgs: list) -> None:
         if self.transport is None or self.transport.is_closing():
             return
-        now = time.monotonic()
-        for a in [a for a, t in self._peers.items() if now - t > PEER_TTL_S]:
-            del self._peers[a]
         for msg in msgs:
             try:
                 buf = self.codec.encode(msg)
             except Exception:  # a field out of its wire range: drop that message only
                 continue
-            for addr in (self.remote, *self._peers):
-                self.transport.sendto(buf, addr)
+            self.send_frame(buf)
+
+    def send_frame(self, buf: bytes) -> None:
+        """One encoded frame to the GCS port and every recent peer of this link."""
+        if self.transport is None or self.transport.is_closing():
+            return
+        if self._peers:
+            now = time.monotonic()
+            for a in [a for a, t in self._peers.items() if now - t > PEER_TTL_S]:
+                del self._peers[a]
+        for addr in (self.remote, *self._peers):
+            self.transport.sendto(buf, addr)
 
     def close(self) -> None:
         if self.transport is not None:
@@ -339,6 +346,9 @@ class _TcpConnection(asyncio.Protocol):
 
     def connection_made(self, transport) -> None:
         self.transport = transport
+        ep = self.owner.ep
+        if ep.fleet is not None:
+            ep.fleet.leave(ep.fleet_index)   # a row sends on UDP links only
         self.owner.connections.append(self)
 
     def connection_lost(self, exc) -> None:

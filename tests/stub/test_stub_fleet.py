@@ -48,14 +48,23 @@ def _fly(fleet: bool, steps: int = 500):
             v.alt_m = v.alt_target_m = 10.0
             v.set_mode("OFFBOARD")
             v.last_setpoint_t = 0.0
-        eps.append(server.add(v, remote=s.getsockname()))
+        link = None
+        if i == 0:                # PX4's GCS link, streaming to its own port
+            g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            g.bind(("127.0.0.1", 0))
+            g.setblocking(False)
+            g.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+            link = (("127.0.0.1", 0), g.getsockname())
+        eps.append(server.add(v, remote=s.getsockname(), gcs=link))
         socks.append(s)
+    socks.append(g)
     gcs = [Codec(255, 190) for _ in socks]
     received = [[] for _ in socks]
 
     def setpoint(i, vn, ve, vd):
+        stamp = int(k * 10) if i == 3 else 0     # vehicle 3's controller stamps its setpoints
         return gcs[i].encode(ml.MAVLink_set_position_target_local_ned_message(
-            0, i + 1, 1, ml.MAV_FRAME_LOCAL_NED, MASK, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0))
+            stamp, i + 1, 1, ml.MAV_FRAME_LOCAL_NED, MASK, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0))
 
     with StubThread(server, run=False) as stub:
         local = [ep.local_address for ep in eps]
@@ -97,7 +106,7 @@ def _fly(fleet: bool, steps: int = 500):
             s.close()
         vehicles = server.vehicles
         counters = [v.counters.as_dict() for v in vehicles]
-        modes = [v.mode for v in vehicles]
+        modes = [(v.mode, v.stamp_t, v._t_clock) for v in vehicles]
         rows = [(f.fast_steps, f.slow_steps, f.handovers, f.batched_setpoints)
                 for f in server.fleets]
     return received, counters, modes, rows
@@ -116,10 +125,15 @@ def test_rows_send_every_message_the_vehicles_themselves_send(flights):
     (alone, c_alone, m_alone, _), (rows, c_rows, m_rows, stats) = flights
     fast, slow, handovers, batched = stats[0]
     assert fast > 5 * slow and batched > 300 and handovers >= 3   # the rows did the flying
-    assert m_alone == m_rows and m_rows[2] == "AUTO.LOITER"      # the failsafe, both ways
+    assert m_alone == m_rows and m_rows[2][0] == "AUTO.LOITER"   # the failsafe, both ways
+    assert m_rows[3][1] == pytest.approx(4.95)                   # the latest stamp taken
     assert c_alone == c_rows
     assert c_rows[1]["setpoints_clamped"] > 0 and c_rows[2]["failsafes"] == 1
     for i, (a, b) in enumerate(zip(alone, rows, strict=True)):
+        # one sequence per link, no number skipped or repeated (rows hand theirs back)
+        for stream in (a, b):
+            seq = np.array([m.get_seq() for m in stream])
+            assert len(seq) > 1000 and np.all((np.diff(seq) % 256) == 1), i
         assert Counter(m.get_type() for m in a) == Counter(m.get_type() for m in b), i
         for kind in {m.get_type() for m in a} - {"SYSTEM_TIME"}:   # SYSTEM_TIME: wall clock
             xa = [_fields(m) for m in a if m.get_type() == kind]
