@@ -21,6 +21,15 @@ H:R``. Options: ``--base-port``, ``--host`` (where the stream goes), ``--bind`` 
 ``--duration S``, ``--mavlink-key FILE`` (signing, below), ``--gcs-port``/``--gcs-local-base``/
 ``--no-gcs-link`` and ``--tcp-base-port``/``--no-tcp`` (the swarm's other ports, below).
 
+Fleets
+------
+``--count N`` runs the vehicles as one :class:`sim_stub.fleet.Fleet`: while a vehicle flies a
+velocity setpoint in its external mode, or sits disarmed on the ground, it is a row of numpy
+arrays (physics, altitude, the 50 Hz streams and GPS_RAW_INT encoded for all rows at once,
+velocity setpoints parsed and applied in batches); everything else is done by the vehicle
+itself, after the fleet writes the row back. The frames are the same either way
+(``tests/stub/test_stub_fleet.py``). ``StubServer(fleet=True)`` does the same in Python.
+
 Ports
 -----
 =========================  ==========================  ===================  =========

@@ -48,7 +48,7 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
                 physics_rate_hz: float = 100.0, link=None,
                 mavlink_key: bytes | None = None, gcs_port: int | None = None,
                 gcs_local_base: int = PX4_GCS_LOCAL_BASE, tcp_base_port: int | None = None,
-                px4_shared_port: bool = False) -> StubVehicle:
+                px4_shared_port: bool = False, local_offset: int | None = None) -> StubVehicle:
     """Create a vehicle at the flavour's port layout for ``instance`` and register it.
 
     ``link`` optionally wraps its endpoint (e.g. ``sim_stub.faults.LossyLink(...).wrap``);
@@ -57,11 +57,15 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
     vehicle's GCS link on udp ``gcs_local_base + i`` streaming to ``gcs_port`` (PX4: 18570+i
     to 14550); an ArduPilot vehicle's SERIAL0 on tcp ``tcp_base_port + 10 i`` (5760+10 i);
     ``px4_shared_port``: a PX4 instance from 10 on streams to base+9 (14549), as PX4 SITL.
+    ``local_offset`` moves the port the vehicle listens on relative to its stream port
+    (default the flavour's: PX4 +40, ArduPilot +5).
     """
     if instance < 0:
         raise ConfigError(f"instance must be >= 0, got {instance}")
     flavour = flavour_for(profile.autopilot, profile.frame)
     layout = flavour.ports if base_port is None else replace(flavour.ports, base_port=base_port)
+    if local_offset is not None:
+        layout = replace(layout, local_offset=local_offset)
     remote, local = layout.remote_port(instance), layout.local_port(instance)
     px4_like = flavour.name in ("px4", "stub")
     if px4_shared_port and px4_like:
@@ -170,6 +174,11 @@ def _run(server: StubServer, duration_s: float | None, out: Callable[[str], None
             f"{c.failsafes} failsafes"
             + (f", {c.lockstep_releases} lockstep releases" if server.hold_s else "")
             + (f", {c.rx_signing_rejected} dropped by signing" if c.rx_signing_rejected else ""))
+    for f in server.fleets:
+        total = max(1, f.fast_steps + f.slow_steps)
+        out(f"fleet of {len(f.vehicles)} {f.vehicles[0].profile.name!r}: "
+            f"{100.0 * f.fast_steps / total:.1f} % of vehicle-steps as array rows, "
+            f"{f.batched_setpoints} setpoints taken in batches, {f.handovers} hand-overs")
 
 
 def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127.0.0.1",
@@ -311,6 +320,13 @@ def stub_main(argv: list[str] | None = None) -> int:
         gcs_port = args.gcs_port if args.gcs_port is not None or not sitl else MAVLINK_GCS_PORT
         tcp_base = (args.tcp_base_port if args.tcp_base_port is not None or not sitl
                     else ARDUPILOT_TCP_BASE)
+        # a private layout of more vehicles than fit below the first listening port: the
+        # listening ports follow the whole block of stream ports instead (no vehicle streams
+        # into another's port)
+        ports = flavour_for(profile.autopilot, profile.frame).ports
+        offset = None
+        if args.base_port is not None and args.count * ports.stride > ports.local_offset:
+            offset = args.count * ports.stride
         for k, x0 in enumerate(fleet_states(profile, args.count, args.x0, args.sysid)):
             add_vehicle(server, profile, args.instance + k, origin=origin, x0=x0,
                         system_id=args.sysid, base_port=args.base_port, host=args.host,
@@ -319,6 +335,7 @@ def stub_main(argv: list[str] | None = None) -> int:
                         mavlink_key=key, gcs_port=None if args.no_gcs_link else gcs_port,
                         gcs_local_base=args.gcs_local_base,
                         tcp_base_port=None if args.no_tcp else tcp_base, px4_shared_port=sitl,
+                        local_offset=offset,
                         name=None if args.count == 1 else f"{profile.name}-{args.instance + k}")
         if key is not None:
             print("signing: MAVLink 2 messages are signed; unsigned ones are dropped", flush=True)

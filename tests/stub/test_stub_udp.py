@@ -321,3 +321,34 @@ def test_count_starts_n_vehicles_of_one_profile_on_their_own_ports_3_m_apart():
         for c in conns:
             c.close()
     assert p.returncode == 0 and out.count("listening on udp") == 3, out
+
+
+def test_a_large_private_fleet_listens_after_its_stream_ports_and_runs_as_array_rows():
+    """``--count 60 --base-port B``: more vehicles than the 40 ports between PX4's stream and
+    listening ports, so the listening ports follow the block of stream ports (B+60+k) and no
+    vehicle streams into another's port; the vehicles run as one fleet, whose summary line
+    says how much of it ran as array rows (all of it is idle on the ground here)."""
+    import re
+
+    from pymavlink import mavutil
+
+    n = 60
+    base = free_ports(1, span=2 * n + 1)
+    last = mavutil.mavlink_connection(f"udpin:127.0.0.1:{base + n - 1}")
+    p = subprocess.Popen([sys.executable, "-m", "sim_stub", "--profile",
+                          "vehicles/multirotor_velocity.toml", "--count", str(n), "--base-port",
+                          str(base), "--duration", "4"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        m = last.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+        assert m is not None and m.get_srcSystem() == n, m
+        out, _ = p.communicate(timeout=30)
+    finally:
+        p.kill()
+        last.close()
+    assert p.returncode == 0, out
+    ports = [(int(a), int(b)) for a, b in
+             re.findall(r"listening on udp 127\.0\.0\.1:(\d+), streaming to 127\.0\.0\.1:(\d+)", out)]
+    assert ports == [(base + n + k, base + k) for k in range(n)], ports[:3]
+    rows = re.search(r"fleet of 60 'multirotor_velocity': ([\d.]+) % of vehicle-steps as array", out)
+    assert rows is not None and float(rows.group(1)) > 95.0, out[-400:]
