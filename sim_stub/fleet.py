@@ -206,6 +206,7 @@ class Fleet:
         self._attitude_input = v0.profile.input == "attitude"
 
         self.fast = np.zeros(N, dtype=bool)
+        self.detached = np.zeros(N, dtype=bool)
         self.MOVING = np.zeros(N, dtype=bool)
         """Rows in flight (the others are idle on the ground: state held, input zero)."""
         self.X = np.zeros((N, n))
@@ -416,8 +417,16 @@ class Fleet:
 
     def reconsider(self, i: int) -> None:
         """After the vehicle itself handled something: a row again if it may be one."""
-        if not self.fast[i] and self.eligible(i):
+        if not self.fast[i] and not self.detached[i] and self.eligible(i):
             self.enter(i)
+
+    def detach(self, i: int) -> None:
+        """Vehicle ``i`` leaves the fleet for good (a reboot restarts its clock): the server
+        steps it on its own from now on; its socket is still read here."""
+        self.leave(i)
+        self.detached[i] = True
+        ep = self.endpoints[i]
+        ep.fleet, ep.fleet_index = None, -1
 
     def sync_all(self) -> None:
         for i in np.flatnonzero(self.fast):
@@ -460,7 +469,7 @@ class Fleet:
         if idle.size:             # disarmed on the ground: held, no input, altitude 0
             self.U[idle] = 0.0
             self.XT[idle] = t_new
-        for i in np.flatnonzero(~self.fast):
+        for i in np.flatnonzero(~self.fast & ~self.detached):
             v = self.vehicles[i]
             v._step()
             self.slow_steps += 1
@@ -471,7 +480,7 @@ class Fleet:
         self.fast_steps += rows.size
         if rows.size:
             self._emit_rows(rows, t_new)
-        for i in np.flatnonzero(~self.fast):
+        for i in np.flatnonzero(~self.fast & ~self.detached):
             self.reconsider(int(i))
 
     def _step_rows(self, idx: np.ndarray, t_new: float) -> None:

@@ -129,6 +129,11 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         self.fleet = None
         """The :class:`sim_stub.fleet.Fleet` that steps this vehicle, if any."""
         self.fleet_index = -1
+        self.boot_t = 0.0
+        """Server time at which the vehicle's clock reads 0 (moves on at a reboot)."""
+        self.down_until: float | None = None
+        """While powered off (:meth:`StubServer.reboot`): the loop time it boots again."""
+        self.reboots = 0
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -158,6 +163,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
 
     def deliver(self, decoded) -> None:
         """Hand what one of the vehicle's links decoded to the vehicle and send its replies."""
+        if self.down_until is not None:
+            return  # powered off: nothing is heard
         c = self.vehicle.counters
         c.rx_bad_frames += decoded.bad_frames
         c.rx_unknown_id += len(decoded.unknown)
@@ -169,7 +176,7 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             if fleet is not None:
                 fleet.advance_to(t)      # the whole fleet to the arrival, then this vehicle
                 fleet.leave(self.fleet_index)
-            self.vehicle.sync_to(t)
+            self.vehicle.sync_to(t - self.boot_t)
         elif fleet is not None:
             fleet.leave(self.fleet_index)
         for msg in decoded.messages:
@@ -202,10 +209,17 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             return now
         return now - max(0.0, time.time() - rx) * speedup
 
+    def gate_t(self) -> float:
+        """The vehicle's lockstep gate on the server's clock (``inf``: none, or powered off)."""
+        if self.down_until is not None:
+            return math.inf
+        return self.vehicle.gate_t() + self.boot_t
+
     def repeat_position(self) -> None:
         """Send the latest LOCAL_POSITION_NED again (lockstep: a controller waiting for the
         sample that a lost datagram carried would otherwise hold the clock)."""
-        if self.last_position is None or self.transport is None or self.transport.is_closing():
+        if self.last_position is None or self.transport is None or self.transport.is_closing() \
+                or self.down_until is not None:
             return
         for addr in [self.remote, *self._peers]:
             try:
@@ -513,7 +527,11 @@ class StubServer:
             fleet.advance_to(t)
         for ep in self.endpoints:
             if ep.fleet is None:
-                ep.vehicle.advance_to(t)
+                if ep.down_until is not None:
+                    if time.monotonic() < ep.down_until:
+                        continue
+                    self._boot(ep, t)
+                ep.vehicle.advance_to(t - ep.boot_t)
                 ep.flush()
 
     def step(self, n: int = 1) -> float:
@@ -525,12 +543,44 @@ class StubServer:
         self.advance_to(t)
         return t
 
+    def reboot(self, ep: VehicleEndpoint, down_s: float) -> None:
+        """Power-cycle one vehicle (a fault to survive): for ``down_s`` real seconds it sends
+        nothing and hears nothing, then it boots as it was made (:meth:`StubVehicle.rebooted`:
+        on the ground at home, disarmed, its clock from 0), on the same ports, with fresh
+        MAVLink sequence numbers. A vehicle of a fleet leaves the fleet for good."""
+        if not down_s >= 0:
+            raise ValueError(f"down_s must be >= 0, got {down_s!r}")
+        if ep.fleet is not None:
+            ep.fleet.detach(ep.fleet_index)
+        ep.down_until = time.monotonic() + float(down_s)
+        ep.last_position = None
+        if self.log is not None:
+            self.log(f"{ep.vehicle.name!r} powered off for {down_s:g} s")
+
+    def _boot(self, ep: VehicleEndpoint, t: float) -> None:
+        old = ep.vehicle
+        v = old.rebooted()
+        v.lockstep_hold_s = old.lockstep_hold_s
+        v.counters.physics_steps = 0
+        ep.vehicle = v
+        ep.boot_t = t
+        ep.down_until = None
+        ep.reboots += 1
+        ep.codec.mav.seq = 0
+        for link in ep.links:
+            for codec in [getattr(link, "codec", None)] + [c.codec for c in
+                                                           getattr(link, "connections", [])]:
+                if codec is not None:
+                    codec.mav.seq = 0
+        if self.log is not None:
+            self.log(f"{v.name!r} booted again (reboot {ep.reboots}), its clock from 0")
+
     def _sim_t(self) -> float:
         """Simulated time the first vehicle has reached."""
         if not self.endpoints:
             return self.clock.now()
         ep = self.endpoints[0]
-        return ep.fleet.steps * ep.fleet.dt if ep.fleet is not None else ep.vehicle.t
+        return ep.fleet.steps * ep.fleet.dt if ep.fleet is not None else ep.vehicle.t + ep.boot_t
 
     def arrived(self) -> None:
         """A datagram was handled: a lockstep wait may be over."""
@@ -539,12 +589,12 @@ class StubServer:
 
     def _gate_ns(self) -> int | None:
         """The earliest gate of any vehicle (lockstep), in integer nanoseconds; None: none."""
-        g = min((ep.vehicle.gate_t() for ep in self.endpoints), default=math.inf)
+        g = min((ep.gate_t() for ep in self.endpoints), default=math.inf)
         return None if g == math.inf else round(g * 1e9)
 
     def _blocking(self, now_ns: int) -> list[VehicleEndpoint]:
         """Endpoints whose vehicle may not run past ``now_ns`` yet (lockstep)."""
-        return [ep for ep in self.endpoints if (g := ep.vehicle.gate_t()) != math.inf
+        return [ep for ep in self.endpoints if (g := ep.gate_t()) != math.inf
                 and round(g * 1e9) <= now_ns]
 
     async def _wait_gates(self, now_ns: int) -> None:

@@ -155,6 +155,9 @@ class StubVehicle(VehiclePhysics, MavlinkProtocol, TelemetryStreams):
                  origin: GeoPoint = DEFAULT_ORIGIN, x0=None, flavour: Flavour | None = None,
                  boot_delay_s: float | None = None, telemetry_rate_hz: float = 10.0,
                  physics_rate_hz: float = 100.0, name: str | None = None):
+        self._made_with = dict(system_id=system_id, origin=origin, x0=x0, flavour=flavour,
+                               boot_delay_s=boot_delay_s, telemetry_rate_hz=telemetry_rate_hz,
+                               physics_rate_hz=physics_rate_hz, name=name)
         if not 1 <= int(system_id) <= 255:
             raise ConfigError(f"system id must be 1..255, got {system_id}")
         if not (telemetry_rate_hz > 0 and physics_rate_hz > 0):
@@ -244,6 +247,12 @@ class StubVehicle(VehiclePhysics, MavlinkProtocol, TelemetryStreams):
         self._mission_version = 0
         self.unix_boot_s = time.time()
         """UNIX time at simulated time 0 (SYSTEM_TIME); the server may set it."""
+
+    def rebooted(self) -> StubVehicle:
+        """The vehicle as it boots again after a power cycle: made as this one was (on the
+        ground at its home, disarmed, in the initial mode, default parameters, no mission,
+        its clock from 0), keeping nothing but its identity."""
+        return StubVehicle(self.profile, **self._made_with)
 
     # public state ------------------------------------------------------------------------
     @property

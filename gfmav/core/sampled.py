@@ -168,6 +168,8 @@ class SampledFollower:
         self.u = np.zeros(gains.model.m)
         self.t: float | None = None
         self.y: np.ndarray | None = None
+        self.t_eta: float | None = None
+        """Time of ``eta`` (it runs on without own measurements: :meth:`observe`)."""
 
     def _leader_propagator(self, degree: float) -> LinearPropagator:
         """Of ``A0 − μ d K0 C0``, for the degree ``d`` of the neighbours present now."""
@@ -195,6 +197,33 @@ class SampledFollower:
             deg += self.w0
         return s, deg
 
+    def _observe(self, t: float, peers: list[tuple[float, Peer]], leader: Peer | None):
+        """The distributed observer ``eta`` to ``t`` (neighbours' data at both ends of the
+        interval, for the same neighbour set); ``(s_now, Pe)`` for the law."""
+        s_now, deg = self._weighted(peers, leader, t)
+        Pe = self._leader_propagator(deg)
+        if self.t_eta is not None and t > self.t_eta:
+            s_prev, _ = self._weighted(peers, leader, self.t_eta)
+            Fe, S0, S1 = Pe.foh(self._muK0, t - self.t_eta)
+            self.eta = Fe @ self.eta + S0 @ s_prev + S1 @ s_now
+        if self.t_eta is None or t > self.t_eta:
+            self.t_eta = t
+        return s_now, Pe
+
+    def observe(self, t: float, peers: list[tuple[float, Peer]], leader: Peer | None) -> None:
+        """Only the distributed observer to ``t``: it needs the neighbours, not the own
+        vehicle, so it runs on while the vehicle is lost and the agent comes back with a
+        current estimate of its leader."""
+        self._observe(t, peers, leader)
+
+    def resume(self, t: float, y: np.ndarray, xhat: np.ndarray | None) -> None:
+        """Start the own-state observer again at ``t`` from a measured state (after the
+        vehicle was lost: the held output of before the gap says nothing about now)."""
+        if xhat is not None:
+            self.xhat = np.asarray(xhat, float).copy()
+        self.t, self.y = t, np.asarray(y, float)
+        self.u_old = self.u
+
     def tick(self, t: float, y: np.ndarray, v: np.ndarray, peers: list[tuple[float, Peer]],
              leader: Peer | None, others: list[Peer]) -> TickResult:
         """Advance the observers to ``t`` and return the command for ``[t, t + period]``.
@@ -214,8 +243,7 @@ class SampledFollower:
         """
         d = self.d
         y = np.asarray(y, float)
-        s_now, deg = self._weighted(peers, leader, t)
-        Pe = self._leader_propagator(deg)
+        s_now, Pe = self._observe(t, peers, leader)
         if self.t is not None and t > self.t:
             dt = t - self.t
             lead = min(self.lead_s, 0.5 * dt)
@@ -229,10 +257,6 @@ class SampledFollower:
             else:
                 Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, dt)
                 self.xhat = Fd @ self.xhat + Bd @ self.u + Y0 @ self.y + Y1 @ y
-            # the neighbours' data at both ends of the interval, for the same neighbour set
-            s_prev, _ = self._weighted(peers, leader, self.t)
-            Fe, S0, S1 = Pe.foh(self._muK0, dt)
-            self.eta = Fe @ self.eta + S0 @ s_prev + S1 @ s_now
         self.t, self.y = t, y
         # evaluate the law at the middle of the interval the command will act in
         tau = self.lead_s + self.period / 2

@@ -221,6 +221,12 @@ class AgentProcess:
         self.epoch: float | None = None
         self.vehicle: VehicleClient | None = None
         self._reengaging = False
+        self._preparing = False
+        """A restarted vehicle is being prepared again (armed, climbed, engaged)."""
+        self._resume = False
+        """The vehicle was lost: the next tick starts the own-state observer again."""
+        self.reprepared = 0
+        self._streams_asked = 0.0
         self._table = None
         self._degraded_peers: list[str] = []
         self._released = False
@@ -691,20 +697,53 @@ class AgentProcess:
         s = v.sample
         # fresh telemetry is the vehicle's pulse; heartbeats (1 Hz) only count once several
         # in a row are missing, so that a lossy link is not taken for a lost vehicle
-        silent = self._heartbeat_age(wall) > HEARTBEAT_LOST_S or s is None or \
+        hb_fresh = self._heartbeat_age(wall) <= HEARTBEAT_LOST_S
+        silent = not hb_fresh or s is None or \
             wall - (s.t_rx if self.vehicle_clock else s.t_wall) > SAMPLE_STALE_S
+        if silent and hb_fresh and not self._preparing and wall - self._streams_asked > 2.0:
+            # heartbeats without samples: a restarted ArduPilot streams nothing unasked
+            self._streams_asked = wall
+            asyncio.ensure_future(self._request_streams())
         lost = silent or clock_behind_s > CLOCK_SPREAD_S
+        # back, but disarmed: restarted (or landed by a failsafe); degraded until prepared
+        down = not lost and (self._preparing or not v.armed)
         if lost and not self.degraded:
             self.log(f"vehicle {v.sysid} lost ({_silence_cause(v, wall, self.vehicle_clock)}); "
                      f"degraded, {self._hold_kind()}" if silent else
                      f"vehicle {v.sysid}'s clock is {clock_behind_s:.1f} s behind the mission "
                      f"(restarted?); degraded, {self._hold_kind()}")
-        elif not lost and self.degraded:
+        elif not lost and not down and self.degraded:
             self.log(f"vehicle {v.sysid} back")
-        self.degraded = lost
-        if not lost and not self.strategy.in_mode(v, self.strategy.external) and not self._reengaging:
+        self.degraded = lost or down
+        if down and not self._preparing:
+            self._preparing = True
+            asyncio.ensure_future(self._prepare_again())
+        elif not self.degraded and not self.strategy.in_mode(v, self.strategy.external) \
+                and not self._reengaging:
             self._reengaging = True
             asyncio.ensure_future(self._reengage())
+
+    async def _prepare_again(self) -> None:
+        """A vehicle that is back but disarmed (restarted, or landed by a failsafe): the
+        preparation of the start again (streams, arm, climb to the mission altitude), then
+        the external mode; meanwhile the agent is degraded (its hold setpoints stream, its
+        neighbours leave it out). A failed attempt is logged and tried again at the next
+        check."""
+        v = self.vehicle
+        try:
+            self.log(f"vehicle {v.sysid} is back disarmed"
+                     + (f" (restarted {v.reboots}x)" if v.reboots else "")
+                     + f"; preparing it again (arm, climb to {self.spec.altitude_m:g} m)")
+            await self._request_streams()
+            await self.strategy.prepare(v, self.spec.altitude_m)
+            await asyncio.sleep(self.period * 3)       # hold setpoints are streaming
+            await self.strategy.engage(v)
+            self.reprepared += 1
+            self.log(f"vehicle {v.sysid} prepared again; {self.strategy.mode_name(v)} confirmed")
+        except GfmavError as e:
+            self.log(f"preparing vehicle {v.sysid} again failed: {e}")
+        finally:
+            self._preparing = False
 
     async def _reengage(self) -> None:
         try:
@@ -723,6 +762,12 @@ class AgentProcess:
         if self.degraded:
             self.stats.degraded_ticks += 1
             self._send_hold()
+            self._resume = True
+            if not a.is_leader and self.started:
+                # the leader observer needs only the neighbours: it runs on
+                peers = self._peers(time.monotonic(), t)
+                self.controller.observe(t, [(w, peers[n]) for w, n in self.comm if n in peers],
+                                        peers.get(self.leader_id) if self.pinned else None)
             # stamped with its last measurement, never with the tick's fresh time
             s = self.vehicle.sample
             stamp = t if s is None or self.epoch is None else self._sample_time(s) - self.epoch
@@ -730,6 +775,14 @@ class AgentProcess:
             return {"k": k, "t": t, "degraded": True}
         stamp = at if self.vehicle_clock else None
         y, vel, age, x_meas = self._measured(at)
+        if self._resume:
+            # back from a lost vehicle: the own-state observer starts from the measurement
+            self._resume = False
+            x0 = _state_from_output(self.profile.model, y, vel)
+            if a.is_leader:
+                self.controller.xhat = None
+            else:
+                self.controller.resume(t, y, x0)
         peers = self._peers(time.monotonic(), t)
         if a.is_leader:
             res = self.controller.tick(t, y, None if self.controller.xhat is not None else

@@ -122,6 +122,9 @@ class VehicleClient:
         self.new_sample = asyncio.Event()
         self.link_delays: deque = deque(maxlen=21)
         """One-way delays (s) of our messages to the vehicle, from TIMESYNC."""
+        self.reboots = 0
+        """Times the vehicle's clock (``time_boot_ms``) started again: it was restarted."""
+        self._last_boot_ms: int | None = None
 
     async def open(self) -> VehicleClient:
         await self.link.open()
@@ -185,10 +188,26 @@ class VehicleClient:
         self._boot_offsets.append(t_rx - tb)
         return tb + min(self._boot_offsets)
 
+    def _restarted(self, time_boot_ms: int) -> None:
+        """The vehicle's clock went back by more than a second: it rebooted. What was learnt
+        from its old clock and its old estimator goes (the boot-time offset, the frame offset,
+        the last fix, the landed state); the next samples start them again."""
+        self.reboots += 1
+        self._boot_offsets.clear()
+        self._offset = _Offset()
+        self._last_global = None
+        self.landed_state = None
+        self.sample = None
+        self.heartbeat_vehicle_t = None
+
     def _on_local(self, m, t_rx: float) -> None:
         vals = (m.x, m.y, m.z, m.vx, m.vy)
         if not all(math.isfinite(v) for v in vals):
             return
+        last = self._last_boot_ms
+        self._last_boot_ms = m.time_boot_ms
+        if last is not None and m.time_boot_ms + 1000 < last:
+            self._restarted(m.time_boot_ms)
         local_ne = np.array([m.x, m.y])
         vel = np.array([m.vx, m.vy])
         g = self._last_global
