@@ -4,14 +4,17 @@ chain must survive, in lockstep and free-running, against a clean run of the sam
 Faults (``gfmav demo`` options): 20 % MAVLink loss on every vehicle link
 (``--mavlink-loss 0.2``), 20 % loss of the neighbours' states at every agent
 (``--zenoh-loss 0.2``), both together, and one agent's process stopped for 3 s
-(``--stall 3@10:3``, SIGSTOP at mission time 10 s, SIGCONT 3 s later). Each row: safety
+(``--stall 3@10:3``, SIGSTOP at mission time 10 s, SIGCONT 3 s later), and one vehicle
+power-cycled in flight (``--reboot 7@10:2``: off 10 s into its flight for 2 s, back on the
+ground at home; free-running only). Each row: safety
 violations, the group minimum and maximum distances (group 1 must stay below 55 m, group 2
 above 0.65 m), the final tracking error and the offline twin's, failed agents, the loop
 rate, and the wall time. A row passes with 0 violations and no failed agent.
 
 ``gfmav demo`` binds the stub layout's fixed ports (14540-14588) and Zenoh's 7447 unless
 given one: do not run it beside another demo. About 20 minutes; ``--only NAME`` runs one
-fault (``clean``, ``mavlink``, ``zenoh``, ``both``, ``stall``), ``--clock lockstep|realtime``
+fault (``clean``, ``mavlink``, ``zenoh``, ``both``, ``stall``, ``reboot``), ``--clock
+lockstep|realtime``
 one clock.
 
     .venv/bin/python bench/bench_faults.py [--only stall] [--clock lockstep]
@@ -35,7 +38,10 @@ FAULTS = {
     "zenoh": ["--zenoh-loss", "0.2"],
     "both": ["--mavlink-loss", "0.2", "--zenoh-loss", "0.2"],
     "stall": ["--stall", "3@10:3"],
+    "reboot": ["--reboot", "7@10:2"],
 }
+REALTIME_ONLY = {"reboot"}
+"""A rebooted vehicle's clock starts from 0: only agents on the wall clock can follow it."""
 
 
 def _row(name: str, clock: str, out: Path, wall: float, status: int) -> str:
@@ -67,6 +73,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.only or list(FAULTS):
             for clock in args.clock or ["lockstep", "realtime"]:
+                if clock == "lockstep" and name in REALTIME_ONLY:
+                    continue
                 out = Path(tmp) / f"{name}-{clock}"
                 cmd = [sys.executable, "-m", "gfmav", "demo", "--json", "--out", str(out),
                        *FAULTS[name], *(["--realtime"] if clock == "realtime" else []),

@@ -24,7 +24,7 @@ from gfmav.errors import ConfigError, GfmavError
 from gfmav.mavlink.geo import GeoPoint
 from gfmav.mavlink.signing import load_key
 from gfmav.vehicle import VehicleProfile, load_vehicle
-from sim_stub.faults import LossyLink
+from sim_stub.faults import LossyLink, RebootSchedule
 from sim_stub.flavours import flavour_for
 from sim_stub.ports import (
     ARDUPILOT_TCP_BASE,
@@ -187,8 +187,10 @@ def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127
                       duration_s: float | None = None,
                       out: Callable[[str], None] = lambda s: print(s, flush=True),
                       mavlink_key: bytes | None = None, gcs_port: int | None = None,
-                      tcp_base_port: int | None = None, mavlink_loss: float = 0.0) -> None:
-    """Run one stub per agent of ``mission`` until interrupted (``gfmav stub [MISSION]``).
+                      tcp_base_port: int | None = None, mavlink_loss: float = 0.0,
+                      reboots=()) -> None:
+    """Run one stub per agent of ``mission`` until interrupted (``gfmav stub [MISSION]``);
+    ``reboots``: ``(agent, t, down_s)`` power cycles (:class:`sim_stub.faults.RebootSchedule`).
 
     Raises
     ------
@@ -202,6 +204,18 @@ def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127
                             mavlink_loss=mavlink_loss)
     if mavlink_loss:
         out(f"fault injection: every vehicle drops {mavlink_loss:.0%} of its datagrams each way")
+    if reboots:
+        names = {ep.vehicle.name for ep in server.endpoints}
+        for name, t, down in reboots:
+            if name not in names:
+                raise ConfigError(f"--reboot: mission {mission.name} has no agent {name!r}")
+            if lockstep:
+                raise ConfigError("--reboot needs a free-running clock: a rebooted vehicle's "
+                                  "clock starts from 0, which agents on the vehicles' clock "
+                                  "cannot follow")
+            out(f"fault injection: vehicle {name!r} power-cycled {t:g} s into its flight, "
+                f"off for {down:g} s")
+        server.reboots = RebootSchedule(reboots)
     if lockstep:
         out(f"lockstep: the clock waits for stamped setpoints every {server.hold_s:g} s "
             f"(at most {server.gate_timeout_s:g} s per controller)")

@@ -134,3 +134,36 @@ class _FaultyProtocol(asyncio.DatagramProtocol):
 
     def connection_lost(self, exc) -> None:
         self.inner.connection_lost(exc)
+
+
+class RebootSchedule:
+    """Power-cycles named vehicles of a server (``gfmav stub --reboot NAME@T:DOWN``): vehicle
+    NAME is rebooted (:meth:`sim_stub.server.StubServer.reboot`, silent for DOWN real
+    seconds) once it has flown T simulated seconds under its controller, counted from when
+    it first entered its external mode armed (the mission's start, seen from the vehicle)."""
+
+    def __init__(self, reboots):
+        self.pending = [(str(n), float(t), float(d)) for n, t, d in reboots]
+        self._engaged: dict[str, float] = {}
+
+    def check(self, server) -> None:
+        """Called every tick of the server's loop."""
+        if not self.pending:
+            return
+        from sim_stub.flavours import Behaviour
+        for ep in server.endpoints:
+            v = ep.vehicle
+            name = v.name
+            if ep.down_until is not None or all(n != name for n, _, _ in self.pending):
+                continue
+            if name not in self._engaged and v.armed and v.behaviour is Behaviour.EXTERNAL:
+                self._engaged[name] = v.t + ep.boot_t
+            t0 = self._engaged.get(name)
+            if t0 is None:
+                continue
+            now = v.t + ep.boot_t
+            for item in list(self.pending):
+                if item[0] == name and now - t0 >= item[1]:
+                    self.pending.remove(item)
+                    server.reboot(ep, item[2])
+                    break

@@ -429,6 +429,8 @@ class StubServer:
         self._wrappers: dict[int, Callable] = {}
         self.overruns = 0
         """Times :meth:`run` gave up simulated time it could not catch up with."""
+        self.reboots = None
+        """A :class:`sim_stub.faults.RebootSchedule` checked every tick (fault injection)."""
         self._running = False
 
     def add(self, vehicle: StubVehicle, remote: tuple[str, int],
@@ -652,6 +654,8 @@ class StubServer:
                         self.clock.slip(behind - dt)
                         self.overruns += 1
                 self.advance_to(self.clock.now())
+                if self.reboots is not None:
+                    self.reboots.check(self)
                 deadline += self.tick_s
                 now = loop.time()
                 if deadline < now - CATCH_UP_S:

@@ -39,7 +39,8 @@ def cmd_stub(args) -> int:
     run_mission_stubs(m, base_port=args.base_port, speedup=args.speedup, lockstep=args.lockstep,
                       boot_delay_s=args.boot_delay, duration_s=args.duration,
                       mavlink_key=None if key is None else key.key, gcs_port=args.gcs_port,
-                      tcp_base_port=args.tcp_base_port, mavlink_loss=args.mavlink_loss)
+                      tcp_base_port=args.tcp_base_port, mavlink_loss=args.mavlink_loss,
+                      reboots=tuple(args.reboot))
     return 0
 
 
@@ -189,6 +190,14 @@ def cmd_run(args) -> int:
 ON_EXIT = ("hold", "brake", "land", "rtl")
 
 
+def _reboot(text: str) -> tuple[str, float, float]:
+    """``AGENT@T:DOWN``: power-cycle agent AGENT's vehicle T s into its flight, off for DOWN s."""
+    m = re.fullmatch(r"([^@]+)@([0-9.]+):([0-9.]+)", text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not AGENT@T:DOWN (e.g. 7@10:2)")
+    return m.group(1), float(m.group(2)), float(m.group(3))
+
+
 def _stall(text: str) -> tuple[str, float, float]:
     """``AGENT@T:DUR``: stop agent AGENT's process at mission time T for DUR s."""
     m = re.fullmatch(r"([^@]+)@([0-9.]+):([0-9.]+)", text)
@@ -283,6 +292,12 @@ def cmd_demo(args) -> int:
     from gfmav.sampled_sim import simulate_sampled
 
     m, d = _mission_and_design(args.mission)
+    if args.reboot and not args.realtime:
+        raise GfmavError("--reboot needs --realtime: a rebooted vehicle's clock starts from 0, "
+                         "which agents on the vehicles' clock cannot follow")
+    for n, _, _ in args.reboot:
+        if n not in {a.id for a in m.agents}:
+            raise GfmavError(f"--reboot: mission {m.name} has no agent {n!r}")
     if args.zenoh_tls is not None:
         check_tls(m, args.zenoh_tls)  # before the stubs start
     out = Path(args.out) if args.out else default_out("demo", m.name)
@@ -296,7 +311,11 @@ def cmd_demo(args) -> int:
     stub_log = open(out / "stubs.log", "w")
     argv = [sys.executable, "-m", "gfmav", "stub"] + ([args.mission] if args.mission else []) \
         + ([] if args.realtime else ["--lockstep"]) \
-        + (["--mavlink-loss", repr(args.mavlink_loss)] if args.mavlink_loss else [])
+        + (["--mavlink-loss", repr(args.mavlink_loss)] if args.mavlink_loss else []) \
+        + [a for n, t, dn in args.reboot for a in ("--reboot", f"{n}@{t:g}:{dn:g}")]
+    for n, t, dn in args.reboot:
+        say(f"fault injection: agent {n}'s vehicle power-cycled {t:g} s into its flight, "
+            f"off for {dn:g} s")
     faults = Faults(zenoh_loss=args.zenoh_loss, stalls=tuple(args.stall))
     for name, value in (("MAVLink loss", args.mavlink_loss), ("Zenoh loss", args.zenoh_loss)):
         if value:
@@ -372,6 +391,9 @@ def add_subcommands(sub) -> None:
     s.add_argument("--tcp-base-port", type=int, default=None, metavar="PORT",
                    help="ArduPilot vehicles also serve MAVLink on tcp PORT+10*instance (e.g. "
                         "5760, as ArduPilot SITL's SERIAL0)")
+    s.add_argument("--reboot", type=_reboot, action="append", default=[], metavar="AGENT@T:DOWN",
+                   help="fault injection: power-cycle agent AGENT's vehicle T s after it entered "
+                        "its external mode, off for DOWN s (free-running only); repeatable")
     s.set_defaults(func=cmd_stub)
 
     s = sub.add_parser("agent", help="run one agent (follower or leader) against its vehicle")
@@ -447,4 +469,8 @@ def add_subcommands(sub) -> None:
                            metavar="AGENT@T:DUR",
                            help="fault injection: stop agent AGENT's process (SIGSTOP) at "
                                 "mission time T for DUR s; repeatable")
+            s.add_argument("--reboot", type=_reboot, action="append", default=[],
+                           metavar="AGENT@T:DOWN",
+                           help="fault injection: power-cycle agent AGENT's vehicle T s into "
+                                "its flight, off for DOWN s (with --realtime); repeatable")
         s.set_defaults(func=func)
