@@ -6,7 +6,7 @@ Faults (``gfmav demo`` options): 20 % MAVLink loss on every vehicle link
 (``--zenoh-loss 0.2``), both together, and one agent's process stopped for 3 s
 (``--stall 3@10:3``, SIGSTOP at mission time 10 s, SIGCONT 3 s later), and one vehicle
 power-cycled in flight (``--reboot 7@10:2``: off 10 s into its flight for 2 s, back on the
-ground at home; free-running only). Each row: safety
+ground at home). Each row: safety
 violations, the group minimum and maximum distances (group 1 must stay below 55 m, group 2
 above 0.65 m), the final tracking error and the offline twin's, failed agents, the loop
 rate, and the wall time. A row passes with 0 violations and no failed agent.
@@ -40,8 +40,8 @@ FAULTS = {
     "stall": ["--stall", "3@10:3"],
     "reboot": ["--reboot", "7@10:2"],
 }
-REALTIME_ONLY = {"reboot"}
-"""A rebooted vehicle's clock starts from 0: only agents on the wall clock can follow it."""
+REALTIME_ONLY: set[str] = set()
+"""Faults flown free-running only (none)."""
 
 
 def _row(name: str, clock: str, out: Path, wall: float, status: int) -> str:

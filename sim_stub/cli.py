@@ -209,10 +209,6 @@ def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127
         for name, t, down in reboots:
             if name not in names:
                 raise ConfigError(f"--reboot: mission {mission.name} has no agent {name!r}")
-            if lockstep:
-                raise ConfigError("--reboot needs a free-running clock: a rebooted vehicle's "
-                                  "clock starts from 0, which agents on the vehicles' clock "
-                                  "cannot follow")
             out(f"fault injection: vehicle {name!r} power-cycled {t:g} s into its flight, "
                 f"off for {down:g} s")
         server.reboots = RebootSchedule(reboots)

@@ -548,8 +548,11 @@ class StubServer:
     def reboot(self, ep: VehicleEndpoint, down_s: float) -> None:
         """Power-cycle one vehicle (a fault to survive): for ``down_s`` real seconds it sends
         nothing and hears nothing, then it boots as it was made (:meth:`StubVehicle.rebooted`:
-        on the ground at home, disarmed, its clock from 0), on the same ports, with fresh
-        MAVLink sequence numbers. A vehicle of a fleet leaves the fleet for good."""
+        on the ground at home, disarmed, booting for its boot delay), on the same ports, with
+        fresh MAVLink sequence numbers. Its clock starts from 0, as a restarted autopilot's
+        own clock does; in lockstep it reads the simulation's time, as a SITL instance
+        restarted under a lockstep simulator takes its time from the simulator. A vehicle of
+        a fleet leaves the fleet for good."""
         if not down_s >= 0:
             raise ValueError(f"down_s must be >= 0, got {down_s!r}")
         if ep.fleet is not None:
@@ -564,8 +567,17 @@ class StubServer:
         v = old.rebooted()
         v.lockstep_hold_s = old.lockstep_hold_s
         v.counters.physics_steps = 0
+        if self.lockstep:
+            # the simulation's clock goes on: the vehicle boots at its time
+            v.steps = int(math.floor((t - ep.boot_t) / v.dt + 1e-6))
+            v.t = v._x_t = v._t_requested = v._t_clock = v.steps * v.dt
+            v.boot_delay_s += v.t
+            for mid in list(v._next_due):
+                v._next_due[mid] = v.t
+            v._earliest_due = v.t
+        else:
+            ep.boot_t = t
         ep.vehicle = v
-        ep.boot_t = t
         ep.down_until = None
         ep.reboots += 1
         ep.codec.mav.seq = 0
@@ -575,7 +587,8 @@ class StubServer:
                 if codec is not None:
                     codec.mav.seq = 0
         if self.log is not None:
-            self.log(f"{v.name!r} booted again (reboot {ep.reboots}), its clock from 0")
+            self.log(f"{v.name!r} booted again (reboot {ep.reboots}), "
+                     + ("at the simulation's time" if self.lockstep else "its clock from 0"))
 
     def _sim_t(self) -> float:
         """Simulated time the first vehicle has reached."""

@@ -292,9 +292,6 @@ def cmd_demo(args) -> int:
     from gfmav.sampled_sim import simulate_sampled
 
     m, d = _mission_and_design(args.mission)
-    if args.reboot and not args.realtime:
-        raise GfmavError("--reboot needs --realtime: a rebooted vehicle's clock starts from 0, "
-                         "which agents on the vehicles' clock cannot follow")
     for n, _, _ in args.reboot:
         if n not in {a.id for a in m.agents}:
             raise GfmavError(f"--reboot: mission {m.name} has no agent {n!r}")
@@ -393,7 +390,7 @@ def add_subcommands(sub) -> None:
                         "5760, as ArduPilot SITL's SERIAL0)")
     s.add_argument("--reboot", type=_reboot, action="append", default=[], metavar="AGENT@T:DOWN",
                    help="fault injection: power-cycle agent AGENT's vehicle T s after it entered "
-                        "its external mode, off for DOWN s (free-running only); repeatable")
+                        "its external mode, off for DOWN s; repeatable")
     s.set_defaults(func=cmd_stub)
 
     s = sub.add_parser("agent", help="run one agent (follower or leader) against its vehicle")
@@ -472,5 +469,5 @@ def add_subcommands(sub) -> None:
             s.add_argument("--reboot", type=_reboot, action="append", default=[],
                            metavar="AGENT@T:DOWN",
                            help="fault injection: power-cycle agent AGENT's vehicle T s into "
-                                "its flight, off for DOWN s (with --realtime); repeatable")
+                                "its flight, off for DOWN s; repeatable")
         s.set_defaults(func=func)

@@ -22,7 +22,9 @@ def _fly(mission, d, out, t_end, faults, mavlink_loss=0.0):
     from sim_stub.server import StubThread
 
     base = free_udp_base(len(mission.agents))
-    server = mission_server(mission, base_port=base, lockstep=True, mavlink_loss=mavlink_loss)
+    # lockstep: twice real time at most (the clock waits for agents that do not keep up)
+    server = mission_server(mission, base_port=base, lockstep=True, speedup=2.0,
+                            mavlink_loss=mavlink_loss)
     lines: list[str] = []
     urls = {a.id: f"udpin:127.0.0.1:{base + a.instance}" for a in mission.agents}
     with StubThread(server):

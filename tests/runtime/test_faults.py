@@ -46,7 +46,9 @@ def faulty(request, mission, paper_design, tmp_path_factory):
 
     clock = request.param
     base = free_udp_base(len(mission.agents))
-    server = mission_server(mission, base_port=base, lockstep=clock == "vehicle")
+    # lockstep: twice real time at most (the clock waits for agents that do not keep up)
+    server = mission_server(mission, base_port=base, lockstep=clock == "vehicle",
+                            speedup=2.0 if clock == "vehicle" else 1.0)
     link = LossyLink(seed=1)
     target = next(ep for ep in server.endpoints if ep.vehicle.name == "7")
     server._wrappers[id(target)] = link.wrap

@@ -90,7 +90,8 @@ def test_forged_leader_states_are_refused_and_group_1_keeps_its_band(mission, pa
     from sim_stub.server import StubThread
 
     base = free_udp_base(len(mission.agents))
-    server = mission_server(mission, base_port=base, lockstep=True)
+    # lockstep: twice real time at most (the clock waits for agents that do not keep up)
+    server = mission_server(mission, base_port=base, lockstep=True, speedup=2.0)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     urls = {a.id: f"udpin:127.0.0.1:{base + a.instance}" for a in mission.agents}
     lines: list[str] = []

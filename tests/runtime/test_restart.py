@@ -7,7 +7,6 @@ per agent, on the wall clock."""
 from __future__ import annotations
 
 import asyncio
-import time
 from pathlib import Path
 
 import numpy as np

@@ -33,25 +33,28 @@ MISSIONS = ("sitl_quad", "sitl_quad_attitude")
 TRACKING_LIMIT_M = 0.5
 
 
-def _fly(name: str, sitl_binary, work, after=None):
-    """Boot one SITL per agent (homes from the mission's x0), fly the mission with every
-    agent as its own process, and compute the twin from the measured start."""
+def _boot(name: str, sitl_binary, work, stack):
+    """One SITL per agent (homes from the mission's x0), started (not yet armable)."""
     m = load_mission(ROOT / "mission" / f"{name}.toml")
+    leases = [stack.enter_context(lease_instance()) for _ in m.agents]
+    planned = plan_fleet(m, work)
+    # the leased instance numbers and ports; system ids as the mission expects them
+    instances = [dataclasses.replace(p, instance=i, serial0_port=port)
+                 for p, (i, port) in zip(planned, leases, strict=True)]
+    fleet = stack.enter_context(SitlFleet(instances, binary=sitl_binary,
+                                          defaults=find_defaults(sitl_binary), detach=False))
+    return m, fleet
+
+
+def _fly(m, fleet, work, after=None):
+    """Fly the mission with every agent as its own process, and compute the twin from the
+    measured start."""
     d = design(m.problem())
-    with contextlib.ExitStack() as stack:
-        leases = [stack.enter_context(lease_instance()) for _ in m.agents]
-        planned = plan_fleet(m, work)
-        # the leased instance numbers and ports; system ids as the mission expects them
-        instances = [dataclasses.replace(p, instance=i, serial0_port=port)
-                     for p, (i, port) in zip(planned, leases, strict=True)]
-        fleet = stack.enter_context(SitlFleet(instances, binary=sitl_binary,
-                                              defaults=find_defaults(sitl_binary), detach=False))
-        fleet.wait_armable(120.0)
-        lines: list[str] = []
-        result = asyncio.run(run_mission(
-            m, d, work / "run", zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
-            mavlink_urls=fleet.urls, log=lines.append, clock="wall"))
-        extra = after(m, fleet, work) if after is not None else None
+    lines: list[str] = []
+    result = asyncio.run(run_mission(
+        m, d, work / "run", zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+        mavlink_urls=fleet.urls, log=lines.append, clock="wall"))
+    extra = after(m, fleet, work) if after is not None else None
     twin = simulate_sampled(m, d, t_end=m.horizon_s, initial_states=initial_states(m, result.run))
     live_m, twin_m = metrics(result.run), metrics(twin)
     (work / "metrics.json").write_text(json.dumps({"live": live_m, "twin": twin_m}, indent=2))
@@ -75,10 +78,25 @@ def _identify_twice(m, fleet, work):
     return fitted, fresh
 
 
+@pytest.fixture(scope="module")
+def fleets(sitl_binary, tmp_path_factory):
+    """Both missions' fleets, booted together (the EKFs converge in one wait instead of
+    two); the second waits, armable on the ground, while the first flies."""
+    with contextlib.ExitStack() as stack:
+        booted = {}
+        for name in MISSIONS:
+            work = tmp_path_factory.mktemp(name)
+            booted[name] = (*_boot(name, sitl_binary, work, stack), work)
+        for _, fleet, _ in booted.values():
+            fleet.wait_armable(120.0)
+        yield booted
+
+
 @pytest.fixture(scope="module", params=MISSIONS)
-def flight(request, sitl_binary, tmp_path_factory):
+def flight(request, fleets):
+    m, fleet, work = fleets[request.param]
     after = _identify_twice if request.param == "sitl_quad" else None
-    return _fly(request.param, sitl_binary, tmp_path_factory.mktemp(request.param), after)
+    return _fly(m, fleet, work, after)
 
 
 def _predict(profile, rec) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gfmav.mavlink.codec import Codec, mavlink2 as ml, position_target_type_mask
+from gfmav.mavlink.codec import Codec, position_target_type_mask
+from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.vehicle import load_vehicle
 from sim_stub.clock import ManualClock
 from sim_stub.fleet import FrameEncoder, x25_crc

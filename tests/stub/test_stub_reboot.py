@@ -12,8 +12,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from gfmav.mavlink.codec import Codec, mavlink2 as ml
+from gfmav.mavlink.codec import Codec
+from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.vehicle import load_vehicle
 from sim_stub.clock import ManualClock
 from sim_stub.faults import RebootSchedule
@@ -82,10 +84,29 @@ def test_a_rebooted_vehicle_is_silent_then_boots_on_the_ground_at_home_with_its_
     assert np.allclose(new.position_ne_m, [5.0, -2.0])       # at its home, not where it flew
 
 
-def test_reboot_needs_a_free_running_clock_and_a_known_agent():
-    for args, text in ((["--reboot", "7@10:2"], "--reboot needs --realtime"),
-                       (["--realtime", "--reboot", "9@10:2"], "has no agent '9'")):
-        p = subprocess.run([sys.executable, "-m", "gfmav", "demo", *args], cwd=ROOT,
-                           capture_output=True, text=True, timeout=60)
-        assert p.returncode != 0 and text in p.stderr and "Traceback" not in p.stderr, p.stderr
-        assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+def test_reboot_names_a_known_agent():
+    p = subprocess.run([sys.executable, "-m", "gfmav", "demo", "--reboot", "9@10:2"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode != 0 and "has no agent '9'" in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_in_lockstep_a_rebooted_vehicle_reads_the_simulations_time():
+    """Under a lockstep clock the vehicles share the simulation's time: the rebooted vehicle
+    boots at it (booting for its boot delay from then), on the ground at home."""
+    prof = load_vehicle(ROOT / "vehicles" / "multirotor_velocity.toml")
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.bind(("127.0.0.1", 0))
+    server = StubServer(lockstep=True)
+    v = StubVehicle(prof, system_id=2, telemetry_rate_hz=50.0, boot_delay_s=0.5)
+    ep = server.add(v, remote=client.getsockname())
+    with StubThread(server, run=False) as stub:
+        stub.step(200)
+        stub.call(server.reboot, ep, 0.0)
+        stub.step(1)
+        stub.step(1)
+        new = stub.call(lambda: ep.vehicle)
+        t, booting = stub.call(lambda: (new.t, new.booting))
+    client.close()
+    assert new is not v and abs(t - 2.02) < 1e-9 and booting
+    assert new.boot_delay_s == pytest.approx(2.51)
