@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -146,7 +147,18 @@ def _check_ports(server: StubServer) -> None:
             seen[port] = ep.vehicle.name
 
 
-async def _serve(server: StubServer, duration_s: float | None, out: Callable[[str], None]) -> None:
+async def _watch_parent(server: StubServer, out: Callable[[str], None]) -> None:
+    """Stop the server once the process that started it is gone (it was killed and could
+    not stop its vehicles): no orphaned vehicles holding their ports."""
+    parent = os.getppid()
+    while os.getppid() == parent:
+        await asyncio.sleep(0.5)
+    out(f"the process that started the stubs ({parent}) is gone; stopping")
+    server.stop()
+
+
+async def _serve(server: StubServer, duration_s: float | None, out: Callable[[str], None],
+                 exit_with_parent: bool = False) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):  # end cleanly, with the summary
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -155,15 +167,19 @@ async def _serve(server: StubServer, duration_s: float | None, out: Callable[[st
     infos: list[EndpointInfo] = await server.start()
     for info in infos:
         out(info.describe())
+    watch = asyncio.create_task(_watch_parent(server, out)) if exit_with_parent else None
     try:
         await server.run(duration_s)
     finally:
+        if watch is not None:
+            watch.cancel()
         await server.close()
 
 
-def _run(server: StubServer, duration_s: float | None, out: Callable[[str], None]) -> None:
+def _run(server: StubServer, duration_s: float | None, out: Callable[[str], None],
+         exit_with_parent: bool = False) -> None:
     try:
-        asyncio.run(_serve(server, duration_s, out))
+        asyncio.run(_serve(server, duration_s, out, exit_with_parent))
     except KeyboardInterrupt:
         pass
     for v in server.vehicles:
@@ -188,7 +204,7 @@ def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127
                       out: Callable[[str], None] = lambda s: print(s, flush=True),
                       mavlink_key: bytes | None = None, gcs_port: int | None = None,
                       tcp_base_port: int | None = None, mavlink_loss: float = 0.0,
-                      reboots=()) -> None:
+                      reboots=(), exit_with_parent: bool = False) -> None:
     """Run one stub per agent of ``mission`` until interrupted (``gfmav stub [MISSION]``);
     ``reboots``: ``(agent, t, down_s)`` power cycles (:class:`sim_stub.faults.RebootSchedule`).
 
@@ -215,7 +231,7 @@ def run_mission_stubs(mission, *, base_port: int | None = None, host: str = "127
     if lockstep:
         out(f"lockstep: the clock waits for stamped setpoints every {server.hold_s:g} s "
             f"(at most {server.gate_timeout_s:g} s per controller)")
-    _run(server, duration_s, out)
+    _run(server, duration_s, out, exit_with_parent)
 
 
 def _floats(text: str, n: int | None = None) -> list[float]:

@@ -40,7 +40,7 @@ def cmd_stub(args) -> int:
                       boot_delay_s=args.boot_delay, duration_s=args.duration,
                       mavlink_key=None if key is None else key.key, gcs_port=args.gcs_port,
                       tcp_base_port=args.tcp_base_port, mavlink_loss=args.mavlink_loss,
-                      reboots=tuple(args.reboot))
+                      reboots=tuple(args.reboot), exit_with_parent=args.exit_with_parent)
     return 0
 
 
@@ -306,7 +306,8 @@ def cmd_demo(args) -> int:
         f"{t_end:g} s in real time ({'free-running' if args.realtime else 'lockstep'}); "
         f"run folder {out}/")
     stub_log = open(out / "stubs.log", "w")
-    argv = [sys.executable, "-m", "gfmav", "stub"] + ([args.mission] if args.mission else []) \
+    argv = [sys.executable, "-m", "gfmav", "stub", "--exit-with-parent"] \
+        + ([args.mission] if args.mission else []) \
         + ([] if args.realtime else ["--lockstep"]) \
         + (["--mavlink-loss", repr(args.mavlink_loss)] if args.mavlink_loss else []) \
         + [a for n, t, dn in args.reboot for a in ("--reboot", f"{n}@{t:g}:{dn:g}")]
@@ -388,6 +389,9 @@ def add_subcommands(sub) -> None:
     s.add_argument("--tcp-base-port", type=int, default=None, metavar="PORT",
                    help="ArduPilot vehicles also serve MAVLink on tcp PORT+10*instance (e.g. "
                         "5760, as ArduPilot SITL's SERIAL0)")
+    s.add_argument("--exit-with-parent", action="store_true",
+                   help="stop (and free the ports) once the process that started this one is "
+                        "gone (gfmav demo starts its stubs so)")
     s.add_argument("--reboot", type=_reboot, action="append", default=[], metavar="AGENT@T:DOWN",
                    help="fault injection: power-cycle agent AGENT's vehicle T s after it entered "
                         "its external mode, off for DOWN s; repeatable")

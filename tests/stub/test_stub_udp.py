@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -352,3 +354,39 @@ def test_a_large_private_fleet_listens_after_its_stream_ports_and_runs_as_array_
     assert ports == [(base + n + k, base + k) for k in range(n)], ports[:3]
     rows = re.search(r"fleet of 60 'multirotor_velocity': ([\d.]+) % of vehicle-steps as array", out)
     assert rows is not None and float(rows.group(1)) > 95.0, out[-400:]
+
+
+def test_stubs_started_with_exit_with_parent_stop_when_their_parent_is_killed():
+    """``gfmav demo`` starts ``gfmav stub --exit-with-parent`` in a session of its own; if
+    the demo is killed (SIGKILL: it cannot stop them), the stubs notice their parent is gone,
+    stop and free their ports instead of flying on as orphans."""
+    base = free_ports(9, span=41)
+    parent = subprocess.Popen(
+        ["sh", "-c", f'"{sys.executable}" -m gfmav stub --exit-with-parent --base-port {base} '
+                     '& echo $!; wait'],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    stub_pid = int(parent.stdout.readline())
+    try:
+        deadline = time.monotonic() + 20
+        while udp_port_free(base + 40):          # the first vehicle listens
+            assert time.monotonic() < deadline, "the stubs did not start"
+            time.sleep(0.1)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        t0 = time.monotonic()
+        while _alive(stub_pid):
+            assert time.monotonic() - t0 < 5.0, "the orphaned stubs kept running"
+            time.sleep(0.1)
+        assert udp_port_free(base + 40)
+    finally:
+        if _alive(stub_pid):
+            os.kill(stub_pid, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
