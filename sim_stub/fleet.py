@@ -48,6 +48,9 @@ from gfmav.mavlink.codec import position_target_fields
 from gfmav.vehicle import GRAVITY_M_S2
 from sim_stub.clock import ManualClock
 from sim_stub.flavours import Behaviour
+from sim_stub.physics import Setpoint
+from sim_stub.protocol import STAMP_WINDOW_S
+from sim_stub.vehicle import AIR_M
 
 if TYPE_CHECKING:
     from sim_stub.server import VehicleEndpoint
@@ -61,9 +64,7 @@ _GPS = ml.MAVLINK_MSG_ID_GPS_RAW_INT
 VECTOR_STREAMS = (_LPN, _GPI, _ATT, _GPS)
 """The streams a fleet encodes row-wise (the others stay the vehicle's)."""
 
-_AIR_M = 0.1  # sim_stub.vehicle.AIR_M (imported lazily there: no cycle)
 _SPT = ml.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
-_STAMP_WINDOW_S = 1.0  # sim_stub.protocol.STAMP_WINDOW_S
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _READ_BURST = 64
 """Datagrams read from one socket per wake-up (the rest wait for the next)."""
@@ -364,7 +365,6 @@ class Fleet:
         """Write row ``i`` into its vehicle (it stays a row)."""
         v = self.vehicles[i]
         if self.SP_DIRTY[i]:
-            from sim_stub.physics import Setpoint
             vel = self.UC[i].copy()
             v.target = Setpoint(t=float(self.SP_T[i]), vel_ne=vel, u=vel.copy(),
                                 climb_m_s=float(self.CLIMB[i]), times_out=True)
@@ -455,7 +455,7 @@ class Fleet:
             new = at + (old - at) * self._decay
             alt = np.maximum(0.0, np.minimum(old + self._climb_step,
                                              np.maximum(old - self._climb_step, new)))
-            ground = alt <= _AIR_M       # not moving after this altitude step: the vehicle's
+            ground = alt <= AIR_M       # not moving after this altitude step: the vehicle's
             out = trip | ground
             if out.any():
                 for i in idx[out]:
@@ -783,7 +783,7 @@ class Fleet:
         self.TAKEN[rows] += 1
         self.TCLOCK[rows] = np.maximum(self.TCLOCK[rows], ta)
         stamp = msg["time_boot_ms"][g] * 1e-3
-        fresh = (stamp > 0) & (np.abs(stamp - t) <= _STAMP_WINDOW_S)
+        fresh = (stamp > 0) & (np.abs(stamp - t) <= STAMP_WINDOW_S)
         if fresh.any():
             sr = rows[fresh]
             st = stamp[fresh]

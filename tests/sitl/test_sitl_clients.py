@@ -251,7 +251,7 @@ class _Console:
              "cmdlong,misc,ftp,fence,rally,signing,log,terrain,battery,relay",
              f"--state-basedir={workdir}"],
             cwd=workdir, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            text=True, bufsize=1)
+            text=True, bufsize=1, start_new_session=True)   # its helpers: one group to stop
         self.lines: queue.Queue[str] = queue.Queue()
         self.log: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -281,14 +281,18 @@ class _Console:
 
     def close(self) -> None:
         import contextlib
+        import os
+        import signal
 
         with contextlib.suppress(OSError):
             self.send("exit")
-        try:
+        with contextlib.suppress(Exception):
             self.proc.wait(timeout=3)
-        except Exception:
-            self.proc.kill()   # it unloads its modules one by one: no need to wait for that
-            self.proc.wait(timeout=5)
+        # it unloads its modules one by one (no need to wait for that), and a helper process
+        # of its outlives it: stop the whole group
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=5)
         self.monitor.close()
 
 
