@@ -560,14 +560,13 @@ class Fleet:
             return {"time_boot_ms": boot_ms, "roll": tilt[:, 1], "pitch": -tilt[:, 0], "yaw": yaw}
         vel = np.where(moving, X @ self._CAT + U @ self._CBT, 0.0)
         pos = X @ self._CT
-        if mid == _GPS:
-            return self._gps_fields(rows, t, pos, vel, alt)
         if mid == _LPN:
             local = pos - self.HOME[rows]
             return {"time_boot_ms": boot_ms, "x": local[:, 0], "y": local[:, 1], "z": -alt,
                     "vx": vel[:, 0], "vy": vel[:, 1], "vz": -rate}
-        lat = self.LAT0[rows] + pos[:, 0] * self.DPM[rows, 0]
-        lon = (self.LON0[rows] + pos[:, 1] * self.DPM[rows, 1] + 180.0) % 360.0 - 180.0
+        lat, lon = self._geodetic(rows, pos)
+        if mid == _GPS:
+            return self._gps_fields(rows, t, lat, lon, vel, alt)
 
         def i16(a):
             return np.clip(np.rint(a), -32768, 32767)
@@ -577,11 +576,15 @@ class Fleet:
                 "vx": i16(vel[:, 0] * 100), "vy": i16(vel[:, 1] * 100), "vz": i16(-rate * 100),
                 "hdg": np.rint(np.degrees(self.YAW[rows]) * 100) % 36000}
 
-    def _gps_fields(self, rows, t, pos, vel, alt) -> dict:
-        """GPS_RAW_INT as :meth:`sim_stub.telemetry.TelemetryStreams._msg_gps_raw_int` builds it."""
-        g = self.vehicles[0].flavour.gps
+    def _geodetic(self, rows, pos) -> tuple[np.ndarray, np.ndarray]:
+        """Latitude and longitude of mission-frame positions, as the vehicle's ``_geodetic``."""
         lat = self.LAT0[rows] + pos[:, 0] * self.DPM[rows, 0]
         lon = (self.LON0[rows] + pos[:, 1] * self.DPM[rows, 1] + 180.0) % 360.0 - 180.0
+        return lat, lon
+
+    def _gps_fields(self, rows, t, lat, lon, vel, alt) -> dict:
+        """GPS_RAW_INT as :meth:`sim_stub.telemetry.TelemetryStreams._msg_gps_raw_int` builds it."""
+        g = self.vehicles[0].flavour.gps
         speed = np.hypot(vel[:, 0], vel[:, 1])
         cog = np.where(speed > 0, np.rint(np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) * 100) % 36000,
                        0)

@@ -190,20 +190,20 @@ def cmd_run(args) -> int:
 ON_EXIT = ("hold", "brake", "land", "rtl")
 
 
-def _reboot(text: str) -> tuple[str, float, float]:
-    """``AGENT@T:DOWN``: power-cycle agent AGENT's vehicle T s into its flight, off for DOWN s."""
-    m = re.fullmatch(r"([^@]+)@([0-9.]+):([0-9.]+)", text)
-    if m is None:
-        raise argparse.ArgumentTypeError(f"{text!r} is not AGENT@T:DOWN (e.g. 7@10:2)")
-    return m.group(1), float(m.group(2)), float(m.group(3))
+def _agent_at(form: str, example: str):
+    """A parser of ``AGENT@T:DURATION`` options (``form`` and ``example`` for its error)."""
+    def parse(text: str) -> tuple[str, float, float]:
+        m = re.fullmatch(r"([^@]+)@([0-9.]+):([0-9.]+)", text)
+        if m is None:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {form} (e.g. {example})")
+        return m.group(1), float(m.group(2)), float(m.group(3))
+    return parse
 
 
-def _stall(text: str) -> tuple[str, float, float]:
-    """``AGENT@T:DUR``: stop agent AGENT's process at mission time T for DUR s."""
-    m = re.fullmatch(r"([^@]+)@([0-9.]+):([0-9.]+)", text)
-    if m is None:
-        raise argparse.ArgumentTypeError(f"{text!r} is not AGENT@T:DURATION (e.g. 3@10:3)")
-    return m.group(1), float(m.group(2)), float(m.group(3))
+_reboot = _agent_at("AGENT@T:DOWN", "7@10:2")
+"""``AGENT@T:DOWN``: power-cycle agent AGENT's vehicle T s into its flight, off for DOWN s."""
+_stall = _agent_at("AGENT@T:DURATION", "3@10:3")
+"""``AGENT@T:DUR``: stop agent AGENT's process at mission time T for DUR s."""
 _KEY_HELP = ("MAVLink 2 signing key (64 hex digits, mode 0600; python -m gfmav.mavlink.signing "
              "new FILE writes one): sign every message and accept only signed ones")
 
