@@ -605,12 +605,11 @@ class Fleet:
         width = frames.shape[1]
         data = memoryview(frames.reshape(-1))
         eps, sendto = self.endpoints, self._sendto
-        lpn = mid == _LPN
-        for r, (i, n) in enumerate(zip(rows.tolist(), lengths.tolist(), strict=True)):
+        # (no ep.last_position: only a lockstep hold repeats it, and held vehicles are no rows)
+        index = rows.tolist()
+        for r, (i, n) in enumerate(zip(index, lengths.tolist(), strict=True)):
             buf = data[r * width:r * width + n]
             ep = eps[i]
-            if lpn:
-                ep.last_position = buf.tobytes()
             send = sendto[i]
             try:
                 if ep._peers:
@@ -622,7 +621,7 @@ class Fleet:
                 pass  # a full send buffer drops the datagram, as UDP may
             except OSError:
                 self.vehicles[i].counters.tx_errors += 1
-        linked = [r for r, i in enumerate(rows.tolist()) if self._gcs[i] is not None]
+        linked = [r for r, i in enumerate(index) if self._gcs[i] is not None]
         if linked:
             self._send_gcs(mid, rows, t, np.array(linked))
 

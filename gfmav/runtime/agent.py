@@ -225,7 +225,6 @@ class AgentProcess:
         """A restarted vehicle is being prepared again (armed, climbed, engaged)."""
         self._resume = False
         """The vehicle was lost: the next tick starts the own-state observer again."""
-        self.reprepared = 0
         self._streams_asked = 0.0
         self._table = None
         self._degraded_peers: list[str] = []
@@ -738,7 +737,6 @@ class AgentProcess:
             await self.strategy.prepare(v, self.spec.altitude_m)
             await asyncio.sleep(self.period * 3)       # hold setpoints are streaming
             await self.strategy.engage(v)
-            self.reprepared += 1
             self.log(f"vehicle {v.sysid} prepared again; {self.strategy.mode_name(v)} confirmed")
         except GfmavError as e:
             self.log(f"preparing vehicle {v.sysid} again failed: {e}")
@@ -756,6 +754,10 @@ class AgentProcess:
         finally:
             self._reengaging = False
 
+    def _comm_peers(self, peers: dict) -> list:
+        """``(a_ij, Peer)`` of the communication neighbours with fresh data."""
+        return [(w, peers[n]) for w, n in self.comm if n in peers]
+
     def _tick(self, t: float, wall: float, k: int, at: float) -> dict | None:
         """Tick ``k`` at mission time ``t`` (``at`` on the agent's clock)."""
         a = self.spec
@@ -766,7 +768,7 @@ class AgentProcess:
             if not a.is_leader and self.started:
                 # the leader observer needs only the neighbours: it runs on
                 peers = self._peers(time.monotonic(), t)
-                self.controller.observe(t, [(w, peers[n]) for w, n in self.comm if n in peers],
+                self.controller.observe(t, self._comm_peers(peers),
                                         peers.get(self.leader_id) if self.pinned else None)
             # stamped with its last measurement, never with the tick's fresh time
             s = self.vehicle.sample
@@ -792,7 +794,7 @@ class AgentProcess:
             return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(),
                     "x0": self.controller.reference(t).tolist(), "u": res.u.tolist(),
                     "alt": self.vehicle.sample.alt_m, "sample_age_ms": age * 1e3}
-        comm = [(w, peers[n]) for w, n in self.comm if n in peers]
+        comm = self._comm_peers(peers)
         leader = peers.get(self.leader_id)
         named = [(n, peers[n]) for n in self.partners if n in peers]
         others = [p for _, p in named]
