@@ -765,8 +765,10 @@ class AgentProcess:
             self.stats.degraded_ticks += 1
             self._send_hold()
             self._resume = True
-            if not a.is_leader and self.started:
-                # the leader observer needs only the neighbours: it runs on
+            if not a.is_leader and self.started and not self.vehicle_clock:
+                # the leader observer needs only the neighbours: it runs on (on the wall
+                # clock; on the vehicles' clock a silent vehicle's mission time is only the
+                # neighbours' latest stamp, which may be ahead of its next tick)
                 peers = self._peers(time.monotonic(), t)
                 self.controller.observe(t, self._comm_peers(peers),
                                         peers.get(self.leader_id) if self.pinned else None)
