@@ -15,7 +15,7 @@ import scipy.linalg as sla
 from gfmav.core.design import Design
 from gfmav.core.dynamics import zoh
 from gfmav.core.potential import pair_indices
-from gfmav.core.sampled import Bound, Peer, SampledFollower
+from gfmav.core.sampled import Bound, Peer, SampledFollower, TickInput, tick_many
 from gfmav.core.tracker import OutputTracker
 from gfmav.mission import Mission
 from gfmav.run import RunData
@@ -153,14 +153,14 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         stalled = stall_left > 0
         stall_left -= stalled
         # a stalled computer runs no tick: the commands and the published states stay
-        new_pub: list[Peer] = list(published) if stalled else []
-        for i, c in enumerate(ctl):
+        new_pub: list[Peer] = list(published)
+        batch = []
+        for i in range(len(ctl)):
             if stalled:
                 break
             if any(j == i and k0 <= k < k1 for j, k0, k1 in own_stalls):
                 # this agent's process is stopped: no tick, its last state stays published;
                 # its vehicle flies the last command until the loss timeout, then holds
-                new_pub.append(published[i])
                 if t - last_tick[i] >= loss_timeout_s - 1e-9:
                     m_i = fol[i].vehicle.model
                     if hold_at[i] is None:
@@ -184,13 +184,17 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                 elif silent_fields == "hold":
                     others.append(pj.held(t, loss_timeout_s))
 
-            res = c.tick(t, ys[i], vs[i], peers, leaders_now[leader_of[i]], others)
+            batch.append((i, TickInput(t, ys[i], vs[i], peers, leaders_now[leader_of[i]], others)))
+        # every follower ticks on the states published at the previous tick: one step of all
+        results = tick_many([(ctl[i], x) for i, x in batch])
+        for (i, _), res in zip(batch, results, strict=True):
+            c = ctl[i]
             us[i] = res.u
             rec["u"][k, i, :len(res.u_law)] = res.u_law
             rec["F"][k, i] = res.F
             rec["eta"][k, i] = c.eta
             rec["xhat"][k, i, :len(c.xhat)] = c.xhat
-            new_pub.append(Peer(y=ys[i], vel=vs[i], eta=c.eta.copy(), yhat=d.C0 @ c.eta, stamp_s=t))
+            new_pub[i] = Peer(y=ys[i], vel=vs[i], eta=c.eta.copy(), yhat=d.C0 @ c.eta, stamp_s=t)
         for i, a in enumerate(fol):
             rec["y"][k, i] = ys[i]
             rec["x"][k, i, :len(x[i])] = x[i]

@@ -182,6 +182,47 @@ class LinearPropagator:
         g1 = (self.V * (t * p2)) @ VG
         return ((self.V * ez) @ self.Vi).real, ((self.V * (t * (p1 - p2))) @ VG).real, g1.real
 
+    # ---- the same for a stack of intervals ``ts`` (one row per interval), for the
+    # ---- followers a process steps together (:func:`gfmav.core.sampled.tick_many`)
+    def _rows(self, w: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """``Re(V diag(w_k) right)`` for each row ``w_k`` of ``w``: a ``(k, n, ·)`` stack."""
+        return ((self.V[None] * w[:, None, :]) @ right).real
+
+    def expm_apply(self, ts, X: np.ndarray) -> np.ndarray:
+        """``e^{F t_k} x_k`` for the rows ``x_k`` of ``X`` (``(k, n)``)."""
+        ts = np.asarray(ts, float)
+        if not self.ok:
+            return np.array([self.expm(t) @ x for t, x in zip(ts, X, strict=True)]).reshape(X.shape)
+        Z = (X @ self.Vi.T) * np.exp(np.outer(ts, self.lam))
+        return (Z @ self.V.T).real
+
+    def zoh_many(self, G: np.ndarray, ts) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`zoh` for each ``t`` of ``ts``, stacked."""
+        ts = np.asarray(ts, float)
+        if not self.ok:
+            return tuple(np.array(a) for a in zip(*(self.zoh(G, t) for t in ts), strict=True))
+        ez, p1, _ = _phis(np.outer(ts, self.lam))
+        return self._rows(ez, self.Vi), self._rows(ts[:, None] * p1, self._VG(G))
+
+    def foh_many(self, G: np.ndarray, ts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`foh` for each ``t`` of ``ts``, stacked."""
+        ts = np.asarray(ts, float)
+        if not self.ok:
+            return tuple(np.array(a) for a in zip(*(self.foh(G, t) for t in ts), strict=True))
+        ez, p1, p2 = _phis(np.outer(ts, self.lam))
+        VG, tt = self._VG(G), ts[:, None]
+        return self._rows(ez, self.Vi), self._rows(tt * (p1 - p2), VG), self._rows(tt * p2, VG)
+
+    def holds_many(self, Gu: np.ndarray, Gy: np.ndarray, ts):
+        """:meth:`holds` for each ``t`` of ``ts``, stacked."""
+        ts = np.asarray(ts, float)
+        if not self.ok:
+            return tuple(np.array(a) for a in zip(*(self.holds(Gu, Gy, t) for t in ts), strict=True))
+        ez, p1, p2 = _phis(np.outer(ts, self.lam))
+        VGy, tt = self._VG(Gy), ts[:, None]
+        return (self._rows(ez, self.Vi), self._rows(tt * p1, self._VG(Gu)),
+                self._rows(tt * (p1 - p2), VGy), self._rows(tt * p2, VGy))
+
     def holds(self, Gu: np.ndarray, Gy: np.ndarray, t: float):
         """One step of ``x' = F x + Gu u + Gy y`` with ``u`` held and ``y`` linear:
         ``(Fd, Bu, Y0, Y1)`` with ``x1 = Fd x0 + Bu u + Y0 y0 + Y1 y1``."""

@@ -31,11 +31,11 @@ import numpy as np
 from gfmav.core.design import Design, FollowerGains
 from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.formation import Formation
-from gfmav.core.law import bound_box, bound_norm, compensation, control
+from gfmav.core.law import bound_box, bound_norm, control
 from gfmav.core.potential import SafetyParams, force_magnitude
 
-__all__ = ["Peer", "SampledFollower", "SampledLeader", "predicted_forces", "TickResult",
-           "LOOKAHEAD_MARGIN_M", "Bound"]
+__all__ = ["Peer", "SampledFollower", "SampledLeader", "predicted_forces", "pair_terms",
+           "tick_many", "TickInput", "TickResult", "LOOKAHEAD_MARGIN_M", "Bound"]
 
 LOOKAHEAD_MARGIN_M = 1e-3
 """Distance kept from ``D_CA,min`` and ``D_CM,max`` where the predicted force is evaluated."""
@@ -110,8 +110,15 @@ def predicted_forces(y: np.ndarray, v: np.ndarray, others_y: np.ndarray, others_
     """
     if others_y.shape[0] == 0:
         return np.zeros_like(y)
-    rel = y[None, :] - others_y
-    vrel = v[None, :] - others_v
+    return pair_terms(y[None, :] - others_y, v[None, :] - others_v, params, t_mid, t_end).sum(axis=0)
+
+
+def pair_terms(rel: np.ndarray, vrel: np.ndarray, params: SafetyParams, t_mid, t_end) -> np.ndarray:
+    """The terms of :func:`predicted_forces`, one row per pair: ``rel``, ``vrel`` are
+    ``(K, p)`` (own minus other), ``t_mid``, ``t_end`` scalars or ``(K,)`` (each pair's own
+    agent's horizons)."""
+    t_mid = np.asarray(t_mid, float)[..., None] if np.ndim(t_mid) else t_mid
+    t_end = np.asarray(t_end, float)[..., None] if np.ndim(t_end) else t_end
     D = np.linalg.norm(rel, axis=1)
     D_mid = np.linalg.norm(rel + vrel * t_mid, axis=1)
     D_end = np.linalg.norm(rel + vrel * t_end, axis=1)
@@ -124,7 +131,19 @@ def predicted_forces(y: np.ndarray, v: np.ndarray, others_y: np.ndarray, others_
     f = np.where(outside, 0.0, force_magnitude(D_eval, params))
     with np.errstate(invalid="ignore", divide="ignore"):
         e = np.where(D[:, None] > 0, rel / D[:, None], 0.0)
-    return (f[:, None] * e).sum(axis=0)
+    return f[:, None] * e
+
+
+@dataclass(frozen=True)
+class TickInput:
+    """What one follower's tick takes (:meth:`SampledFollower.tick`, :func:`tick_many`)."""
+
+    t: float
+    y: np.ndarray
+    v: np.ndarray
+    peers: list[tuple[float, Peer]]
+    leader: Peer | None
+    others: list[Peer]
 
 
 class SampledFollower:
@@ -163,6 +182,10 @@ class SampledFollower:
         self._Pe: dict[float, LinearPropagator] = {}
         self._muK0 = d.mu * d.K0
         self._K3Ct = gains.K3 @ gains.model.C.T
+        self._class = (A.shape, B.shape, L0.shape, A.tobytes(), B.tobytes(), C.tobytes(),
+                       L0.tobytes())
+        """Followers of one class share their own-state observer's matrices (stepped in one
+        stack by :func:`tick_many`)."""
         self.xhat = np.zeros(gains.model.n)
         self.eta = np.zeros(d.A0.shape[0])
         self.u = np.zeros(gains.model.m)
@@ -179,42 +202,11 @@ class SampledFollower:
             self._Pe[key] = LinearPropagator(d.A0 - d.mu * key * d.K0 @ d.C0)
         return self._Pe[key]
 
-    def _eta_of(self, p: Peer, t: float) -> np.ndarray | None:
-        return None if p.eta is None else self._P0.expm(t - p.stamp_s) @ p.eta
-
-    def _yhat_of(self, p: Peer, t: float) -> np.ndarray:
-        e = self._eta_of(p, t)
-        return p.yhat if e is None else self.d.C0 @ e
-
-    def _weighted(self, peers: list[tuple[float, Peer]], leader: Peer | None, t: float):
-        s = np.zeros(self.d.C0.shape[0])
-        deg = 0.0
-        for w, p in peers:
-            s += w * self._yhat_of(p, t)
-            deg += w
-        if leader is not None and self.w0 > 0:
-            s += self.w0 * self._yhat_of(leader, t)
-            deg += self.w0
-        return s, deg
-
-    def _observe(self, t: float, peers: list[tuple[float, Peer]], leader: Peer | None):
-        """The distributed observer ``eta`` to ``t`` (neighbours' data at both ends of the
-        interval, for the same neighbour set); ``(s_now, Pe)`` for the law."""
-        s_now, deg = self._weighted(peers, leader, t)
-        Pe = self._leader_propagator(deg)
-        if self.t_eta is not None and t > self.t_eta:
-            s_prev, _ = self._weighted(peers, leader, self.t_eta)
-            Fe, S0, S1 = Pe.foh(self._muK0, t - self.t_eta)
-            self.eta = Fe @ self.eta + S0 @ s_prev + S1 @ s_now
-        if self.t_eta is None or t > self.t_eta:
-            self.t_eta = t
-        return s_now, Pe
-
     def observe(self, t: float, peers: list[tuple[float, Peer]], leader: Peer | None) -> None:
         """Only the distributed observer to ``t``: it needs the neighbours, not the own
         vehicle, so it runs on while the vehicle is lost and the agent comes back with a
         current estimate of its leader."""
-        self._observe(t, peers, leader)
+        _observe_many([self], np.array([float(t)]), [peers], [leader])
 
     def resume(self, t: float, y: np.ndarray, xhat: np.ndarray | None) -> None:
         """Start the own-state observer again at ``t`` from a measured state (after the
@@ -241,42 +233,199 @@ class SampledFollower:
         others : list of Peer
             Agents that carry potential fields with this one.
         """
-        d = self.d
-        y = np.asarray(y, float)
-        s_now, Pe = self._observe(t, peers, leader)
-        if self.t is not None and t > self.t:
-            dt = t - self.t
-            lead = min(self.lead_s, 0.5 * dt)
-            if lead > 0:
-                # the previous command held until the new one reached the vehicle
-                y_mid = self.y + (y - self.y) * (lead / dt)
-                Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, lead)
-                xh = Fd @ self.xhat + Bd @ self.u_old + Y0 @ self.y + Y1 @ y_mid
-                Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, dt - lead)
-                self.xhat = Fd @ xh + Bd @ self.u + Y0 @ y_mid + Y1 @ y
+        return tick_many([(self, TickInput(t, y, v, peers, leader, others))])[0]
+
+
+def _group(keys) -> dict:
+    out: dict = {}
+    for k, key in enumerate(keys):
+        out.setdefault(key, []).append(k)
+    return out
+
+
+def _weighted_many(f0: SampledFollower, times: np.ndarray, peers, leaders, rows, w0s):
+    """For the followers ``rows`` (indices into ``times``, ``peers``, ``leaders`` and their
+    pinnings ``w0s``): the weighted sums ``Σ a_ij ŷ_j(t) + ω_i0 ŷ_0(t)`` of their
+    neighbours' estimates, each propagated to its follower's time, and the degrees of the
+    neighbours present, as ``(len(rows), p)`` and ``(len(rows),)``; the propagations of all
+    neighbours in one stack."""
+    d = f0.d
+    p = d.C0.shape[0]
+    who, w, moving, etas, taus, held, yhats = [], [], [], [], [], [], []
+    for r, i in enumerate(rows):
+        entries = list(peers[i])
+        if leaders[i] is not None:
+            entries.append((w0s[i], leaders[i]))
+        for wij, q in entries:
+            if q.eta is None:
+                held.append(len(who))
+                yhats.append(q.yhat)
             else:
-                Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, dt)
-                self.xhat = Fd @ self.xhat + Bd @ self.u + Y0 @ self.y + Y1 @ y
-        self.t, self.y = t, y
-        # evaluate the law at the middle of the interval the command will act in
-        tau = self.lead_s + self.period / 2
-        Fm, Bm, Y0m, Y1m = self._Px.holds(self._B, self._mL0, tau)
-        xhat_m = Fm @ self.xhat + Bm @ self.u + (Y0m + Y1m) @ y  # output held at its latest value
-        Fe, Se = Pe.zoh(self._muK0, tau)
-        eta_m = Fe @ self.eta + Se @ s_now
-        h = self.formation.h(t + tau)
-        r = compensation(self.g.R, d.A0, h, self.formation.hdot(t + tau))
-        F = np.zeros(d.C0.shape[0])
-        if self.safety is not None and others:
-            oy = np.array([p.position_at(t) for p in others])
-            ov = np.array([np.zeros_like(y) if p.vel is None else p.vel for p in others])
-            hold = self.period if self.hold_s is None else max(self.hold_s, self.period)
-            F = predicted_forces(y, np.asarray(v, float), oy, ov, self.safety, tau, hold + tau)
-        u_law = control(self.g.K1, self.g.K2, self._K3Ct, xhat_m, eta_m + h, r,
-                        F if self.safety is not None else None)
-        u, clipped = self.bound.apply(u_law)
-        self.u_old, self.u = self.u, u
-        return TickResult(u=u, u_law=u_law, clipped=clipped, F=F, yhat=d.C0 @ self.eta)
+                moving.append(len(who))
+                etas.append(q.eta)
+                taus.append(times[i] - q.stamp_s)
+            who.append(r)
+            w.append(wij)
+    if not who:
+        return np.zeros((len(rows), p)), np.zeros(len(rows))
+    Y = np.empty((len(who), p))
+    if moving:
+        Y[moving] = f0._P0.expm_apply(np.array(taus), np.array(etas, float)) @ d.C0.T
+    if held:
+        Y[held] = np.array(yhats, float)
+    # the sums per follower: a (followers × neighbours) matrix of the weights
+    W = np.zeros((len(rows), len(who)))
+    W[who, np.arange(len(who))] = w
+    return W @ Y, W.sum(axis=1)
+
+
+def _observe_many(fs: list[SampledFollower], t: np.ndarray, peers, leaders):
+    """The distributed observers ``η̂`` of ``fs`` to their times ``t`` (neighbours' data at
+    both ends of the interval, for the same neighbour set); returns ``(s_now, degree keys)``
+    for the law."""
+    f0 = fs[0]
+    N = len(fs)
+    leaders = [lead if lead is not None and f.w0 > 0 else None for f, lead in zip(fs, leaders, strict=True)]
+    s_now, deg = _weighted_many(f0, t, peers, leaders, range(N), [f.w0 for f in fs])
+    keys = [round(float(x), 9) for x in deg]
+    due = [i for i, f in enumerate(fs) if f.t_eta is not None and t[i] > f.t_eta]
+    if due:
+        t_prev = np.array([f.t_eta if f.t_eta is not None else 0.0 for f in fs])
+        s_prev, _ = _weighted_many(f0, t_prev, peers, leaders, due, [f.w0 for f in fs])
+        for key, members in _group(keys[i] for i in due).items():
+            idx = [due[k] for k in members]
+            Fe, S0, S1 = f0._leader_propagator(key).foh_many(
+                f0._muK0, [t[i] - fs[i].t_eta for i in idx])
+            E = np.array([fs[i].eta for i in idx])
+            E = _apply(Fe, E) + _apply(S0, s_prev[members]) + _apply(S1, s_now[idx])
+            for k, i in enumerate(idx):
+                fs[i].eta = E[k]
+    for i, f in enumerate(fs):
+        if f.t_eta is None or t[i] > f.t_eta:
+            f.t_eta = float(t[i])
+    return s_now, keys
+
+
+def tick_many(items) -> list[TickResult]:
+    """:meth:`SampledFollower.tick` of many followers at once, as arrays: one stack of matrix
+    exponentials per vehicle model for the own-state observers and per neighbour degree for
+    the distributed observers, the pairs' fields in one array; the law of each follower is
+    exactly its own tick's (a follower's tick is this with one item).
+
+    Parameters
+    ----------
+    items : sequence of (SampledFollower, TickInput)
+        Followers of one design (one mission), each at most once.
+    """
+    if not items:
+        return []
+    fs = [f for f, _ in items]
+    ins = [x for _, x in items]
+    f0 = fs[0]
+    d = f0.d
+    N = len(fs)
+    t = np.array([float(x.t) for x in ins])
+    Y = np.array([np.asarray(x.y, float) for x in ins])
+    V = np.array([np.asarray(x.v, float) for x in ins])
+    s_now, keys = _observe_many(fs, t, [x.peers for x in ins], [x.leader for x in ins])
+    tau = np.array([f.lead_s + f.period / 2 for f in fs])
+    # the distributed observer at the middle of the interval the command will act in
+    eta_m = np.empty((N, d.A0.shape[0]))
+    for key, idx in _group(keys).items():
+        Fe, Se = f0._leader_propagator(key).zoh_many(f0._muK0, tau[idx])
+        E = np.array([fs[i].eta for i in idx])
+        eta_m[idx] = _apply(Fe, E) + _apply(Se, s_now[idx])
+    # the formation and its compensation at that time
+    H = np.array([f.formation.h(t[i] + tau[i]) for i, f in enumerate(fs)])
+    Hd = np.array([f.formation.hdot(t[i] + tau[i]) for i, f in enumerate(fs)])
+    comp = H @ d.A0.T - Hd
+    F = _fields_many(fs, ins, t, Y, V, tau)
+    out: list[TickResult | None] = [None] * N
+    for idx in _group(f._class for f in fs).values():
+        c = fs[idx[0]]
+        y = Y[idx]
+        xh = _own_observer_many([fs[i] for i in idx], t[idx], y, c)
+        # the law at the middle of the interval, the output held at its latest value
+        Fm, Bm, Y0m, Y1m = c._Px.holds_many(c._B, c._mL0, tau[idx])
+        U = np.array([fs[i].u for i in idx])
+        xhat_m = _apply(Fm, xh) + _apply(Bm, U) + _apply(Y0m + Y1m, y)
+        for k, i in enumerate(idx):
+            f = fs[i]
+            r = f.g.R @ comp[i]
+            u_law = control(f.g.K1, f.g.K2, f._K3Ct, xhat_m[k], eta_m[i] + H[i], r,
+                            F[i] if f.safety is not None else None)
+            u, clipped = f.bound.apply(u_law)
+            f.u_old, f.u = f.u, u
+            out[i] = TickResult(u=u, u_law=u_law, clipped=clipped, F=F[i], yhat=d.C0 @ f.eta)
+    return out
+
+
+def _own_observer_many(fs: list[SampledFollower], t: np.ndarray, Y: np.ndarray,
+                       c: SampledFollower) -> np.ndarray:
+    """The own-state observers of followers of one model (``c``'s) to their times ``t``
+    from the outputs ``Y``: the previous command held until the new one reached the
+    vehicle (``lead``), then this one; returns the stacked ``x̂``."""
+    X = np.array([f.xhat for f in fs], float)
+    due = [k for k, f in enumerate(fs) if f.t is not None and t[k] > f.t]
+    if due:
+        dt = np.array([t[k] - fs[k].t for k in due])
+        lead = np.minimum(np.array([fs[k].lead_s for k in due]), 0.5 * dt)
+        Yp = np.array([fs[k].y for k in due])
+        Yn = Y[due]
+        U = np.array([fs[k].u for k in due])
+        split = lead > 0
+        new = np.empty((len(due), X.shape[1]))
+        if split.any():
+            s = np.flatnonzero(split)
+            y_mid = Yp[s] + (Yn[s] - Yp[s]) * (lead[s] / dt[s])[:, None]
+            Uo = np.array([fs[due[k]].u_old for k in s])
+            Fd, Bd, Y0, Y1 = c._Px.holds_many(c._B, c._mL0, lead[s])
+            xh = _apply(Fd, X[[due[k] for k in s]]) + _apply(Bd, Uo) + _apply(Y0, Yp[s]) \
+                + _apply(Y1, y_mid)
+            Fd, Bd, Y0, Y1 = c._Px.holds_many(c._B, c._mL0, dt[s] - lead[s])
+            new[s] = _apply(Fd, xh) + _apply(Bd, U[s]) + _apply(Y0, y_mid) + _apply(Y1, Yn[s])
+        if (~split).any():
+            s = np.flatnonzero(~split)
+            Fd, Bd, Y0, Y1 = c._Px.holds_many(c._B, c._mL0, dt[s])
+            new[s] = _apply(Fd, X[[due[k] for k in s]]) + _apply(Bd, U[s]) + _apply(Y0, Yp[s]) \
+                + _apply(Y1, Yn[s])
+        X[due] = new
+    for k, f in enumerate(fs):
+        f.xhat = X[k]
+        f.t, f.y = float(t[k]), Y[k]
+    return X
+
+
+def _apply(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``M_k x_k`` for a stack of matrices and the rows of ``X``."""
+    return (M @ X[:, :, None])[:, :, 0]
+
+
+def _fields_many(fs, ins, t, Y, V, tau) -> np.ndarray:
+    """``F_i`` of each follower (:func:`predicted_forces`), all pairs in one array per set of
+    safety parameters."""
+    F = np.zeros_like(Y)
+    rows: dict[int, list] = {}
+    for i, (f, x) in enumerate(zip(fs, ins, strict=True)):
+        if f.safety is None or not x.others:
+            continue
+        hold = f.period if f.hold_s is None else max(f.hold_s, f.period)
+        rows.setdefault(id(f.safety), []).append((i, f.safety, hold))
+    for group in rows.values():
+        params = group[0][1]
+        who, oy, ov, t_mid, t_end = [], [], [], [], []
+        for i, _, hold in group:
+            for q in ins[i].others:
+                who.append(i)
+                oy.append(q.position_at(t[i]))
+                ov.append(np.zeros(Y.shape[1]) if q.vel is None else q.vel)
+                t_mid.append(tau[i])
+                t_end.append(hold + tau[i])
+        who_a = np.array(who)
+        terms = pair_terms(Y[who_a] - np.array(oy, float), V[who_a] - np.array(ov, float),
+                           params, np.array(t_mid), np.array(t_end))
+        np.add.at(F, who_a, terms)  # one follower's pairs summed in order
+    return F
 
 
 class SampledLeader:
