@@ -87,6 +87,7 @@ from gfmav.bus.neighbours import (
     Neighbour,
     NeighbourStats,
     NeighbourTable,
+    StateFeed,
     StatePublisher,
 )
 from gfmav.bus.payload import PayloadError, ReadyMsg, StateMsg, TelemetryMsg, decode, encode
@@ -104,6 +105,7 @@ __all__ = [
     "PresenceWatcher",
     "ReadyMsg",
     "StartBarrier",
+    "StateFeed",
     "StateMsg",
     "StatePublisher",
     "TelemetryEntry",

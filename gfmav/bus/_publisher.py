@@ -25,8 +25,8 @@ class Publisher:
             express=True,
         )
 
-    def publish(self, msg: object) -> None:
-        """Encode `msg` and put it on this publisher's key.
+    def publish(self, msg: object) -> bytes:
+        """Encode `msg` and put it on this publisher's key; returns the payload.
 
         Raises
         ------
@@ -40,7 +40,9 @@ class Publisher:
             )
         if msg.agent != self.agent:
             raise PayloadError(f"message of {msg.agent!r} cannot go on the key of {self.agent!r}")
-        self._publisher.put(encode(msg))
+        payload = encode(msg)
+        self._publisher.put(payload)
+        return payload
 
     @property
     def matched(self) -> bool:

@@ -23,9 +23,10 @@ from functools import partial
 import zenoh
 
 from gfmav.bus._publisher import Publisher
-from gfmav.bus.keys import check_name, state_key
+from gfmav.bus.keys import all_state_key, check_name, parse_key, state_key
 from gfmav.bus.payload import PayloadError, StateMsg, decode
 from gfmav.bus.plausibility import Plausibility
+from gfmav.errors import ConfigError
 
 __all__ = [
     "DEFAULT_MAX_AGE_S",
@@ -33,6 +34,7 @@ __all__ = [
     "Neighbour",
     "NeighbourStats",
     "NeighbourTable",
+    "StateFeed",
     "StatePublisher",
 ]
 
@@ -161,6 +163,9 @@ class NeighbourTable:
     loss : float, optional
         Fault injection: each arrival is dropped with this probability (seeded by
         ``loss_seed``), as a lossy network would, and counted as ``dropped``.
+    feed : StateFeed, optional
+        The states of a process hosting many agents: the table follows its neighbours
+        through it instead of subscribing on ``session`` itself.
 
     Raises
     ------
@@ -185,6 +190,7 @@ class NeighbourTable:
         plausibility: dict[str, Plausibility] | None = None,
         loss: float = 0.0,
         loss_seed: int | str = 0,
+        feed: "StateFeed | None" = None,
     ) -> None:
         agents = tuple(dict.fromkeys(check_name(a) for a in agents))
         if not max_age_s > 0:
@@ -205,30 +211,38 @@ class NeighbourTable:
         self._lock = threading.Lock()
         self._inbox = {a: deque(maxlen=INBOX_LEN) for a in agents}
         self._tracks = {a: _Track() for a in agents}
-        self._subscribers = [
-            session.declare_subscriber(state_key(mission, a), partial(self._hand_over, a))
-            for a in agents
-        ]
+        if feed is not None:
+            self._subscribers = [feed.subscribe(a, partial(self._arrive, a)) for a in agents]
+        else:
+            self._subscribers = [
+                session.declare_subscriber(state_key(mission, a), partial(self._hand_over, a))
+                for a in agents
+            ]
 
     def _hand_over(self, agent: str, sample: zenoh.Sample) -> None:
-        # Runs on Zenoh's thread: store and return. deque.append is thread-safe.
         if sample.kind == zenoh.SampleKind.PUT:
-            if self.loss and self._loss_rng.random() < self.loss:
-                self._tracks[agent].dropped += 1  # one writer: this thread
-                return
-            self._inbox[agent].append((sample.payload.to_bytes(), self._clock()))
+            self._arrive(agent, sample.payload.to_bytes())
+
+    def _arrive(self, agent: str, payload: bytes, msg: StateMsg | None = None) -> None:
+        # Runs on Zenoh's thread (or a feed's publisher): store and return. deque.append is
+        # thread-safe; the loss generator and `dropped` have one writer per table. `msg`:
+        # the payload already decoded (a feed's own agent's message, which decodes to it)
+        if self.loss and self._loss_rng.random() < self.loss:
+            self._tracks[agent].dropped += 1
+            return
+        self._inbox[agent].append((payload, self._clock(), msg))
 
     def _drain(self) -> None:
         for agent, inbox in self._inbox.items():
             track = self._tracks[agent]
             while True:
                 try:
-                    data, received_s = inbox.popleft()
+                    data, received_s, msg = inbox.popleft()
                 except IndexError:
                     break
                 track.received += 1
                 try:
-                    msg = self._check(agent, decode(data))
+                    msg = self._check(agent, decode(data) if msg is None else msg)
                 except PayloadError as exc:
                     track.malformed += 1
                     track.last_error = str(exc)
@@ -398,9 +412,93 @@ class StatePublisher(Publisher):
     _msg_type = StateMsg
     _priority = zenoh.Priority.DATA_HIGH
 
-    def __init__(self, session: zenoh.Session, mission: str, agent: str) -> None:
+    def __init__(self, session: zenoh.Session, mission: str, agent: str,
+                 feed: "StateFeed | None" = None) -> None:
         super().__init__(session, state_key(mission, agent), agent)
+        self._feed = feed
+        if feed is not None:
+            feed.host(agent)
 
     def publish(self, msg: StateMsg) -> None:
-        """Encode `msg` and put it on the state key (raises PayloadError on a wrong agent)."""
-        super().publish(msg)
+        """Encode `msg` and put it on the state key (raises PayloadError on a wrong agent);
+        with a feed, also hand it to the tables of the process that follow this agent."""
+        payload = super().publish(msg)
+        if self._feed is not None:
+            self._feed.deliver(self.agent, payload, msg)
+
+
+class StateFeed:
+    """The neighbour states of a process that hosts many agents, through one session.
+
+    Separate processes would each subscribe to every neighbour's key: one Zenoh callback,
+    on one of Zenoh's threads, per state and per subscriber. Here the process's own
+    agents hand their states to the tables that follow them directly, on the publishing
+    thread, as Zenoh itself delivers a session's puts to its own subscribers without the
+    network; the states of agents hosted elsewhere come through one subscriber on every
+    agent's state key that takes remote puts only (``allowed_origin=REMOTE``). Every state
+    is still put on Zenoh (the monitor, the recorder and other hosts see each agent on its
+    own key), and a table's fault injection and checks apply to both paths alike.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The process's open session.
+    mission : str
+        Mission name (a key chunk).
+    """
+
+    def __init__(self, session: zenoh.Session, mission: str) -> None:
+        self.mission = check_name(mission, "mission")
+        self._hosted: set[str] = set()
+        self._callbacks: dict[str, list[Callable[..., None]]] = {}
+        self._lock = threading.Lock()
+        self._subscriber = session.declare_subscriber(
+            all_state_key(self.mission), self._remote, allowed_origin=zenoh.Locality.REMOTE)
+
+    def host(self, agent: str) -> None:
+        """``agent`` publishes in this process: its states are delivered here directly."""
+        self._hosted.add(check_name(agent))
+
+    def subscribe(self, agent: str, callback: Callable[..., None]) -> "_FeedSubscription":
+        """Call ``callback(payload, msg)`` for each state of ``agent`` (``msg``: the payload
+        decoded, or None); ``undeclare()`` the result to stop."""
+        with self._lock:
+            self._callbacks[agent] = [*self._callbacks.get(agent, ()), callback]
+        return _FeedSubscription(self, agent, callback)
+
+    def _remove(self, agent: str, callback: Callable[..., None]) -> None:
+        with self._lock:
+            self._callbacks[agent] = [c for c in self._callbacks.get(agent, ()) if c is not callback]
+
+    def deliver(self, agent: str, payload: bytes, msg: StateMsg | None = None) -> None:
+        """A hosted agent's state, to the tables that follow it (``msg``: the payload
+        decoded, shared by them instead of decoded by each)."""
+        for callback in self._callbacks.get(agent, ()):
+            callback(payload, msg)
+
+    def _remote(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            agent = parse_key(str(sample.key_expr))[1]
+        except ConfigError:
+            return  # not a gfmav key: nobody follows it
+        if agent in self._hosted:
+            return  # a twin of this process's own agent, elsewhere: left to the tables' checks
+        callbacks = self._callbacks.get(agent)
+        if callbacks:
+            payload = sample.payload.to_bytes()
+            for callback in callbacks:
+                callback(payload)
+
+    def close(self) -> None:
+        """Undeclare the subscriber; harmless if called twice or after the session closed."""
+        self._subscriber.undeclare()
+
+
+class _FeedSubscription:
+    def __init__(self, feed: StateFeed, agent: str, callback) -> None:
+        self._feed, self._agent, self._callback = feed, agent, callback
+
+    def undeclare(self) -> None:
+        self._feed._remove(self._agent, self._callback)
