@@ -91,6 +91,18 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
     return vehicle
 
 
+def private_local_offset(profile: VehicleProfile, count: int, base_port: int | None) -> int | None:
+    """Where a private layout (``base_port``) of ``count`` vehicles listens, relative to each
+    stream port: after the whole block of stream ports when they do not fit below the
+    flavour's first listening port (no vehicle streams into another's port); None: the
+    flavour's own offset."""
+    ports = flavour_for(profile.autopilot, profile.frame).ports
+    if base_port is not None and ports.local_offset % ports.stride == 0 \
+            and count * ports.stride > ports.local_offset:
+        return count * ports.stride
+    return None
+
+
 def _origin(origin) -> GeoPoint:
     if isinstance(origin, GeoPoint):
         return origin
@@ -123,9 +135,11 @@ def mission_server(mission, *, base_port: int | None = None, host: str = "127.0.
     hold = 1.0 / float(mission.rate_hz) if lockstep and hasattr(mission, "rate_hz") else None
     server = StubServer(clock, speedup=speedup, lockstep=lockstep, hold_s=hold)
     origin = _origin(mission.origin)
+    count = len(mission.agents)
     for index, agent in enumerate(mission.agents):
         instance = getattr(agent, "instance", index)
         add_vehicle(server, agent.vehicle, instance, origin=origin, x0=agent.x0,
+                    local_offset=private_local_offset(agent.vehicle, count, base_port),
                     name=str(agent.id), base_port=base_port, host=host, bind=bind,
                     boot_delay_s=boot_delay_s, telemetry_rate_hz=telemetry_rate_hz,
                     physics_rate_hz=physics_rate_hz, mavlink_key=mavlink_key,
@@ -349,10 +363,7 @@ def stub_main(argv: list[str] | None = None) -> int:
         # a private layout of more vehicles than fit below the first listening port: the
         # listening ports follow the whole block of stream ports instead (no vehicle streams
         # into another's port)
-        ports = flavour_for(profile.autopilot, profile.frame).ports
-        offset = None
-        if args.base_port is not None and args.count * ports.stride > ports.local_offset:
-            offset = args.count * ports.stride
+        offset = private_local_offset(profile, args.count, args.base_port)
         for k, x0 in enumerate(fleet_states(profile, args.count, args.x0, args.sysid)):
             add_vehicle(server, profile, args.instance + k, origin=origin, x0=x0,
                         system_id=args.sysid, base_port=args.base_port, host=args.host,

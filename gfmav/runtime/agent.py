@@ -44,7 +44,7 @@ from gfmav.bus.telemetry import TelemetryPublisher
 from gfmav.core.design import Design, design, design_tracker
 from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.potential import pair_indices
-from gfmav.core.sampled import Peer, SampledFollower, SampledLeader
+from gfmav.core.sampled import Peer, SampledFollower, SampledLeader, TickInput, tick_many
 from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint
@@ -142,6 +142,16 @@ class AgentOptions:
     network between agents; ``gfmav demo --zenoh-loss``)."""
     handle_signals: bool = True
     """Stop on SIGINT/SIGTERM (off when several agents share a process: its owner stops them)."""
+    session: object | None = None
+    """An open Zenoh session the agent shares with others of its process (``gfmav run
+    --in-process``); the agent declares its keys on it and leaves it open. None: the agent
+    opens its own."""
+    state_feed: object | None = None
+    """With ``session``: the process's :class:`gfmav.bus.neighbours.StateFeed`, through
+    which the agent publishes and follows states."""
+    batcher: object | None = None
+    """The process's :class:`TickBatcher` (agents sharing a process): the followers' core
+    steps that fall due together are computed together. None: each on its own."""
     clock: str = "wall"
     """``wall``: ticks on this computer's clock, the start epoch in unix time (real
     vehicles). ``vehicle``: ticks on the vehicle's clock (``time_boot_ms``), one per
@@ -185,6 +195,61 @@ class LoopStats:
             "resent_setpoints": self.resent,
             "cpu_s": time.process_time(),
         }
+
+
+class TickBatcher:
+    """The core steps of the followers one process hosts, computed together.
+
+    An agent whose tick is due hands its inputs over and waits. The steps handed over are
+    computed by one :func:`gfmav.core.sampled.tick_many` once every hosted follower has
+    handed its step over, or ``window_s`` after the first one (a follower whose vehicle is
+    lost ticks no step): on the vehicles' clock the followers tick at the same time, their
+    samples arriving within a fraction of a millisecond. With ``window_s`` 0 the batch is
+    what was handed over within one turn of the event loop. Each result is exactly the
+    agent's own ``tick``: batching changes the cost, not the law.
+    """
+
+    def __init__(self, followers: int = 0, window_s: float = 0.0) -> None:
+        self.followers = int(followers)
+        self.window_s = float(window_s)
+        self._pending: list[tuple[object, TickInput, asyncio.Future]] = []
+        self._timer: asyncio.Handle | None = None
+        self.batches = 0
+        self.steps = 0
+
+    def step(self, controller, x: TickInput) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        self._pending.append((controller, x, fut))
+        if self.followers and len(self._pending) >= self.followers:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._flush()
+        elif self._timer is None:
+            self._timer = (loop.call_later(self.window_s, self._flush) if self.window_s > 0
+                           else loop.call_soon(self._flush))
+        return fut
+
+    def _flush(self) -> None:
+        self._timer = None
+        pending, self._pending = self._pending, []
+        live = [(c, x, f) for c, x, f in pending if not f.done()]
+        if not live:
+            return
+        try:
+            results = tick_many([(c, x) for c, x, _ in live])
+        except Exception:
+            # one agent's inputs broke the step: each one alone, so that only its tick fails
+            for c, x, f in live:
+                try:
+                    f.set_result(tick_many([(c, x)])[0])
+                except Exception as e:
+                    f.set_exception(e)
+            return
+        self.batches += 1
+        self.steps += len(live)
+        for (_, _, f), r in zip(live, results, strict=True):
+            f.set_result(r)
 
 
 class AgentProcess:
@@ -294,9 +359,10 @@ class AgentProcess:
         gcs = asyncio.create_task(self._gcs_heartbeat())
         logf = open(self.opt.log_path, "w") if self.opt.log_path else None
         try:
-            session = open_session(self.opt.zenoh_connect, self.opt.zenoh_listen,
-                                   self.opt.zenoh_config, **_tls_session(m.name, a.id,
-                                                                         self.opt.zenoh_tls))
+            shared = self.opt.session
+            session = shared if shared is not None else open_session(
+                self.opt.zenoh_connect, self.opt.zenoh_listen, self.opt.zenoh_config,
+                **_tls_session(m.name, a.id, self.opt.zenoh_tls))
             try:
                 token = declare_presence(session, m.name, a.id)
                 try:
@@ -308,7 +374,8 @@ class AgentProcess:
                 # closing a session blocks for a while: not on the loop other agents share
                 if self._table is not None:
                     self._table.close()
-                await asyncio.to_thread(session.close)
+                if shared is None:
+                    await asyncio.to_thread(session.close)
         except _Stopped:
             self.log("stopped")
         except GfmavError as e:
@@ -356,12 +423,13 @@ class AgentProcess:
 
     async def _fly(self, session, logf) -> None:
         m, a, v = self.mission, self.spec, self.vehicle
-        state_pub = StatePublisher(session, m.name, a.id)
+        feed = self.opt.state_feed
+        state_pub = StatePublisher(session, m.name, a.id, feed=feed)
         tele_pub = TelemetryPublisher(session, m.name, a.id)
         bounds = plausibility_for(m, self.watch) if self.opt.plausibility and self.watch else None
         table = NeighbourTable(session, m.name, self.watch, self.opt.max_neighbour_age_s,
                                plausibility=bounds, loss=self.opt.zenoh_loss,
-                               loss_seed=a.id) if self.watch else None
+                               loss_seed=a.id, feed=feed) if self.watch else None
         self._state_pub, self._tele_pub, self._table = state_pub, tele_pub, table
         hb = await self._until(v.wait_heartbeat(60.0))
         expected = {"px4": ml.MAV_AUTOPILOT_PX4, "stub": ml.MAV_AUTOPILOT_PX4,
@@ -622,7 +690,7 @@ class AgentProcess:
                         break
                     if self.degraded:
                         tm = self._mission_time_without_vehicle(t, wall)
-                        rec = self._tick(tm, wall, k, wall)
+                        rec = await self._tick(tm, wall, k, wall)
                         if logf is not None:
                             logf.write(json.dumps(rec) + "\n")
                         if tm > self.t_end:
@@ -649,7 +717,7 @@ class AgentProcess:
             t_prev_wall = wall
             tm = at - self.epoch  # the tick's mission time, as measured
             self._check_link(wall)
-            rec = self._tick(tm, wall, k, at)
+            rec = await self._tick(tm, wall, k, at)
             self.stats.compute_ms.append((time.perf_counter() - t0) * 1e3)
             if rec is not None:
                 rec["compute_ms"] = self.stats.compute_ms[-1]
@@ -758,7 +826,7 @@ class AgentProcess:
         """``(a_ij, Peer)`` of the communication neighbours with fresh data."""
         return [(w, peers[n]) for w, n in self.comm if n in peers]
 
-    def _tick(self, t: float, wall: float, k: int, at: float) -> dict | None:
+    async def _tick(self, t: float, wall: float, k: int, at: float) -> dict | None:
         """Tick ``k`` at mission time ``t`` (``at`` on the agent's clock)."""
         a = self.spec
         if self.degraded:
@@ -804,7 +872,10 @@ class AgentProcess:
             self.stats.neighbour_ages_ms.append((t - peers[n].stamp_s) * 1e3)
         self.controller.lead_s = lead = self._lead()
         self.controller.hold_s = self._barrier_hold()
-        res = self.controller.tick(t, y, vel, comm, leader if self.pinned else None, others)
+        step = TickInput(t, y, vel, comm, leader if self.pinned else None, others)
+        batcher = self.opt.batcher
+        res = (self.controller.tick(t, y, vel, step.peers, step.leader, others) if batcher is None
+               else await batcher.step(self.controller, step))
         if res.clipped:
             self.stats.clipped += 1
         self._emit(res, stamp, wall, t, y, vel)

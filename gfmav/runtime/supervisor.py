@@ -308,27 +308,63 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
     return {n: procs[n].returncode for n in procs}
 
 
+BATCH_WINDOW_S = 0.002
+"""On the vehicles' clock, how long a hosted follower's core step waits for the others'."""
+
+
+def hosted_barrier_lead_s(agents: int) -> float:
+    """The start barrier's lead for ``agents`` agents in one process: the 3 s of an agent of
+    its own, plus 40 ms per agent beyond 20 (agreeing, then engaging every vehicle before the
+    start takes the one event loop that long)."""
+    return 3.0 + 0.04 * max(0, agents - 20)
+
+
 async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                           clock, on_exit, stopping: asyncio.Event,
                           zenoh_loss: float = 0.0, zenoh_tls=None) -> dict[str, int]:
-    from gfmav.runtime.agent import AgentOptions, AgentProcess
+    from gfmav.bus.neighbours import StateFeed
+    from gfmav.bus.session import open_session
+    from gfmav.runtime.agent import AgentOptions, AgentProcess, TickBatcher
 
+    # one Zenoh session for every agent of the process, their states handed over in it
+    # (StateFeed); with mutual TLS each agent's certificate is its identity, so each keeps
+    # a session of its own
+    session = feed = None
+    if zenoh_tls is None:
+        session = open_session((connect,), tuple(filter(None, [_agent_listen(connect)])))
+        feed = StateFeed(session, mission.name)
     agents = {}
-    for a in mission.agents:
-        opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
-                           zenoh_listen=tuple(filter(None, [_agent_listen(connect)])),
-                           zenoh_tls=zenoh_tls, safety=safety,
-                           log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock,
-                           on_exit=on_exit, handle_signals=False, zenoh_loss=zenoh_loss)
-        agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
-    runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))
-    stop = asyncio.ensure_future(stopping.wait())
-    await asyncio.wait({runs, stop}, return_when=asyncio.FIRST_COMPLETED)
-    if not runs.done():
-        for ag in agents.values():
-            ag.stop()
-    codes = await runs
-    stop.cancel()
+    # on the vehicles' clock the followers tick together: wait up to 2 ms for all of them
+    batcher = TickBatcher(len(mission.followers), BATCH_WINDOW_S if clock == "vehicle" else 0.0)
+    try:
+        for a in mission.agents:
+            opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
+                               zenoh_listen=tuple(filter(None, [_agent_listen(connect)])),
+                               zenoh_tls=zenoh_tls, safety=safety,
+                               log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock,
+                               on_exit=on_exit, handle_signals=False, zenoh_loss=zenoh_loss,
+                               session=session, state_feed=feed, batcher=batcher,
+                               # on the vehicles' clock every tick is the sample at its
+                               # time: one per tick is all a loop reads (half the datagrams)
+                               telemetry_rate_hz=mission.rate_hz if clock == "vehicle" else None,
+                               barrier_lead_s=hosted_barrier_lead_s(len(mission.agents)))
+            agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
+        runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))
+        stop = asyncio.ensure_future(stopping.wait())
+        await asyncio.wait({runs, stop}, return_when=asyncio.FIRST_COMPLETED)
+        if not runs.done():
+            for ag in agents.values():
+                ag.stop()
+        codes = await runs
+        stop.cancel()
+        if batcher.batches:
+            log(f"core steps: {batcher.steps} in {batcher.batches} batches "
+                f"({batcher.steps / batcher.batches:.1f} followers per batch)")
+    finally:
+        if feed is not None:
+            feed.close()
+        if session is not None:
+            await asyncio.to_thread(session.close)
     return dict(zip(agents, codes, strict=True))
 
 

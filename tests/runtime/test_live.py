@@ -1,7 +1,9 @@
 """The whole live chain on stub vehicles over real UDP and real Zenoh: every agent of the
-default mission as its own process, compared with the offline twin of the same run. Twice:
-in lockstep on the stubs' clock (what ``gfmav demo`` runs), and free-running on the wall
-clock (what runs against real vehicles)."""
+default mission as its own process, compared with the offline twin of the same run. Three
+times: in lockstep on the stubs' clock (what ``gfmav demo`` runs), free-running on the wall
+clock (what runs against real vehicles), and in lockstep with every agent hosted in one
+process (``gfmav run --in-process``: one Zenoh session, the followers' core steps batched),
+which must fly as the agents of their own processes do."""
 
 from __future__ import annotations
 
@@ -21,21 +23,23 @@ from gfmav.sampled_sim import simulate_sampled
 
 pytestmark = [pytest.mark.timeout(240)]
 
-T_END = {"vehicle": 40.0, "wall": 15.0}
-SPEEDUP = {"vehicle": 2.0, "wall": 1.0}
+T_END = {"vehicle": 40.0, "wall": 15.0, "hosted": 40.0}
+SPEEDUP = {"vehicle": 2.0, "wall": 1.0, "hosted": 2.0}
 """Lockstep runs the stubs at up to twice real time (the clock waits for slow agents)."""
 """Lockstep flies the whole mission (the fidelity criteria are about its end); free-running a
 shorter horizon."""
 
 
-@pytest.fixture(scope="module", params=["vehicle", "wall"])
+@pytest.fixture(scope="module", params=["vehicle", "wall", "hosted"])
 def live(request, mission, paper_design, tmp_path_factory):
-    """``gfmav stub`` in a process of its own and every agent in a process of its own."""
-    clock = request.param
+    """``gfmav stub`` in a process of its own and every agent in a process of its own (or,
+    ``hosted``, all of them in this one)."""
+    variant = request.param
+    clock = "vehicle" if variant == "hosted" else variant
     base = free_udp_base(len(mission.agents))
-    out = tmp_path_factory.mktemp(f"live-{clock}")
+    out = tmp_path_factory.mktemp(f"live-{variant}")
     stub = subprocess.Popen([sys.executable, "-m", "gfmav", "stub", "--base-port", str(base)]
-                            + (["--lockstep", "--speedup", str(SPEEDUP[clock])]
+                            + (["--lockstep", "--speedup", str(SPEEDUP[variant])]
                                if clock == "vehicle" else []),
                             stdout=open(out / "stubs.log", "w"), stderr=subprocess.STDOUT)
     lines: list[str] = []
@@ -55,9 +59,9 @@ def live(request, mission, paper_design, tmp_path_factory):
 
     async def main():
         task = asyncio.create_task(watch())
-        result = await run_mission(mission, paper_design, out, t_end=T_END[clock],
+        result = await run_mission(mission, paper_design, out, t_end=T_END[variant],
                                    zenoh_listen=endpoint, mavlink_urls=urls, log=lines.append,
-                                   clock=clock)
+                                   clock=clock, in_process=variant == "hosted")
         await asyncio.wait_for(task, 100)
         return result
 
@@ -68,13 +72,19 @@ def live(request, mission, paper_design, tmp_path_factory):
     finally:
         stub.terminate()
         stub.wait(10)
-    result.clock = clock
+    result.clock, result.variant = clock, variant
     return result, lines, snapshots
 
 
 def test_every_agent_flew_and_exited_cleanly(live):
     result, lines, _ = live
     assert result.exit_codes and all(c == 0 for c in result.exit_codes.values()), "\n".join(lines)
+    if result.variant == "hosted":
+        # the followers' steps were computed together (lockstep: all seven most ticks)
+        batched = [s for s in lines if s.startswith("core steps:")]
+        assert batched, lines[-5:]
+        per_batch = float(batched[0].split("(")[1].split()[0])
+        assert per_batch > 2.0, batched
     assert any("released in AUTO.LOITER" in s for s in lines)
     # per wall second; free-running, a stalled tick is skipped (this machine: 45-49 Hz)
     assert result.loop["rate_hz"] > 40.0
@@ -106,7 +116,7 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     milliseconds, several a second here) hold commands the twin does not hold."""
     result, _, _ = live
     run = result.run
-    t_end = T_END[result.clock]
+    t_end = T_END[result.variant]
     lockstep = result.clock == "vehicle"
     twin = simulate_sampled(mission, paper_design, t_end=t_end,
                             initial_states=initial_states(mission, run),
@@ -119,7 +129,7 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     last = (run.t >= t_end - 3) & np.isfinite(run.tracking_error()).any(axis=1)
     te_live = np.nanmedian(np.nanmax(run.tracking_error()[last], axis=1))
     te_twin = np.nanmedian(np.nanmax(twin.tracking_error()[last], axis=1))
-    print(f"{result.clock}: eta {eta_dev / eta_scale:.4f} of scale, state observer "
+    print(f"{result.variant}: eta {eta_dev / eta_scale:.4f} of scale, state observer "
           f"{np.nanmax(so[run.t >= t_end - 3]):.4f}, tracking {te_live:.4f} (twin {te_twin:.4f})")
     # the largest deviation comes in the first 0.2 s, where eta grows fastest and a
     # neighbour's state now and then arrives after the next sample (then two ticks old)
@@ -134,7 +144,7 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
         assert -0.5 < te_live - te_twin < 1.0, (te_live, te_twin)
 
 
-@pytest.mark.parametrize("live", ["vehicle"], indirect=True)
+@pytest.mark.parametrize("live", ["vehicle", "hosted"], indirect=True)
 def test_in_lockstep_the_live_run_meets_the_fidelity_criteria(live, mission):
     """The issue's criteria, on what the vehicles did: final tracking error within 0.1 m,
     the band held all the time, no violations, observers converged (``gfmav demo``'s check).
@@ -175,7 +185,7 @@ def test_monitor_snapshot_of_the_running_mission(live, mission):
         # taken at the start, over the first few ticks: a late first tick (then on time
         # again) gives more than the nominal rate, a stall less
         assert got["loop_rate_hz"] is not None \
-            and 5.0 < got["loop_rate_hz"] < 2 * mission.rate_hz * SPEEDUP[result.clock]
+            and 5.0 < got["loop_rate_hz"] < 2 * mission.rate_hz * SPEEDUP[result.variant]
     for f in mission.followers:
         assert agents[f.id]["tracking_error_m"] is not None
     # all followers in range of each other: lambda2 of the 4-ring is 2, of the triangle 3
