@@ -37,6 +37,15 @@
    of the fidelity criterion, the largest ``η̂`` deviation), and the real-time factor (mission
    seconds per wall second over the ticks, slowest agent).
 
+5. Many agents hosted in one process (``run_mission(in_process=True)``, what ``gfmav run
+   --in-process`` runs: one Zenoh session whose agents hand their states to each other in the
+   process, the followers' core steps batched by :class:`gfmav.runtime.agent.TickBatcher`), in
+   lockstep against one ``gfmav stub --lockstep``: the core step's CPU per follower-tick for 1,
+   10 and 100 followers (batched, against each follower ticked alone in the same twin run),
+   then live runs of ``--hosted`` agents (the default mission, and generated ones): the
+   real-time factor while every agent ticks, the process's CPU per agent-tick, the followers
+   per batch, agents that started late, and the final tracking error against the offline twin.
+
 UDP ranges and TCP ports are picked free at run time (never 14540 or 7447), so a running demo
 is not disturbed. A part that fails is reported and the next one runs; the exit status is 0.
 About four minutes; ``--quick`` (500 calls, 3-5 s runs, part 3 with 20 agents) about two.
@@ -86,7 +95,6 @@ LEAD_S = 1.5e-3
 JITTER_S = 1e-3
 STUB_LISTEN_OFFSET = 40
 """The PX4 port layout of ``gfmav stub``: instance i streams to base+i from base+40+i."""
-MAX_STUB_VEHICLES = 40
 HOLD_RATE_HZ = 49.0
 HOLD_P99_MS = 30.0
 PER_GROUP = 9
@@ -448,9 +456,10 @@ class _Stub:
 
     def __init__(self, mission, out: Path, lockstep: bool = False):
         n = len(mission.agents)
-        if n > MAX_STUB_VEHICLES:
-            raise ValueError(f"{n} vehicles: one gfmav stub serves at most {MAX_STUB_VEHICLES}")
-        self.base = free_udp_base(n, STUB_LISTEN_OFFSET)
+        # more vehicles than the 40 ports of the gap: they listen after the block of stream
+        # ports (sim_stub.cli.private_local_offset)
+        listen = STUB_LISTEN_OFFSET if n <= STUB_LISTEN_OFFSET else n
+        self.base = free_udp_base(n, listen)
         self.log_path = out / "stub.log"
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
@@ -458,7 +467,7 @@ class _Stub:
             + (["--lockstep"] if lockstep else []),
             stdout=self._log, stderr=subprocess.STDOUT, cwd=ROOT)
         self.urls = {a.id: f"udpin:127.0.0.1:{self.base + a.instance}" for a in mission.agents}
-        self._ports = [self.base + STUB_LISTEN_OFFSET + a.instance for a in mission.agents]
+        self._ports = [self.base + listen + a.instance for a in mission.agents]
 
     def wait_ready(self, timeout_s: float = 30.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -940,6 +949,120 @@ def bench_fidelity(t_end: float, out: Path, timeout_s: float) -> None:
               f"{skipped:7d}")
 
 
+def _fleet_mission(n: int, out: Path):
+    folder = out / f"fleet_{n}"
+    folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / "vehicles").exists():
+        (folder / "vehicles").symlink_to(ROOT / "vehicles")
+    path = folder / f"fleet_{n}.toml"
+    path.write_text(fleet_toml(n))
+    return load_mission(path)
+
+
+def _core_cost_us(m, d, t_end: float) -> tuple[float, float]:
+    """µs of CPU per follower-tick of the core step in the offline twin of ``m``: the
+    followers stepped as one stack (``tick_many``, as a hosting process and the twin step
+    them), and each ticked alone (as an agent of its own process), timed inside the same
+    twin run."""
+    import gfmav.sampled_sim as twin_mod
+    from gfmav.core.sampled import tick_many
+
+    spent = {"batched": 0.0, "alone": 0.0, "steps": 0}
+
+    def timed(items):
+        t0 = time.process_time()
+        out = tick_many(items)
+        spent["batched"] += time.process_time() - t0
+        spent["steps"] += len(items)
+        # the same inputs ticked one by one, on copies (the run goes on with the batch's)
+        import copy
+        clones = [(copy.copy(f), x) for f, x in items]
+        for c, _ in clones:
+            c.xhat, c.eta, c.u, c.u_old = c.xhat.copy(), c.eta.copy(), c.u.copy(), c.u_old.copy()
+        t0 = time.process_time()
+        for c, x in clones:
+            c.tick(x.t, x.y, x.v, x.peers, x.leader, x.others)
+        spent["alone"] += time.process_time() - t0
+        return out
+
+    twin_mod.tick_many, saved = timed, twin_mod.tick_many
+    try:
+        simulate_sampled(m, d, t_end=t_end)
+    finally:
+        twin_mod.tick_many = saved
+    n = max(spent["steps"], 1)
+    return 1e6 * spent["batched"] / n, 1e6 * spent["alone"] / n
+
+
+def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) -> None:
+    """Part 5: many agents in one process (``gfmav run --in-process``) in lockstep."""
+    from gfmav.metrics import metrics
+    from gfmav.runtime.cli import initial_states
+    from gfmav.runtime.supervisor import merge_logs
+
+    print(f"\nPart 5: agents hosted in one process (one Zenoh session, the followers' core "
+          f"steps batched), in lockstep against one gfmav stub --lockstep, {t_end:g} s each")
+    print("  core step, CPU per follower-tick inside the offline twin (2 s), batched against "
+          "each follower alone (baseline, same run):")
+    print(f"  {'followers':>9} {'batched us':>10} {'alone us':>9} {'ratio':>6}")
+    for n in (1, 10, 100):
+        try:
+            m = _fleet_mission(n + math.ceil(n / PER_GROUP), out)
+            d = design(m.problem())
+            b, a = _core_cost_us(m, d, 2.0)
+            print(f"  {len(m.followers):9d} {b:10.1f} {a:9.1f} {a / b:6.2f}")
+        except Exception as e:
+            _failed(f"core step of {n} followers", e)
+    print(f"  live, hosted: {'agents':>6} {'followers':>9} {'real-time factor':>16} "
+          f"{'CPU us/agent-tick':>17} {'per batch':>9} {'late starts':>11} {'skipped':>7} "
+          f"{'tracking m (twin)':>18} {'max |eta - twin|':>16}  exit")
+    for n in sizes:
+        try:
+            m = load_mission() if n == len(load_mission().agents) else _fleet_mission(n, out)
+            d = design(m.problem())
+            live = live_run(m, d, out / f"hosted_{n}", t_end, in_process=True,
+                            timeout_s=timeout_s, clock="vehicle")
+        except Exception as e:
+            _failed(f"hosted run of {n} agents", e)
+            continue
+        rows = {a: [r for r in rs if "wall" in r] for a, rs in live.rows.items()}
+        rows = {a: rs for a, rs in rows.items() if rs}
+        rtf = cpu_tick = None
+        late = sum(1 for rs in rows.values() if rs[0]["k"] > 0)
+        if len(rows) == len(m.agents):
+            w0 = max(rs[0]["wall"] for rs in rows.values())
+            w1 = min(rs[-1]["wall"] for rs in rows.values())
+            ref = next(iter(rows.values()))
+            ts = [r["t"] for r in ref if w0 <= r["wall"] <= w1]
+            if w1 > w0 and len(ts) > 1:
+                rtf = (ts[-1] - ts[0]) / (w1 - w0)
+        ticks = sum(len(rs) for rs in rows.values())
+        if live.cpu is not None and live.epoch is not None and ticks:
+            in_window = sum(1 for rs in rows.values() for r in rs
+                            if live.epoch <= r["wall"] <= live.epoch + t_end)
+            if in_window:
+                cpu_tick = 1e6 * live.cpu.get("self", 0.0) / in_window
+        batch = next((s.split("(")[1].split()[0] for _, s in live.lines
+                      if s.startswith("core steps:")), "-")
+        skipped = sum(v["skipped_ticks"] for v in live.loop.get("agents", {}).values())
+        te = eta = te_twin = None
+        clean = live.error is None and live.codes and all(c == 0 for c in live.codes.values())
+        if clean and not late:
+            run = merge_logs(m, d, out / f"hosted_{n}" / "agents", t_end, True)
+            twin = simulate_sampled(m, d, t_end=t_end, initial_states=initial_states(m, run))
+            te, te_twin = (metrics(run)["final_tracking_error_max"],
+                           metrics(twin)["final_tracking_error_max"])
+            eta = float(np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2)))
+        print(f"  {'':13} {len(m.agents):6d} {len(m.followers):9d} {_f(rtf, '.3f'):>16} "
+              f"{_f(cpu_tick, '.0f'):>17} {batch:>9} {late:11d} {skipped:7d} "
+              f"{_f(te, '.4f'):>9} ({_f(te_twin, '.4f')}) {_f(eta, '.4f'):>16}  "
+              f"{'ok' if clean else live.error or live.codes}")
+    print("  real-time factor: mission seconds per wall second while every agent ticks; CPU: "
+          "this process (all agents, Zenoh's threads) during the ticks per agent-tick; late "
+          "starts: agents whose first tick came after the start; tracking: the final tracking "
+          "error against the offline twin started from the run's measured states")
+
+
 def _prestart_s(live: _Live) -> float:
     firsts = [t for t, s in live.lines if " on udpin:" in s]
     return (live.epoch - min(firsts)) if firsts and live.epoch is not None else math.nan
@@ -1018,8 +1141,6 @@ def bench_scale(sizes: list[int], t_end: float, out: Path, timeout_s: float) -> 
     cases = [("default mission (baseline)", load_mission())]
     for n in sizes:
         try:
-            if n > MAX_STUB_VEHICLES:
-                raise ValueError(f"{n} agents: one gfmav stub serves at most {MAX_STUB_VEHICLES}")
             folder = out / f"fleet_{n}"
             folder.mkdir(parents=True, exist_ok=True)
             if not (folder / "vehicles").exists():
@@ -1107,10 +1228,14 @@ def main(argv=None) -> int:
     ap.add_argument("--t-end", type=float, default=8.0, help="part 2 mission time, s")
     ap.add_argument("--t-end-scale", type=float, default=6.0, help="part 3 mission time, s")
     ap.add_argument("--agents", default=None,
-                    help="part 3: agents of the generated missions, comma-separated, each <= 40 "
+                    help="part 3: agents of the generated missions, comma-separated "
                          "(default 9,20,38; --quick: 20)")
     ap.add_argument("--t-end-fidelity", type=float, default=40.0, help="part 4 mission time, s")
-    ap.add_argument("--parts", default="1,2,3,4", help="which parts to run")
+    ap.add_argument("--parts", default="1,2,3,4,5", help="which parts to run")
+    ap.add_argument("--hosted", default="9,20,56,112",
+                    help="part 5: agents of the hosted runs, comma-separated (9: the default "
+                         "mission; others generated: groups of up to 9 followers and a leader)")
+    ap.add_argument("--t-end-hosted", type=float, default=8.0, help="part 5 mission time, s")
     ap.add_argument("--timeout", type=float, default=None,
                     help="limit of one live run, s (default: its mission time + 40 s)")
     ap.add_argument("--out", default=None, help="keep the runs' logs in this folder")
@@ -1119,6 +1244,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.iterations, args.t_end, args.t_end_scale, args.t_end_fidelity = 500, 3.0, 3.0, 5.0
+        args.hosted, args.t_end_hosted = "9", 3.0
     if args.agents is None:
         args.agents = "20" if args.quick else "9,20,38"
     parts = {p.strip() for p in args.parts.split(",")}
@@ -1136,7 +1262,10 @@ def main(argv=None) -> int:
                     [int(v) for v in args.agents.split(",") if v.strip()], args.t_end_scale,
                     out / "scale", args.timeout or args.t_end_scale + 40)),
                 ("4", "part 4", lambda: bench_fidelity(
-                    args.t_end_fidelity, out / "fidelity", args.timeout or args.t_end_fidelity + 40))):
+                    args.t_end_fidelity, out / "fidelity", args.timeout or args.t_end_fidelity + 40)),
+                ("5", "part 5", lambda: bench_hosted(
+                    [int(v) for v in args.hosted.split(",") if v.strip()], args.t_end_hosted,
+                    out / "hosted", args.timeout or 4 * args.t_end_hosted + 120))):
             if key not in parts:
                 continue
             try:

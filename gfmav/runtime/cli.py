@@ -438,7 +438,9 @@ def add_subcommands(sub) -> None:
         s.add_argument("--out", metavar="DIR", help="run folder (default: a new timestamped one)")
         s.add_argument("--no-safety", action="store_true", help="law (5)")
         s.add_argument("--t-end", type=float, default=None, metavar="S")
-        s.add_argument("--in-process", action="store_true", help="all agents in one process")
+        s.add_argument("--in-process", action="store_true",
+                       help="all agents in one process: one Zenoh session, the followers' "
+                            "core steps batched")
         s.add_argument("--zenoh-listen", default=DEFAULT_ZENOH_LISTEN, metavar="EP")
         s.add_argument("--zenoh-tls", "--secure", metavar="DIR",
                        help=_TLS_HELP + "; the run listens on tls/ as the mission router")

@@ -390,3 +390,26 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
 
+
+
+@pytest.mark.parametrize("count, profile, listen", [(45, "paper_follower_a", "after"),
+                                                   (12, "paper_follower_a", "gap"),
+                                                   (45, "arducopter_velocity", "gap")])
+def test_a_mission_stub_of_more_vehicles_than_the_gap_listens_after_its_stream_ports(
+        count, profile, listen):
+    """``gfmav stub MISSION --base-port B`` of more PX4-layout vehicles than the 40 ports
+    between stream and listening port: vehicle k listens on B+N+k (no vehicle streams into
+    another's port); fewer keep SITL's +40, and ArduPilot's +5 never collides."""
+    from gfmav.vehicle import load_vehicle
+
+    prof = load_vehicle(profile)
+    agents = [SimpleNamespace(id=f"a{k}", instance=k, vehicle=prof, x0=np.zeros(prof.model.n))
+              for k in range(count)]
+    mission = SimpleNamespace(agents=agents, origin=GeoPoint(47.0, 8.0, 400.0))
+    base = 30000
+    server = mission_server(mission, base_port=base)
+    stride, gap = (10, 5) if prof.autopilot == "ardupilot" else (1, 40)
+    offset = count * stride if listen == "after" else gap
+    for k, ep in enumerate(server.endpoints):
+        assert ep.remote[1] == base + stride * k
+        assert ep.local[1] == base + stride * k + offset
