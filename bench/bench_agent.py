@@ -1002,19 +1002,21 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
 
     print(f"\nPart 5: agents hosted in one process (one Zenoh session, the followers' core "
           f"steps batched), in lockstep against one gfmav stub --lockstep, {t_end:g} s each")
-    print("  core step, CPU per follower-tick inside the offline twin (2 s), batched against "
+    print("  core step, CPU per follower-tick inside the offline twin (20 s / followers, at "
+          "least 2 s), batched against "
           "each follower alone (baseline, same run):")
     print(f"  {'followers':>9} {'batched us':>10} {'alone us':>9} {'ratio':>6}")
     for n in (1, 10, 100):
         try:
             m = _fleet_mission(n + math.ceil(n / PER_GROUP), out)
             d = design(m.problem())
-            b, a = _core_cost_us(m, d, 2.0)
+            # long enough that a follower's first ticks (its propagators made) do not count
+            b, a = _core_cost_us(m, d, max(2.0, 20.0 / n))
             print(f"  {len(m.followers):9d} {b:10.1f} {a:9.1f} {a / b:6.2f}")
         except Exception as e:
             _failed(f"core step of {n} followers", e)
     print(f"  live, hosted: {'agents':>6} {'followers':>9} {'real-time factor':>16} "
-          f"{'CPU us/agent-tick':>17} {'per batch':>9} {'late starts':>11} {'skipped':>7} "
+          f"{'CPU us/agent-tick':>17} {'stub us':>10} {'per batch':>9} {'late starts':>11} {'skipped':>7} "
           f"{'tracking m (twin)':>18} {'max |eta - twin|':>16}  exit")
     for n in sizes:
         try:
@@ -1037,11 +1039,13 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
             if w1 > w0 and len(ts) > 1:
                 rtf = (ts[-1] - ts[0]) / (w1 - w0)
         ticks = sum(len(rs) for rs in rows.values())
+        stub_tick = None
         if live.cpu is not None and live.epoch is not None and ticks:
             in_window = sum(1 for rs in rows.values() for r in rs
                             if live.epoch <= r["wall"] <= live.epoch + t_end)
             if in_window:
                 cpu_tick = 1e6 * live.cpu.get("self", 0.0) / in_window
+                stub_tick = 1e6 * live.cpu.get("stub", 0.0) / in_window
         batch = next((s.split("(")[1].split()[0] for _, s in live.lines
                       if s.startswith("core steps:")), "-")
         skipped = sum(v["skipped_ticks"] for v in live.loop.get("agents", {}).values())
@@ -1054,11 +1058,12 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
                            metrics(twin)["final_tracking_error_max"])
             eta = float(np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2)))
         print(f"  {'':13} {len(m.agents):6d} {len(m.followers):9d} {_f(rtf, '.3f'):>16} "
-              f"{_f(cpu_tick, '.0f'):>17} {batch:>9} {late:11d} {skipped:7d} "
+              f"{_f(cpu_tick, '.0f'):>17} {_f(stub_tick, '.0f'):>10} {batch:>9} {late:11d} {skipped:7d} "
               f"{_f(te, '.4f'):>9} ({_f(te_twin, '.4f')}) {_f(eta, '.4f'):>16}  "
               f"{'ok' if clean else live.error or live.codes}")
     print("  real-time factor: mission seconds per wall second while every agent ticks; CPU: "
-          "this process (all agents, Zenoh's threads) during the ticks per agent-tick; late "
+          "this process (all agents, Zenoh's threads) during the ticks per agent-tick, and the "
+          "gfmav stub process's per agent-tick (its vehicle's step); late "
           "starts: agents whose first tick came after the start; tracking: the final tracking "
           "error against the offline twin started from the run's measured states")
 

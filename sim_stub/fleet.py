@@ -49,7 +49,7 @@ from gfmav.vehicle import GRAVITY_M_S2
 from sim_stub.clock import ManualClock
 from sim_stub.flavours import Behaviour
 from sim_stub.physics import Setpoint
-from sim_stub.protocol import STAMP_WINDOW_S
+from sim_stub.protocol import STAMP_AHEAD_S, STAMP_WINDOW_S
 from sim_stub.vehicle import AIR_M
 
 if TYPE_CHECKING:
@@ -785,7 +785,7 @@ class Fleet:
         self.TAKEN[rows] += 1
         self.TCLOCK[rows] = np.maximum(self.TCLOCK[rows], ta)
         stamp = msg["time_boot_ms"][g] * 1e-3
-        fresh = (stamp > 0) & (np.abs(stamp - t) <= STAMP_WINDOW_S)
+        fresh = (stamp > 0) & (stamp - t >= -STAMP_WINDOW_S) & (stamp - t <= STAMP_AHEAD_S)
         if fresh.any():
             sr = rows[fresh]
             st = stamp[fresh]

@@ -31,11 +31,15 @@ from sim_stub.mavlink_extras import MAVLINK_MSG_ID_PROTOCOL_VERSION, ProtocolVer
 from sim_stub.mission import MISSION
 from sim_stub.physics import Setpoint
 
-__all__ = ["MavlinkProtocol", "STAMP_WINDOW_S"]
+__all__ = ["MavlinkProtocol", "STAMP_WINDOW_S", "STAMP_AHEAD_S"]
 
 STAMP_WINDOW_S = 1.0
-"""A setpoint's ``time_boot_ms`` within this of the vehicle's clock is a lockstep stamp
+"""A setpoint's ``time_boot_ms`` up to this behind the vehicle's clock is a lockstep stamp
 (a client stamping with its own boot time is almost never this close)."""
+STAMP_AHEAD_S = 10.0
+"""... and up to this ahead: a controller that holds its vehicle until an agreed start stamps
+its hold with the start from when it is agreed (a host of many agents, whose view of the
+clock may lag, could otherwise stamp too late for the clock to wait there)."""
 _ACK = ml.MAV_RESULT_ACCEPTED
 _DENIED = ml.MAV_RESULT_DENIED
 _UNSUPPORTED = ml.MAV_RESULT_UNSUPPORTED
@@ -221,7 +225,7 @@ class MavlinkProtocol:
             self.counters.setpoints_ignored += 1
             return
         stamp = time_boot_ms * 1e-3
-        if time_boot_ms > 0 and abs(stamp - self.t) <= STAMP_WINDOW_S \
+        if time_boot_ms > 0 and -STAMP_WINDOW_S <= stamp - self.t <= STAMP_AHEAD_S \
                 and self.behaviour is Behaviour.EXTERNAL:
             hold = self.lockstep_hold_s
             if hold is not None and self.stamp_t is not None and stamp < self.stamp_t:

@@ -57,8 +57,11 @@ _TCP_BACKLOG = 1 << 20
 
 
 REPEAT_S = 0.02
-"""Lockstep: while a gate waits this long (real s) without a datagram, every vehicle repeats
-its latest position sample."""
+"""Lockstep: while a gate waits this long (real s) without a setpoint it waits for, each
+vehicle waited for repeats its latest position sample."""
+ALIVE_REPEAT_S = 0.2
+"""Lockstep: while a gate waits, every other vehicle repeats its latest position sample this
+often (real s), well inside a controller's staleness limit (0.5 s)."""
 _LOCAL_POSITION_NED = 32
 
 GATE_TIMEOUT_S = 5.0
@@ -618,7 +621,14 @@ class StubServer:
         loop = asyncio.get_running_loop()
         since = loop.time()
         repeat_at = since + REPEAT_S
+        alive_at = since + ALIVE_REPEAT_S
+        waiting_for = math.inf
         while blocked := self._blocking(now_ns):
+            if waiting_for != math.inf and len(blocked) < waiting_for:
+                # a setpoint came (a host of many agents answers one by one): a repeat now
+                # would only add to what it has to read; repeat once the answers stop
+                repeat_at = loop.time() + REPEAT_S
+            waiting_for = len(blocked)
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
                 for ep in blocked:
@@ -629,17 +639,24 @@ class StubServer:
                                  f"for {self.gate_timeout_s:g} s at t = {now_ns * 1e-9:.2f} s; "
                                  f"its clock runs on without it")
                 return
-            if loop.time() >= repeat_at:
-                # still waiting: the controller may be waiting for a sample that was lost;
+            now = loop.time()
+            if now >= repeat_at:
+                # REPEAT_S without a setpoint: a waited-for controller may be waiting for a
+                # sample that was lost
+                for ep in blocked:
+                    ep.repeat_position()
+                repeat_at = now + REPEAT_S
+            if now >= alive_at:
                 # every other vehicle's controller sees its vehicle alive (a frozen clock
                 # sends no telemetry) instead of taking it for lost
                 for ep in self.endpoints:
-                    ep.repeat_position()
-                repeat_at = loop.time() + REPEAT_S
+                    if ep not in blocked:
+                        ep.repeat_position()
+                alive_at = now + ALIVE_REPEAT_S
             self._arrived.clear()
             try:
                 await asyncio.wait_for(self._arrived.wait(),
-                                       max(0.0, min(left, repeat_at - loop.time())))
+                                       max(0.0, min(left, repeat_at - now, alive_at - now)))
             except TimeoutError:
                 pass
 

@@ -63,6 +63,11 @@ class StartBarrier:
         This agent proposes ``clock() + lead_s``.
     period_s : float
         Interval between ready messages, in s.
+    hosted : iterable of str, optional
+        Further agents this barrier stands for (a process hosting many agents): it
+        publishes the same ready message on each one's key, and listens to the other
+        processes only (one participant instead of one per agent: the agents of one
+        process would otherwise exchange every message with each other).
 
     Raises
     ------
@@ -86,6 +91,7 @@ class StartBarrier:
         clock: Callable[[], float] = time.time,
         lead_s: float = DEFAULT_LEAD_S,
         period_s: float = DEFAULT_PERIOD_S,
+        hosted: Iterable[str] = (),
     ) -> None:
         if not (math.isfinite(lead_s) and lead_s >= 0):
             raise ValueError(f"lead_s must be finite and non-negative, got {lead_s}")
@@ -93,7 +99,9 @@ class StartBarrier:
             raise ValueError(f"period_s must be positive, got {period_s}")
         self.mission = check_name(mission, "mission")
         self.agent = check_name(agent)
-        self.expected = frozenset(check_name(a) for a in expected_agents) | {agent}
+        self.mine = frozenset([agent, *(check_name(a) for a in hosted)])
+        """The agents this barrier stands for."""
+        self.expected = frozenset(check_name(a) for a in expected_agents) | self.mine
         # This agent's initial proposal (unix time, s), fixed for the barrier's life.
         self.own_proposal_s = float(clock()) + lead_s
         # Ready payloads that could not be decoded or named the wrong agent.
@@ -109,12 +117,17 @@ class StartBarrier:
         self._stopping = False
         self._done = threading.Event()
         self._state_lock = threading.Lock()
-        self._publisher = session.declare_publisher(
-            ready_key(mission, agent),
-            congestion_control=zenoh.CongestionControl.DROP,
-            express=True,
-        )
-        self._subscriber = session.declare_subscriber(all_ready_key(mission), self._hand_over)
+        self._publishers = {
+            name: session.declare_publisher(
+                ready_key(mission, name),
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=True,
+            )
+            for name in sorted(self.mine)
+        }
+        self._subscriber = session.declare_subscriber(
+            all_ready_key(mission), self._hand_over,
+            **({"allowed_origin": zenoh.Locality.REMOTE} if len(self.mine) > 1 else {}))
         self._thread = threading.Thread(
             target=self._run, name=f"gfmav-barrier-{agent}", daemon=True
         )
@@ -162,7 +175,7 @@ class StartBarrier:
                 except (ConfigError, PayloadError):
                     self.malformed += 1
                     continue
-                if sender == self.agent:
+                if sender in self.mine:
                     continue
                 if sender not in self.expected:
                     self._unexpected.add(sender)
@@ -181,7 +194,7 @@ class StartBarrier:
         with self._state_lock:
             if self._epoch_s is not None:
                 return
-            others = self.expected - {self.agent}
+            others = self.expected - self.mine
             if all(self._votes.get(a) == self._proposal_s for a in others):
                 self._epoch_s = self._proposal_s
                 self._done.set()
@@ -189,7 +202,8 @@ class StartBarrier:
     def _publish(self, ready: bool) -> None:
         with self._state_lock:
             value = self._proposal_s
-        self._publisher.put(encode(ReadyMsg(self.agent, ready, value)))
+        for name, publisher in self._publishers.items():
+            publisher.put(encode(ReadyMsg(name, ready, value)))
 
     @property
     def epoch_s(self) -> float | None:
@@ -218,14 +232,22 @@ class StartBarrier:
             If the barrier's thread failed (for instance, its session was closed).
         """
         if not self._done.wait(timeout_s):
-            raise BarrierError(self._describe_wait(timeout_s))
+            raise BarrierError(self.describe_wait(timeout_s))
         if self._failure is not None:
             raise GfmavError(f"start barrier of {self.agent} failed: {self._failure}")
         return self._epoch_s
 
-    def _describe_wait(self, timeout_s: float) -> str:
+    def poll(self) -> float | None:
+        """The agreed start epoch, or None while the agents have not agreed (for a caller
+        that waits without blocking a thread); GfmavError if the barrier's thread failed."""
+        if self._failure is not None:
+            raise GfmavError(f"start barrier of {self.agent} failed: {self._failure}")
+        return self._epoch_s if self._done.is_set() else None
+
+    def describe_wait(self, timeout_s: float) -> str:
+        """What a timed-out wait reports: the agents not heard from, those not agreeing."""
         with self._state_lock:
-            others = sorted(self.expected - {self.agent})
+            others = sorted(self.expected - self.mine)
             missing = [a for a in others if a not in self._votes]
             differing = [
                 f"{a} ({self._votes[a]:.3f})"
@@ -255,7 +277,8 @@ class StartBarrier:
             except zenoh.ZError:
                 pass  # the session is already closed: nobody to tell
         self._subscriber.undeclare()
-        self._publisher.undeclare()
+        for publisher in self._publishers.values():
+            publisher.undeclare()
 
     def __enter__(self) -> "StartBarrier":
         return self

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gfmav.bus.barrier import StartBarrier
+from gfmav.bus.barrier import BarrierError, StartBarrier
 from gfmav.bus.neighbours import NeighbourTable, StatePublisher
 from gfmav.bus.payload import StateMsg, TelemetryMsg
 from gfmav.bus.plausibility import for_mission as plausibility_for
@@ -70,9 +70,10 @@ PRESTART_SILENCE_S = 10.0
 CLOCK_SPREAD_S = 2.0
 """On the vehicles' clock, a start this much later than this agent proposed means the
 vehicles' clocks differ (the barrier's wait is far shorter)."""
-HOLD_STAMP_AHEAD_S = 0.5
-"""A hold setpoint is stamped with the start when that is this close (the stub accepts
-stamps within 1 s of its clock)."""
+HOLD_STAMP_AHEAD_S = 8.0
+"""A hold setpoint is stamped with the start when that is this close: from the agreement on
+(the stub takes stamps up to 10 s ahead of its clock, ``sim_stub.protocol.STAMP_AHEAD_S``),
+so that a lockstep clock waits at the start for every agent, however late its view."""
 TELEMETRY_EVERY = 5
 HEARTBEAT_LOST_S = 5.0
 """With fresh telemetry, a vehicle is lost only after this long without a heartbeat (four
@@ -149,6 +150,12 @@ class AgentOptions:
     state_feed: object | None = None
     """With ``session``: the process's :class:`gfmav.bus.neighbours.StateFeed`, through
     which the agent publishes and follows states."""
+    start: object | None = None
+    """The process's :class:`HostedStart` (agents sharing a process): one participant in
+    the start barrier for all of them. None: the agent's own."""
+    resend_s: float = RESEND_S
+    """On the vehicle's clock, how often (real s) the last setpoint is repeated while the
+    next sample is awaited."""
     batcher: object | None = None
     """The process's :class:`TickBatcher` (agents sharing a process): the followers' core
     steps that fall due together are computed together. None: each on its own."""
@@ -195,6 +202,60 @@ class LoopStats:
             "resent_setpoints": self.resent,
             "cpu_s": time.process_time(),
         }
+
+
+class HostedStart:
+    """The start barrier of the agents one process hosts: one participant for all of them
+    (:class:`gfmav.bus.barrier.StartBarrier` with ``hosted``).
+
+    Each agent of its own proposes its clock plus the lead when it is ready. Here the
+    process proposes once its last agent is ready, from that agent's clock: the same epoch
+    the agents would have agreed on, without every agent's ready messages going to every
+    other (agents × agents messages a round: with 112 agents the barrier alone took 9 s
+    and held the process's event loop up long enough to miss the start).
+    """
+
+    def __init__(self, session, mission: str, hosted: list[str], expected: list[str],
+                 lead_s: float) -> None:
+        self.session, self.mission = session, mission
+        self.hosted, self.expected, self.lead_s = list(hosted), list(expected), lead_s
+        self._ready: set[str] = set()
+        self._barrier: StartBarrier | None = None
+        self._created = asyncio.Event()
+        self._closing = None
+
+    async def wait(self, agent: str, clock, timeout_s: float) -> float:
+        """``agent`` is ready: the agreed start, once every hosted agent is and the other
+        processes agree (BarrierError after ``timeout_s``, naming who is missing)."""
+        self._ready.add(agent)
+        if not self._created.is_set() and self._ready >= set(self.hosted):
+            self._barrier = StartBarrier(self.session, self.mission, self.hosted[0],
+                                         self.expected, clock=clock, lead_s=self.lead_s,
+                                         hosted=self.hosted[1:])
+            self._created.set()
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        try:
+            await asyncio.wait_for(self._created.wait(), timeout_s)
+        except TimeoutError:
+            missing = sorted(set(self.hosted) - self._ready)
+            raise BarrierError(f"start barrier of mission {self.mission} timed out after "
+                               f"{timeout_s:g} s; agents of this process not ready: "
+                               f"{', '.join(missing)}") from None
+        b = self._barrier
+        while (epoch := b.poll()) is None:
+            if loop.time() > deadline:
+                raise BarrierError(b.describe_wait(timeout_s))
+            await asyncio.sleep(0.02)
+        if self._closing is None:
+            # keep answering until the other processes have agreed too
+            self._closing = loop.call_later(5.0, self.close)
+        return epoch
+
+    def close(self) -> None:
+        if self._barrier is not None:
+            self._barrier.close()
+            self._barrier = None
 
 
 class TickBatcher:
@@ -302,6 +363,7 @@ class AgentProcess:
         """(time sent on the agent's clock, command): to propagate the latest vehicle sample
         to a tick."""
         self._plant = LinearPropagator(self.profile.model.A)
+        self._hold_gains = None
         self.follow = FollowMonitor(self.profile.model)
         self.exit_code = 0
         self._build_controller()
@@ -445,14 +507,19 @@ class AgentProcess:
         streamer = asyncio.create_task(self._stream_hold(hold))
         ok = False
         try:
-            barrier = StartBarrier(session, m.name, a.id, [x.id for x in m.agents],
-                                   clock=self._barrier_clock, lead_s=self.opt.barrier_lead_s)
-            try:
-                self.epoch = await self._until(asyncio.to_thread(
-                    barrier.wait, self.opt.start_timeout_s))
-            finally:
-                # keep answering until everybody has agreed, then let the thread go
-                asyncio.get_running_loop().call_later(5.0, barrier.close)
+            if self.opt.start is not None:
+                self.epoch = await self._until(self.opt.start.wait(
+                    a.id, self._barrier_clock, self.opt.start_timeout_s))
+            else:
+                barrier = StartBarrier(session, m.name, a.id, [x.id for x in m.agents],
+                                       clock=self._barrier_clock,
+                                       lead_s=self.opt.barrier_lead_s)
+                try:
+                    self.epoch = await self._until(asyncio.to_thread(
+                        barrier.wait, self.opt.start_timeout_s))
+                finally:
+                    # keep answering until everybody has agreed, then let the thread go
+                    asyncio.get_running_loop().call_later(5.0, barrier.close)
             lead = self.epoch - self._now()
             if self.vehicle_clock and lead > self.opt.barrier_lead_s + CLOCK_SPREAD_S:
                 raise ConfigError(
@@ -461,9 +528,16 @@ class AgentProcess:
                     f"clock (one gfmav stub --lockstep), use --clock wall otherwise")
             self.log(f"mission starts in {lead:.2f} s"
                      + (" (vehicle time)" if self.vehicle_clock else ""))
-            await self._until(self._wait_clock(self.epoch - min(1.0, max(lead - 0.2, 0.0))))
+            before = min(1.0, max(lead - 0.2, 0.0))
+            # the external mode shortly before the start; on the vehicles' clock as soon as
+            # the start is agreed: a lockstep clock waits at the start only for vehicles in
+            # that mode, and sends no heartbeat there to confirm a mode asked for late (a
+            # busy host of many agents)
+            if not self.vehicle_clock:
+                await self._until(self._wait_clock(self.epoch - before))
             await self._until(self.strategy.engage(v))
             self.log(f"{self.strategy.mode_name(v)} confirmed")
+            await self._until(self._wait_clock(self.epoch - before))
             ok = True
         finally:
             if not ok:
@@ -532,10 +606,11 @@ class AgentProcess:
         target = _state_from_output(model, hold_ne, np.zeros(2))
         if x is None or target is None:
             return np.zeros(2)
-        Bp = np.linalg.pinv(model.B)
-        K = self.controller.g.K1
-        u = -Bp @ model.A @ target + K @ (x - target)
-        return bound_for(self.profile).apply(u)[0]
+        if self._hold_gains is None:
+            self._hold_gains = (-np.linalg.pinv(model.B) @ model.A, self.controller.g.K1,
+                                bound_for(self.profile))
+        eq, K, bound = self._hold_gains
+        return bound.apply(eq @ target + K @ (x - target))[0]
 
     async def _stream_hold(self, hold_ne: np.ndarray) -> None:
         v = self.vehicle
@@ -562,7 +637,7 @@ class AgentProcess:
         v = self.vehicle
         waited = 0.0
         while waited < timeout_s:
-            step = min(RESEND_S, timeout_s - waited)
+            step = min(self.opt.resend_s, timeout_s - waited)
             if await v.wait_vehicle_time(t, step):
                 return True
             waited += step
@@ -662,8 +737,7 @@ class AgentProcess:
         a = self.spec
         K = int(round(self.t_end * self.mission.rate_hz))
         t_prev_wall = None
-        gc.collect()
-        gc.freeze()  # what exists now lives for the whole run: keep it out of collections
+        _freeze_heap()
         # agents tick at staggered phases so that they do not all wake at once; every tick
         # uses its measured time, so the law does not care
         phase = self.phase_s
@@ -1027,6 +1101,19 @@ class AgentProcess:
             self.log(f"released in {left}")
         except (TimeoutError, GfmavError) as e:
             self.log(f"warning: could not switch to {self.opt.on_exit}: {e}")
+
+
+_FROZEN_AT = [-math.inf]
+
+
+def _freeze_heap() -> None:
+    """What exists at the start lives for the whole run: collect once and keep it out of
+    later collections. Once per process: the agents a process hosts start together, and a
+    full collection of a large heap each would hold the start (56 agents: about 6 s)."""
+    if time.monotonic() - _FROZEN_AT[0] > 10.0:
+        gc.collect()
+        gc.freeze()
+        _FROZEN_AT[0] = time.monotonic()
 
 
 class _Stopped(GfmavError):

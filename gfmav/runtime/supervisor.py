@@ -312,6 +312,12 @@ BATCH_WINDOW_S = 0.002
 """On the vehicles' clock, how long a hosted follower's core step waits for the others'."""
 
 
+HOSTED_RESEND_S = 0.1
+"""On the vehicles' clock, a hosted agent repeats its last setpoint after this long (real s)
+without its next sample: a host of many agents takes longer than an agent's own process for
+one step, and repeating sooner only adds to what the stub and the host have to read."""
+
+
 def hosted_barrier_lead_s(agents: int) -> float:
     """The start barrier's lead for ``agents`` agents in one process: the 3 s of an agent of
     its own, plus 40 ms per agent beyond 20 (agreeing, then engaging every vehicle before the
@@ -324,15 +330,18 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                           zenoh_loss: float = 0.0, zenoh_tls=None) -> dict[str, int]:
     from gfmav.bus.neighbours import StateFeed
     from gfmav.bus.session import open_session
-    from gfmav.runtime.agent import AgentOptions, AgentProcess, TickBatcher
+    from gfmav.runtime.agent import AgentOptions, AgentProcess, HostedStart, TickBatcher
 
     # one Zenoh session for every agent of the process, their states handed over in it
     # (StateFeed); with mutual TLS each agent's certificate is its identity, so each keeps
     # a session of its own
-    session = feed = None
+    session = feed = start = None
+    lead = hosted_barrier_lead_s(len(mission.agents))
     if zenoh_tls is None:
         session = open_session((connect,), tuple(filter(None, [_agent_listen(connect)])))
         feed = StateFeed(session, mission.name)
+        ids = [a.id for a in mission.agents]
+        start = HostedStart(session, mission.name, ids, ids, lead)
     agents = {}
     # on the vehicles' clock the followers tick together: wait up to 2 ms for all of them
     batcher = TickBatcher(len(mission.followers), BATCH_WINDOW_S if clock == "vehicle" else 0.0)
@@ -347,7 +356,7 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                                # on the vehicles' clock every tick is the sample at its
                                # time: one per tick is all a loop reads (half the datagrams)
                                telemetry_rate_hz=mission.rate_hz if clock == "vehicle" else None,
-                               barrier_lead_s=hosted_barrier_lead_s(len(mission.agents)))
+                               barrier_lead_s=lead, start=start, resend_s=HOSTED_RESEND_S)
             agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
         runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))
         stop = asyncio.ensure_future(stopping.wait())
@@ -361,6 +370,8 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
             log(f"core steps: {batcher.steps} in {batcher.batches} batches "
                 f"({batcher.steps / batcher.batches:.1f} followers per batch)")
     finally:
+        if start is not None:
+            start.close()
         if feed is not None:
             feed.close()
         if session is not None:

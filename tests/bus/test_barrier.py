@@ -128,3 +128,28 @@ def test_bad_arguments_are_refused(mesh):
         StartBarrier(a, MISSION, "a", NAMES, period_s=0.0)
     with pytest.raises(ValueError, match="lead_s"):
         StartBarrier(a, MISSION, "a", NAMES, lead_s=-1.0)
+
+
+def test_one_process_hosting_two_agents_agrees_with_two_agents_of_their_own(mesh):
+    """A barrier standing for a and b (one process hosting both) and the barriers of c and
+    d in sessions of their own: one epoch, the largest proposal; the hosted barrier hears
+    no ready message of its own agents, and c hears a and b on their own keys."""
+    host, sc, sd = mesh(3)
+    names = ("a", "b", "c", "d")
+    with (
+        StartBarrier(host, MISSION, "a", names, clock=lambda: 100.0, lead_s=2.0,
+                     hosted=["b"], period_s=0.02) as hosted,
+        StartBarrier(sc, MISSION, "c", names, clock=lambda: 101.0, lead_s=2.0) as c,
+        StartBarrier(sd, MISSION, "d", names, clock=lambda: 99.0, lead_s=2.0) as d,
+    ):
+        assert _wait_all([hosted, c, d]) == [103.0, 103.0, 103.0]
+        assert hosted.mine == {"a", "b"}
+        assert set(hosted._votes) == {"c", "d"}   # not its own agents' messages
+        assert {"a", "b"} <= set(c._votes)
+
+
+def test_a_hosted_barrier_times_out_naming_only_the_other_processes_agents(mesh):
+    (host,) = mesh(1)
+    with StartBarrier(host, MISSION, "a", ("a", "b", "c"), hosted=["b"], period_s=0.02) as barrier:
+        with pytest.raises(BarrierError, match=r"no ready message from c$"):
+            barrier.wait(0.2)
