@@ -960,30 +960,43 @@ def _fleet_mission(n: int, out: Path):
 
 
 def _core_cost_us(m, d, t_end: float) -> tuple[float, float]:
-    """µs of CPU per follower-tick of the core step in the offline twin of ``m``: the
-    followers stepped as one stack (``tick_many``, as a hosting process and the twin step
-    them), and each ticked alone (as an agent of its own process), timed inside the same
-    twin run."""
+    """µs of CPU per follower-tick of the core step on the inputs of the offline twin of
+    ``m``: the followers stepped as one stack (``tick_many``, as a hosting process and the
+    twin step them) and each ticked alone (as an agent of its own process), both on copies
+    of the followers at each tick, in alternating order (neither runs on warmer caches)."""
+    import copy
+
     import gfmav.sampled_sim as twin_mod
     from gfmav.core.sampled import tick_many
 
-    spent = {"batched": 0.0, "alone": 0.0, "steps": 0}
+    spent = {"batched": 0.0, "alone": 0.0, "steps": 0, "k": 0}
 
-    def timed(items):
-        t0 = time.process_time()
-        out = tick_many(items)
-        spent["batched"] += time.process_time() - t0
-        spent["steps"] += len(items)
-        # the same inputs ticked one by one, on copies (the run goes on with the batch's)
-        import copy
-        clones = [(copy.copy(f), x) for f, x in items]
-        for c, _ in clones:
+    def clones(items):
+        out = []
+        for f, x in items:
+            c = copy.copy(f)
             c.xhat, c.eta, c.u, c.u_old = c.xhat.copy(), c.eta.copy(), c.u.copy(), c.u_old.copy()
+            out.append((c, x))
+        return out
+
+    def batched(items):
         t0 = time.process_time()
-        for c, x in clones:
+        tick_many(items)
+        spent["batched"] += time.process_time() - t0
+
+    def alone(items):
+        t0 = time.process_time()
+        for c, x in items:
             c.tick(x.t, x.y, x.v, x.peers, x.leader, x.others)
         spent["alone"] += time.process_time() - t0
-        return out
+
+    def timed(items):
+        first, second = (batched, alone) if spent["k"] % 2 == 0 else (alone, batched)
+        first(clones(items))
+        second(clones(items))
+        spent["k"] += 1
+        spent["steps"] += len(items)
+        return tick_many(items)  # the run goes on
 
     twin_mod.tick_many, saved = timed, twin_mod.tick_many
     try:

@@ -57,8 +57,9 @@ _TCP_BACKLOG = 1 << 20
 
 
 REPEAT_S = 0.02
-"""Lockstep: while a gate waits this long (real s) without a setpoint it waits for, each
-vehicle waited for repeats its latest position sample."""
+"""Lockstep: while a gate waits this long (real s) without a setpoint it waits for, or twice
+the controllers' usual answer time if longer, each vehicle waited for repeats its latest
+position sample."""
 ALIVE_REPEAT_S = 0.2
 """Lockstep: while a gate waits, every other vehicle repeats its latest position sample this
 often (real s), well inside a controller's staleness limit (0.5 s)."""
@@ -420,6 +421,8 @@ class StubServer:
         self.gate_timeout_s = float(gate_timeout_s)
         self.gate_waits = 0
         """Ticks :meth:`run` waited for a controller's setpoint (lockstep)."""
+        self._answer_s = 0.0
+        """Smoothed real time the controllers take to answer a lockstep step."""
         self._arrived: asyncio.Event | None = None
         self._t_ns = 0
         self.log: Callable[[str], None] | None = None
@@ -620,14 +623,16 @@ class StubServer:
         ``gate_timeout_s`` is released (its vehicle flies on what it last received)."""
         loop = asyncio.get_running_loop()
         since = loop.time()
-        repeat_at = since + REPEAT_S
+        # a host of many agents answers a step over tens of milliseconds, in bursts: repeat
+        # only after twice the usual answer time without a setpoint (a repeat sooner would
+        # only add to what that host has to read)
+        repeat_s = max(REPEAT_S, 2.0 * self._answer_s)
+        repeat_at = since + repeat_s
         alive_at = since + ALIVE_REPEAT_S
         waiting_for = math.inf
         while blocked := self._blocking(now_ns):
             if waiting_for != math.inf and len(blocked) < waiting_for:
-                # a setpoint came (a host of many agents answers one by one): a repeat now
-                # would only add to what it has to read; repeat once the answers stop
-                repeat_at = loop.time() + REPEAT_S
+                repeat_at = loop.time() + repeat_s
             waiting_for = len(blocked)
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
@@ -641,11 +646,11 @@ class StubServer:
                 return
             now = loop.time()
             if now >= repeat_at:
-                # REPEAT_S without a setpoint: a waited-for controller may be waiting for a
+                # no setpoint for a while: a waited-for controller may be waiting for a
                 # sample that was lost
                 for ep in blocked:
                     ep.repeat_position()
-                repeat_at = now + REPEAT_S
+                repeat_at = now + repeat_s
             if now >= alive_at:
                 # every other vehicle's controller sees its vehicle alive (a frozen clock
                 # sends no telemetry) instead of taking it for lost
@@ -659,6 +664,8 @@ class StubServer:
                                        max(0.0, min(left, repeat_at - now, alive_at - now)))
             except TimeoutError:
                 pass
+        # the step's answer time, smoothed over about ten steps
+        self._answer_s += 0.1 * (min(loop.time() - since, 1.0) - self._answer_s)
 
     async def run(self, duration_s: float | None = None) -> None:
         """Drive the vehicles from the clock until cancelled (or ``duration_s`` real seconds)."""

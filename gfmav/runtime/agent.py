@@ -150,6 +150,8 @@ class AgentOptions:
     state_feed: object | None = None
     """With ``session``: the process's :class:`gfmav.bus.neighbours.StateFeed`, through
     which the agent publishes and follows states."""
+    only_read_streams: bool = False
+    """Stop the vehicle's fast streams the agent does not read (a host of many agents)."""
     start: object | None = None
     """The process's :class:`HostedStart` (agents sharing a process): one participant in
     the start barrier for all of them. None: the agent's own."""
@@ -595,7 +597,7 @@ class AgentProcess:
 
     async def _request_streams(self) -> None:
         await self.vehicle.request_streams(self.opt.telemetry_rate_hz or 2 * self.mission.rate_hz,
-                                           self.log)
+                                           self.log, only_these=self.opt.only_read_streams)
 
     def _hold_command(self, hold_ne: np.ndarray) -> np.ndarray:
         """A command of the profile's input kind that keeps the vehicle near ``hold_ne``:

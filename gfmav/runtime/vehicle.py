@@ -84,6 +84,39 @@ class _Offset:
         return None if self.n == 0 else self.sum_up / self.n
 
 
+UNREAD_STREAMS = (ml.MAVLINK_MSG_ID_ATTITUDE, ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                  ml.MAVLINK_MSG_ID_ALTITUDE, ml.MAVLINK_MSG_ID_VFR_HUD, ml.MAVLINK_MSG_ID_ODOMETRY)
+"""Fast streams an autopilot may send unasked that a controller does not read."""
+
+
+class _WindowMin:
+    """The minimum of the latest ``n`` values, in constant time per value (a deque of the
+    candidates, increasing)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self._k = 0
+        self._q: deque = deque()  # (index, value), values increasing
+
+    def append(self, value: float) -> None:
+        q = self._q
+        while q and q[-1][1] >= value:
+            q.pop()
+        q.append((self._k, value))
+        if q[0][0] <= self._k - self.n:
+            q.popleft()
+        self._k += 1
+
+    def min(self) -> float:
+        return self._q[0][1]
+
+    def clear(self) -> None:
+        self._q.clear()
+
+    def __bool__(self) -> bool:
+        return bool(self._q)
+
+
 class VehicleClient:
     """The agent's view of one vehicle.
 
@@ -113,7 +146,7 @@ class VehicleClient:
         self.home: GeoPoint | None = None
         self._offset = _Offset()
         self._last_global = None
-        self._boot_offsets: deque = deque(maxlen=200)  # a 2 s window at 100 Hz follows drift
+        self._boot_offsets = _WindowMin(200)  # a 2 s window at 100 Hz follows drift
         self._acks: dict[int, asyncio.Future] = {}
         self.statustexts: deque = deque(maxlen=50)
         self.new_text = asyncio.Event()
@@ -166,7 +199,7 @@ class VehicleClient:
             if m.tc1 != 0 and m.ts1 > 0 and self._boot_offsets:
                 # the vehicle handled our request at tc1 (its clock): the one-way delay of a
                 # message from us, setpoints included, is that time minus when we sent it
-                handled = m.tc1 * 1e-9 + min(self._boot_offsets)
+                handled = m.tc1 * 1e-9 + self._boot_offsets.min()
                 delay = handled - m.ts1 * 1e-9
                 if -0.005 < delay < 0.5:
                     self.link_delays.append(max(delay, 0.0))
@@ -186,7 +219,7 @@ class VehicleClient:
         """Wall time of a vehicle timestamp: ``t_boot + min(t_rx − t_boot)``."""
         tb = time_boot_ms * 1e-3
         self._boot_offsets.append(t_rx - tb)
-        return tb + min(self._boot_offsets)
+        return tb + self._boot_offsets.min()
 
     def _restarted(self, time_boot_ms: int) -> None:
         """The vehicle's clock went back by more than a second: it rebooted. What was learnt
@@ -302,17 +335,27 @@ class VehicleClient:
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
         return await self.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz)
 
-    async def request_streams(self, position_rate_hz: float, log=print) -> None:
+    async def request_streams(self, position_rate_hz: float, log=print,
+                              only_these: bool = False) -> None:
         """Ask for what a controller reads (ArduPilot sends nothing unasked): LOCAL_POSITION_NED
         at ``position_rate_hz``, GLOBAL_POSITION_INT (the mission frame), EXTENDED_SYS_STATE,
-        SYS_STATUS and HOME_POSITION; a refusal is logged, not fatal."""
-        for mid, hz in ((ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_rate_hz),
-                        (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
-                        (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
-                        (ml.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
-                        (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)):
+        SYS_STATUS and HOME_POSITION; a refusal is logged, not fatal. ``only_these``: also
+        stop the fast streams a controller does not read (PX4 sends ATTITUDE, its quaternion,
+        ALTITUDE, VFR_HUD and ODOMETRY unasked; interval -1 stops a stream on both
+        autopilots): a process hosting many agents reads every datagram of every vehicle."""
+        wanted = [(ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_rate_hz),
+                  (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
+                  (ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+                  (ml.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+                  (ml.MAVLINK_MSG_ID_HOME_POSITION, 0.5)]
+        if only_these:
+            wanted += [(mid, None) for mid in UNREAD_STREAMS]
+        for mid, hz in wanted:
             try:
-                await self.set_message_interval(mid, hz)
+                if hz is None:
+                    await self.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, mid, -1)
+                else:
+                    await self.set_message_interval(mid, hz)
             except LinkError as e:
                 log(f"warning: {e}")
 
