@@ -91,6 +91,11 @@ def add_vehicle(server: StubServer, profile: VehicleProfile, instance: int, *,
     return vehicle
 
 
+LEAN_REPEATS_FROM_AGENTS = 20
+"""A lockstep mission stub of more agents repeats only the samples waited for
+(``StubServer(lean_repeats=True)``): its controllers are likely many in one process."""
+
+
 def private_local_offset(profile: VehicleProfile, count: int, base_port: int | None) -> int | None:
     """Where a private layout (``base_port``) of ``count`` vehicles listens, relative to each
     stream port: after the whole block of stream ports when they do not fit below the
@@ -133,7 +138,8 @@ def mission_server(mission, *, base_port: int | None = None, host: str = "127.0.
     keeps its own stream port (agents bind one each), even from instance 10 on.
     """
     hold = 1.0 / float(mission.rate_hz) if lockstep and hasattr(mission, "rate_hz") else None
-    server = StubServer(clock, speedup=speedup, lockstep=lockstep, hold_s=hold)
+    server = StubServer(clock, speedup=speedup, lockstep=lockstep, hold_s=hold,
+                        lean_repeats=len(mission.agents) > LEAN_REPEATS_FROM_AGENTS)
     origin = _origin(mission.origin)
     count = len(mission.agents)
     for index, agent in enumerate(mission.agents):

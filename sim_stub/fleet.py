@@ -7,7 +7,7 @@ A :class:`Fleet` takes over the stepping of every vehicle of one profile on a
 - **a row** of the fleet's arrays while it is in steady external flight: armed, in the air,
   in its external mode (OFFBOARD, GUIDED) flying a setpoint that carries the profile's input
   itself (a velocity, acceleration or attitude setpoint), no plan, no transfer, no
-  signing, no second link, no lockstep hold. Then one physics step of all such vehicles is
+  signing, no second link. Then one physics step of all such vehicles is
   one array operation: the exact zero-order hold ``x ← Ad x + Bd u`` of the profile's model
   (the same ``zoh`` map the vehicle uses; a setpoint that arrived within a step splits it,
   as :meth:`sim_stub.physics.VehiclePhysics.sync_to` does), the altitude's rate-limited lag,
@@ -297,7 +297,7 @@ class Fleet:
         flight (a moving row) or disarmed on the ground with nothing to time out (an idle
         row)."""
         v, ep = self.vehicles[i], self.endpoints[i]
-        if not (v.plan is None and v.missions.upload is None and v.lockstep_hold_s is None
+        if not (v.plan is None and v.missions.upload is None
                 and self._links_ok(ep) and ep.codec.signing is None and self._socks[i] is not None
                 and v.steps == self.steps):
             return False
@@ -414,6 +414,18 @@ class Fleet:
         v._earliest_due = min(v._next_due.values(), default=math.inf)
         self.fast[i] = False
         self.handovers += 1
+
+    def gate_t(self, i: int) -> float:
+        """Row ``i``'s lockstep gate (:meth:`sim_stub.vehicle.StubVehicle.gate_t` on the row's
+        stamps: a moving row is armed in its external mode; an idle one holds nothing)."""
+        v = self.vehicles[i]
+        hold = v.lockstep_hold_s
+        if hold is None or not self.MOVING[i]:
+            return math.inf
+        stamp = self.STAMP[i] if not math.isnan(self.STAMP[i]) else self.STAMP0[i]
+        if stamp == -math.inf or (v._gate_released and not self.GATE_RESET[i]):
+            return math.inf
+        return float(stamp) + hold
 
     def reconsider(self, i: int) -> None:
         """After the vehicle itself handled something: a row again if it may be one."""
@@ -605,11 +617,14 @@ class Fleet:
         width = frames.shape[1]
         data = memoryview(frames.reshape(-1))
         eps, sendto = self.endpoints, self._sendto
-        # (no ep.last_position: only a lockstep hold repeats it, and held vehicles are no rows)
+        # the latest LOCAL_POSITION_NED, which a lockstep wait repeats
+        keep = mid == _LPN and self.vehicles[0].lockstep_hold_s is not None
         index = rows.tolist()
         for r, (i, n) in enumerate(zip(index, lengths.tolist(), strict=True)):
             buf = data[r * width:r * width + n]
             ep = eps[i]
+            if keep:
+                ep.last_position = bytes(buf)
             send = sendto[i]
             try:
                 if ep._peers:
@@ -752,6 +767,15 @@ class Fleet:
         ta = np.fromiter((it[3] for it in items), dtype=float, count=n)
         self.advance_to(float(ta.max()))   # one step's arrivals; may hand rows back
         good &= self.fast[rows] & self.MOVING[rows]
+        # lockstep: a stamp older than one already taken (reordered on the way) is the
+        # vehicle's to refuse (sim_stub.protocol: counted stale, not applied)
+        t = self.steps * self.dt
+        stamp_all = msg["time_boot_ms"] * 1e-3
+        held = np.array([self.vehicles[i].lockstep_hold_s is not None for i in rows.tolist()])
+        latest = np.where(np.isnan(self.STAMP[rows]), self.STAMP0[rows], self.STAMP[rows])
+        fresh_all = ((stamp_all > 0) & (stamp_all - t >= -STAMP_WINDOW_S)
+                     & (stamp_all - t <= STAMP_AHEAD_S))
+        good &= ~(held & fresh_all & (stamp_all < latest))
         for k in np.flatnonzero(~good):
             i, data, rx, _ = items[k]
             ep = self.endpoints[i]
@@ -773,7 +797,6 @@ class Fleet:
             self.X[sr[finite]] = x[finite]
             self.U[sr[finite]] = self.UC[sr[finite]]
             self.XT[sr[finite]] = tc[split][finite]
-        t = self.steps * self.dt
         climb_before = ~np.isnan(self.CLIMB[rows])
         self.ALT_T[rows] = np.where(climb_before, self.ALT_T[rows], self.ALT[rows])
         self.CLIMB[rows] = -vz[g]
@@ -784,8 +807,11 @@ class Fleet:
         self.LOSS_T0[rows] = t
         self.TAKEN[rows] += 1
         self.TCLOCK[rows] = np.maximum(self.TCLOCK[rows], ta)
-        stamp = msg["time_boot_ms"][g] * 1e-3
-        fresh = (stamp > 0) & (stamp - t >= -STAMP_WINDOW_S) & (stamp - t <= STAMP_AHEAD_S)
+        stamp = stamp_all[g]
+        fresh = fresh_all[g]
+        # with a lockstep hold, a stamp whose interval is already over holds nothing
+        hold = np.array([self.vehicles[i].lockstep_hold_s or 0.0 for i in rows.tolist()])
+        fresh &= ~held[g] | (stamp + hold >= t - 1e-9)
         if fresh.any():
             sr = rows[fresh]
             st = stamp[fresh]

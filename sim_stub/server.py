@@ -60,9 +60,10 @@ REPEAT_S = 0.02
 """Lockstep: while a gate waits this long (real s) without a setpoint it waits for, or twice
 the controllers' usual answer time if longer, each vehicle waited for repeats its latest
 position sample."""
-ALIVE_REPEAT_S = 0.2
+ALIVE_REPEAT_S = 0.05
 """Lockstep: while a gate waits, every other vehicle repeats its latest position sample this
-often (real s), well inside a controller's staleness limit (0.5 s)."""
+often (real s): ten times within a controller's staleness limit (0.5 s), so that a lossy
+link (20 %) does not make it take its vehicle for lost."""
 _LOCAL_POSITION_NED = 32
 
 GATE_TIMEOUT_S = 5.0
@@ -217,6 +218,9 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         """The vehicle's lockstep gate on the server's clock (``inf``: none, or powered off)."""
         if self.down_until is not None:
             return math.inf
+        f = self.fleet
+        if f is not None and f.fast[self.fleet_index]:
+            return f.gate_t(self.fleet_index) + self.boot_t
         return self.vehicle.gate_t() + self.boot_t
 
     def repeat_position(self) -> None:
@@ -407,7 +411,8 @@ class StubServer:
 
     def __init__(self, clock: Clock | None = None, *, speedup: float = 1.0, lockstep: bool = False,
                  tick_s: float = 0.01, hold_s: float | None = None,
-                 gate_timeout_s: float = GATE_TIMEOUT_S, fleet: bool = False):
+                 gate_timeout_s: float = GATE_TIMEOUT_S, fleet: bool = False,
+                 lean_repeats: bool = False):
         if clock is None:
             clock = ManualClock() if lockstep else RealTimeClock(speedup)
         if hold_s is not None and not (lockstep and hold_s > 0 and isinstance(clock, ManualClock)):
@@ -429,6 +434,11 @@ class StubServer:
         """Where lockstep releases are reported (one line each)."""
         self.endpoints: list[VehicleEndpoint] = []
         self.use_fleets = fleet
+        self.lean_repeats = lean_repeats
+        """Lockstep: while a gate waits, repeat the samples of the vehicles waited for after
+        twice the controllers' usual answer time (at least REPEAT_S) without a setpoint, and
+        the others' every ALIVE_REPEAT_S (:meth:`_wait_gates_lean`), instead of every
+        vehicle's every REPEAT_S: for the controllers of many vehicles in one process."""
         self.fleets: list[Fleet] = []
         """With ``fleet``: the vehicles of each profile stepped as arrays (:mod:`sim_stub.fleet`),
         formed by :meth:`start`."""
@@ -621,6 +631,41 @@ class StubServer:
     async def _wait_gates(self, now_ns: int) -> None:
         """Lockstep: wait until every vehicle may run past ``now_ns``; a controller silent for
         ``gate_timeout_s`` is released (its vehicle flies on what it last received)."""
+        if self.lean_repeats:
+            # the controllers of a large mission (a host of many agents) answer a step over
+            # tens of milliseconds: repeat only what is waited for
+            return await self._wait_gates_lean(now_ns)
+        loop = asyncio.get_running_loop()
+        since = loop.time()
+        repeat_at = since + REPEAT_S
+        while blocked := self._blocking(now_ns):
+            left = self.gate_timeout_s - (loop.time() - since)
+            if left <= 0:
+                for ep in blocked:
+                    ep.vehicle.release_gate()
+                    ep.vehicle.counters.lockstep_releases += 1
+                    if self.log is not None:
+                        self.log(f"lockstep: no setpoint from {ep.vehicle.name!r}'s controller "
+                                 f"for {self.gate_timeout_s:g} s at t = {now_ns * 1e-9:.2f} s; "
+                                 f"its clock runs on without it")
+                return
+            if loop.time() >= repeat_at:
+                # still waiting: the controller may be waiting for a sample that was lost;
+                # every other vehicle's controller sees its vehicle alive (a frozen clock
+                # sends no telemetry) instead of taking it for lost
+                for ep in self.endpoints:
+                    ep.repeat_position()
+                repeat_at = loop.time() + REPEAT_S
+            self._arrived.clear()
+            try:
+                await asyncio.wait_for(self._arrived.wait(),
+                                       max(0.0, min(left, repeat_at - loop.time())))
+            except TimeoutError:
+                pass
+
+    async def _wait_gates_lean(self, now_ns: int) -> None:
+        """Lockstep: wait until every vehicle may run past ``now_ns``; a controller silent for
+        ``gate_timeout_s`` is released (its vehicle flies on what it last received)."""
         loop = asyncio.get_running_loop()
         since = loop.time()
         # a host of many agents answers a step over tens of milliseconds, in bursts: repeat
@@ -630,13 +675,20 @@ class StubServer:
         repeat_at = since + repeat_s
         alive_at = since + ALIVE_REPEAT_S
         waiting_for = math.inf
-        while blocked := self._blocking(now_ns):
+        repeated = False
+        blocked = self._blocking(now_ns)
+        # a gate only moves on (a newer stamp) or opens (released, disarmed): only the
+        # vehicles still waited for need looking at again
+        while blocked := [ep for ep in blocked if (g := ep.gate_t()) != math.inf
+                          and round(g * 1e9) <= now_ns]:
             if waiting_for != math.inf and len(blocked) < waiting_for:
                 repeat_at = loop.time() + repeat_s
             waiting_for = len(blocked)
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
                 for ep in blocked:
+                    if ep.fleet is not None and ep.fleet.fast[ep.fleet_index]:
+                        ep.fleet.sync(ep.fleet_index)   # the row's stamps to its vehicle
                     ep.vehicle.release_gate()
                     ep.vehicle.counters.lockstep_releases += 1
                     if self.log is not None:
@@ -651,11 +703,13 @@ class StubServer:
                 for ep in blocked:
                     ep.repeat_position()
                 repeat_at = now + repeat_s
+                repeated = True
             if now >= alive_at:
                 # every other vehicle's controller sees its vehicle alive (a frozen clock
                 # sends no telemetry) instead of taking it for lost
+                waited = {id(ep) for ep in blocked}
                 for ep in self.endpoints:
-                    if ep not in blocked:
+                    if id(ep) not in waited:
                         ep.repeat_position()
                 alive_at = now + ALIVE_REPEAT_S
             self._arrived.clear()
@@ -664,8 +718,10 @@ class StubServer:
                                        max(0.0, min(left, repeat_at - now, alive_at - now)))
             except TimeoutError:
                 pass
-        # the step's answer time, smoothed over about ten steps
-        self._answer_s += 0.1 * (min(loop.time() - since, 1.0) - self._answer_s)
+        # the step's answer time, smoothed over about ten steps; only of steps answered
+        # without a repeat (a lost datagram's wait says nothing about the controllers)
+        if not repeated:
+            self._answer_s += 0.1 * (min(loop.time() - since, 1.0) - self._answer_s)
 
     async def run(self, duration_s: float | None = None) -> None:
         """Drive the vehicles from the clock until cancelled (or ``duration_s`` real seconds)."""

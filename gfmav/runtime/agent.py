@@ -70,10 +70,10 @@ PRESTART_SILENCE_S = 10.0
 CLOCK_SPREAD_S = 2.0
 """On the vehicles' clock, a start this much later than this agent proposed means the
 vehicles' clocks differ (the barrier's wait is far shorter)."""
-HOLD_STAMP_AHEAD_S = 8.0
-"""A hold setpoint is stamped with the start when that is this close: from the agreement on
-(the stub takes stamps up to 10 s ahead of its clock, ``sim_stub.protocol.STAMP_AHEAD_S``),
-so that a lockstep clock waits at the start for every agent, however late its view."""
+HOLD_STAMP_AHEAD_S = 0.5
+"""A hold setpoint is stamped with the start when that is this close (the stub accepts
+stamps within 1 s behind its clock; a host of many agents stamps from the agreement on:
+``AgentOptions.engage_at_agreement``)."""
 TELEMETRY_EVERY = 5
 HEARTBEAT_LOST_S = 5.0
 """With fresh telemetry, a vehicle is lost only after this long without a heartbeat (four
@@ -150,6 +150,10 @@ class AgentOptions:
     state_feed: object | None = None
     """With ``session``: the process's :class:`gfmav.bus.neighbours.StateFeed`, through
     which the agent publishes and follows states."""
+    engage_at_agreement: bool = False
+    """On the vehicle's clock, ask for the external mode as soon as the start is agreed and
+    stamp the hold with the start from then on (a host of many agents), not 1 s and 0.5 s
+    before it."""
     only_read_streams: bool = False
     """Stop the vehicle's fast streams the agent does not read (a host of many agents)."""
     start: object | None = None
@@ -531,11 +535,11 @@ class AgentProcess:
             self.log(f"mission starts in {lead:.2f} s"
                      + (" (vehicle time)" if self.vehicle_clock else ""))
             before = min(1.0, max(lead - 0.2, 0.0))
-            # the external mode shortly before the start; on the vehicles' clock as soon as
-            # the start is agreed: a lockstep clock waits at the start only for vehicles in
-            # that mode, and sends no heartbeat there to confirm a mode asked for late (a
-            # busy host of many agents)
-            if not self.vehicle_clock:
+            # the external mode shortly before the start; for a host of many agents on the
+            # vehicles' clock as soon as the start is agreed: a lockstep clock waits at the
+            # start only for vehicles in that mode, and sends no heartbeat there to confirm a
+            # mode asked for late (a busy host reads its vehicles late)
+            if not (self.vehicle_clock and self.opt.engage_at_agreement):
                 await self._until(self._wait_clock(self.epoch - before))
             await self._until(self.strategy.engage(v))
             self.log(f"{self.strategy.mode_name(v)} confirmed")
@@ -629,7 +633,11 @@ class AgentProcess:
         if not self.vehicle_clock or self.epoch is None:
             return None
         stamp = self.epoch - self.period
-        return stamp if 0 < stamp - self._now() < HOLD_STAMP_AHEAD_S else None
+        # a host of many agents, whose view of the clock may lag by up to a second, stamps
+        # from the agreement on (the stub takes stamps up to 10 s ahead of its clock,
+        # sim_stub.protocol.STAMP_AHEAD_S): the clock then waits at the start for everybody
+        ahead = 8.0 if self.opt.engage_at_agreement else HOLD_STAMP_AHEAD_S
+        return stamp if 0 < stamp - self._now() < ahead else None
 
     async def _wait_vehicle_resending(self, t: float, timeout_s: float) -> bool:
         """Wait for the vehicle's sample at ``t``; meanwhile repeat the last setpoint every

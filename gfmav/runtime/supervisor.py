@@ -357,7 +357,7 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                                # time: one per tick is all a loop reads (half the datagrams)
                                telemetry_rate_hz=mission.rate_hz if clock == "vehicle" else None,
                                barrier_lead_s=lead, start=start, resend_s=HOSTED_RESEND_S,
-                               only_read_streams=True)
+                               only_read_streams=True, engage_at_agreement=True)
             agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
         runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))
         stop = asyncio.ensure_future(stopping.wait())

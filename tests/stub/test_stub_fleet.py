@@ -33,9 +33,10 @@ MASK = position_target_type_mask(vel_ne=True, vel_d=True)
 N_FLYING = 4
 
 
-def _fly(fleet: bool, steps: int = 500):
+def _fly(fleet: bool, steps: int = 500, hold_s: float | None = None):
     prof = load_vehicle(HERE / "vehicles" / "multirotor_velocity.toml")
-    server = StubServer(clock=ManualClock(), fleet=fleet)
+    server = StubServer(clock=ManualClock(), fleet=fleet, lockstep=hold_s is not None,
+                        hold_s=hold_s)
     socks, eps = [], []
     for i in range(N_FLYING + 1):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -61,9 +62,11 @@ def _fly(fleet: bool, steps: int = 500):
     socks.append(g)
     gcs = [Codec(255, 190) for _ in socks]
     received = [[] for _ in socks]
+    gates = []
 
-    def setpoint(i, vn, ve, vd):
-        stamp = int(k * 10) if i == 3 else 0     # vehicle 3's controller stamps its setpoints
+    def setpoint(i, vn, ve, vd, late=0):
+        # vehicle 3's controller stamps its setpoints (``late``: one reordered on the way)
+        stamp = int((k - late) * 10) if i == 3 else 0
         return gcs[i].encode(ml.MAVLink_set_position_target_local_ned_message(
             stamp, i + 1, 1, ml.MAV_FRAME_LOCAL_NED, MASK, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0))
 
@@ -89,12 +92,18 @@ def _fly(fleet: bool, steps: int = 500):
                     if i == 3 and k % 50 == 0:    # a second one within the same step
                         socks[i].sendto(setpoint(i, -1.0, 0.5, 0.0), local[i])
                         sent += 1
+                    if i == 3 and k % 100 == 55:  # and one stamped 0.2 s earlier
+                        socks[i].sendto(setpoint(i, 1.0, 0.5, 0.0, late=20), local[i])
+                        sent += 1
                 deadline = time.monotonic() + 10
                 while stub.call(taken) < before + sent:
                     assert time.monotonic() < deadline, "setpoints not taken"
                     time.sleep(0.0005)
             stub.call(server.clock.advance_to, t + dt)
             stub.call(server.advance_to, t + dt)
+            gates.append(stub.call(lambda: [ep.gate_t() for ep in eps]))
+            if hold_s is not None and k % 40 == 0:   # a lockstep wait's repeats
+                stub.call(lambda: [ep.repeat_position() for ep in eps])
         time.sleep(0.2)
         for i, s in enumerate(socks):
             codec = Codec(200, 1)
@@ -110,12 +119,14 @@ def _fly(fleet: bool, steps: int = 500):
         modes = [(v.mode, v.stamp_t, v._t_clock) for v in vehicles]
         rows = [(f.fast_steps, f.slow_steps, f.handovers, f.batched_setpoints)
                 for f in server.fleets]
-    return received, counters, modes, rows
+    return received, counters, modes, rows, gates
 
 
-@pytest.fixture(scope="module")
-def flights():
-    return _fly(False), _fly(True)
+@pytest.fixture(scope="module", params=[None, 0.05], ids=["free", "lockstep"])
+def flights(request):
+    """Without and with a lockstep hold of 50 ms (the clock is driven here, so the gates
+    hold nothing, but the stamps, the stale one and the repeats are the vehicles' rules)."""
+    return _fly(False, hold_s=request.param), _fly(True, hold_s=request.param)
 
 
 def _fields(m) -> dict:
@@ -123,17 +134,29 @@ def _fields(m) -> dict:
 
 
 def test_rows_send_every_message_the_vehicles_themselves_send(flights):
-    (alone, c_alone, m_alone, _), (rows, c_rows, m_rows, stats) = flights
+    (alone, c_alone, m_alone, _, g_alone), (rows, c_rows, m_rows, stats, g_rows) = flights
     fast, slow, handovers, batched = stats[0]
     assert fast > 5 * slow and batched > 300 and handovers >= 3   # the rows did the flying
     assert m_alone == m_rows and m_rows[2][0] == "AUTO.LOITER"   # the failsafe, both ways
     assert m_rows[3][1] == pytest.approx(4.95)                   # the latest stamp taken
     assert c_alone == c_rows
+    assert g_alone == g_rows                                     # the lockstep gates, each step
+    if c_rows[3]["lockstep_repeats"]:
+        assert c_rows[3]["setpoints_stale"] == 5 and np.isfinite(g_rows[-1][3])
+        assert g_rows[-1][3] == pytest.approx(4.95 + 0.05)
     assert c_rows[1]["setpoints_clamped"] > 0 and c_rows[2]["failsafes"] == 1
     for i, (a, b) in enumerate(zip(alone, rows, strict=True)):
         # one sequence per link, no number skipped or repeated (rows hand theirs back)
         for stream in (a, b):
-            seq = np.array([m.get_seq() for m in stream])
+            # a lockstep repeat sends the latest LOCAL_POSITION_NED again, number and all
+            seen, kept = set(), []
+            for m in stream:
+                key = (m.get_seq(), getattr(m, "time_boot_ms", None), m.get_type())
+                if m.get_type() == "LOCAL_POSITION_NED" and key in seen:
+                    continue
+                seen.add(key)
+                kept.append(m.get_seq())
+            seq = np.array(kept)
             assert len(seq) > 1000 and np.all((np.diff(seq) % 256) == 1), i
         assert Counter(m.get_type() for m in a) == Counter(m.get_type() for m in b), i
         for kind in {m.get_type() for m in a} - {"SYSTEM_TIME"}:   # SYSTEM_TIME: wall clock
