@@ -950,6 +950,7 @@ def bench_fidelity(t_end: float, out: Path, timeout_s: float) -> None:
 
 
 def _fleet_mission(n: int, out: Path):
+    """The generated mission of ``n`` agents (:func:`fleet_toml`), written under ``out``."""
     folder = out / f"fleet_{n}"
     folder.mkdir(parents=True, exist_ok=True)
     if not (folder / "vehicles").exists():
@@ -1159,13 +1160,7 @@ def bench_scale(sizes: list[int], t_end: float, out: Path, timeout_s: float) -> 
     cases = [("default mission (baseline)", load_mission())]
     for n in sizes:
         try:
-            folder = out / f"fleet_{n}"
-            folder.mkdir(parents=True, exist_ok=True)
-            if not (folder / "vehicles").exists():
-                (folder / "vehicles").symlink_to(ROOT / "vehicles")
-            path = folder / f"fleet_{n}.toml"
-            path.write_text(fleet_toml(n))
-            m = load_mission(path)
+            m = _fleet_mission(n, out)
             dmin = _min_start_distance(m)
             if dmin < 2.0:
                 raise ValueError(f"two agents start {dmin:.2f} m apart")

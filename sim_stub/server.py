@@ -641,13 +641,7 @@ class StubServer:
         while blocked := self._blocking(now_ns):
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
-                for ep in blocked:
-                    ep.vehicle.release_gate()
-                    ep.vehicle.counters.lockstep_releases += 1
-                    if self.log is not None:
-                        self.log(f"lockstep: no setpoint from {ep.vehicle.name!r}'s controller "
-                                 f"for {self.gate_timeout_s:g} s at t = {now_ns * 1e-9:.2f} s; "
-                                 f"its clock runs on without it")
+                self._release(blocked, now_ns)
                 return
             if loop.time() >= repeat_at:
                 # still waiting: the controller may be waiting for a sample that was lost;
@@ -662,6 +656,19 @@ class StubServer:
                                        max(0.0, min(left, repeat_at - loop.time())))
             except TimeoutError:
                 pass
+
+    def _release(self, blocked: list[VehicleEndpoint], now_ns: int) -> None:
+        """Give up waiting for the controllers of ``blocked``: their vehicles fly on what they
+        last received (a fleet row's stamps are written to its vehicle first)."""
+        for ep in blocked:
+            if ep.fleet is not None and ep.fleet.fast[ep.fleet_index]:
+                ep.fleet.sync(ep.fleet_index)
+            ep.vehicle.release_gate()
+            ep.vehicle.counters.lockstep_releases += 1
+            if self.log is not None:
+                self.log(f"lockstep: no setpoint from {ep.vehicle.name!r}'s controller "
+                         f"for {self.gate_timeout_s:g} s at t = {now_ns * 1e-9:.2f} s; "
+                         f"its clock runs on without it")
 
     async def _wait_gates_lean(self, now_ns: int) -> None:
         """Lockstep: wait until every vehicle may run past ``now_ns``; a controller silent for
@@ -686,15 +693,7 @@ class StubServer:
             waiting_for = len(blocked)
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
-                for ep in blocked:
-                    if ep.fleet is not None and ep.fleet.fast[ep.fleet_index]:
-                        ep.fleet.sync(ep.fleet_index)   # the row's stamps to its vehicle
-                    ep.vehicle.release_gate()
-                    ep.vehicle.counters.lockstep_releases += 1
-                    if self.log is not None:
-                        self.log(f"lockstep: no setpoint from {ep.vehicle.name!r}'s controller "
-                                 f"for {self.gate_timeout_s:g} s at t = {now_ns * 1e-9:.2f} s; "
-                                 f"its clock runs on without it")
+                self._release(blocked, now_ns)
                 return
             now = loop.time()
             if now >= repeat_at:

@@ -330,6 +330,13 @@ class NeighbourTable:
                     out[agent] = Neighbour(agent, msg, received_s, age_s)
             return out
 
+    def latest_stamps(self) -> dict[str, tuple[float, bool]]:
+        """Per neighbour heard, its latest valid state's ``(stamp_s, degraded)``, fresh or not."""
+        with self._lock:
+            self._drain()
+            return {a: (t.latest.stamp_s, t.latest.degraded)
+                    for a, t in self._tracks.items() if t.latest is not None}
+
     def latest_stamp(self) -> float | None:
         """The latest mission time any neighbour's valid state carries, fresh or not (None:
         none heard): how far the mission has got, as far as this agent can tell."""

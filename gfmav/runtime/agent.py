@@ -78,6 +78,8 @@ TELEMETRY_EVERY = 5
 HEARTBEAT_LOST_S = 5.0
 """With fresh telemetry, a vehicle is lost only after this long without a heartbeat (four
 lost in a row at 1 Hz: one in 600 on a link losing 20 %)."""
+NEIGHBOUR_WAIT_S = 0.01
+"""On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s)."""
 RESEND_S = 0.02
 """On the vehicle's clock, the last setpoint is repeated this often (real s) while the
 vehicle's next sample is awaited: a lost setpoint would hold a lockstep clock."""
@@ -801,6 +803,8 @@ class AgentProcess:
             t_prev_wall = wall
             tm = at - self.epoch  # the tick's mission time, as measured
             self._check_link(wall)
+            if self.vehicle_clock and not self.degraded and k > 0:
+                await self._await_neighbours(tm)
             rec = await self._tick(tm, wall, k, at)
             self.stats.compute_ms.append((time.perf_counter() - t0) * 1e3)
             if rec is not None:
@@ -821,6 +825,24 @@ class AgentProcess:
                                    "follows": self.follow.following,
                                    "neighbours": self._neighbour_counters()}) + "\n")
         self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
+
+    async def _await_neighbours(self, t: float) -> None:
+        """On the vehicles' clock, up to :data:`NEIGHBOUR_WAIT_S` for the previous tick's
+        state of every neighbour that is ticking: each published it before its setpoint, and
+        the clock moved on only once every setpoint was in, so it is on its way; without the
+        wait the race between Zenoh and the next sample now and then left a neighbour two
+        ticks old (the offline twin's are one). A neighbour silent, degraded or refused is
+        not waited for beyond the limit."""
+        table = self._table
+        if table is None:
+            return
+        due, recent = t - self.period - 1e-6, t - 10 * self.period
+        deadline = time.monotonic() + NEIGHBOUR_WAIT_S
+        while any(not degraded and recent <= stamp < due
+                  for stamp, degraded in table.latest_stamps().values()):
+            if time.monotonic() > deadline:
+                return
+            await asyncio.sleep(0.0005)
 
     def _mission_time_without_vehicle(self, t_tick: float, wall: float) -> float:
         """On the vehicles' clock with the own vehicle silent: the latest mission time a
