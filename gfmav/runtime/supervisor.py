@@ -347,8 +347,10 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
     batcher = TickBatcher(len(mission.followers), BATCH_WINDOW_S if clock == "vehicle" else 0.0)
     try:
         for a in mission.agents:
+            # an agent on the shared session opens no session: no port of its own to listen on
+            listen = () if session is not None else tuple(filter(None, [_agent_listen(connect)]))
             opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
-                               zenoh_listen=tuple(filter(None, [_agent_listen(connect)])),
+                               zenoh_listen=listen,
                                zenoh_tls=zenoh_tls, safety=safety,
                                log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock,
                                on_exit=on_exit, handle_signals=False, zenoh_loss=zenoh_loss,
