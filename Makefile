@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(VENV)/bin/gfmav demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check gfmav sim_stub tests bench

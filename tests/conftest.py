@@ -48,3 +48,24 @@ def mission_copy(tmp_path):
         return path
 
     return make
+
+
+# ``make test`` runs the suite on two workers (pytest-xdist, ``--dist loadgroup``). The
+# closed-loop runs (agents flying stub vehicles on the wall or a lockstep clock, and the
+# real ArduCopter missions) are one group, run one after the other on one worker, so that
+# none of them shares the machine with another; the tests of the session's shared SITL
+# instance are another (each worker would otherwise boot one). The rest fill the other
+# worker.
+CLOSED_LOOP = ("tests/runtime/", "tests/sitl/test_sitl_mission.py", "tests/test_identify.py",
+               # MAVSDK's offboard stream against the stub's real-time clock (a failsafe 1 s
+               # after the last setpoint, to the physics step)
+               "tests/stub/test_stub_mavsdk.py", "tests/stub/test_stub_flows.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        path = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
+        if path.startswith(CLOSED_LOOP):
+            item.add_marker(pytest.mark.xdist_group("closed_loop"))
+        elif "sitl_fleet" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("sitl"))

@@ -53,7 +53,7 @@ from gfmav.mission import Mission
 from gfmav.runtime.autopilot import strategy_for
 from gfmav.runtime.follow import FollowMonitor
 from gfmav.runtime.priority import raise_priority
-from gfmav.runtime.vehicle import VehicleClient
+from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
 from gfmav.sampled_sim import bound_for
 
 __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_S"]
@@ -73,13 +73,20 @@ vehicles' clocks differ (the barrier's wait is far shorter)."""
 HOLD_STAMP_AHEAD_S = 0.5
 """A hold setpoint is stamped with the start when that is this close (the stub accepts
 stamps within 1 s behind its clock; a host of many agents stamps from the agreement on:
-``AgentOptions.engage_at_agreement``)."""
+``AgentOptions.engage_early``)."""
 TELEMETRY_EVERY = 5
 HEARTBEAT_LOST_S = 5.0
 """With fresh telemetry, a vehicle is lost only after this long without a heartbeat (four
 lost in a row at 1 Hz: one in 600 on a link losing 20 %)."""
 NEIGHBOUR_WAIT_S = 0.01
 """On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s)."""
+STALLED_CLOCK_S = 20.0
+"""On the vehicles' clock, the run ends once the mission's clock (the vehicle's, or with it
+silent the neighbours') has not moved for this long (real s). A lockstep clock may run far
+slower than real time (it waits for the slowest controller and for lost datagrams), but it
+never stands still longer than the stub's gate timeout (5 s) while anybody flies."""
+RELEASE_TIMEOUT_S = 8.0
+"""The longest the end of a run waits for the vehicle to take ``--on-exit``'s mode (real s)."""
 RESEND_S = 0.02
 """On the vehicle's clock, the last setpoint is repeated this often (real s) while the
 vehicle's next sample is awaited: a lost setpoint would hold a lockstep clock."""
@@ -152,10 +159,13 @@ class AgentOptions:
     state_feed: object | None = None
     """With ``session``: the process's :class:`gfmav.bus.neighbours.StateFeed`, through
     which the agent publishes and follows states."""
-    engage_at_agreement: bool = False
-    """On the vehicle's clock, ask for the external mode as soon as the start is agreed and
-    stamp the hold with the start from then on (a host of many agents), not 1 s and 0.5 s
-    before it."""
+    engage_early: bool = True
+    """On the vehicle's clock, ask for the external mode before the start barrier, and stamp
+    the hold with the start as soon as it is agreed, not 1 s and 0.5 s before the start. A
+    lockstep clock waits at the start only for vehicles already in the external mode: a mode
+    command lost 1 s before the start (its retry comes 1.5 s later) left the agent starting
+    late (the 20 % loss fault test: agents up to 1.9 s late in 6 of 8 runs); and a host of
+    many agents reads its vehicles up to a second late."""
     only_read_streams: bool = False
     """Stop the vehicle's fast streams the agent does not read (a host of many agents)."""
     start: object | None = None
@@ -513,8 +523,20 @@ class AgentProcess:
         self.log(f"ready at {v.sample.alt_m:.1f} m; waiting at the start barrier")
         hold = v.sample.pos_ne.copy()
         streamer = asyncio.create_task(self._stream_hold(hold))
+        # on the vehicles' clock the external mode before the barrier: a lockstep clock waits
+        # at the start only for vehicles already in it, and sends no heartbeat there to
+        # confirm one asked for late (a lost mode command is retried 1.5 s later; a host of
+        # many agents reads its vehicles late); the hold streaming meanwhile is unstamped
+        # until the start is agreed, so the clock runs on while the agents gather
+        early = self.vehicle_clock and self.opt.engage_early
         ok = False
         try:
+            if early:
+                # the external mode needs setpoints streaming already (PX4: "Offboard
+                # denied: no setpoint in the last COM_OF_LOSS_T"): 15 of them, so that a
+                # lossy link (the 20 % fault test lost all of 3 now and then) delivers some
+                await asyncio.sleep(15 * self.period)
+                await self._engage()
             if self.opt.start is not None:
                 self.epoch = await self._until(self.opt.start.wait(
                     a.id, self._barrier_clock, self.opt.start_timeout_s))
@@ -537,21 +559,27 @@ class AgentProcess:
             self.log(f"mission starts in {lead:.2f} s"
                      + (" (vehicle time)" if self.vehicle_clock else ""))
             before = min(1.0, max(lead - 0.2, 0.0))
-            # the external mode shortly before the start; for a host of many agents on the
-            # vehicles' clock as soon as the start is agreed: a lockstep clock waits at the
-            # start only for vehicles in that mode, and sends no heartbeat there to confirm a
-            # mode asked for late (a busy host reads its vehicles late)
-            if not (self.vehicle_clock and self.opt.engage_at_agreement):
-                await self._until(self._wait_clock(self.epoch - before))
-            await self._until(self.strategy.engage(v))
-            self.log(f"{self.strategy.mode_name(v)} confirmed")
             await self._until(self._wait_clock(self.epoch - before))
+            if not early:
+                # otherwise the external mode shortly before the start
+                await self._engage()
             ok = True
         finally:
             if not ok:
                 streamer.cancel()
         # the hold stream goes on until the first tick: no gap in the setpoints
         await self._ticks(logf, streamer)
+
+    async def _engage(self) -> None:
+        """The external mode, confirmed by a heartbeat or, on the vehicles' clock, no longer
+        awaited once that clock is at the start: a lockstep clock parks there (and sends no
+        heartbeat) until every first tick is in, so a confirmation still missing then would
+        hold the whole clock for the stub's gate timeout and start this agent late."""
+        v = self.vehicle
+        parked = (lambda: self.epoch is not None and
+                  self._now() >= self.epoch - self.period - 5e-4) if self.vehicle_clock else None
+        if await self._until(self.strategy.engage(v, stop_waiting=parked)):
+            self.log(f"{self.strategy.mode_name(v)} confirmed")
 
     async def _until(self, aw):
         """Await ``aw`` unless a stop is requested first."""
@@ -638,7 +666,7 @@ class AgentProcess:
         # a host of many agents, whose view of the clock may lag by up to a second, stamps
         # from the agreement on (the stub takes stamps up to 10 s ahead of its clock,
         # sim_stub.protocol.STAMP_AHEAD_S): the clock then waits at the start for everybody
-        ahead = 8.0 if self.opt.engage_at_agreement else HOLD_STAMP_AHEAD_S
+        ahead = 8.0 if self.opt.engage_early else HOLD_STAMP_AHEAD_S
         return stamp if 0 < stamp - self._now() < ahead else None
 
     async def _wait_vehicle_resending(self, t: float, timeout_s: float) -> bool:
@@ -754,9 +782,9 @@ class AgentProcess:
         # uses its measured time, so the law does not care
         phase = self.phase_s
         v = self.vehicle
-        # on the vehicle's clock the mission ends when that clock says; without it, at most
-        # twice its length (+10 s) of real time after the start
-        give_up = time.time() + (self.epoch - self._now()) + 2 * self.t_end + 10.0
+        # on the vehicle's clock the mission ends when that clock says, or once it has stood
+        # still for STALLED_CLOCK_S
+        moved_wall, moved_t = time.time(), -math.inf
         k = 0
         while k <= K:
             if self._stop.is_set():
@@ -770,12 +798,15 @@ class AgentProcess:
                     wall = time.time()
                     s = v.sample
                     self._check_link(wall, 0.0 if s is None else self.epoch + t - s.t_vehicle)
-                    if wall > give_up:
-                        self.log(f"the vehicle's clock has not reached the end "
-                                 f"{wall - give_up + self.t_end:.0f} s after the start; stopping")
+                    if wall - moved_wall > STALLED_CLOCK_S:
+                        self.log(f"the mission's clock has not moved for {wall - moved_wall:.0f} s "
+                                 f"(at t = {max(moved_t, 0.0):.2f} s of {self.t_end:g} s); "
+                                 f"stopping")
                         break
                     if self.degraded:
                         tm = self._mission_time_without_vehicle(t, wall)
+                        if tm > moved_t:
+                            moved_wall, moved_t = wall, tm
                         rec = await self._tick(tm, wall, k, wall)
                         if logf is not None:
                             logf.write(json.dumps(rec) + "\n")
@@ -802,6 +833,7 @@ class AgentProcess:
                 self.stats.periods_ms.append((wall - t_prev_wall) * 1e3)
             t_prev_wall = wall
             tm = at - self.epoch  # the tick's mission time, as measured
+            moved_wall, moved_t = wall, max(moved_t, tm)
             self._check_link(wall)
             if self.vehicle_clock and not self.degraded and k > 0:
                 await self._await_neighbours(tm)
@@ -1123,15 +1155,32 @@ class AgentProcess:
             self.log(f"telemetry not published: {e}")
 
     # ------------------------------------------------------------------ the end
+    def _answers(self) -> bool:
+        """Whether the vehicle is there to be released. On the vehicles' clock its heartbeats
+        count in its time and its samples in real time: a lockstep clock parked at the end
+        (waiting for every last setpoint) sends no heartbeat, only repeated samples, and one
+        that ran slower than real time spaced its heartbeats out (judged in real time, the
+        agents of the 20 % loss fault test left their vehicles in OFFBOARD, and the clock
+        waited 5 s for each)."""
+        v = self.vehicle
+        age = v.heartbeat_vehicle_age() if self.vehicle_clock else None
+        if age is None:
+            return v.alive
+        return age <= HEARTBEAT_LOST_S and time.time() - v.sample.t_rx <= HEARTBEAT_TIMEOUT_S
+
     async def _release(self) -> None:
         v = self.vehicle
-        if self._released or v is None or v.heartbeat is None or not v.alive:
+        if self._released or v is None or v.heartbeat is None or not self._answers():
             return
         self._released = True
         try:
-            left = await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit), 8.0)
+            left = await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit),
+                                          RELEASE_TIMEOUT_S)
             self.log(f"released in {left}")
-        except (TimeoutError, GfmavError) as e:
+        except TimeoutError:
+            self.log(f"warning: could not switch to {self.opt.on_exit}: no confirmation "
+                     f"within {RELEASE_TIMEOUT_S:g} s")
+        except GfmavError as e:
             self.log(f"warning: could not switch to {self.opt.on_exit}: {e}")
 
 

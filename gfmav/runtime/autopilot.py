@@ -72,8 +72,12 @@ class Autopilot:
     def in_mode(self, v: VehicleClient, name: str) -> bool:
         return v.heartbeat is not None and v.heartbeat.custom_mode == self.table.custom_mode(name)
 
-    async def set_mode(self, v: VehicleClient, name: str, timeout_s: float = MODE_CONFIRM_S
-                       ) -> None:
+    async def set_mode(self, v: VehicleClient, name: str, timeout_s: float = MODE_CONFIRM_S,
+                       stop_waiting=None) -> bool:
+        """Ask for mode ``name``; True once a heartbeat shows it. An accepted change that no
+        heartbeat has shown after ``timeout_s`` (or once ``stop_waiting()`` is true: a
+        lockstep clock parked at the start sends no heartbeat until the first tick) stands,
+        and gives False; a heartbeat since the change in another mode is an error."""
         p1, p2, p3 = self.table.command_params(name)
         res = await v.command(ml.MAV_CMD_DO_SET_MODE, p1, p2, p3,
                               done=lambda: self.in_mode(v, name))
@@ -82,17 +86,20 @@ class Autopilot:
                             + "; ".join(v.texts_since(time.time() - 2)[-2:]))
         asked = time.time()
         try:
-            await v.wait_for(lambda: self.in_mode(v, name), timeout_s,
+            await v.wait_for(lambda: self.in_mode(v, name) or
+                             (stop_waiting is not None and stop_waiting()), timeout_s,
                              f"mode {name} in the heartbeat")
+            if self.in_mode(v, name):
+                return True
         except LinkError:
             hb = v.heartbeat
             if hb is not None and hb.t_rx > asked:
                 raise  # a heartbeat since the change shows another mode
-            # accepted, and no heartbeat since to say otherwise (a lockstep clock parked at
-            # the start barrier sends none): the ACK stands; a later heartbeat in another
-            # mode makes the agent re-engage
-            self.log(f"vehicle {v.sysid}: mode {name} accepted, not yet confirmed by a "
-                     f"heartbeat")
+        # accepted, and no heartbeat since to say otherwise (a lockstep clock parked at the
+        # start barrier sends none): the ACK stands; a later heartbeat in another mode makes
+        # the agent re-engage
+        self.log(f"vehicle {v.sysid}: mode {name} accepted, not yet confirmed by a heartbeat")
+        return False
 
     @property
     def external(self) -> str:
@@ -176,10 +183,12 @@ class Autopilot:
     async def before_arm(self, v: VehicleClient) -> None:
         """Mode to be in when arming (ArduPilot takes off from GUIDED)."""
 
-    async def engage(self, v: VehicleClient) -> None:
-        """Switch to external control (setpoints must already be streaming)."""
-        if not self.in_mode(v, self.external):
-            await self.set_mode(v, self.external)
+    async def engage(self, v: VehicleClient, stop_waiting=None) -> bool:
+        """Switch to external control (setpoints must already be streaming); True once a
+        heartbeat shows it (:meth:`set_mode`)."""
+        if self.in_mode(v, self.external):
+            return True
+        return await self.set_mode(v, self.external, stop_waiting=stop_waiting)
 
     async def release(self, v: VehicleClient, action: str) -> str:
         """At the end: ``hold`` (hover where it is), ``brake``, ``land`` or ``rtl``; returns

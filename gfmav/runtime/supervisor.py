@@ -281,8 +281,12 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
             *argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, env=env)
 
     async def pump(name, p):
+        # every line names its agent: its own log lines do, anything else it writes (a
+        # traceback, a library's warning) gets the name here
+        own = f"[{name}]"
         async for line in p.stdout:
-            log(line.decode(errors="replace").rstrip())
+            text = line.decode(errors="replace").rstrip()
+            log(text if text.startswith(own) else f"{own} {text}")
         return await p.wait()
 
     tasks = {n: asyncio.create_task(pump(n, p)) for n, p in procs.items()}
@@ -359,7 +363,7 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                                # time: one per tick is all a loop reads (half the datagrams)
                                telemetry_rate_hz=mission.rate_hz if clock == "vehicle" else None,
                                barrier_lead_s=lead, start=start, resend_s=HOSTED_RESEND_S,
-                               only_read_streams=True, engage_at_agreement=True)
+                               only_read_streams=True)
             agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
         runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))
         stop = asyncio.ensure_future(stopping.wait())

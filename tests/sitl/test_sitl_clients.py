@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import time
 
 import numpy as np
@@ -192,6 +193,47 @@ def test_qgroundcontrol_handshake_capabilities_parameters_plans_and_home(vehicle
             mission_items=counts[0])
 
 
+class _DroppingParams:
+    """The client's view of ``vehicle`` with a share of the PARAM_VALUE list lost before it
+    reads it: a full UDP receive buffer on a loaded machine did this to 946 of 1,363 while
+    the whole list came at once; what is read again by index, ten at a time, arrives."""
+
+    def __init__(self, vehicle, share: float, seed: int = 5):
+        import random
+
+        self.vehicle, self.share, self.rng = vehicle, share, random.Random(seed)
+        self.dropped: set[int] = set()
+
+    def __getattr__(self, name):
+        return getattr(self.vehicle, name)
+
+    def recv(self, types, timeout_s: float = 10.0, cond=None):
+        def keep(m):
+            if m.get_type() == "PARAM_VALUE" and m.param_index not in self.dropped \
+                    and self.rng.random() < self.share:
+                self.dropped.add(m.param_index)
+                return False
+            return cond is None or cond(m)
+        return self.vehicle.recv(types, timeout_s, cond=keep)
+
+
+def test_parameters_lost_on_the_way_are_read_again_by_index(vehicle, observe):
+    """30 % of the PARAM_VALUE list lost: every parameter still arrives, each lost one read
+    again by index once, and the re-reads go batch after batch (one quiet gap at the end of
+    the list, not one per batch: with a gap per batch 946 lost parameters took over 120 s)."""
+    lossy = _DroppingParams(vehicle, 0.3)
+    t0 = time.monotonic()
+    count, rereads = download_parameters(lossy)
+    took = time.monotonic() - t0
+    assert count >= 10 and lossy.dropped
+    # each lost one read again once (ArduPilot sends a parameter again when it changes, so
+    # now and then a lost one comes anyway)
+    assert len(lossy.dropped) - 5 <= rereads <= len(lossy.dropped), (rereads, len(lossy.dropped))
+    batches = math.ceil(rereads / 10)
+    assert took < vehicle.wall(2.0) * 2 + batches * 1.0, (took, batches)
+    observe(params=count, dropped=len(lossy.dropped), rereads=rereads, download_wall_s=round(took, 2))
+
+
 def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[int, int]:
     """Every parameter, as QGroundControl's parameter manager reads them: PARAM_REQUEST_LIST,
     then, once the stream has been quiet for ``gap_s`` vehicle seconds, PARAM_REQUEST_READ by
@@ -203,22 +245,26 @@ def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[i
     vehicle.mav.param_request_list_send(vehicle.sysid, 1)
     first = vehicle.recv("PARAM_VALUE")
     count, seen, rereads = first.param_count, {first.param_index}, 0
+    listing = True
     while len(seen) < count:
-        try:
-            m = vehicle.recv("PARAM_VALUE", gap_s)
-        except AssertionError:
-            missing = sorted(set(range(count)) - seen)[:batch]
-            before = len(seen)
-            for index in missing:
-                vehicle.mav.param_request_read_send(vehicle.sysid, 1, b"", index)
-            rereads += len(missing)
-            with contextlib.suppress(AssertionError):
-                while len(seen) - before < len(missing):
-                    seen.add(vehicle.recv("PARAM_VALUE", gap_s).param_index)
-            assert len(seen) > before, f"{len(seen)} of {count} parameters; re-reads unanswered"
+        if listing:
+            try:
+                m = vehicle.recv("PARAM_VALUE", gap_s)
+            except AssertionError:
+                listing = False   # the list is over: from now on, batch after batch
+                continue
+            assert m.param_count == count
+            seen.add(m.param_index)
             continue
-        assert m.param_count == count
-        seen.add(m.param_index)
+        missing = sorted(set(range(count)) - seen)[:batch]
+        before = len(seen)
+        for index in missing:
+            vehicle.mav.param_request_read_send(vehicle.sysid, 1, b"", index)
+        rereads += len(missing)
+        with contextlib.suppress(AssertionError):
+            while len(seen) - before < len(missing):
+                seen.add(vehicle.recv("PARAM_VALUE", gap_s).param_index)
+        assert len(seen) > before, f"{len(seen)} of {count} parameters; re-reads unanswered"
     assert seen == set(range(count)), sorted(seen - set(range(count)))[:5]
     return count, rereads
 
