@@ -260,7 +260,8 @@ class Px4(Autopilot):
         res = await v.command(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"),
                               float("nan"), amsl, done=self._climbing(v, alt0))
         if res != ml.MAV_RESULT_ACCEPTED:
-            raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res})")
+            raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res}): "
+                            + "; ".join(v.texts_since(time.time() - 2)[-2:]))
 
 
 class ArduCopter(Autopilot):
@@ -301,7 +302,8 @@ class ArduCopter(Autopilot):
         res = await v.command(ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, rel,
                               done=self._climbing(v, alt0))
         if res != ml.MAV_RESULT_ACCEPTED:
-            raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res})")
+            raise LinkError(f"vehicle {v.sysid}: takeoff refused (result {res}): "
+                            + "; ".join(v.texts_since(time.time() - 2)[-2:]))
 
 
 class ArduRover(Autopilot):

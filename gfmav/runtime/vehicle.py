@@ -11,6 +11,7 @@ smallest observed delay.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections import deque
@@ -326,8 +327,13 @@ class VehicleClient:
                 continue
             finally:
                 self._acks.pop(command, None)
-            if res != ml.MAV_RESULT_ACCEPTED and attempt > 0 and done is not None and done():
-                return ml.MAV_RESULT_ACCEPTED
+            if res != ml.MAV_RESULT_ACCEPTED and attempt > 0 and done is not None:
+                # a refused retry may be the duplicate of a try that was carried out (its ACK
+                # lost): the vehicle's state shows it within a moment (the takeoff's climb,
+                # the landed state's next report)
+                with contextlib.suppress(LinkError):
+                    await self.wait_for(done, timeout_s, "the command's effect")
+                    return ml.MAV_RESULT_ACCEPTED
             return res
         raise LinkError(f"vehicle {self.sysid}: no COMMAND_ACK for command {command} "
                         f"after {retries} tries")

@@ -11,7 +11,7 @@ import pytest
 
 from gfmav.metrics import metrics
 from gfmav.runtime.cli import initial_states
-from gfmav.runtime.supervisor import Faults, free_port, free_udp_base, run_mission
+from gfmav.runtime.supervisor import Faults, free_port, free_udp_base, read_tick_log, run_mission
 from gfmav.sampled_sim import simulate_sampled
 
 pytestmark = [pytest.mark.timeout(300)]
@@ -71,8 +71,17 @@ def test_twenty_percent_loss_on_mavlink_and_zenoh_keeps_the_band(mission, paper_
           f"follower within {off:.3f} m of its twin; lockstep releases {releases}, "
           f"position repeats {repeats}")
     _check_band(mission, live)
-    # without the repeats, 20 % loss cost ~80 releases of 0.25 s each in 8 s (measured)
-    assert releases <= 30 and repeats > 0
+    # without the repeats, 20 % loss cost ~80 releases of 0.25 s each in 8 s (measured); with
+    # the mode asked for 1 s before the start, a lost mode command started agents up to 1.9 s
+    # late and held the clock 5 s (a release) at the start, and judging the vehicle gone at
+    # the end in real time left vehicles in OFFBOARD and the clock waiting 5 s for each
+    assert releases <= 3 and repeats > 0, releases
+    firsts = {a.id: min(r["t"] for r in read_tick_log(tmp_path / "agents" / f"{a.id}.jsonl")[0]
+                        if "t" in r) for a in mission.agents}
+    assert all(t < 0.5 / mission.rate_hz for t in firsts.values()), f"first ticks: {firsts}"
+    unreleased = [a.id for a in mission.agents
+                  if not any(ln.startswith(f"[{a.id}] released in") for ln in lines)]
+    assert not unreleased, [ln for ln in lines if "could not switch" in ln]
     assert live["groups"]["1"]["max_distance"] == pytest.approx(
         twin["groups"]["1"]["max_distance"], rel=0.05)
     te = float(np.nanmax(result.run.tracking_error()[k]))

@@ -52,12 +52,14 @@ def test_px4_stub_streams_answers_and_honours_message_intervals(profile, client,
     ack = c.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000)
     assert ack.result == ml.MAV_RESULT_ACCEPTED
     c.recv("LOCAL_POSITION_NED")
-    t0, n = time.monotonic(), 0
-    while n < 50:
-        c.recv("LOCAL_POSITION_NED")
-        n += 1
-    rate = n / (time.monotonic() - t0)
-    assert 35 < rate < 70, rate
+    # the rate on the vehicle's clock (its time stamps): a client that a loaded machine
+    # descheduled reads a backlog at thousands per second of its own time
+    first = c.recv("LOCAL_POSITION_NED").time_boot_ms
+    n, last = 50, first
+    for _ in range(n):
+        last = c.recv("LOCAL_POSITION_NED").time_boot_ms
+    rate = n / ((last - first) * 1e-3)
+    assert 45 < rate < 55, rate
     ack = c.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     assert ack.result == 0
     ver = c.recv("AUTOPILOT_VERSION")
