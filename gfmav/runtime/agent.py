@@ -71,9 +71,9 @@ CLOCK_SPREAD_S = 2.0
 """On the vehicles' clock, a start this much later than this agent proposed means the
 vehicles' clocks differ (the barrier's wait is far shorter)."""
 HOLD_STAMP_AHEAD_S = 0.5
-"""A hold setpoint is stamped with the start when that is this close (the stub accepts
-stamps within 1 s behind its clock; a host of many agents stamps from the agreement on:
-``AgentOptions.engage_early``)."""
+"""Without ``AgentOptions.engage_early``, a hold setpoint is stamped with the start when that
+is this close (the stub accepts stamps within 1 s behind its clock); with it, from the
+agreement on."""
 TELEMETRY_EVERY = 5
 HEARTBEAT_LOST_S = 5.0
 """With fresh telemetry, a vehicle is lost only after this long without a heartbeat (four
@@ -523,11 +523,8 @@ class AgentProcess:
         self.log(f"ready at {v.sample.alt_m:.1f} m; waiting at the start barrier")
         hold = v.sample.pos_ne.copy()
         streamer = asyncio.create_task(self._stream_hold(hold))
-        # on the vehicles' clock the external mode before the barrier: a lockstep clock waits
-        # at the start only for vehicles already in it, and sends no heartbeat there to
-        # confirm one asked for late (a lost mode command is retried 1.5 s later; a host of
-        # many agents reads its vehicles late); the hold streaming meanwhile is unstamped
-        # until the start is agreed, so the clock runs on while the agents gather
+        # the external mode before the barrier on the vehicles' clock (AgentOptions.engage_early);
+        # the hold is unstamped until the start is agreed, so the clock runs on meanwhile
         early = self.vehicle_clock and self.opt.engage_early
         ok = False
         try:
@@ -663,9 +660,9 @@ class AgentProcess:
         if not self.vehicle_clock or self.epoch is None:
             return None
         stamp = self.epoch - self.period
-        # a host of many agents, whose view of the clock may lag by up to a second, stamps
-        # from the agreement on (the stub takes stamps up to 10 s ahead of its clock,
-        # sim_stub.protocol.STAMP_AHEAD_S): the clock then waits at the start for everybody
+        # engaged early, the agent stamps from the agreement on (the stub takes stamps up to
+        # 10 s ahead of its clock, sim_stub.protocol.STAMP_AHEAD_S): the clock then waits at
+        # the start for everybody, however late an agent's view of the clock is
         ahead = 8.0 if self.opt.engage_early else HOLD_STAMP_AHEAD_S
         return stamp if 0 < stamp - self._now() < ahead else None
 
