@@ -210,7 +210,7 @@ class _DroppingParams:
     def recv(self, types, timeout_s: float = 10.0, cond=None):
         def keep(m):
             if m.get_type() == "PARAM_VALUE" and m.param_index not in self.dropped \
-                    and self.rng.random() < self.share:
+                    and m.param_index != 0xFFFF and self.rng.random() < self.share:
                 self.dropped.add(m.param_index)
                 return False
             return cond is None or cond(m)
@@ -242,14 +242,17 @@ def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[i
     (``libraries/GCS_MAVLink/GCS_Param.cpp``, ``param_requests(20)``), so they go out in
     batches of ``batch``. Fails when a whole round of requests brings nothing new. Returns
     the parameter count and how many indices had to be read again."""
+    # ArduPilot announces a parameter that changes with index -1 (65535) outside the list
+    # (GCS::send_parameter_value in libraries/GCS_MAVLink/GCS_Param.cpp): not an answer
+    listed = lambda m: m.param_index != 0xFFFF  # noqa: E731
     vehicle.mav.param_request_list_send(vehicle.sysid, 1)
-    first = vehicle.recv("PARAM_VALUE")
+    first = vehicle.recv("PARAM_VALUE", cond=listed)
     count, seen, rereads = first.param_count, {first.param_index}, 0
     listing = True
     while len(seen) < count:
         if listing:
             try:
-                m = vehicle.recv("PARAM_VALUE", gap_s)
+                m = vehicle.recv("PARAM_VALUE", gap_s, cond=listed)
             except AssertionError:
                 listing = False   # the list is over: from now on, batch after batch
                 continue
@@ -263,7 +266,7 @@ def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[i
         rereads += len(missing)
         with contextlib.suppress(AssertionError):
             while len(seen) - before < len(missing):
-                seen.add(vehicle.recv("PARAM_VALUE", gap_s).param_index)
+                seen.add(vehicle.recv("PARAM_VALUE", gap_s, cond=listed).param_index)
         assert len(seen) > before, f"{len(seen)} of {count} parameters; re-reads unanswered"
     assert seen == set(range(count)), sorted(seen - set(range(count)))[:5]
     return count, rereads
