@@ -164,7 +164,7 @@ class AgentOptions:
     the hold with the start as soon as it is agreed, not 1 s and 0.5 s before the start. A
     lockstep clock waits at the start only for vehicles already in the external mode: a mode
     command lost 1 s before the start (its retry comes 1.5 s later) left the agent starting
-    late (the 20 % loss fault test: agents up to 1.9 s late in 6 of 8 runs); and a host of
+    late (the 20 % loss fault test: agents up to 1.9 s late in 8 of 9 runs); and a host of
     many agents reads its vehicles up to a second late."""
     only_read_streams: bool = False
     """Stop the vehicle's fast streams the agent does not read (a host of many agents)."""
