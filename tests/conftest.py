@@ -58,8 +58,10 @@ def mission_copy(tmp_path):
 # worker.
 CLOSED_LOOP = ("tests/runtime/", "tests/sitl/test_sitl_mission.py", "tests/test_identify.py",
                # MAVSDK's offboard stream against the stub's real-time clock (a failsafe 1 s
-               # after the last setpoint, to the physics step)
-               "tests/stub/test_stub_mavsdk.py", "tests/stub/test_stub_flows.py")
+               # after the last setpoint, to the physics step), and a lockstep clock that
+               # free-runs with real time when nobody stamps (a starved stub falls behind)
+               "tests/stub/test_stub_mavsdk.py", "tests/stub/test_stub_flows.py",
+               "tests/stub/test_stub_lockstep.py")
 
 
 def pytest_collection_modifyitems(config, items):
