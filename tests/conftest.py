@@ -57,11 +57,11 @@ def mission_copy(tmp_path):
 # instance are another (each worker would otherwise boot one). The rest fill the other
 # worker.
 CLOSED_LOOP = ("tests/runtime/", "tests/sitl/test_sitl_mission.py", "tests/test_identify.py",
-               # MAVSDK's offboard stream against the stub's real-time clock (a failsafe 1 s
-               # after the last setpoint, to the physics step), and a lockstep clock that
-               # free-runs with real time when nobody stamps (a starved stub falls behind)
-               "tests/stub/test_stub_mavsdk.py", "tests/stub/test_stub_flows.py",
-               "tests/stub/test_stub_lockstep.py")
+               # the stub against real clients on its real-time clock (MAVSDK's failsafe 1 s
+               # after the last setpoint, a lockstep clock free-running with real time, stub
+               # processes started within seconds): next to a closed-loop run each of these
+               # failed once
+               "tests/stub/")
 
 
 def pytest_collection_modifyitems(config, items):

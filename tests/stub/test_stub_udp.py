@@ -312,7 +312,8 @@ def test_count_starts_n_vehicles_of_one_profile_on_their_own_ports_3_m_apart():
     try:
         fixes = []
         for k, c in enumerate(conns):
-            m = c.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
+            # the first waits for the process to start (imports take seconds on a busy machine)
+            m = c.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5 if k else 30)
             assert m is not None and m.get_srcSystem() == k + 1, (k, m)
             fixes.append((m.lat * 1e-7, m.lon * 1e-7))
         plane = LocalTangentPlane(GeoPoint(*fixes[0], 0.0))
