@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-parallel lint bench clean
 
 # MAVProxy (a client the tests drive) without its declared map and camera dependencies (vtk,
 # opencv, ~200 MB): its console needs only what the test extra lists.
@@ -22,6 +22,10 @@ demo: $(STAMP)
 	$(VENV)/bin/gfmav demo
 
 test: $(STAMP)
+	$(PY) -m pytest -q
+
+# the suite on two workers (about 13 min instead of 18 here; see README, Development)
+test-parallel: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 lint: $(STAMP)
