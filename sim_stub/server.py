@@ -123,6 +123,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         self.local = (local[0], int(local[1]))
         self.last_position: bytes | None = None
         """The latest LOCAL_POSITION_NED frame sent (:meth:`repeat_position`)."""
+        self.last_position_t: float | None = None
+        """Its time stamp (vehicle time, s)."""
         self.transport = None
         self._peers: dict[tuple, float] = {}
         self._time = None
@@ -223,6 +225,21 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             return f.gate_t(self.fleet_index) + self.boot_t
         return self.vehicle.gate_t() + self.boot_t
 
+    def sample_at_gate(self) -> None:
+        """Lockstep, the clock stopped at this vehicle's gate: its controller ticks on the
+        sample at that time, so send one unless the stream just did. A stream whose interval
+        is not a whole number of physics steps (ArduPilot's 40 Hz is 25 ms, on 10 ms steps),
+        or out of phase with the controller's ticks, has none there, and the clock and the
+        controller would wait for each other until the gate timeout."""
+        v = self.vehicle
+        if (self.fleet is not None or self.down_until is not None
+                or _LOCAL_POSITION_NED not in v.streams
+                or (self.last_position_t is not None
+                    and self.last_position_t >= v._time_boot_ms() * 1e-3 - 5e-4)):
+            return
+        v.outbox.append(v._BUILDERS[_LOCAL_POSITION_NED](v))
+        self.flush()
+
     def repeat_position(self) -> None:
         """Send the latest LOCAL_POSITION_NED again (lockstep: a controller waiting for the
         sample that a lost datagram carried would otherwise hold the clock)."""
@@ -259,7 +276,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
                 self.vehicle.counters.tx_errors += 1
                 continue
             if msg.get_msgId() == _LOCAL_POSITION_NED:
-                self.last_position = buf
+                # its own time: it may have been queued a step or more before this flush
+                self.last_position, self.last_position_t = buf, msg.time_boot_ms * 1e-3
             for addr in targets:
                 try:
                     self.transport.sendto(buf, addr)
@@ -574,7 +592,7 @@ class StubServer:
         if ep.fleet is not None:
             ep.fleet.detach(ep.fleet_index)
         ep.down_until = time.monotonic() + float(down_s)
-        ep.last_position = None
+        ep.last_position = ep.last_position_t = None
         if self.log is not None:
             self.log(f"{ep.vehicle.name!r} powered off for {down_s:g} s")
 
@@ -638,7 +656,9 @@ class StubServer:
         loop = asyncio.get_running_loop()
         since = loop.time()
         repeat_at = since + REPEAT_S
-        while blocked := self._blocking(now_ns):
+        while self._running and (blocked := self._blocking(now_ns)):
+            for ep in blocked:  # a vehicle can join the wait (a stamp that came late)
+                ep.sample_at_gate()
             left = self.gate_timeout_s - (loop.time() - since)
             if left <= 0:
                 self._release(blocked, now_ns)
@@ -686,9 +706,12 @@ class StubServer:
         blocked = self._blocking(now_ns)
         # a gate only moves on (a newer stamp) or opens (released, disarmed): only the
         # vehicles still waited for need looking at again
-        while blocked := [ep for ep in blocked if (g := ep.gate_t()) != math.inf
-                          and round(g * 1e9) <= now_ns]:
-            if waiting_for != math.inf and len(blocked) < waiting_for:
+        while self._running and (blocked := [ep for ep in blocked if (g := ep.gate_t()) != math.inf
+                                             and round(g * 1e9) <= now_ns]):
+            if waiting_for == math.inf:
+                for ep in blocked:
+                    ep.sample_at_gate()
+            elif len(blocked) < waiting_for:
                 repeat_at = loop.time() + repeat_s
             waiting_for = len(blocked)
             left = self.gate_timeout_s - (loop.time() - since)
@@ -772,7 +795,10 @@ class StubServer:
         self.clock.advance_to(target * 1e-9)
 
     def stop(self) -> None:
+        """End :meth:`run` (on the server's loop; from another thread, through
+        ``loop.call_soon_threadsafe``): a lockstep wait at a gate ends at once."""
         self._running = False
+        self.arrived()
 
     async def close(self) -> None:
         self._running = False
@@ -927,7 +953,7 @@ class StubThread:
     def close(self) -> None:
         if not self._thread.is_alive():
             return
-        self.server.stop()
+        self.loop.call_soon_threadsafe(self.server.stop)
         if self._task is not None:
             try:
                 self._task.result(timeout=5)

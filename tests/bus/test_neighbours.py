@@ -1,6 +1,7 @@
 import threading
 
 import pytest
+import zenoh
 
 from gfmav.bus.keys import state_key
 from gfmav.bus.neighbours import DEFAULT_MAX_AGE_S, INBOX_LEN, NeighbourTable, StatePublisher
@@ -107,10 +108,13 @@ def test_malformed_payloads_are_counted_and_do_not_stop_the_table(mesh):
             encode(ReadyMsg(agent="b", ready=True, start_epoch_s=1.0)),  # wrong kind
             encode(_state(y=(1.0, 2.0, 3.0), yhat=(0.0, 0.0, 0.0))),  # wrong dimension
         ]
+        # a declared publisher's priority (DATA_HIGH) can overtake a plain put's: the bad
+        # ones go the same way, and the count is read once all eight have arrived
         for data in bad:
-            b.put(key, data)
+            b.put(key, data, priority=zenoh.Priority.DATA_HIGH, express=True)
         pub.publish(_state(seq=1))
-        wait_until(lambda: "b" in table.snapshot(), what="the valid state after the bad ones")
+        wait_until(lambda: table.stats()["b"].received == len(bad) + 1,
+                   what="the bad states and the valid one after them")
         stats = table.stats()["b"]
         assert stats.malformed == len(bad)
         assert stats.received == len(bad) + 1

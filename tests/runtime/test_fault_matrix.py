@@ -37,6 +37,18 @@ def _fly(mission, d, out, t_end, faults, mavlink_loss=0.0):
     return result, lines, releases, repeats
 
 
+def _check_exits(result, lines):
+    """Every agent exited 0; else what each failed one said last, and its warnings."""
+    failed = [a for a, c in result.exit_codes.items() if c != 0]
+    if failed:
+        said = []
+        for a in failed:
+            own = [ln for ln in lines if ln.startswith(f"[{a}]")]
+            said += [ln for ln in own[:-3] if "warning" in ln or "error" in ln] + own[-3:]
+        pytest.fail(f"agents {failed} exited {[result.exit_codes[a] for a in failed]}:\n"
+                    + "\n".join(said), pytrace=False)
+
+
 def _check_band(mission, live):
     s = mission.safety.params
     assert live["safety_violations"] == 0
@@ -52,8 +64,7 @@ def test_twenty_percent_loss_on_mavlink_and_zenoh_keeps_the_band(mission, paper_
     t_end = 8.0
     result, lines, releases, repeats = _fly(mission, paper_design, tmp_path, t_end,
                                             Faults(zenoh_loss=0.2), mavlink_loss=0.2)
-    failed = [a for a, c in result.exit_codes.items() if c != 0]
-    assert not failed, [ln for ln in lines if any(ln.startswith(f"[{a}]") for a in failed)]
+    _check_exits(result, lines)
     live = metrics(result.run)
     twin_run = simulate_sampled(mission, paper_design, t_end=t_end,
                                 initial_states=initial_states(mission, result.run))
@@ -101,8 +112,7 @@ def test_an_agent_stopped_for_3_s_in_lockstep_changes_nothing(mission, paper_des
     t_end = 8.0
     result, lines, releases, _ = _fly(mission, paper_design, tmp_path, t_end,
                                       Faults(stalls=(("3", 3.0, 3.0),)))
-    failed = [a for a, c in result.exit_codes.items() if c != 0]
-    assert not failed, [ln for ln in lines if any(ln.startswith(f"[{a}]") for a in failed)]
+    _check_exits(result, lines)
     import json
 
     stalled = [ln for ln in lines if ln.startswith("[3] done:")]

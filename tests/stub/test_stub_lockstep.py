@@ -94,6 +94,46 @@ def test_a_slow_controller_gets_exactly_the_hold_it_computed(profile, client, st
     wait_for(lambda: stub.call(lambda: vehicle.t) > held + 0.2, timeout=2.0, what="clock runs")
 
 
+def test_a_controller_ticking_on_the_sample_at_its_gate_gets_it_from_any_stream(
+        profile, client, stub_thread):
+    """A 40 Hz stream is 25 ms, not a whole number of 10 ms physics steps (ArduPilot's
+    SET_MESSAGE_INTERVAL takes whole milliseconds): its samples fall on a 20 ms gate only
+    now and then. A controller that ticks on the sample at its tick time gets one at every
+    gate, the stream's or one sent there, and the clock never waits for a release."""
+    base = free_ports(1, span=41)
+    prof = profile("paper_follower_b")
+    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD, gate_timeout_s=1.0)
+    vehicle = add_vehicle(server, prof, 0, base_port=base)
+    stub = stub_thread(server)
+    c = client(base)
+    c.recv("HEARTBEAT")
+    c.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 25_000)
+    assert c.command(400, 1).result == 0
+    assert c.command(ml.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7).result == 0
+    wait_for(lambda: stub.call(lambda: vehicle.mode) == "AUTO.LOITER", timeout=15,
+             what="takeoff done")
+    for _ in range(60):
+        _accel(c, (0.0, 0.0))
+        time.sleep(0.02)
+        c.drain()
+    assert c.command(ml.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == 0
+    c.drain()
+    first = c.recv("LOCAL_POSITION_NED").time_boot_ms
+    t0_ms = first + 100 - first % 20
+    _accel(c, (0.0, 0.0), t0_ms)
+    seen = []
+    for k in range(1, 41):
+        t_ms = t0_ms + 20 * k
+        m = c.recv("LOCAL_POSITION_NED", timeout=3.0,
+                   cond=lambda m, t_ms=t_ms: m.time_boot_ms >= t_ms)
+        seen.append(m.time_boot_ms - t_ms)
+        _accel(c, (0.1, 0.0), t_ms)
+    print(f"40 ticks on a 25 ms stream: sample - tick time {sorted(set(seen))} ms, "
+          f"releases {vehicle.counters.lockstep_releases}")
+    assert vehicle.counters.lockstep_releases == 0
+    assert seen == [0] * 40
+
+
 def test_a_hold_that_is_not_a_whole_number_of_physics_steps_is_refused(profile):
     server = StubServer(lockstep=True, hold_s=0.015)
     with pytest.raises(ConfigError, match="whole number of physics steps"):
