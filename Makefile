@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-parallel lint bench clean
+.PHONY: demo test test-serial lint bench clean
 
 # MAVProxy (a client the tests drive) without its declared map and camera dependencies (vtk,
 # opencv, ~200 MB): its console needs only what the test extra lists.
@@ -21,12 +21,13 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(VENV)/bin/gfmav demo
 
+# on two workers, one per group of tests/conftest.py (see README, Development)
 test: $(STAMP)
-	$(PY) -m pytest -q
-
-# the suite on two workers (about 13 min instead of 18 here; see README, Development)
-test-parallel: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup
+
+# the suite on one worker, one test after the other
+test-serial: $(STAMP)
+	$(PY) -m pytest -q
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check gfmav sim_stub tests bench

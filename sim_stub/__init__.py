@@ -166,7 +166,10 @@ on the stub's output, ``Counters.lockstep_releases``) until it stamps again; a s
 than the one in force is not applied (``Counters.setpoints_stale``), one whose interval is
 over is applied but holds nothing, and a new OFFBOARD/GUIDED engagement forgets the old
 stamps. Unstamped setpoints never hold the clock. ``--control-hz`` must be the controller's
-rate (``gfmav stub MISSION --lockstep`` takes the mission's).
+rate (``gfmav stub MISSION --lockstep`` takes the mission's). A vehicle the clock waits for
+sends its LOCAL_POSITION_NED at the gate's time when its stream has none there (a 40 Hz
+ArduPilot stream is 25 ms, not a whole number of 10 ms physics steps): a controller ticks on
+the sample at its tick time, and the clock waits for that tick's command.
 
 Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies),
 :mod:`sim_stub.mavlink_extras` (PROTOCOL_VERSION, MAVLink FTP replies), :mod:`sim_stub.server`

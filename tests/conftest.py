@@ -50,24 +50,69 @@ def mission_copy(tmp_path):
     return make
 
 
-# ``make test`` runs the suite on two workers (pytest-xdist, ``--dist loadgroup``). The
-# closed-loop runs (agents flying stub vehicles on the wall or a lockstep clock, and the
-# real ArduCopter missions) are one group, run one after the other on one worker, so that
-# none of them shares the machine with another; the tests of the session's shared SITL
-# instance are another (each worker would otherwise boot one). The rest fill the other
-# worker.
-CLOSED_LOOP = ("tests/runtime/", "tests/sitl/test_sitl_mission.py", "tests/test_identify.py",
-               # the stub against real clients on its real-time clock (MAVSDK's failsafe 1 s
-               # after the last setpoint, a lockstep clock free-running with real time, stub
-               # processes started within seconds): next to a closed-loop run each of these
-               # failed once
-               "tests/stub/")
+# ``make test`` runs the suite on two workers (pytest-xdist, ``--dist loadgroup``), each test
+# in one of two groups, one group per worker:
+#
+# * ``realtime``: whatever a busy machine can fail, because it is timed against a real
+#   clock: closed loops on the wall clock (agents against stubs, and the real ArduCopter
+#   missions), SITL and stub tests with real clients (MAVSDK's failsafe 1 s after the last
+#   setpoint, stream rates, processes started within seconds), the bus and the monitor. They
+#   run one after the other at normal priority, and agents raise theirs (SCHED_RR as root).
+# * ``yielding``: what waits for whoever is slow, and so only takes longer on a busy machine:
+#   computation, and closed loops in lockstep on the stubs' clock (which waits for every
+#   agent's setpoint). Its worker runs at nice 10 and its agents at normal priority
+#   (``GFMAV_PRIORITY=normal``), so that it takes only the CPU the other one leaves.
+#
+# Run on one worker (``pytest`` without ``-n``), nothing changes priority.
+YIELDING = ("tests/core/", "tests/test_sim.py", "tests/test_sim_speed_paths.py",
+            "tests/test_plots.py", "tests/test_record.py", "tests/test_report.py",
+            "tests/test_fuzz_files.py", "tests/test_bad_input.py", "tests/test_lint.py",
+            "tests/test_packaging.py",
+            "tests/runtime/test_fault_matrix.py", "tests/runtime/test_sitl_mission_stub.py",
+            "tests/runtime/test_forgery.py", "tests/runtime/test_secure_run.py",
+            "tests/runtime/test_merge.py", "tests/runtime/test_window_min.py",
+            "tests/runtime/test_follow.py")
+YIELDING_PARAMS = {"tests/runtime/test_live.py": ("[vehicle]", "[hosted]"),
+                   "tests/runtime/test_faults.py": ("[vehicle]",)}
+YIELDING_NICE = 10
+
+
+def _group(item) -> str:
+    path = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
+    if path.startswith(YIELDING):
+        return "yielding"
+    if any(p in item.name for p in YIELDING_PARAMS.get(path, ())):
+        return "yielding"
+    return "realtime"
+
+
+def _rank(item) -> int:
+    """When an item runs on its group's worker: the yielding group's lockstep runs while the
+    real-time group runs its light tests (stub, bus, SITL clients), and the real-time group's
+    closed loops (the wall clock's, then the ArduCopter missions: a dozen SITL instances and
+    their agents would leave a niced worker almost nothing) while the yielding group
+    computes."""
+    path = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
+    if _group(item) == "yielding":
+        return 0 if path.startswith("tests/runtime/") else 1
+    if path.startswith("tests/sitl/test_sitl_mission.py"):
+        return 3
+    return 2 if path.startswith("tests/runtime/") else 0
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        path = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
-        if path.startswith(CLOSED_LOOP):
-            item.add_marker(pytest.mark.xdist_group("closed_loop"))
-        elif "sitl_fleet" in getattr(item, "fixturenames", ()):
-            item.add_marker(pytest.mark.xdist_group("sitl"))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+    items.sort(key=_rank)  # stable: each file keeps its order
+
+
+@pytest.fixture(autouse=True)
+def _yield_the_machine(request):
+    """On a worker of ``-n 2``, the yielding group's worker gives way (see above)."""
+    import os
+
+    if os.environ.get("PYTEST_XDIST_WORKER") and _group(request.node) == "yielding":
+        if os.nice(0) < YIELDING_NICE:
+            os.nice(YIELDING_NICE - os.nice(0))
+        os.environ["GFMAV_PRIORITY"] = "normal"
+    yield

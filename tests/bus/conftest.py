@@ -19,12 +19,14 @@ def loopback() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def wait_until(predicate, timeout_s: float = 5.0, what: str = "condition") -> None:
-    """Poll `predicate` until it holds; fail the test at the deadline."""
+def wait_until(predicate, timeout_s: float = 5.0, what="condition") -> None:
+    """Poll `predicate` until it holds; fail the test at the deadline (`what` may be a
+    function: what it says then)."""
     deadline = time.monotonic() + timeout_s
     while not predicate():
         if time.monotonic() > deadline:
-            pytest.fail(f"{what} did not hold within {timeout_s} s")
+            said = what() if callable(what) else what
+            pytest.fail(f"{said} did not hold within {timeout_s} s")
         time.sleep(0.002)
 
 

@@ -1,7 +1,6 @@
 import threading
 
 import pytest
-import zenoh
 
 from gfmav.bus.keys import state_key
 from gfmav.bus.neighbours import DEFAULT_MAX_AGE_S, INBOX_LEN, NeighbourTable, StatePublisher
@@ -15,6 +14,17 @@ MISSION = "t1"
 
 def _state(agent="b", seq=0, y=(1.0, 2.0), yhat=(0.5, 0.5), **kw):
     return StateMsg(agent=agent, seq=seq, stamp_s=0.1 * seq, wall_s=1.7e9, y=y, yhat=yhat, **kw)
+
+
+def _one_by_one(table, sends, agent="b"):
+    """Each of ``sends``, then wait until the table has received it (a burst of a DROP
+    publisher's samples may lose some on a busy machine; the table's counting is tested
+    here, not the link)."""
+    for i, send in enumerate(sends):
+        before = table.stats()[agent].received
+        send()
+        wait_until(lambda before=before: table.stats()[agent].received == before + 1,
+                   timeout_s=10.0, what=f"arrival {i + 1} of {len(sends)}")
 
 
 def _publish_when_matched(publisher, msg):
@@ -108,13 +118,11 @@ def test_malformed_payloads_are_counted_and_do_not_stop_the_table(mesh):
             encode(ReadyMsg(agent="b", ready=True, start_epoch_s=1.0)),  # wrong kind
             encode(_state(y=(1.0, 2.0, 3.0), yhat=(0.0, 0.0, 0.0))),  # wrong dimension
         ]
-        # a declared publisher's priority (DATA_HIGH) can overtake a plain put's: the bad
-        # ones go the same way, and the count is read once all eight have arrived
-        for data in bad:
-            b.put(key, data, priority=zenoh.Priority.DATA_HIGH, express=True)
-        pub.publish(_state(seq=1))
-        wait_until(lambda: table.stats()["b"].received == len(bad) + 1,
-                   what="the bad states and the valid one after them")
+        # one at a time, each once the one before has arrived: a burst can overflow a link
+        # queue on a busy machine (CongestionControl.DROP), and a publisher's priority
+        # (DATA_HIGH) can overtake a plain put's
+        sends = [lambda data=data: b.put(key, data) for data in bad]
+        _one_by_one(table, sends + [lambda: pub.publish(_state(seq=1))])
         stats = table.stats()["b"]
         assert stats.malformed == len(bad)
         assert stats.received == len(bad) + 1
@@ -137,9 +145,7 @@ def test_sequence_gaps_duplicates_and_restarts_are_counted(mesh):
     with NeighbourTable(a, MISSION, ["b"]) as table, StatePublisher(b, MISSION, "b") as pub:
         wait_until(lambda: pub.matched, what="matching subscriber")
         sequence = (1, 2, 6, 6, 7, 0, 1, 2**32 - 2, 2**32 - 1, 0, 2)
-        for seq in sequence:
-            pub.publish(_state(seq=seq))
-        wait_until(lambda: table.stats()["b"].received == len(sequence), what="all arrivals")
+        _one_by_one(table, [lambda seq=seq: pub.publish(_state(seq=seq)) for seq in sequence])
         stats = table.stats()["b"]
         assert stats.lost == 3 + 1  # 2 -> 6, and 0 -> 2 after wrapping past 2**32 - 1
         assert stats.duplicates == 1  # 6, 6

@@ -99,7 +99,9 @@ def test_a_silent_vehicle_is_detected_within_2_s_and_its_agent_resumes(faulty):
     ticks = _ticks(logs / "7.jsonl")
     degraded = [r["t"] for r in ticks if r.get("degraded")]
     assert degraded, "agent 7 never reported its vehicle lost"
-    assert events["silenced"] <= degraded[0] <= events["silenced"] + 2.0
+    said = [s for s in lines if s.startswith("[7]") and ("lost" in s or "back" in s
+                                                          or "degraded" in s)]
+    assert events["silenced"] <= degraded[0] <= events["silenced"] + 2.0, (degraded[:3], said)
     # back after the link returns (a stalled machine may flag a tick later on; the end is clean)
     assert any(not r.get("degraded") for r in ticks if r["t"] > events["restored"] + 1.5)
     assert not any(r.get("degraded") for r in ticks if r["t"] > T_END - 2.0)

@@ -34,8 +34,9 @@ def flown(request, tmp_path_factory):
     d = design(m.problem())
     n = len(m.agents)
     base = free_udp_base(10 * n, listen_offset=5)
-    # lockstep: twice real time at most, the agents keep up (the clock waits when they do not)
-    server = mission_server(m, base_port=base, lockstep=True, speedup=2.0)
+    # lockstep: up to four times real time (six agents keep up with about 2.5 here; the
+    # clock waits when they do not)
+    server = mission_server(m, base_port=base, lockstep=True, speedup=4.0)
     out = tmp_path_factory.mktemp(request.param)
     urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
     lines: list[str] = []
