@@ -1,4 +1,5 @@
 import threading
+import time
 
 import pytest
 
@@ -166,15 +167,22 @@ def test_inbox_is_bounded_and_overflow_shows_as_lost(mesh):
         for seq in range(1, last + 1):
             pub.publish(_state(seq=seq))
 
+        again = [time.monotonic()]
+
         def last_arrived():
-            # Congestion control DROP may drop any of the burst, the last one included.
-            if last not in raw_seqs:
+            # Congestion control DROP may drop any of the burst, the last one included: sent
+            # again now and then (every poll would flood a slow link with it)
+            if last not in raw_seqs and time.monotonic() - again[0] > 0.05:
                 pub.publish(_state(seq=last))
+                again[0] = time.monotonic()
             return last in raw_seqs
 
+        # nothing reads the table until the burst is over (the table's subscriber gets each
+        # sample next to the raw one), so one read drains one inbox's worth
         wait_until(last_arrived, what="the last state at a raw subscriber")
-        wait_until(lambda: table.stats()["b"].last_seq == last, what="last state in the table")
+        time.sleep(0.2)
         stats = table.stats()["b"]
+        assert stats.last_seq == last
         assert stats.malformed == 0
         assert stats.received <= INBOX_LEN + 16  # bounded, far below the 257 published
         assert stats.lost + (stats.received - 1 - stats.duplicates) == last

@@ -16,7 +16,12 @@ from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, ru
 
 pytestmark = [pytest.mark.timeout(240)]
 
-T_END = 22.0
+T_END = 30.0
+"""Long enough after the latest return the test allows (REJOINED_BY_S) for the returning
+vehicle to converge from its home as the others do from the start (about 14 s): until it has,
+the potential fields rightly pull its neighbours too (a CI run whose agent came back late saw
+agent 5 0.99 m off its slot 2 s before a 22 s end)."""
+REJOINED_BY_S = 14.0
 REBOOT_AFTER_S, DOWN_S = 4.0, 2.0
 AGENT = "7"
 
@@ -76,7 +81,7 @@ def test_the_agent_prepares_its_restarted_vehicle_again_and_it_rejoins(rebooted)
     # down for 2 s, then booting, arming and climbing 10 m: degraded for a few seconds
     assert 3.0 < len(degraded) / 50.0 < 12.0, len(degraded)
     flying = [r for r in ticks if not r.get("degraded") and r["t"] > degraded[-1]]
-    assert flying and flying[0]["t"] < T_END - 8.0
+    assert flying and flying[0]["t"] < REJOINED_BY_S
     # it comes back from its home, tens of metres from its slot, and converges again
     assert _tracking_error(flying[0]) > 5.0
     assert _tracking_error(ticks[-1]) < 1.0, _tracking_error(ticks[-1])
