@@ -31,20 +31,29 @@ def _accel(c, a, stamp_ms: int = 0) -> None:
                                              0, 0, 0, 0, 0, 0, float(a[0]), float(a[1]), 0, 0, 0)
 
 
-def test_a_slow_controller_gets_exactly_the_hold_it_computed(profile, client, stub_thread):
+def _lockstep_in_the_air(profile, client, stub_thread, interval_us: int, gate_timeout_s: float):
+    """A lockstep stub server with one vehicle over real UDP, streaming LOCAL_POSITION_NED
+    every ``interval_us``, armed and hovering after its takeoff: (profile, server, vehicle,
+    its StubThread, its pymavlink client)."""
     base = free_ports(1, span=41)
     prof = profile("paper_follower_b")
-    # a short release (the default waits 5 s for a stalled controller)
-    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD, gate_timeout_s=0.25)
+    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD, gate_timeout_s=gate_timeout_s)
     vehicle = add_vehicle(server, prof, 0, base_port=base)
     stub = stub_thread(server)
     c = client(base)
     c.recv("HEARTBEAT")
-    c.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10_000)
+    c.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us)
     assert c.command(400, 1).result == 0
     assert c.command(ml.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7).result == 0
     wait_for(lambda: stub.call(lambda: vehicle.mode) == "AUTO.LOITER", timeout=15,
              what="takeoff done")
+    return prof, server, vehicle, stub, c
+
+
+def test_a_slow_controller_gets_exactly_the_hold_it_computed(profile, client, stub_thread):
+    # a short release (the default waits 5 s for a stalled controller)
+    prof, server, vehicle, stub, c = _lockstep_in_the_air(profile, client, stub_thread, 10_000,
+                                                          0.25)
 
     # unstamped setpoints: the clock runs in real time
     t_sim0, t_wall0 = stub.call(lambda: vehicle.t), time.monotonic()
@@ -100,18 +109,7 @@ def test_a_controller_ticking_on_the_sample_at_its_gate_gets_it_from_any_stream(
     SET_MESSAGE_INTERVAL takes whole milliseconds): its samples fall on a 20 ms gate only
     now and then. A controller that ticks on the sample at its tick time gets one at every
     gate, the stream's or one sent there, and the clock never waits for a release."""
-    base = free_ports(1, span=41)
-    prof = profile("paper_follower_b")
-    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD, gate_timeout_s=1.0)
-    vehicle = add_vehicle(server, prof, 0, base_port=base)
-    stub = stub_thread(server)
-    c = client(base)
-    c.recv("HEARTBEAT")
-    c.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 25_000)
-    assert c.command(400, 1).result == 0
-    assert c.command(ml.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7).result == 0
-    wait_for(lambda: stub.call(lambda: vehicle.mode) == "AUTO.LOITER", timeout=15,
-             what="takeoff done")
+    _, _, vehicle, stub, c = _lockstep_in_the_air(profile, client, stub_thread, 25_000, 1.0)
     for _ in range(60):
         _accel(c, (0.0, 0.0))
         time.sleep(0.02)
