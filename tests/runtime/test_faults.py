@@ -101,7 +101,14 @@ def test_a_silent_vehicle_is_detected_within_2_s_and_its_agent_resumes(faulty):
     assert degraded, "agent 7 never reported its vehicle lost"
     said = [s for s in lines if s.startswith("[7]") and ("lost" in s or "back" in s
                                                           or "degraded" in s)]
-    assert events["silenced"] <= degraded[0] <= events["silenced"] + 2.0, (degraded[:3], said)
+    after = [t for t in degraded if t >= events["silenced"]]
+    assert after and after[0] <= events["silenced"] + 2.0, (degraded[:3], said)
+    # on the wall clock a short gap before the silence is reported too (twice in about ten
+    # runs this stub, in the test's process, sent nothing for 0.5 s just after the start;
+    # not understood): the agent must have had its vehicle back before the silence
+    early = [t for t in degraded if t < events["silenced"]]
+    assert not early or any(not r.get("degraded") for r in ticks
+                            if max(early) < r["t"] < events["silenced"]), (early[-3:], said)
     # back after the link returns (a stalled machine may flag a tick later on; the end is clean)
     assert any(not r.get("degraded") for r in ticks if r["t"] > events["restored"] + 1.5)
     assert not any(r.get("degraded") for r in ticks if r["t"] > T_END - 2.0)
