@@ -103,9 +103,9 @@ def test_a_silent_vehicle_is_detected_within_2_s_and_its_agent_resumes(faulty):
                                                           or "degraded" in s)]
     after = [t for t in degraded if t >= events["silenced"]]
     assert after and after[0] <= events["silenced"] + 2.0, (degraded[:3], said)
-    # on the wall clock a short gap before the silence is reported too (twice in about ten
-    # runs this stub, in the test's process, sent nothing for 0.5 s just after the start;
-    # not understood): the agent must have had its vehicle back before the silence
+    # a short gap before the silence is reported too: in 2 of about 10 wall-clock runs the
+    # stub (in the test's process) sent nothing for 0.5 s just after the start, cause not
+    # known. The agent must have had its vehicle back before the silence
     early = [t for t in degraded if t < events["silenced"]]
     assert not early or any(not r.get("degraded") for r in ticks
                             if max(early) < r["t"] < events["silenced"]), (early[-3:], said)

@@ -242,9 +242,11 @@ def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[i
     (``libraries/GCS_MAVLink/GCS_Param.cpp``, ``param_requests(20)``), so they go out in
     batches of ``batch``. Fails when a whole round of requests brings nothing new. Returns
     the parameter count and how many indices had to be read again."""
-    # ArduPilot announces a parameter that changes with index -1 (65535) outside the list
-    # (GCS::send_parameter_value in libraries/GCS_MAVLink/GCS_Param.cpp): not an answer
-    listed = lambda m: m.param_index != 0xFFFF  # noqa: E731
+    def listed(m) -> bool:
+        # ArduPilot announces a parameter that changes with index -1 (65535) outside the
+        # list (GCS::send_parameter_value in libraries/GCS_MAVLink/GCS_Param.cpp)
+        return m.param_index != 0xFFFF
+
     vehicle.mav.param_request_list_send(vehicle.sysid, 1)
     first = vehicle.recv("PARAM_VALUE", cond=listed)
     count, seen, rereads = first.param_count, {first.param_index}, 0
