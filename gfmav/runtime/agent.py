@@ -75,9 +75,12 @@ HOLD_STAMP_AHEAD_S = 0.5
 is this close (the stub accepts stamps within 1 s behind its clock); with it, from the
 agreement on."""
 TELEMETRY_EVERY = 5
-HEARTBEAT_LOST_S = 5.0
-"""With fresh telemetry, a vehicle is lost only after this long without a heartbeat (four
-lost in a row at 1 Hz: one in 600 on a link losing 20 %)."""
+HEARTBEAT_LOST_S = 10.0
+"""With fresh telemetry, a vehicle is lost only after this long without a heartbeat: ten
+lost in a row at 1 Hz, one in 10 million on a link losing 20 % (1 in 3,000 an hour). At
+5 s (five in a row, one in 3,125) a 20 % loss run of nine agents for 8 s took a vehicle
+for lost about once in 30 runs; fresh telemetry already says the link is up, and a
+heartbeat only adds its mode."""
 NEIGHBOUR_WAIT_S = 0.01
 """On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s)."""
 STALLED_CLOCK_S = 20.0
@@ -899,7 +902,8 @@ class AgentProcess:
         s = v.sample
         # fresh telemetry is the vehicle's pulse; heartbeats (1 Hz) only count once several
         # in a row are missing, so that a lossy link is not taken for a lost vehicle
-        hb_fresh = self._heartbeat_age(wall) <= HEARTBEAT_LOST_S
+        hb_age = self._heartbeat_age(wall)
+        hb_fresh = hb_age <= HEARTBEAT_LOST_S
         silent = not hb_fresh or s is None or \
             wall - (s.t_rx if self.vehicle_clock else s.t_wall) > SAMPLE_STALE_S
         if silent and hb_fresh and not self._preparing and wall - self._streams_asked > 2.0:
@@ -910,7 +914,7 @@ class AgentProcess:
         # back, but disarmed: restarted (or landed by a failsafe); degraded until prepared
         down = not lost and (self._preparing or not v.armed)
         if lost and not self.degraded:
-            self.log(f"vehicle {v.sysid} lost ({_silence_cause(v, wall, self.vehicle_clock)}); "
+            self.log(f"vehicle {v.sysid} lost ({_silence_cause(v, wall, hb_age, self.vehicle_clock)}); "
                      f"degraded, {self._hold_kind()}" if silent else
                      f"vehicle {v.sysid}'s clock is {clock_behind_s:.1f} s behind the mission "
                      f"(restarted?); degraded, {self._hold_kind()}")
@@ -1198,9 +1202,9 @@ class _Stopped(GfmavError):
     """Raised inside the agent when Ctrl-C/SIGTERM asks it to stop."""
 
 
-def _silence_cause(v: VehicleClient, wall: float, vehicle_clock: bool) -> str:
-    """Why a vehicle counts as lost: no heartbeat, or heartbeats without fresh telemetry."""
-    hb = v.heartbeat_age(wall)
+def _silence_cause(v: VehicleClient, wall: float, hb: float, vehicle_clock: bool) -> str:
+    """Why a vehicle counts as lost: no heartbeat (``hb``: the age judged, on the vehicle's
+    clock in its time), or heartbeats without fresh telemetry."""
     s = v.sample
     if s is None:
         return f"no position telemetry, heartbeat age {hb:.1f} s"
