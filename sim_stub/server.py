@@ -64,6 +64,12 @@ ALIVE_REPEAT_S = 0.05
 """Lockstep: while a gate waits, every other vehicle repeats its latest position sample this
 often (real s): ten times within a controller's staleness limit (0.5 s), so that a lossy
 link (20 %) does not make it take its vehicle for lost."""
+LEAN_ALIVE_S = 0.1
+"""Lockstep with many controllers (``lean_repeats``): while a gate waits, a vehicle not waited
+for repeats its latest position sample once it has sent none for this long (real s): five
+times within a controller's staleness limit while the clock stands still, and not at all
+while steps take less (at 50 ms, every step of a 100-agent host repeated every sample:
+0.7 datagrams more per agent-tick for that host to read)."""
 _LOCAL_POSITION_NED = 32
 
 GATE_TIMEOUT_S = 5.0
@@ -125,6 +131,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         """The latest LOCAL_POSITION_NED frame sent (:meth:`repeat_position`)."""
         self.last_position_t: float | None = None
         """Its time stamp (vehicle time, s)."""
+        self.last_position_sent = -math.inf
+        """When it was last sent, new or repeated (the loop's clock, real s)."""
         self.transport = None
         self._peers: dict[tuple, float] = {}
         self._time = None
@@ -251,6 +259,7 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
                 self.transport.sendto(self.last_position, addr)
             except OSError:
                 self.vehicle.counters.tx_errors += 1
+        self.last_position_sent = self._time()
         self.vehicle.counters.lockstep_repeats += 1
 
     def targets(self) -> list[tuple]:
@@ -278,6 +287,7 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             if msg.get_msgId() == _LOCAL_POSITION_NED:
                 # its own time: it may have been queued a step or more before this flush
                 self.last_position, self.last_position_t = buf, msg.time_boot_ms * 1e-3
+                self.last_position_sent = self._time()
             for addr in targets:
                 try:
                     self.transport.sendto(buf, addr)
@@ -731,7 +741,7 @@ class StubServer:
                 # sends no telemetry) instead of taking it for lost
                 waited = {id(ep) for ep in blocked}
                 for ep in self.endpoints:
-                    if id(ep) not in waited:
+                    if id(ep) not in waited and now - ep.last_position_sent >= LEAN_ALIVE_S:
                         ep.repeat_position()
                 alive_at = now + ALIVE_REPEAT_S
             self._arrived.clear()

@@ -31,14 +31,20 @@ def _accel(c, a, stamp_ms: int = 0) -> None:
                                              0, 0, 0, 0, 0, 0, float(a[0]), float(a[1]), 0, 0, 0)
 
 
-def _lockstep_in_the_air(profile, client, stub_thread, interval_us: int, gate_timeout_s: float):
+def _lockstep_in_the_air(profile, client, stub_thread, interval_us: int, gate_timeout_s: float,
+                         lean: bool = False, others: int = 0):
     """A lockstep stub server with one vehicle over real UDP, streaming LOCAL_POSITION_NED
     every ``interval_us``, armed and hovering after its takeoff: (profile, server, vehicle,
-    its StubThread, its pymavlink client)."""
-    base = free_ports(1, span=41)
+    its StubThread, its pymavlink client). ``others``: that many more vehicles, on the
+    ground with no client (``server.vehicles[1:]``); ``lean``: the server's repeats for many
+    controllers."""
+    base = free_ports(1, span=41 + others)
     prof = profile("paper_follower_b")
-    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD, gate_timeout_s=gate_timeout_s)
+    server = StubServer(lockstep=True, tick_s=0.01, hold_s=HOLD, gate_timeout_s=gate_timeout_s,
+                        lean_repeats=lean)
     vehicle = add_vehicle(server, prof, 0, base_port=base)
+    for k in range(others):
+        add_vehicle(server, prof, 1 + k, base_port=base, telemetry_rate_hz=1e6 / interval_us)
     stub = stub_thread(server)
     c = client(base)
     c.recv("HEARTBEAT")
@@ -48,6 +54,21 @@ def _lockstep_in_the_air(profile, client, stub_thread, interval_us: int, gate_ti
     wait_for(lambda: stub.call(lambda: vehicle.mode) == "AUTO.LOITER", timeout=15,
              what="takeoff done")
     return prof, server, vehicle, stub, c
+
+
+def _engaged_stamping(c) -> int:
+    """Stream unstamped setpoints for 1.2 s, switch to OFFBOARD, then send the first stamped
+    setpoint, for a 20 ms gate ahead of the clock: that gate's time (ms)."""
+    for _ in range(60):
+        _accel(c, (0.0, 0.0))
+        time.sleep(0.02)
+        c.drain()
+    assert c.command(ml.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == 0
+    c.drain()
+    first = c.recv("LOCAL_POSITION_NED").time_boot_ms
+    t0_ms = first + 100 - first % 20
+    _accel(c, (0.0, 0.0), t0_ms)
+    return t0_ms
 
 
 def test_a_slow_controller_gets_exactly_the_hold_it_computed(profile, client, stub_thread):
@@ -110,15 +131,7 @@ def test_a_controller_ticking_on_the_sample_at_its_gate_gets_it_from_any_stream(
     now and then. A controller that ticks on the sample at its tick time gets one at every
     gate, the stream's or one sent there, and the clock never waits for a release."""
     _, _, vehicle, stub, c = _lockstep_in_the_air(profile, client, stub_thread, 25_000, 1.0)
-    for _ in range(60):
-        _accel(c, (0.0, 0.0))
-        time.sleep(0.02)
-        c.drain()
-    assert c.command(ml.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == 0
-    c.drain()
-    first = c.recv("LOCAL_POSITION_NED").time_boot_ms
-    t0_ms = first + 100 - first % 20
-    _accel(c, (0.0, 0.0), t0_ms)
+    t0_ms = _engaged_stamping(c)
     seen = []
     for k in range(1, 41):
         t_ms = t0_ms + 20 * k
@@ -130,6 +143,34 @@ def test_a_controller_ticking_on_the_sample_at_its_gate_gets_it_from_any_stream(
           f"releases {vehicle.counters.lockstep_releases}")
     assert vehicle.counters.lockstep_releases == 0
     assert seen == [0] * 40
+
+
+def test_with_many_controllers_a_vehicle_not_waited_for_repeats_only_a_stale_sample(
+        profile, client, stub_thread):
+    """Lockstep for a host of many agents (``lean_repeats``): while the clock waits for one
+    controller, every other vehicle repeats its latest sample only once it has sent none
+    for ``LEAN_ALIVE_S`` (its controller must not take it for lost), not every 50 ms of
+    every wait (at 60 ms a step, a 100-agent host read 0.7 repeated samples per tick)."""
+    from sim_stub.server import LEAN_ALIVE_S
+
+    _, server, vehicle, stub, c = _lockstep_in_the_air(profile, client, stub_thread, 20_000,
+                                                       2.0, lean=True, others=1)
+    other = server.vehicles[1]
+    t_ms = _engaged_stamping(c)
+    repeats = {}
+    for answer_s in (0.06, 0.35):
+        before = other.counters.lockstep_repeats
+        for _ in range(8):
+            t_ms += 20
+            c.recv("LOCAL_POSITION_NED", timeout=3.0, cond=lambda m, t=t_ms: m.time_boot_ms >= t)
+            time.sleep(answer_s)
+            _accel(c, (0.0, 0.0), t_ms)
+        repeats[answer_s] = other.counters.lockstep_repeats - before
+    print(f"repeats of the vehicle not waited for in 8 steps: {repeats}")
+    assert vehicle.counters.lockstep_releases == 0
+    assert repeats[0.06] <= 1  # every step sends it a fresh sample
+    # a standing clock: about one every LEAN_ALIVE_S (the wait checks every 50 ms)
+    assert 8 * (0.35 // LEAN_ALIVE_S) - 2 <= repeats[0.35] <= 8 * 0.35 / LEAN_ALIVE_S + 2
 
 
 def test_a_hold_that_is_not_a_whole_number_of_physics_steps_is_refused(profile):
