@@ -330,12 +330,16 @@ class NeighbourTable:
                     out[agent] = Neighbour(agent, msg, received_s, age_s)
             return out
 
-    def latest_stamps(self) -> dict[str, tuple[float, bool]]:
-        """Per neighbour heard, its latest valid state's ``(stamp_s, degraded)``, fresh or not."""
+    def any_ticking_before(self, since_s: float, due_s: float) -> bool:
+        """Whether a neighbour's latest valid state, not degraded, is stamped in
+        ``[since_s, due_s)``: one still ticking whose state for ``due_s`` has not come."""
         with self._lock:
             self._drain()
-            return {a: (t.latest.stamp_s, t.latest.degraded)
-                    for a, t in self._tracks.items() if t.latest is not None}
+            for t in self._tracks.values():
+                m = t.latest
+                if m is not None and not m.degraded and since_s <= m.stamp_s < due_s:
+                    return True
+        return False
 
     def latest_stamp(self) -> float | None:
         """The latest mission time any neighbour's valid state carries, fresh or not (None:

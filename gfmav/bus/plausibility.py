@@ -56,14 +56,16 @@ class Plausibility:
     def refusal(self, msg: StateMsg, previous: StateMsg | None,
                 mission_now_s: float | None = None) -> str | None:
         """Why ``msg`` is not a possible successor of ``previous`` (None: it is)."""
-        if _norm(msg.y) > self.area_m:
-            return f"position {_norm(msg.y):.3g} m from the origin, beyond the area ({self.area_m:g} m)"
-        if msg.vel is not None and _norm(msg.vel) > 1.5 * self.speed_m_s:
-            return f"speed {_norm(msg.vel):.3g} m/s above the sender's limit ({self.speed_m_s:g} m/s)"
-        if _norm(msg.yhat) > self.area_m:
-            return f"estimate y_hat {_norm(msg.yhat):.3g} m from the origin, beyond the area"
-        if msg.eta is not None and not all(abs(v) <= 10 * self.area_m for v in msg.eta):
-            return "estimate eta_hat beyond the area"
+        hit = _ALONE.get(id(msg))
+        if hit is not None and hit[0] is msg and hit[1] == self:
+            why = hit[2]
+        else:
+            why = self._alone(msg)
+            if len(_ALONE) >= _ALONE_MAX:
+                _ALONE.clear()
+            _ALONE[id(msg)] = (msg, self, why)
+        if why is not None:
+            return why
         if mission_now_s is not None and msg.stamp_s > mission_now_s + self.clock_ahead_s:
             return f"stamp {msg.stamp_s:.3f} s ahead of the mission clock ({mission_now_s:.3f} s)"
         if previous is None:
@@ -77,6 +79,24 @@ class Plausibility:
         if step < _SEQ_MOD // 2 and step > self.max_seq_jump + 100 * dt:
             return f"sequence number jumped by {step}"
         return None
+
+    def _alone(self, msg: StateMsg) -> str | None:
+        """Why ``msg`` is impossible whatever came before it (None: it is possible)."""
+        if _norm(msg.y) > self.area_m:
+            return f"position {_norm(msg.y):.3g} m from the origin, beyond the area ({self.area_m:g} m)"
+        if msg.vel is not None and _norm(msg.vel) > 1.5 * self.speed_m_s:
+            return f"speed {_norm(msg.vel):.3g} m/s above the sender's limit ({self.speed_m_s:g} m/s)"
+        if _norm(msg.yhat) > self.area_m:
+            return f"estimate y_hat {_norm(msg.yhat):.3g} m from the origin, beyond the area"
+        if msg.eta is not None and not all(abs(v) <= 10 * self.area_m for v in msg.eta):
+            return "estimate eta_hat beyond the area"
+        return None
+
+
+_ALONE: dict[int, tuple[StateMsg, Plausibility, str | None]] = {}
+"""The verdict of :meth:`Plausibility._alone` on the latest states, by message: the agents of
+one process share each state message, and each of its receivers checks it."""
+_ALONE_MAX = 4096
 
 
 def for_mission(mission, agents, samples: int = 400) -> dict[str, Plausibility]:

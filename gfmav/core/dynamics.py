@@ -134,6 +134,10 @@ def _phis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ez, p1, p2
 
 
+ZOH_MEMO = 64
+"""Intervals whose :meth:`LinearPropagator.zoh` a propagator remembers."""
+
+
 class LinearPropagator:
     """``e^{F t}`` and the hold integrals of ``x' = F x + G w`` for any ``t``, fast.
 
@@ -152,6 +156,7 @@ class LinearPropagator:
         if self.ok:
             self.lam, self.V, self.Vi = lam, V, np.linalg.inv(V)
         self._g: dict[int, tuple] = {}
+        self._zoh: dict[tuple[int, float], tuple] = {}
 
     def _VG(self, G: np.ndarray):
         key = id(G)
@@ -167,10 +172,22 @@ class LinearPropagator:
 
     def zoh(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(e^{Ft}, ∫_0^t e^{Fs} ds G)``: as :func:`zoh` ``(F, G, t)``."""
+        key = (id(G), t)
+        hit = self._zoh.get(key)
+        if hit is not None and hit[2] is G:
+            return hit[0], hit[1]
         if not self.ok:
-            return zoh(self.F, G, t)
-        ez, p1, _ = _phis(self.lam * t)
-        return ((self.V * ez) @ self.Vi).real, ((self.V * (t * p1)) @ self._VG(G)).real
+            Ad, Bd = zoh(self.F, G, t)
+        else:
+            ez, p1, _ = _phis(self.lam * t)
+            Ad, Bd = ((self.V * ez) @ self.Vi).real, ((self.V * (t * p1)) @ self._VG(G)).real
+        # a live loop asks for the same few intervals every tick (its period, as its clock
+        # rounds it): remembered, read-only, exactly as computed
+        if len(self._zoh) >= ZOH_MEMO:
+            self._zoh.clear()
+        Ad.flags.writeable = Bd.flags.writeable = False
+        self._zoh[key] = (Ad, Bd, G)
+        return Ad, Bd
 
     def foh(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """As :func:`foh` ``(F, G, t)``: ``x1 = Fd x0 + G0 w0 + G1 w1``."""

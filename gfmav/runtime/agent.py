@@ -148,6 +148,10 @@ class AgentOptions:
     """Ask for a higher CPU priority (:mod:`gfmav.runtime.priority`)."""
     telemetry_rate_hz: float | None = None
     """Rate requested for LOCAL_POSITION_NED (default: twice the mission's tick rate)."""
+    timesync_hz: float = 4.0
+    """TIMESYNC requests per real second, at least 1 (the link's delay, which the wall
+    clock's lead compensates; on the vehicle's clock the lead is 0 and the delay is only
+    reported)."""
     plausibility: bool = True
     """Refuse neighbours' states that are physically impossible (:mod:`gfmav.bus.plausibility`)."""
     zenoh_loss: float = 0.0
@@ -473,16 +477,19 @@ class AgentProcess:
         return self.exit_code
 
     async def _gcs_heartbeat(self) -> None:
-        """HEARTBEAT at 1 Hz (a ground station's), TIMESYNC at 4 Hz (the link's delay)."""
+        """HEARTBEAT at 1 Hz (a ground station's), TIMESYNC at ``timesync_hz`` (the link's
+        delay)."""
         v = self.vehicle
-        k = 0
+        every = 1.0 / max(self.opt.timesync_hz, 1.0)
+        next_hb = 0.0
         while True:
-            if k % 4 == 0:
+            now = time.monotonic()
+            if now >= next_hb:
                 v.send(v.link.mav.heartbeat_encode(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID,
                                                    0, 0, ml.MAV_STATE_ACTIVE))
+                next_hb = now + 1.0 - 1e-3
             v.send_timesync()
-            k += 1
-            await asyncio.sleep(0.25)
+            await asyncio.sleep(every)
 
     def _lead(self) -> float:
         """Expected time from a tick to its command acting: our compute until the send plus
@@ -768,9 +775,7 @@ class AgentProcess:
                 # fields leave it out, as for a silent neighbour
                 self._degraded_peers.append(name)
                 continue
-            out[name] = Peer(y=np.array(msg.y), vel=None if msg.vel is None else np.array(msg.vel),
-                             eta=None if msg.eta is None else np.array(msg.eta),
-                             yhat=np.array(msg.yhat), stamp_s=msg.stamp_s)
+            out[name] = _peer_of(msg)
         return out
 
     async def _ticks(self, logf, streamer: asyncio.Task) -> None:
@@ -794,7 +799,12 @@ class AgentProcess:
                 # a tick is the sample at its time: wait for it (the vehicle may wait for us)
                 # without samples: check the link (and publish degraded state) at 10 Hz
                 wait = self.period * TELEMETRY_EVERY
-                if not await self._until(self._wait_vehicle_resending(self.epoch + t, wait)):
+                # awaited directly (a wait is at most 0.1 s; a stop is seen after it): two
+                # tasks less per tick than _until, which a host of 100 agents notices
+                arrived = await self._wait_vehicle_resending(self.epoch + t, wait)
+                if self._stop.is_set():
+                    raise _Stopped()
+                if not arrived:
                     wall = time.time()
                     s = v.sample
                     self._check_link(wall, 0.0 if s is None else self.epoch + t - s.t_vehicle)
@@ -870,8 +880,7 @@ class AgentProcess:
             return
         due, recent = t - self.period - 1e-6, t - 10 * self.period
         deadline = time.monotonic() + NEIGHBOUR_WAIT_S
-        while any(not degraded and recent <= stamp < due
-                  for stamp, degraded in table.latest_stamps().values()):
+        while table.any_ticking_before(recent, due):
             if time.monotonic() > deadline:
                 return
             await asyncio.sleep(0.0005)
@@ -1054,7 +1063,7 @@ class AgentProcess:
         s = self.mission.safety.params
         self._nearest = None
         for name, p in others:
-            D = float(np.linalg.norm(y - p.position_at(t)))
+            D = math.hypot(*(y - p.position_at(t)))
             self._nearest = D if self._nearest is None else min(self._nearest, D)
             bad = D <= s.D_CA_min or D >= s.D_CM_max
             if bad and name not in self._in_violation:
@@ -1212,6 +1221,29 @@ def _silence_cause(v: VehicleClient, wall: float, hb: float, vehicle_clock: bool
     if hb > HEARTBEAT_LOST_S:
         return f"no heartbeat for {hb:.1f} s, telemetry {age:.1f} s old"
     return f"telemetry {age:.1f} s old while heartbeats arrive (age {hb:.1f} s)"
+
+
+_PEERS: dict[int, tuple[StateMsg, Peer]] = {}
+"""The core's view of the latest states, by message: the agents of one process share each
+state message (:class:`gfmav.bus.neighbours.StateFeed`), and each of its followers would
+otherwise make the same arrays of it."""
+_PEERS_MAX = 4096
+
+
+def _peer_of(msg: StateMsg) -> Peer:
+    """A neighbour's state as the core reads it (arrays read-only: shared by its readers)."""
+    hit = _PEERS.get(id(msg))
+    if hit is not None and hit[0] is msg:
+        return hit[1]
+    arrays = [None if v is None else np.array(v) for v in (msg.y, msg.vel, msg.eta, msg.yhat)]
+    for a in arrays:
+        if a is not None:
+            a.flags.writeable = False
+    peer = Peer(y=arrays[0], vel=arrays[1], eta=arrays[2], yhat=arrays[3], stamp_s=msg.stamp_s)
+    if len(_PEERS) >= _PEERS_MAX:
+        _PEERS.clear()
+    _PEERS[id(msg)] = (msg, peer)
+    return peer
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -362,6 +362,9 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                                # on the vehicles' clock every tick is the sample at its
                                # time: one per tick is all a loop reads (half the datagrams)
                                telemetry_rate_hz=mission.rate_hz if clock == "vehicle" else None,
+                               # each TIMESYNC is a datagram each way for the host; on the
+                               # vehicles' clock the link's delay is only reported
+                               timesync_hz=1.0 if clock == "vehicle" else 4.0,
                                barrier_lead_s=lead, start=start, resend_s=HOSTED_RESEND_S,
                                only_read_streams=True)
             agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)

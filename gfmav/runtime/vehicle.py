@@ -86,7 +86,8 @@ class _Offset:
 
 
 UNREAD_STREAMS = (ml.MAVLINK_MSG_ID_ATTITUDE, ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-                  ml.MAVLINK_MSG_ID_ALTITUDE, ml.MAVLINK_MSG_ID_VFR_HUD, ml.MAVLINK_MSG_ID_ODOMETRY)
+                  ml.MAVLINK_MSG_ID_ALTITUDE, ml.MAVLINK_MSG_ID_VFR_HUD, ml.MAVLINK_MSG_ID_ODOMETRY,
+                  ml.MAVLINK_MSG_ID_GPS_RAW_INT)
 """Fast streams an autopilot may send unasked that a controller does not read."""
 
 
@@ -347,7 +348,7 @@ class VehicleClient:
         at ``position_rate_hz``, GLOBAL_POSITION_INT (the mission frame), EXTENDED_SYS_STATE,
         SYS_STATUS and HOME_POSITION; a refusal is logged, not fatal. ``only_these``: also
         stop the fast streams a controller does not read (PX4 sends ATTITUDE, its quaternion,
-        ALTITUDE, VFR_HUD and ODOMETRY unasked; interval -1 stops a stream on both
+        ALTITUDE, VFR_HUD, ODOMETRY and GPS_RAW_INT at 8 Hz unasked; interval -1 stops a stream on both
         autopilots): a process hosting many agents reads every datagram of every vehicle."""
         wanted = [(ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_rate_hz),
                   (ml.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),
@@ -377,17 +378,19 @@ class VehicleClient:
     async def wait_vehicle_time(self, t: float, timeout_s: float) -> bool:
         """Wait for a sample stamped ``t`` or later on the vehicle's clock (within half a
         millisecond, its resolution); False after ``timeout_s`` real seconds without one."""
+        if self.sample is not None and self.sample.t_vehicle >= t - 5e-4:
+            return True
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
-        while self.sample is None or self.sample.t_vehicle < t - 5e-4:
-            left = deadline - loop.time()
-            if left <= 0:
-                return False
-            self.new_sample.clear()
-            try:
-                await asyncio.wait_for(self.new_sample.wait(), left)
-            except TimeoutError:
-                return False
+        try:
+            # a timeout on this task, not wait_for's task per wait (a host of many agents
+            # waits once per agent and tick)
+            async with asyncio.timeout_at(deadline):
+                while self.sample is None or self.sample.t_vehicle < t - 5e-4:
+                    self.new_sample.clear()
+                    await self.new_sample.wait()
+        except TimeoutError:
+            return False
         return True
 
     async def wait_for(self, predicate, timeout_s: float, what: str) -> None:

@@ -41,6 +41,20 @@ def test_possible_successors_pass_and_a_long_gap_allows_a_long_way():
     assert P.refusal(_s(2, 0.02, (0.0, 0.0)), None, None) is None
 
 
+def test_one_message_checked_by_several_receivers_gets_each_ones_verdict():
+    """A process's followers share each state message, and what a message is alone is
+    judged once for all of them: per sender's bounds, never another sender's."""
+    prev = _s(1, 0.0, (0.0, 0.0))
+    fast = _s(2, 0.02, (0.0, 0.0), vel=(12.0, 0.0))  # 1.2x a 10 m/s limit: possible
+    slow = Plausibility(speed_m_s=5.0, area_m=1000.0)  # 1.5 x 5 = 7.5 m/s: impossible
+    for _ in range(3):
+        assert P.refusal(fast, prev, 0.02) is None
+        assert "above the sender's limit" in slow.refusal(fast, prev, 0.02)
+        assert Plausibility(speed_m_s=10.0, area_m=1000.0).refusal(fast, prev, 0.02) is None
+    # the verdict alone is shared; what depends on the previous state is each receiver's
+    assert "more than its speed allows" in P.refusal(fast, _s(1, 0.0, (30.0, 0.0)), 0.02)
+
+
 def test_the_default_mission_bounds_cover_its_own_flight():
     m = load_mission(None)
     b = for_mission(m, [a.id for a in m.agents])

@@ -25,6 +25,26 @@ def test_propagator_matches_augmented_exponentials(name, t):
         np.testing.assert_allclose(b, a, atol=1e-12)
 
 
+@pytest.mark.parametrize("name", ["oscillator", "defective"])
+def test_a_remembered_hold_is_the_computed_one_and_cannot_be_changed(name):
+    """A live loop asks for its period's hold every tick: the propagator remembers it, per
+    input matrix and interval, exactly as a fresh propagator computes it, read-only."""
+    F = MATRICES[name]
+    G1, G2 = RNG.normal(size=(F.shape[0], 2)), RNG.normal(size=(F.shape[0], 2))
+    P = LinearPropagator(F)
+    first = P.zoh(G1, 0.02)
+    again = P.zoh(G1, 0.02)
+    assert again[0] is first[0] and again[1] is first[1]
+    for t, G in [(0.02, G1), (0.02, G2), (0.020000000000003, G1), (0.7, G2)]:
+        for a, b in zip(LinearPropagator(F).zoh(G, t), P.zoh(G, t), strict=True):
+            np.testing.assert_array_equal(b, a)
+    with pytest.raises(ValueError):
+        first[0][0, 0] = 1.0
+    for k in range(200):  # bounded: a wall clock's intervals never repeat
+        P.zoh(G1, 0.02 + k * 1e-6)
+    assert len(P._zoh) <= 64
+
+
 def test_foh_is_exact_for_a_linear_input():
     F = MATRICES["random"]
     G = RNG.normal(size=(4, 2))
