@@ -75,6 +75,8 @@ YIELDING = ("tests/core/", "tests/test_sim.py", "tests/test_sim_speed_paths.py",
 YIELDING_PARAMS = {"tests/runtime/test_live.py": ("[vehicle]", "[hosted]"),
                    "tests/runtime/test_faults.py": ("[vehicle]",)}
 YIELDING_NICE = 10
+FIRST_LOCKSTEP = ("tests/runtime/test_fault_matrix.py", "tests/runtime/test_secure_run.py",
+                  "tests/runtime/test_sitl_mission_stub.py")
 
 
 def _group(item) -> str:
@@ -88,16 +90,25 @@ def _group(item) -> str:
 
 def _rank(item) -> int:
     """When an item runs on its group's worker: the yielding group's lockstep runs while the
-    real-time group runs its light tests (stub, bus, SITL clients), and the real-time group's
-    closed loops (the wall clock's, then the ArduCopter missions: a dozen SITL instances and
-    their agents would leave a niced worker almost nothing) while the yielding group
-    computes."""
+    real-time group runs its light tests (stub, bus, monitor, identification), and the
+    real-time group's heavy ones while the yielding group computes: the SITL client tests
+    (ArduCopter instances), the closed loops on the wall clock (agents at SCHED_RR), then
+    the ArduCopter missions (a dozen SITL instances and their agents). A niced lockstep
+    run next to any of them starves: its stub's samples reach the agents more than 0.5 s
+    late, and they rightly report their vehicles lost (a run in which they met the SITL
+    client tests and the wall-clock loops: the fault matrix's leader L2 had its takeoff
+    refused as disarmed, the TLS run had 14 degraded ticks, the ArduCopter mission on stubs
+    ended 17x farther from its slots than its twin)."""
     path = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
     if _group(item) == "yielding":
-        return 0 if path.startswith("tests/runtime/") else 1
+        # the runs that lose most to a busy machine first, while the other worker is lightest
+        return 0 if path.startswith(FIRST_LOCKSTEP) else 1 if path.startswith("tests/runtime/") \
+            else 2
     if path.startswith("tests/sitl/test_sitl_mission.py"):
+        return 4
+    if path.startswith("tests/runtime/"):
         return 3
-    return 2 if path.startswith("tests/runtime/") else 0
+    return 2 if path.startswith("tests/sitl/") else 0
 
 
 def pytest_collection_modifyitems(config, items):
