@@ -60,8 +60,10 @@ def mission_copy(tmp_path):
 #   run one after the other at normal priority, and agents raise theirs (SCHED_RR as root).
 # * ``yielding``: what waits for whoever is slow, and so only takes longer on a busy machine:
 #   computation, and closed loops in lockstep on the stubs' clock (which waits for every
-#   agent's setpoint). Its worker runs at nice 10 and its agents at normal priority
-#   (``GFMAV_PRIORITY=normal``), so that it takes only the CPU the other one leaves.
+#   agent's setpoint). Its lockstep runs come first, at normal priority (their agents still
+#   judge their vehicles' silence in real time: starved, they report them lost); then its
+#   computation at nice 10, so that it takes only the CPU the other one leaves. Its agents
+#   keep the worker's priority (``GFMAV_PRIORITY=normal``).
 #
 # Run on one worker (``pytest`` without ``-n``), nothing changes priority.
 YIELDING = ("tests/core/", "tests/test_sim.py", "tests/test_sim_speed_paths.py",
@@ -123,7 +125,15 @@ def _yield_the_machine(request):
     import os
 
     if os.environ.get("PYTEST_XDIST_WORKER") and _group(request.node) == "yielding":
-        if os.nice(0) < YIELDING_NICE:
-            os.nice(YIELDING_NICE - os.nice(0))
+        # its lockstep runs come first, next to the other worker's light tests and its SITL
+        # client tests, at normal priority: niced there, their stub's samples reached the
+        # agents more than 0.5 s late in 2 of 3 runs (they rightly reported their vehicles
+        # lost); its computation comes later, niced, next to the other worker's closed loops
+        want = 0 if _rank(request.node) < 2 else YIELDING_NICE
+        if os.nice(0) != want:
+            try:
+                os.nice(want - os.nice(0))
+            except PermissionError:
+                pass  # lowering a nice value takes privilege: the run stays niced
         os.environ["GFMAV_PRIORITY"] = "normal"
     yield
