@@ -68,8 +68,8 @@ LEAN_ALIVE_S = 0.1
 """Lockstep with many controllers (``lean_repeats``): while a gate waits, a vehicle not waited
 for repeats its latest position sample once it has sent none for this long (real s): five
 times within a controller's staleness limit while the clock stands still, and not at all
-while steps take less (at 50 ms, every step of a 100-agent host repeated every sample:
-0.7 datagrams more per agent-tick for that host to read)."""
+while steps take less (repeating every 50 ms of every wait, steps of about 90 ms cost a
+100-agent host 0.7 repeated samples per agent-tick to read)."""
 _LOCAL_POSITION_NED = 32
 
 GATE_TIMEOUT_S = 5.0

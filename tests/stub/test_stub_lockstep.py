@@ -150,7 +150,7 @@ def test_with_many_controllers_a_vehicle_not_waited_for_repeats_only_a_stale_sam
     """Lockstep for a host of many agents (``lean_repeats``): while the clock waits for one
     controller, every other vehicle repeats its latest sample only once it has sent none
     for ``LEAN_ALIVE_S`` (its controller must not take it for lost), not every 50 ms of
-    every wait (at 60 ms a step, a 100-agent host read 0.7 repeated samples per tick)."""
+    every wait (at about 90 ms a step, a 100-agent host read 0.7 repeated samples per tick)."""
     from sim_stub.server import LEAN_ALIVE_S
 
     _, server, vehicle, stub, c = _lockstep_in_the_air(profile, client, stub_thread, 20_000,
