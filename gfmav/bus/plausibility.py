@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 from gfmav.bus.payload import StateMsg
+from gfmav.core.memo import IdentityMemo
 
 __all__ = ["Plausibility", "for_mission"]
 
@@ -56,14 +57,7 @@ class Plausibility:
     def refusal(self, msg: StateMsg, previous: StateMsg | None,
                 mission_now_s: float | None = None) -> str | None:
         """Why ``msg`` is not a possible successor of ``previous`` (None: it is)."""
-        hit = _ALONE.get(id(msg))
-        if hit is not None and hit[0] is msg and hit[1] == self:
-            why = hit[2]
-        else:
-            why = self._alone(msg)
-            if len(_ALONE) >= _ALONE_MAX:
-                _ALONE.clear()
-            _ALONE[id(msg)] = (msg, self, why)
+        why = _ALONE.get(msg, self, lambda: self._alone(msg))
         if why is not None:
             return why
         if mission_now_s is not None and msg.stamp_s > mission_now_s + self.clock_ahead_s:
@@ -93,10 +87,9 @@ class Plausibility:
         return None
 
 
-_ALONE: dict[int, tuple[StateMsg, Plausibility, str | None]] = {}
-"""The verdict of :meth:`Plausibility._alone` on the latest states, by message: the agents of
-one process share each state message, and each of its receivers checks it."""
-_ALONE_MAX = 4096
+_ALONE = IdentityMemo(4096)
+"""The verdict of :meth:`Plausibility._alone` on the latest states, by message and bounds: the
+agents of one process share each state message, and each of its receivers checks it."""
 
 
 def for_mission(mission, agents, samples: int = 400) -> dict[str, Plausibility]:

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
+from gfmav.core.memo import IdentityMemo
+
 __all__ = ["LinearModel", "zoh", "foh", "LinearPropagator", "is_hurwitz", "is_stabilizable",
            "is_detectable"]
 
@@ -135,7 +137,7 @@ def _phis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 ZOH_MEMO = 64
-"""Intervals whose :meth:`LinearPropagator.zoh` a propagator remembers."""
+"""Holds (input matrix, interval) a propagator remembers (:meth:`LinearPropagator.zoh`)."""
 
 
 class LinearPropagator:
@@ -156,7 +158,7 @@ class LinearPropagator:
         if self.ok:
             self.lam, self.V, self.Vi = lam, V, np.linalg.inv(V)
         self._g: dict[int, tuple] = {}
-        self._zoh: dict[tuple[int, float], tuple] = {}
+        self._zoh = IdentityMemo(ZOH_MEMO)
 
     def _VG(self, G: np.ndarray):
         key = id(G)
@@ -172,21 +174,17 @@ class LinearPropagator:
 
     def zoh(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(e^{Ft}, ∫_0^t e^{Fs} ds G)``: as :func:`zoh` ``(F, G, t)``."""
-        key = (id(G), t)
-        hit = self._zoh.get(key)
-        if hit is not None and hit[2] is G:
-            return hit[0], hit[1]
+        # a live loop asks for the same few intervals every tick (its period, as its clock
+        # rounds it): remembered, read-only, exactly as computed
+        return self._zoh.get(G, t, lambda: self._zoh_of(G, t))
+
+    def _zoh_of(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         if not self.ok:
             Ad, Bd = zoh(self.F, G, t)
         else:
             ez, p1, _ = _phis(self.lam * t)
             Ad, Bd = ((self.V * ez) @ self.Vi).real, ((self.V * (t * p1)) @ self._VG(G)).real
-        # a live loop asks for the same few intervals every tick (its period, as its clock
-        # rounds it): remembered, read-only, exactly as computed
-        if len(self._zoh) >= ZOH_MEMO:
-            self._zoh.clear()
         Ad.flags.writeable = Bd.flags.writeable = False
-        self._zoh[key] = (Ad, Bd, G)
         return Ad, Bd
 
     def foh(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

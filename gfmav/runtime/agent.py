@@ -43,6 +43,7 @@ from gfmav.bus.session import open_session
 from gfmav.bus.telemetry import TelemetryPublisher
 from gfmav.core.design import Design, design, design_tracker
 from gfmav.core.dynamics import LinearPropagator
+from gfmav.core.memo import IdentityMemo
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Peer, SampledFollower, SampledLeader, TickInput, tick_many
 from gfmav.errors import ConfigError, GfmavError, LinkError
@@ -77,10 +78,10 @@ agreement on."""
 TELEMETRY_EVERY = 5
 HEARTBEAT_LOST_S = 10.0
 """With fresh telemetry, a vehicle is lost only after this long without a heartbeat: ten
-lost in a row at 1 Hz, one in 10 million on a link losing 20 % (1 in 3,000 an hour). At
-5 s (five in a row, one in 3,125) a 20 % loss run of nine agents for 8 s took a vehicle
-for lost about once in 30 runs; fresh telemetry already says the link is up, and a
-heartbeat only adds its mode."""
+lost in a row at 1 Hz, one in 10 million on a link losing 20 % (about 1 in 3,000 an hour).
+At 5 s (five in a row, one in 3,125) the 20 % loss fault test, about 100 heartbeats of nine
+agents, would take a vehicle for lost about once in 30 runs (its CI run did); fresh
+telemetry already says the link is up, and a heartbeat only adds its mode."""
 NEIGHBOUR_WAIT_S = 0.01
 """On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s)."""
 STALLED_CLOCK_S = 20.0
@@ -1223,27 +1224,23 @@ def _silence_cause(v: VehicleClient, wall: float, hb: float, vehicle_clock: bool
     return f"telemetry {age:.1f} s old while heartbeats arrive (age {hb:.1f} s)"
 
 
-_PEERS: dict[int, tuple[StateMsg, Peer]] = {}
+_PEERS = IdentityMemo(4096)
 """The core's view of the latest states, by message: the agents of one process share each
 state message (:class:`gfmav.bus.neighbours.StateFeed`), and each of its followers would
 otherwise make the same arrays of it."""
-_PEERS_MAX = 4096
 
 
 def _peer_of(msg: StateMsg) -> Peer:
     """A neighbour's state as the core reads it (arrays read-only: shared by its readers)."""
-    hit = _PEERS.get(id(msg))
-    if hit is not None and hit[0] is msg:
-        return hit[1]
+    return _PEERS.get(msg, None, lambda: _make_peer(msg))
+
+
+def _make_peer(msg: StateMsg) -> Peer:
     arrays = [None if v is None else np.array(v) for v in (msg.y, msg.vel, msg.eta, msg.yhat)]
     for a in arrays:
         if a is not None:
             a.flags.writeable = False
-    peer = Peer(y=arrays[0], vel=arrays[1], eta=arrays[2], yhat=arrays[3], stamp_s=msg.stamp_s)
-    if len(_PEERS) >= _PEERS_MAX:
-        _PEERS.clear()
-    _PEERS[id(msg)] = (msg, peer)
-    return peer
+    return Peer(y=arrays[0], vel=arrays[1], eta=arrays[2], yhat=arrays[3], stamp_s=msg.stamp_s)
 
 
 def _finite_or_none(x: float) -> float | None:
