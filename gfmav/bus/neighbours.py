@@ -470,6 +470,11 @@ class StateFeed:
         """``agent`` publishes in this process: its states are delivered here directly."""
         self._hosted.add(check_name(agent))
 
+    def hosts(self, agents) -> bool:
+        """Whether every one of ``agents`` publishes in this process: a state of theirs is in
+        the tables that follow them as soon as its ``publish`` returns."""
+        return all(a in self._hosted for a in agents)
+
     def subscribe(self, agent: str, callback: Callable[..., None]) -> "_FeedSubscription":
         """Call ``callback(payload, msg)`` for each state of ``agent`` (``msg``: the payload
         decoded, or None); ``undeclare()`` the result to stop."""

@@ -875,9 +875,14 @@ class AgentProcess:
         the clock moved on only once every setpoint was in, so it is on its way; without the
         wait the race between Zenoh and the next sample now and then left a neighbour two
         ticks old (the offline twin's are one). A neighbour silent, degraded or refused is
-        not waited for beyond the limit."""
+        not waited for beyond the limit. Neighbours hosted in this process are not waited
+        for: each one's state was in this table before its setpoint left, so before the
+        clock moved on to this sample."""
         table = self._table
         if table is None:
+            return
+        feed = self.opt.state_feed
+        if feed is not None and feed.hosts(self.watch):
             return
         due, recent = t - self.period - 1e-6, t - 10 * self.period
         deadline = time.monotonic() + NEIGHBOUR_WAIT_S

@@ -37,6 +37,9 @@ def test_hosted_states_arrive_once_in_process_and_remote_ones_through_zenoh(mesh
         pub_b.publish(_state("b", k))
     # a's five states were handed over in the publishing thread, before publish returned
     assert threads == {threading.get_ident()}
+    # so an agent whose neighbours are all hosted here never waits for one of their states
+    assert feed.hosts(["a", "b"]) and feed.hosts([])
+    assert not feed.hosts(["a", "c"])
     assert table_b.stats()["a"].received == 5
     assert table_b.snapshot(0.0)["a"].msg == _state("a", 5)
     # c's come from the other session through Zenoh
