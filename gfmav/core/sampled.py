@@ -411,19 +411,22 @@ def _fields_many(fs, ins, t, Y, V, tau) -> np.ndarray:
             continue
         hold = f.period if f.hold_s is None else max(f.hold_s, f.period)
         rows.setdefault(id(f.safety), []).append((i, f.safety, hold))
+    zero = np.zeros(Y.shape[1])
     for group in rows.values():
         params = group[0][1]
-        who, oy, ov, t_mid, t_end = [], [], [], [], []
+        who, holds, qs = [], [], []
         for i, _, hold in group:
             for q in ins[i].others:
                 who.append(i)
-                oy.append(q.position_at(t[i]))
-                ov.append(np.zeros(Y.shape[1]) if q.vel is None else q.vel)
-                t_mid.append(tau[i])
-                t_end.append(hold + tau[i])
+                holds.append(hold)
+                qs.append(q)
         who_a = np.array(who)
-        terms = pair_terms(Y[who_a] - np.array(oy, float), V[who_a] - np.array(ov, float),
-                           params, np.array(t_mid), np.array(t_end))
+        # each partner where it is at its follower's time (Peer.position_at, all at once)
+        qv = np.array([zero if q.vel is None else q.vel for q in qs], float)
+        age = t[who_a] - np.array([q.stamp_s for q in qs])
+        oy = np.array([q.y for q in qs], float) + qv * age[:, None]
+        terms = pair_terms(Y[who_a] - oy, V[who_a] - qv, params, tau[who_a],
+                           np.array(holds) + tau[who_a])
         np.add.at(F, who_a, terms)  # one follower's pairs summed in order
     return F
 
