@@ -234,12 +234,13 @@ class NeighbourTable:
 
     def _drain(self) -> None:
         for agent, inbox in self._inbox.items():
+            # one reader (under the lock), writers that only append: a deque that is not
+            # empty stays so until it is read
+            if not inbox:
+                continue
             track = self._tracks[agent]
-            while True:
-                try:
-                    data, received_s, msg = inbox.popleft()
-                except IndexError:
-                    break
+            while inbox:
+                data, received_s, msg = inbox.popleft()
                 track.received += 1
                 try:
                     msg = self._check(agent, decode(data) if msg is None else msg)
