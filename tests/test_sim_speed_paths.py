@@ -80,8 +80,13 @@ def test_simulate_agrees_with_solve_ivp(mission, paper_design):
     ours = simulate(mission, paper_design, safety=True, t_end=t_end)
     ref = simulate(mission, paper_design, safety=True, t_end=t_end,
                    options=SimOptions(method="RK45", rtol=1e-11, atol=1e-13))
-    np.testing.assert_allclose(ours.y, ref.y, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(ours.eta, ref.eta, rtol=0, atol=1e-6)
+    # the default tolerance bounds each step's error relative to the state; over the run's
+    # steps the error grows to some tens of it (measured 1.2e-6 m on positions of up to 60 m
+    # at rtol 1e-9, where RK45 at 1e-11, DOP853 at 1e-13 and Radau at 1e-12 agree within
+    # 5e-9 m; 1e-6 m held on other machines only by their rounding)
+    bound = 100 * SimOptions().rtol
+    np.testing.assert_allclose(ours.y, ref.y, rtol=0, atol=bound * np.abs(ref.y).max())
+    np.testing.assert_allclose(ours.eta, ref.eta, rtol=0, atol=bound * np.abs(ref.eta).max())
     a, b = metrics(ours), metrics(ref)
     for g in a["groups"]:
         for k in ("min_distance", "max_distance"):
