@@ -182,6 +182,7 @@ class SampledFollower:
         self._Pe: dict[float, LinearPropagator] = {}
         self._muK0 = d.mu * d.K0
         self._K3Ct = gains.K3 @ gains.model.C.T
+        self._R = gains.R  # −B̄ X, a product the law needs every tick
         self._class = (A.shape, B.shape, L0.shape, A.tobytes(), B.tobytes(), C.tobytes(),
                        L0.tobytes())
         """Followers of one class share their own-state observer's matrices (stepped in one
@@ -351,7 +352,7 @@ def tick_many(items) -> list[TickResult]:
         xhat_m = _apply(Fm, xh) + _apply(Bm, U) + _apply(Y0m + Y1m, y)
         for k, i in enumerate(idx):
             f = fs[i]
-            r = f.g.R @ comp[i]
+            r = f._R @ comp[i]
             u_law = control(f.g.K1, f.g.K2, f._K3Ct, xhat_m[k], eta_m[i] + H[i], r,
                             F[i] if f.safety is not None else None)
             u, clipped = f.bound.apply(u_law)
