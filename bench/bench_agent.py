@@ -1031,6 +1031,7 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
             _failed(f"core step of {n} followers", e)
     print(f"  live, hosted: {'agents':>6} {'followers':>9} {'real-time factor':>16} "
           f"{'CPU us/agent-tick':>17} {'stub us':>10} {'per batch':>9} {'late starts':>11} {'skipped':>7} "
+          f"{'resent/1000':>11} "
           f"{'tracking m (twin)':>18} {'max |eta - twin|':>16}  exit")
     for n in sizes:
         try:
@@ -1062,7 +1063,14 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
                 stub_tick = 1e6 * live.cpu.get("stub", 0.0) / in_window
         batch = next((s.split("(")[1].split()[0] for _, s in live.lines
                       if s.startswith("core steps:")), "-")
-        skipped = sum(v["skipped_ticks"] for v in live.loop.get("agents", {}).values())
+        per_agent = live.loop.get("agents", {}).values()
+        skipped = sum(v["skipped_ticks"] for v in per_agent)
+        # setpoints sent again after 0.1 s without the next sample (the wait at the start
+        # included): a run whose steps take longer than that (the slow regime of the
+        # README's hosted figures) resends many more
+        all_ticks = sum(v.get("ticks", 0) for v in per_agent)
+        resent = (1e3 * sum(v.get("resent_setpoints", 0) for v in per_agent) / all_ticks
+                  if all_ticks else None)
         te = eta = te_twin = None
         clean = live.error is None and live.codes and all(c == 0 for c in live.codes.values())
         if clean and not late:
@@ -1073,11 +1081,14 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
             eta = float(np.nanmax(np.linalg.norm(run.eta - twin.eta, axis=2)))
         print(f"  {'':13} {len(m.agents):6d} {len(m.followers):9d} {_f(rtf, '.3f'):>16} "
               f"{_f(cpu_tick, '.0f'):>17} {_f(stub_tick, '.0f'):>10} {batch:>9} {late:11d} {skipped:7d} "
+              f"{_f(resent, '.1f'):>11} "
               f"{_f(te, '.4f'):>9} ({_f(te_twin, '.4f')}) {_f(eta, '.4f'):>16}  "
               f"{'ok' if clean else live.error or live.codes}")
     print("  real-time factor: mission seconds per wall second while every agent ticks; CPU: "
           "this process (all agents, Zenoh's threads) during the ticks per agent-tick, and the "
-          "gfmav stub process's per agent-tick (its vehicle's step); late "
+          "gfmav stub process's per agent-tick (its vehicle's step); resent: setpoints sent "
+          "again per 1000 agent-ticks after 0.1 s without the next sample (the start's wait "
+          "included); late "
           "starts: agents whose first tick came after the start; tracking: the final tracking "
           "error against the offline twin started from the run's measured states")
 
