@@ -7,39 +7,98 @@ real-time round-robin scheduling (``SCHED_RR``, a low real-time priority) when t
 allowed to (root or CAP_SYS_NICE), else for ``nice -10``, and say so when neither is allowed.
 The loops sleep between ticks, so they take only the CPU they need; the kernel's real-time
 throttling (``sched_rt_runtime_us``) keeps the rest of the machine alive regardless.
+
+A process that hosts a stub vehicle in a thread next to raised agents (a test, a notebook,
+a benchmark) needs the same priority for all of its threads, not only the stub's: a thread
+at normal priority that holds the interpreter lock when it is preempted stalls every other
+thread of the process behind it. :func:`raised_priority` raises them all for a ``with`` block.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
-__all__ = ["raise_priority", "RT_PRIORITY", "PRIORITY_NICE"]
+__all__ = ["raise_priority", "raised_priority", "RT_PRIORITY", "PRIORITY_NICE"]
 
 RT_PRIORITY = 10
 PRIORITY_NICE = -10
 
 
-def raise_priority(log=None) -> str:
-    """Raise this process's scheduling priority; returns what was obtained
-    (``"SCHED_RR"``, ``"nice"`` or ``"normal"``). ``GFMAV_PRIORITY=nice`` or ``=normal`` in
-    the environment asks for less."""
-    want = os.environ.get("GFMAV_PRIORITY", "rr").lower()
+def _wanted() -> str:
+    return os.environ.get("GFMAV_PRIORITY", "rr").lower()
+
+
+def _raise(tid: int, want: str) -> str:
+    """Raise one thread (``tid`` 0: the calling one) as far as ``want`` and the permissions
+    allow; returns what was obtained."""
     if want == "normal":
         return "normal"
     try:
         if want != "rr":
             raise PermissionError
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(RT_PRIORITY))
+        os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(RT_PRIORITY))
         return "SCHED_RR"
     except (PermissionError, OSError, AttributeError):
         pass
     try:
-        current = os.nice(0)
+        # os.nice() would change the calling thread only; setpriority takes a thread id
+        current = os.getpriority(os.PRIO_PROCESS, tid)
         if current > PRIORITY_NICE:
-            os.nice(PRIORITY_NICE - current)
+            os.setpriority(os.PRIO_PROCESS, tid, PRIORITY_NICE)
         return "nice"
     except (PermissionError, OSError, AttributeError):
-        if log is not None:
-            log("note: running at normal priority (no permission to raise it); "
-                "a busy machine can delay ticks")
         return "normal"
+
+
+def raise_priority(log=None) -> str:
+    """Raise the calling thread's scheduling priority (and so that of the threads it starts
+    later); returns what was obtained (``"SCHED_RR"``, ``"nice"`` or ``"normal"``).
+    ``GFMAV_PRIORITY=nice`` or ``=normal`` in the environment asks for less."""
+    want = _wanted()
+    got = _raise(0, want)
+    if got == "normal" and want != "normal" and log is not None:
+        log("note: running at normal priority (no permission to raise it); "
+            "a busy machine can delay ticks")
+    return got
+
+
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # not Linux: the calling thread only
+        return [0]
+
+
+def _priority(tid: int) -> tuple[int, os.sched_param, int]:
+    return (os.sched_getscheduler(tid), os.sched_getparam(tid),
+            os.getpriority(os.PRIO_PROCESS, tid))
+
+
+@contextmanager
+def raised_priority() -> Iterator[str]:
+    """Every thread of this process, and every thread started within the block, at the
+    agents' priority (as :func:`raise_priority` would give each); afterwards each thread is
+    back at the priority it had, and a thread started within the block at the calling
+    thread's. Yields what was obtained."""
+    want = _wanted()
+    before: dict[int, tuple] = {}
+    for tid in [0, *_threads()]:
+        try:
+            before[tid] = _priority(tid)
+        except OSError:  # a thread that ended meanwhile
+            pass
+    got = _raise(0, want)  # first: threads started from here on inherit it
+    for tid in _threads():
+        _raise(tid, want)
+    try:
+        yield got
+    finally:
+        for tid in _threads():
+            policy, param, nice = before.get(tid, before[0])
+            try:
+                os.sched_setscheduler(tid, policy, param)
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+            except (PermissionError, OSError):
+                pass  # a thread that ended meanwhile, or a nice value not ours to lower

@@ -28,6 +28,7 @@ from gfmav.core.potential import pair_indices
 from gfmav.errors import GfmavError
 from gfmav.mission import Mission
 from gfmav.run import LEADER_MEASURED, RunData
+from gfmav.runtime.priority import raised_priority
 
 __all__ = ["free_port", "free_udp_base", "RunResult", "run_mission", "Faults", "merge_logs", "loop_summary",
            "read_tick_log", "DEFAULT_ZENOH_LISTEN"]
@@ -198,7 +199,11 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
     horizon = mission.horizon_s if t_end is None else float(t_end)
     codes: dict[str, int] = {}
     zenoh_listen, router = _router(mission, zenoh_listen, zenoh_tls)
-    with open_session(listen=(zenoh_listen,), **router) as session:
+    # This process routes every state between the agents (its Zenoh session is their
+    # router) and may host vehicles (a stub in a thread) or agents (``in_process``): at
+    # normal priority beside agents at SCHED_RR it is starved on a busy machine, and the
+    # agents with it. So it flies at theirs, and returns to its own to write the run.
+    with raised_priority(), open_session(listen=(zenoh_listen,), **router) as session:
         done = asyncio.Event()
         watcher = None
         if progress is not None:

@@ -24,6 +24,9 @@ agent 5 0.99 m off its slot 2 s before a 22 s end)."""
 REJOINED_BY_S = 14.0
 REBOOT_AFTER_S, DOWN_S = 4.0, 2.0
 AGENT = "7"
+UNDISTURBED = ("1", "2", "3", "4")
+"""The other group's followers: they neither hear agent 7 (the mission's graph) nor feel its
+field (pairs within groups)."""
 
 
 def _ticks(path: Path) -> list[dict]:
@@ -87,10 +90,28 @@ def test_the_agent_prepares_its_restarted_vehicle_again_and_it_rejoins(rebooted)
     assert _tracking_error(ticks[-1]) < 1.0, _tracking_error(ticks[-1])
 
 
+def _worst_late(logs: Path, agent: str) -> float:
+    """The agent's largest distance from its slot over the last 2 s of the run."""
+    late = [r for r in _ticks(logs / f"{agent}.jsonl") if r["t"] > T_END - 2.0]
+    assert late, agent
+    lost = [r["t"] for r in late if r.get("degraded")]
+    assert not lost, f"agent {agent}: its vehicle lost at t = {lost[0]:.2f} s"
+    return max(_tracking_error(r) for r in late)
+
+
 def test_its_neighbours_keep_their_formation_meanwhile(rebooted):
     """They leave the lost agent out, and it comes back with a current estimate of its leader
-    (its distributed observer ran on while its vehicle was down), so it does not pull theirs."""
+    (its distributed observer ran on while its vehicle was down), so it does not pull theirs:
+    at the end they are within 0.3 m of their slots, or no farther than the other group's
+    followers, on which agent 7 has no effect. (On a machine too slow for nine agents at 50 Hz
+    on the wall clock every follower drifts, whatever happened to agent 7: runs with the
+    followers of group 1 0.5-0.9 m off their slots had agents 5 and 6 0.2-0.38 m off. A run
+    in which those followers are 1 m off or more fails: it did not fly the mission.)"""
     _, _, _, logs = rebooted
+    for a in UNDISTURBED:
+        assert AGENT not in read_tick_log(logs / f"{a}.jsonl")[1]["neighbours"], a
+    others = max(_worst_late(logs, a) for a in UNDISTURBED)
+    assert others < 1.0, f"the run itself was off: group 1 up to {others:.2f} m off its slots"
     for agent in ("5", "6"):
-        late = [r for r in _ticks(logs / f"{agent}.jsonl") if r["t"] > T_END - 2.0]
-        assert late and max(_tracking_error(r) for r in late) < 0.3, agent
+        worst = _worst_late(logs, agent)
+        assert worst < max(0.3, others), (agent, worst, others)

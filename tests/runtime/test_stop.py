@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from gfmav.mission import load_mission
+from gfmav.runtime.priority import raised_priority
 from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log
 
 pytestmark = [pytest.mark.timeout(180)]
@@ -66,7 +67,9 @@ def test_sigterm_holds_every_vehicle_writes_the_run_and_the_next_run_works(tmp_p
         return all(v.mode == "GUIDED" and v.target is not None and v.target.pos_ne is not None
                    and not v.target.times_out and v.in_air for v in server.vehicles)
 
-    with StubThread(server) as stub:
+    # the vehicles at the agents' priority, as ``gfmav run`` flies (run_mission): at normal
+    # priority the agents (SCHED_RR) starve a stub hosted here on a slow machine
+    with raised_priority(), StubThread(server) as stub:
         first = tmp_path / "first"
         proc = _run(m, base, first)
         deadline = time.monotonic() + 90
