@@ -285,10 +285,17 @@ def test_both_stub_commands_raise_their_priority_as_the_agents_do(command):
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env={k: v for k, v in os.environ.items() if k != "GFMAV_PRIORITY"})
     try:
-        time.sleep(2.0)
-        assert p.poll() is None, p.stdout.read()
+        # asked once it listens (its priority is raised before): a fixed wait raced its start,
+        # which took more than 2 s on a slow machine
+        seen = []
+        while not any("listening on" in line for line in seen):
+            line = p.stdout.readline()
+            assert line, "".join(seen)  # it exited without listening
+            seen.append(line)
+        assert p.poll() is None, "".join(seen) + p.stdout.read()
         policy, nice = os.sched_getscheduler(p.pid), os.getpriority(os.PRIO_PROCESS, p.pid)
-        out, _ = p.communicate(timeout=20)
+        out, _ = p.communicate(timeout=30)
+        out = "".join(seen) + out
     finally:
         p.kill()
     if "normal priority (no permission" in out:
