@@ -81,7 +81,11 @@ def raised_priority() -> Iterator[str]:
     """Every thread of this process, and every thread started within the block, at the
     agents' priority (as :func:`raise_priority` would give each); afterwards each thread is
     back at the priority it had, and a thread started within the block at the calling
-    thread's. Yields what was obtained."""
+    thread's. Yields what was obtained.
+
+    A process started within the block inherits the priority too, as processes do: right for
+    agents (they raise theirs anyway), wrong for anything else, which should drop it first
+    (``preexec_fn``)."""
     want = _wanted()
     before: dict[int, tuple] = {}
     for tid in [0, *_threads()]:
