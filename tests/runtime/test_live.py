@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import subprocess
 import sys
 
@@ -21,6 +20,7 @@ from gfmav.runtime.agent import FREE_RUNNING_HOLD_S
 from gfmav.runtime.cli import initial_states
 from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission, wait_for_ports
 from gfmav.sampled_sim import simulate_sampled
+from tests.runtime.machine import FLOWN, KEPT_UP, skipped_fraction
 
 pytestmark = [pytest.mark.timeout(240)]
 
@@ -29,11 +29,6 @@ SPEEDUP = {"vehicle": 2.0, "wall": 1.0, "hosted": 2.0}
 """Lockstep runs the stubs at up to twice real time (the clock waits for slow agents)."""
 """Lockstep flies the whole mission (the fidelity criteria are about its end); free-running a
 shorter horizon."""
-KEPT_UP = 0.03
-"""Free-running, the agents kept their rate when they skipped less than this of their ticks."""
-FLOWN = 0.25
-"""Free-running, a run whose agents skipped more than this of their ticks did not fly the
-mission (50 Hz): it fails whatever its figures."""
 
 
 @pytest.fixture(scope="module", params=["vehicle", "wall", "hosted"])
@@ -52,23 +47,13 @@ def live(request, mission, paper_design, tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     snapshots: list[dict] = []
 
-    policy, param, nice = (os.sched_getscheduler(0), os.sched_getparam(0),
-                           os.getpriority(os.PRIO_PROCESS, 0))
-
-    def as_a_user_starts_it():
-        # run_mission flies at the agents' priority and a process it starts inherits that:
-        # a monitor starting up at SCHED_RR took CPU from the agents in their first seconds
-        os.sched_setscheduler(0, policy, param)
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-
     async def watch():
         # started with the run (its start-up must not load the machine mid-mission); it
         # answers once every agent's telemetry is in, i.e. just after the start
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "gfmav", "monitor", "--once", "--json", "--timeout", "90",
             "--mission", mission.path, "--zenoh-connect", endpoint,
-            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-            preexec_fn=as_a_user_starts_it)
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
         stdout, _ = await proc.communicate()
         if proc.returncode == 0:
             snapshots.append(json.loads(stdout))
@@ -102,9 +87,10 @@ def test_every_agent_flew_and_exited_cleanly(live):
         per_batch = float(batched[0].split("(")[1].split()[0])
         assert per_batch > 2.0, batched
     assert any("released in AUTO.LOITER" in s for s in lines)
-    # per wall second; free-running, a stalled tick is skipped (this machine: 45-49 Hz, and
-    # 39.7-47 Hz on a slow day)
-    assert result.loop["rate_hz"] > (1 - FLOWN) * 50.0
+    if result.clock == "wall":
+        # per wall second, a stalled tick is skipped (this machine: 45-49 Hz, and 39.7-47 Hz
+        # on a slow day); in lockstep the rate is the clock's pace, whatever the machine's
+        assert result.loop["rate_hz"] > (1 - FLOWN) * 50.0
 
 
 def test_live_run_keeps_the_safety_band(live, mission):
@@ -150,9 +136,7 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
                             hold_s=None if lockstep else FREE_RUNNING_HOLD_S)
     # free-running, runs of skipped ticks longer than the merge's 3-tick gap are left empty
     assert np.isfinite(run.y).all(axis=2).mean() > (0.99 if lockstep else 0.85)
-    agents = result.loop["agents"].values()
-    skipped = sum(a["skipped_ticks"] for a in agents) / sum(
-        a["ticks"] + a["skipped_ticks"] for a in agents)
+    skipped = skipped_fraction(result.loop)
     kept_up = lockstep or skipped < KEPT_UP
     assert lockstep or skipped < FLOWN, f"{skipped:.1%} of the ticks skipped: not flown at 50 Hz"
     eta_scale = np.nanmax(np.linalg.norm(twin.eta, axis=2))

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, run_mission
+from tests.runtime.machine import FLOWN, skipped_fraction
 
 pytestmark = [pytest.mark.timeout(240)]
 
@@ -105,14 +106,15 @@ def test_its_neighbours_keep_their_formation_meanwhile(rebooted):
     at the end they are within 0.3 m of their slots, or no farther than the other group's
     followers, on which agent 7 has no effect. (On a machine too slow for nine agents at 50 Hz
     on the wall clock every follower drifts, whatever happened to agent 7: runs with the
-    followers of group 1 0.5-0.9 m off their slots had agents 5 and 6 0.2-0.38 m off. A run
-    in which those followers are 1.5 m off or more fails: it did not fly the mission; when
-    starved, the stub's vehicles took them 1.2-50 m off.)"""
-    _, _, _, logs = rebooted
+    followers of group 1 0.5-0.9 m off their slots had agents 5 and 6 0.2-0.38 m off. A slow day's
+    CI run, its agents skipping 14-21 % of their ticks: group 1 up to 1.95 m off, agents 5
+    and 6 0.47 m. A run that skipped a quarter of its ticks fails: tests/runtime/machine.py.)"""
+    result, _, _, logs = rebooted
     for a in UNDISTURBED:
         assert AGENT not in read_tick_log(logs / f"{a}.jsonl")[1]["neighbours"], a
+    skipped = skipped_fraction(result.loop)
+    assert skipped < FLOWN, f"{skipped:.1%} of the ticks skipped: not flown at 50 Hz"
     others = max(_worst_late(logs, a) for a in UNDISTURBED)
-    assert others < 1.5, f"the run itself was off: group 1 up to {others:.2f} m off its slots"
     for agent in ("5", "6"):
         worst = _worst_late(logs, agent)
         assert worst < max(0.3, others), (agent, worst, others)
