@@ -37,11 +37,34 @@ DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
 
 
-def free_port() -> int:
-    """A free TCP port on loopback (for a Zenoh endpoint)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _ephemeral_low(default: int = 32768) -> int:
+    """The first port of the kernel's range for outgoing connections' source ports."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return default
+
+
+def free_port(low: int = 20000) -> int:
+    """A free TCP port on loopback (for a Zenoh endpoint), below the kernel's range for
+    outgoing connections. A port the kernel hands out for binding to port 0 is from that
+    range: between its choice and the listener's bind, an outgoing connection (an agent
+    connecting to the router) could take it as its source port ("address already in use",
+    seen when a slow machine took seconds to start the agent that was to listen)."""
+    import random
+
+    high = min(_ephemeral_low(), 65536)
+    rng = random.Random()
+    for _ in range(200):
+        port = rng.randrange(low, high) if high > low else 0
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise GfmavError(f"no free TCP port on 127.0.0.1 in {low}-{high - 1}")
 
 
 def free_udp_base(count: int, listen_offset: int = 40, low: int = 21000, high: int = 39000) -> int:

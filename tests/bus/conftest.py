@@ -1,18 +1,11 @@
 """Real Zenoh sessions on loopback, explicit endpoints, multicast scouting off."""
 
-import socket
 import time
 
 import pytest
 
 from gfmav.bus.session import open_session
-
-
-def free_port() -> int:
-    """A TCP port that was free a moment ago (bind to port 0, read it, close)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+from gfmav.runtime.supervisor import free_port  # one choice of port for every test
 
 
 def loopback() -> str:
