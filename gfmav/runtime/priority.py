@@ -84,8 +84,8 @@ def raised_priority() -> Iterator[str]:
     thread's. Yields what was obtained.
 
     A process started within the block inherits the priority too, as processes do: right for
-    agents (they raise theirs anyway), wrong for anything else, which should drop it first
-    (``preexec_fn``)."""
+    agents (they raise theirs anyway) and for what judges their silence in real time (a
+    monitor); anything else should drop it first (``preexec_fn``)."""
     want = _wanted()
     before: dict[int, tuple] = {}
     for tid in [0, *_threads()]:
