@@ -159,6 +159,7 @@ class LinearPropagator:
             self.lam, self.V, self.Vi = lam, V, np.linalg.inv(V)
         self._g: dict[int, tuple] = {}
         self._zoh = IdentityMemo(ZOH_MEMO)
+        self._expm = IdentityMemo(ZOH_MEMO)
 
     def _VG(self, G: np.ndarray):
         key = id(G)
@@ -167,10 +168,13 @@ class LinearPropagator:
         return self._g[key][1]
 
     def expm(self, t: float) -> np.ndarray:
-        """``e^{F t}``."""
-        if not self.ok:
-            return sla.expm(self.F * t)
-        return ((self.V * np.exp(self.lam * t)) @ self.Vi).real
+        """``e^{F t}`` (remembered by ``t``, read-only: a live loop asks for its period's)."""
+        return self._expm.get(self, t, lambda: self._expm_of(t))
+
+    def _expm_of(self, t: float) -> np.ndarray:
+        E = sla.expm(self.F * t) if not self.ok else ((self.V * np.exp(self.lam * t)) @ self.Vi).real
+        E.flags.writeable = False
+        return E
 
     def zoh(self, G: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(e^{Ft}, ∫_0^t e^{Fs} ds G)``: as :func:`zoh` ``(F, G, t)``."""

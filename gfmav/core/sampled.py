@@ -92,6 +92,9 @@ class TickResult:
     """The force sum ``F_i`` that entered the law."""
     yhat: np.ndarray
     """``ŷ_i = C0 η̂_i`` at the tick."""
+    distances: np.ndarray | None = None
+    """The distance to each of the tick's ``others`` (in their order) at the tick's time,
+    as the fields measured it; None when no field was computed (safety off, no others)."""
 
 
 def predicted_forces(y: np.ndarray, v: np.ndarray, others_y: np.ndarray, others_v: np.ndarray,
@@ -340,7 +343,7 @@ def tick_many(items) -> list[TickResult]:
     H = np.array([f.formation.h(t[i] + tau[i]) for i, f in enumerate(fs)])
     Hd = np.array([f.formation.hdot(t[i] + tau[i]) for i, f in enumerate(fs)])
     comp = H @ d.A0.T - Hd
-    F = _fields_many(fs, ins, t, Y, V, tau)
+    F, dist = _fields_many(fs, ins, t, Y, V, tau)
     out: list[TickResult | None] = [None] * N
     for idx in _group(f._class for f in fs).values():
         c = fs[idx[0]]
@@ -357,7 +360,8 @@ def tick_many(items) -> list[TickResult]:
                             F[i] if f.safety is not None else None)
             u, clipped = f.bound.apply(u_law)
             f.u_old, f.u = f.u, u
-            out[i] = TickResult(u=u, u_law=u_law, clipped=clipped, F=F[i], yhat=d.C0 @ f.eta)
+            out[i] = TickResult(u=u, u_law=u_law, clipped=clipped, F=F[i], yhat=d.C0 @ f.eta,
+                                distances=dist.get(i))
     return out
 
 
@@ -402,10 +406,11 @@ def _apply(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     return (M @ X[:, :, None])[:, :, 0]
 
 
-def _fields_many(fs, ins, t, Y, V, tau) -> np.ndarray:
+def _fields_many(fs, ins, t, Y, V, tau) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     """``F_i`` of each follower (:func:`predicted_forces`), all pairs in one array per set of
-    safety parameters."""
+    safety parameters; and, by follower, the distances to its others at its time."""
     F = np.zeros_like(Y)
+    dist: dict[int, np.ndarray] = {}
     rows: dict[int, list] = {}
     for i, (f, x) in enumerate(zip(fs, ins, strict=True)):
         if f.safety is None or not x.others:
@@ -426,10 +431,16 @@ def _fields_many(fs, ins, t, Y, V, tau) -> np.ndarray:
         qv = np.array([zero if q.vel is None else q.vel for q in qs], float)
         age = t[who_a] - np.array([q.stamp_s for q in qs])
         oy = np.array([q.y for q in qs], float) + qv * age[:, None]
-        terms = pair_terms(Y[who_a] - oy, V[who_a] - qv, params, tau[who_a],
+        rel = Y[who_a] - oy
+        terms = pair_terms(rel, V[who_a] - qv, params, tau[who_a],
                            np.array(holds) + tau[who_a])
         np.add.at(F, who_a, terms)  # one follower's pairs summed in order
-    return F
+        D = np.linalg.norm(rel, axis=1)
+        # a follower's pairs are consecutive rows
+        cuts = np.flatnonzero(np.diff(who_a)) + 1
+        for rows_i, D_i in zip(np.split(who_a, cuts), np.split(D, cuts), strict=True):
+            dist[int(rows_i[0])] = D_i
+    return F, dist
 
 
 class SampledLeader:

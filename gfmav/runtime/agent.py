@@ -27,6 +27,7 @@ import gc
 import json
 import math
 import signal
+import statistics
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -499,7 +500,8 @@ class AgentProcess:
             return self.opt.lead_s
         if self.vehicle_clock:
             return 0.0  # a stamped command acts from its stamp on (lockstep)
-        send = float(np.median(self._send_delays)) if self._send_delays else 0.0
+        # statistics.median: the same value as np.median, without making an array per tick
+        send = statistics.median(self._send_delays) if self._send_delays else 0.0
         link = self.vehicle.link_delay_s or 0.0
         return float(np.clip(send + link, 0.0, self.period / 2))
 
@@ -1034,7 +1036,7 @@ class AgentProcess:
             self.stats.clipped += 1
         self._emit(res, stamp, wall, t, y, vel)
         self._check_follow(at, x_meas, vel, res.u)
-        self._count_events(y, named, t)
+        self._count_events(y, named, t, res.distances)
         ctl = self.controller
         return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(), "xhat": ctl.xhat.tolist(),
                 "eta": ctl.eta.tolist(), "u": res.u_law.tolist(), "u_sent": res.u.tolist(),
@@ -1064,13 +1066,21 @@ class AgentProcess:
             self.log(f"{'warning: ' if not self.follow.following else ''}vehicle "
                      f"{self.vehicle.sysid} ({self.strategy.mode_name(self.vehicle)}): {line}")
 
-    def _count_events(self, y, others: list[tuple[str, Peer]], t: float) -> None:
-        """Count pairs entering the violated region; keep the nearest distance for telemetry."""
+    def _count_events(self, y, others: list[tuple[str, Peer]], t: float,
+                      distances: np.ndarray | None = None) -> None:
+        """Count pairs entering the violated region; keep the nearest distance for telemetry.
+        ``distances``: to ``others`` at ``t``, as the core's fields measured them (else
+        measured here)."""
+        if not others:
+            self._nearest = None
+            return
         s = self.mission.safety.params
-        self._nearest = None
-        for name, p in others:
-            D = math.hypot(*(y - p.position_at(t)))
-            self._nearest = D if self._nearest is None else min(self._nearest, D)
+        Ds = (distances.tolist() if distances is not None else
+              [math.hypot(*(y - p.position_at(t)).tolist()) for _, p in others])
+        self._nearest = min(Ds)
+        if not self._in_violation and s.D_CA_min < self._nearest and max(Ds) < s.D_CM_max:
+            return
+        for (name, _), D in zip(others, Ds, strict=True):
             bad = D <= s.D_CA_min or D >= s.D_CM_max
             if bad and name not in self._in_violation:
                 self._in_violation.add(name)
@@ -1100,9 +1110,9 @@ class AgentProcess:
         try:
             self._state_pub.publish(StateMsg(
                 agent=self.spec.id, seq=self._seq % 2**32, stamp_s=float(t), wall_s=wall,
-                y=tuple(map(float, y)), yhat=tuple(map(float, yhat)), degraded=self.degraded,
-                leader=self.spec.is_leader, vel=tuple(map(float, vel)),
-                eta=tuple(map(float, eta))))
+                y=np.asarray(y, float), yhat=yhat, degraded=self.degraded,
+                leader=self.spec.is_leader, vel=np.asarray(vel, float),
+                eta=np.asarray(eta, float)))
         except GfmavError as e:
             self.log(f"state not published: {e}")
 

@@ -85,14 +85,14 @@ class FollowMonitor:
         Returns a line to report when the verdict changes (not following / following again),
         else None.
         """
-        if x_meas is None or not np.all(np.isfinite(x_meas)) or not np.all(np.isfinite(u_sent)):
+        if x_meas is None or not np.isfinite(x_meas).all() or not np.isfinite(u_sent).all():
             self._reset()
             return None
         if self._t is None or t <= self._t:
             self._t0 = self._t = t
-            self._x = np.asarray(x_meas, float).copy()
-            self._v0 = np.asarray(vel_meas, float).copy()
-            self._u = np.asarray(u_sent, float).copy()
+            self._x = np.array(x_meas, float)
+            self._v0 = np.array(vel_meas, float)
+            self._u = np.array(u_sent, float)
             return None
         Ad, Bd = self._prop.zoh(self.model.B, t - self._t)
         self._x = Ad @ self._x + Bd @ self._u
@@ -101,9 +101,9 @@ class FollowMonitor:
         if t - self._t0 >= self.window_s - 1e-9:
             line = self._judge(t, np.asarray(vel_meas, float))
             self._t0 = t
-            self._x = np.asarray(x_meas, float).copy()
-            self._v0 = np.asarray(vel_meas, float).copy()
-        self._u = np.asarray(u_sent, float).copy()
+            self._x = np.array(x_meas, float)
+            self._v0 = np.array(vel_meas, float)
+        self._u = np.array(u_sent, float)
         return line
 
     def _judge(self, t: float, vel: np.ndarray) -> str | None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import statistics
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -289,7 +290,7 @@ class VehicleClient:
     @property
     def link_delay_s(self) -> float | None:
         """Median one-way delay from us to the vehicle's handling of a message."""
-        return float(np.median(self.link_delays)) if self.link_delays else None
+        return float(statistics.median(self.link_delays)) if self.link_delays else None
 
     def send_timesync(self) -> None:
         self.send(self.link.mav.timesync_encode(0, time.time_ns()))

@@ -120,6 +120,12 @@ def test_a_stack_of_ticks_equals_each_follower_ticked_alone_by_scipy_expm(follow
             np.testing.assert_allclose(res.F, F, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(f.eta, g.eta, rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(f.xhat, g.xhat, rtol=1e-9, atol=1e-9)
+            # the distances the agent counts safety events with: each pair's own, in order
+            if x.others:
+                want = [np.linalg.norm(np.asarray(x.y) - q.position_at(x.t)) for q in x.others]
+                np.testing.assert_allclose(res.distances, want, rtol=1e-12)
+            else:
+                assert res.distances is None
     assert forces > 20  # the fields were in play
 
 
