@@ -160,6 +160,8 @@ class LinearPropagator:
         self._g: dict[int, tuple] = {}
         self._zoh = IdentityMemo(ZOH_MEMO)
         self._expm = IdentityMemo(ZOH_MEMO)
+        self._many = IdentityMemo(ZOH_MEMO)
+        self._inputs: dict[int, np.ndarray] = {}
 
     def _VG(self, G: np.ndarray):
         key = id(G)
@@ -215,9 +217,28 @@ class LinearPropagator:
         Z = (X @ self.Vi.T) * np.exp(np.outer(ts, self.lam))
         return (Z @ self.V.T).real
 
+    def _remembered(self, kind: str, Gs: tuple, ts, compute):
+        """A stack for the intervals ``ts``, remembered by their exact values (read-only):
+        on a clock that ticks at its period (lockstep, the offline twin) every tick asks for
+        the same stacks. The input matrices (a vehicle's, held for the run) are held here too,
+        so that their ids stay theirs."""
+        ts = np.asarray(ts, float)
+        for G in Gs:
+            self._inputs.setdefault(id(G), G)
+        tag = (kind, *(id(G) for G in Gs), ts.tobytes())
+
+        def made():
+            out = compute(ts)
+            for a in out:
+                a.flags.writeable = False
+            return out
+        return self._many.get(self, tag, made)
+
     def zoh_many(self, G: np.ndarray, ts) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`zoh` for each ``t`` of ``ts``, stacked."""
-        ts = np.asarray(ts, float)
+        return self._remembered("zoh", (G,), ts, lambda ts: self._zoh_many(G, ts))
+
+    def _zoh_many(self, G: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if not self.ok:
             return tuple(np.array(a) for a in zip(*(self.zoh(G, t) for t in ts), strict=True))
         ez, p1, _ = _phis(np.outer(ts, self.lam))
@@ -225,7 +246,9 @@ class LinearPropagator:
 
     def foh_many(self, G: np.ndarray, ts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`foh` for each ``t`` of ``ts``, stacked."""
-        ts = np.asarray(ts, float)
+        return self._remembered("foh", (G,), ts, lambda ts: self._foh_many(G, ts))
+
+    def _foh_many(self, G: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if not self.ok:
             return tuple(np.array(a) for a in zip(*(self.foh(G, t) for t in ts), strict=True))
         ez, p1, p2 = _phis(np.outer(ts, self.lam))
@@ -234,7 +257,9 @@ class LinearPropagator:
 
     def holds_many(self, Gu: np.ndarray, Gy: np.ndarray, ts):
         """:meth:`holds` for each ``t`` of ``ts``, stacked."""
-        ts = np.asarray(ts, float)
+        return self._remembered("holds", (Gu, Gy), ts, lambda ts: self._holds_many(Gu, Gy, ts))
+
+    def _holds_many(self, Gu: np.ndarray, Gy: np.ndarray, ts: np.ndarray):
         if not self.ok:
             return tuple(np.array(a) for a in zip(*(self.holds(Gu, Gy, t) for t in ts), strict=True))
         ez, p1, p2 = _phis(np.outer(ts, self.lam))

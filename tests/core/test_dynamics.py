@@ -45,6 +45,43 @@ def test_a_remembered_hold_is_the_computed_one_and_cannot_be_changed(name):
     assert len(P._zoh) <= 64
 
 
+
+@pytest.mark.parametrize("name", ["oscillator", "defective"])
+def test_remembered_stacks_and_exponentials_are_the_computed_ones(name):
+    """A clock that ticks at its period (lockstep, the offline twin) asks for the same
+    stacks of holds and the same exponential every tick: remembered by the exact intervals
+    and input matrices, equal to a fresh propagator's, read-only, bounded."""
+    F = MATRICES[name]
+    Gu, Gy = RNG.normal(size=(F.shape[0], 2)), RNG.normal(size=(F.shape[0], 2))
+    P = LinearPropagator(F)
+    ts = np.array([0.02, 0.02, 0.013])
+    calls = [lambda Q, ts: Q.holds_many(Gu, Gy, ts), lambda Q, ts: Q.holds_many(Gy, Gu, ts),
+             lambda Q, ts: Q.zoh_many(Gu, ts), lambda Q, ts: Q.foh_many(Gu, ts),
+             lambda Q, ts: Q.foh_many(Gy, ts)]
+    for call in calls:
+        first = call(P, ts)
+        assert all(a is b for a, b in zip(call(P, ts.copy()), first, strict=True))
+        with pytest.raises(ValueError):
+            first[0][0, 0, 0] = 1.0
+        # another interval, by one rounding of the last digit: computed, not remembered
+        for t in (ts, np.array([0.02, 0.02, np.nextafter(0.013, 1.0)]), ts[:2]):
+            for a, b in zip(call(LinearPropagator(F), t), call(P, t), strict=True):
+                np.testing.assert_array_equal(b, a)
+    # the stacks are the single holds, one row per interval
+    for k, t in enumerate(ts):
+        for a, b in zip(P.holds(Gu, Gy, t), P.holds_many(Gu, Gy, ts), strict=True):
+            np.testing.assert_allclose(b[k], a, atol=1e-14)
+    E = P.expm(0.02)
+    assert P.expm(0.02) is E
+    np.testing.assert_array_equal(E, LinearPropagator(F).expm(0.02))
+    np.testing.assert_allclose(P.expm(0.7), LinearPropagator(F).expm(0.7), atol=0)
+    with pytest.raises(ValueError):
+        E[0, 0] = 1.0
+    for k in range(200):  # a wall clock's intervals never repeat: bounded
+        P.zoh_many(Gu, [0.02 + k * 1e-6])
+        P.expm(0.02 + k * 1e-6)
+    assert len(P._many) <= 64 and len(P._expm) <= 64
+
 def test_foh_is_exact_for_a_linear_input():
     F = MATRICES["random"]
     G = RNG.normal(size=(4, 2))
