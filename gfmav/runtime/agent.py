@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import orjson
 
 from gfmav.bus.barrier import BarrierError, StartBarrier
 from gfmav.bus.neighbours import NeighbourTable, StatePublisher
@@ -822,7 +823,7 @@ class AgentProcess:
                             moved_wall, moved_t = wall, tm
                         rec = await self._tick(tm, wall, k, wall)
                         if logf is not None:
-                            logf.write(json.dumps(rec) + "\n")
+                            logf.write(_tick_line(rec))
                         if tm > self.t_end:
                             self.log("the mission ended while the vehicle was silent")
                             break
@@ -860,7 +861,7 @@ class AgentProcess:
             self.stats.t_first = self.stats.t_first or wall
             self.stats.t_last = wall
             if logf is not None and rec is not None:
-                logf.write(json.dumps(rec) + "\n")
+                logf.write(_tick_line(rec))
             if k % TELEMETRY_EVERY == TELEMETRY_EVERY - 1:  # from the 5th tick: a measured rate
                 self._publish_telemetry(tm, wall, rec)
             k += 1
@@ -1256,6 +1257,25 @@ def _make_peer(msg: StateMsg) -> Peer:
         if a is not None:
             a.flags.writeable = False
     return Peer(y=arrays[0], vel=arrays[1], eta=arrays[2], yhat=arrays[3], stamp_s=msg.stamp_s)
+
+
+def _tick_line(rec: dict) -> str:
+    """A tick's row as one line of JSON. orjson writes it (a host of 100 agents writes 5,000
+    rows a second); it would write NaN and infinities as null, so a row that holds one (a
+    diverged controller: what its log is read for) goes through json, which keeps them, as
+    does one that orjson cannot write (a NumPy scalar)."""
+    total = 0.0
+    for v in rec.values():
+        if isinstance(v, float):
+            total += v
+        elif type(v) is list and v and isinstance(v[0], float):
+            total += sum(v)
+    if math.isfinite(total):
+        try:
+            return orjson.dumps(rec).decode() + "\n"
+        except TypeError:
+            pass
+    return json.dumps(rec) + "\n"
 
 
 def _finite_or_none(x: float) -> float | None:
