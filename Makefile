@@ -21,9 +21,10 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(VENV)/bin/gfmav demo
 
-# on two workers, one per group of tests/conftest.py (see README, Development)
+# on two workers, one per group of tests/conftest.py (see README, Development); the 25
+# slowest tests are listed at the end (where a CI run's time went)
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadgroup
+	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25
 
 # the suite on one worker, one test after the other
 test-serial: $(STAMP)
