@@ -64,12 +64,14 @@ ALIVE_REPEAT_S = 0.05
 """Lockstep: while a gate waits, every other vehicle repeats its latest position sample this
 often (real s): ten times within a controller's staleness limit (0.5 s), so that a lossy
 link (20 %) does not make it take its vehicle for lost."""
-LEAN_ALIVE_S = 0.1
+LEAN_ALIVE_S = 0.2
 """Lockstep with many controllers (``lean_repeats``): while a gate waits, a vehicle not waited
-for repeats its latest position sample once it has sent none for this long (real s): five
-times within a controller's staleness limit while the clock stands still, and not at all
-while steps take less (repeating every 50 ms of every wait, steps of about 90 ms cost a
-100-agent host 0.7 repeated samples per agent-tick to read)."""
+for repeats its latest position sample once it has sent no new one for this long (real s),
+then every :data:`ALIVE_REPEAT_S` until it does: six times within a controller's staleness
+limit (0.5 s) while the clock stands still, and not at all while steps take less. Each step
+sends every vehicle a new sample; repeating after 0.1 s, steps of 130-150 ms (a 100-agent
+host on a slow day) made every vehicle repeat once a step, 1.6-1.9 samples per agent-tick
+for that host to read instead of 1.0, and the host slower still."""
 _LOCAL_POSITION_NED = 32
 
 GATE_TIMEOUT_S = 5.0
@@ -133,6 +135,8 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
         """Its time stamp (vehicle time, s)."""
         self.last_position_sent = -math.inf
         """When it was last sent, new or repeated (the loop's clock, real s)."""
+        self.last_new_position_sent = -math.inf
+        """When a new one was last sent (the loop's clock, real s)."""
         self.transport = None
         self._peers: dict[tuple, float] = {}
         self._time = None
@@ -287,7 +291,7 @@ class VehicleEndpoint(asyncio.DatagramProtocol):
             if msg.get_msgId() == _LOCAL_POSITION_NED:
                 # its own time: it may have been queued a step or more before this flush
                 self.last_position, self.last_position_t = buf, msg.time_boot_ms * 1e-3
-                self.last_position_sent = self._time()
+                self.last_position_sent = self.last_new_position_sent = self._time()
             for addr in targets:
                 try:
                     self.transport.sendto(buf, addr)
@@ -465,7 +469,8 @@ class StubServer:
         self.lean_repeats = lean_repeats
         """Lockstep: while a gate waits, repeat the samples of the vehicles waited for after
         twice the controllers' usual answer time (at least REPEAT_S) without a setpoint, and
-        the others' every ALIVE_REPEAT_S (:meth:`_wait_gates_lean`), instead of every
+        the others' once they have sent no new one for LEAN_ALIVE_S
+        (:meth:`_wait_gates_lean`), instead of every
         vehicle's every REPEAT_S: for the controllers of many vehicles in one process."""
         self.fleets: list[Fleet] = []
         """With ``fleet``: the vehicles of each profile stepped as arrays (:mod:`sim_stub.fleet`),
@@ -741,7 +746,8 @@ class StubServer:
                 # sends no telemetry) instead of taking it for lost
                 waited = {id(ep) for ep in blocked}
                 for ep in self.endpoints:
-                    if id(ep) not in waited and now - ep.last_position_sent >= LEAN_ALIVE_S:
+                    if id(ep) not in waited and now - ep.last_new_position_sent >= LEAN_ALIVE_S \
+                            and now - ep.last_position_sent >= ALIVE_REPEAT_S - 1e-3:
                         ep.repeat_position()
                 alive_at = now + ALIVE_REPEAT_S
             self._arrived.clear()

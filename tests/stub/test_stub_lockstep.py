@@ -148,17 +148,19 @@ def test_a_controller_ticking_on_the_sample_at_its_gate_gets_it_from_any_stream(
 def test_with_many_controllers_a_vehicle_not_waited_for_repeats_only_a_stale_sample(
         profile, client, stub_thread):
     """Lockstep for a host of many agents (``lean_repeats``): while the clock waits for one
-    controller, every other vehicle repeats its latest sample only once it has sent none
-    for ``LEAN_ALIVE_S`` (its controller must not take it for lost), not every 50 ms of
-    every wait (at about 90 ms a step, a 100-agent host read 0.7 repeated samples per tick)."""
-    from sim_stub.server import LEAN_ALIVE_S
+    controller, every other vehicle repeats its latest sample only once it has sent no new
+    one for ``LEAN_ALIVE_S``, then every ``ALIVE_REPEAT_S`` (its controller must not take it
+    for lost), not every 50 ms of every wait (at about 90 ms a step, a 100-agent host read
+    0.7 repeated samples per tick) nor once every step of a slow host (130-150 ms a step:
+    1.6-1.9 samples per tick)."""
+    from sim_stub.server import ALIVE_REPEAT_S, LEAN_ALIVE_S
 
     _, server, vehicle, stub, c = _lockstep_in_the_air(profile, client, stub_thread, 20_000,
                                                        2.0, lean=True, others=1)
     other = server.vehicles[1]
     t_ms = _engaged_stamping(c)
     repeats = {}
-    for answer_s in (0.06, 0.35):
+    for answer_s in (0.06, 0.15, 0.35):
         before = other.counters.lockstep_repeats
         for _ in range(8):
             t_ms += 20
@@ -168,9 +170,12 @@ def test_with_many_controllers_a_vehicle_not_waited_for_repeats_only_a_stale_sam
         repeats[answer_s] = other.counters.lockstep_repeats - before
     print(f"repeats of the vehicle not waited for in 8 steps: {repeats}")
     assert vehicle.counters.lockstep_releases == 0
-    assert repeats[0.06] <= 1  # every step sends it a fresh sample
-    # a standing clock: about one every LEAN_ALIVE_S (the wait checks every 50 ms)
-    assert 8 * (0.35 // LEAN_ALIVE_S) - 2 <= repeats[0.35] <= 8 * 0.35 / LEAN_ALIVE_S + 2
+    # every step sends it a fresh sample
+    assert repeats[0.06] <= 1 and repeats[0.15] <= 1
+    # a standing clock: from LEAN_ALIVE_S on, one every ALIVE_REPEAT_S (the wait checks every
+    # 50 ms), until the step's new sample
+    per_step = int((0.35 - LEAN_ALIVE_S) / ALIVE_REPEAT_S + 1e-9) + 1
+    assert 8 * (per_step - 1) - 2 <= repeats[0.35] <= 8 * per_step + 2
 
 
 def test_a_hold_that_is_not_a_whole_number_of_physics_steps_is_refused(profile):
