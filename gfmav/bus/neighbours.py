@@ -292,7 +292,8 @@ class NeighbourTable:
         track.received_s = received_s
 
     def snapshot(self, now: float | None = None, before_stamp_s: float | None = None,
-                 mission_now_s: float | None = None) -> dict[str, Neighbour]:
+                 mission_now_s: float | None = None,
+                 fresh_by_stamp: bool = False) -> dict[str, Neighbour]:
         """The neighbours whose latest valid state is fresh.
 
         Parameters
@@ -305,13 +306,22 @@ class NeighbourTable:
             lockstep run sees its neighbours' previous tick whichever of them ticked first.
         mission_now_s : float, optional
             The receiver's mission time: states stamped ahead of it are refused.
+        fresh_by_stamp : bool, optional
+            On a lockstep clock (with ``mission_now_s``): a state is also fresh while its
+            stamp is within ``max_age_s`` of ``mission_now_s``. That clock waits for the
+            slowest tick, so real time between two ticks says nothing about a neighbour
+            (a host of 100 agents on a slow machine took 0.77 s from its first tick to its
+            second, and every follower left its leader's state out as stale); a neighbour
+            that fell silent still goes stale once the mission's time moves on.
 
         Returns
         -------
         dict of str to Neighbour
-            One entry per neighbour whose latest valid state has ``age_s <= max_age_s``;
-            stale and never-heard neighbours are absent.
+            One entry per neighbour whose latest valid state has ``age_s <= max_age_s``
+            (or, ``fresh_by_stamp``, a stamp that recent); stale and never-heard neighbours
+            are absent.
         """
+        by_stamp = fresh_by_stamp and mission_now_s is not None
         now = self._clock() if now is None else now
         with self._lock:
             if mission_now_s is not None:
@@ -327,7 +337,8 @@ class NeighbourTable:
                         and prev is not None and prev.stamp_s < before_stamp_s:
                     msg, received_s = prev, track.previous_received_s
                 age_s = now - received_s
-                if age_s <= self.max_age_s:
+                if age_s <= self.max_age_s or (
+                        by_stamp and mission_now_s - msg.stamp_s <= self.max_age_s):
                     out[agent] = Neighbour(agent, msg, received_s, age_s)
             return out
 

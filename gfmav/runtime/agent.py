@@ -768,7 +768,8 @@ class AgentProcess:
     def _peers(self, now_mono: float, t: float):
         # on the vehicle's clock: the neighbours' previous tick, as in the offline twin
         before = t - self.period / 2 if self.vehicle_clock else None
-        snap = self._table.snapshot(now_mono, before, mission_now_s=t) \
+        snap = self._table.snapshot(now_mono, before, mission_now_s=t,
+                                    fresh_by_stamp=self.vehicle_clock) \
             if self._table is not None else {}
         out = {}
         self._degraded_peers = []

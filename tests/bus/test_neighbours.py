@@ -94,6 +94,32 @@ def test_state_older_than_max_age_is_dropped_from_snapshots(mesh):
         assert table.snapshot()["b"].received_s == 101.0
 
 
+def test_on_a_lockstep_clock_a_recent_stamp_keeps_a_state_fresh_however_long_real_time_took(mesh):
+    """A lockstep clock waits for the slowest tick: real time between two ticks says nothing
+    about a neighbour (0.77 s from a 100-agent host's first tick to its second, and every
+    follower had left its leader out). Its stamp does; a silent neighbour goes stale once the
+    mission's time moves on."""
+    a, b = mesh(2)
+    clock = FakeClock(100.0)
+    with (
+        NeighbourTable(a, MISSION, ["b"], clock=clock) as table,
+        StatePublisher(b, MISSION, "b") as pub,
+    ):
+        _publish_when_matched(pub, _state(seq=3))  # stamped 0.3 s
+        wait_until(lambda: "b" in table.snapshot(), what="b's state in the table")
+        late = 100.0 + 2.0  # two seconds of real time later
+        assert "b" not in table.snapshot(now=late, mission_now_s=0.32)
+        got = table.snapshot(now=late, mission_now_s=0.32, fresh_by_stamp=True)
+        assert got["b"].msg.seq == 3 and got["b"].age_s == pytest.approx(2.0)
+        edge = 0.3 + DEFAULT_MAX_AGE_S
+        assert "b" in table.snapshot(now=late, mission_now_s=edge, fresh_by_stamp=True)
+        assert "b" not in table.snapshot(now=late, mission_now_s=edge + 1e-6, fresh_by_stamp=True)
+        # fresh in real time, it stays so whatever its stamp (a degraded neighbour's stamp
+        # stays at its last measurement while it publishes every tick)
+        assert "b" in table.snapshot(now=100.1, mission_now_s=5.0, fresh_by_stamp=True)
+        # without the receiver's mission time there is nothing to judge the stamp against
+        assert "b" not in table.snapshot(now=late, fresh_by_stamp=True)
+
 def test_custom_max_age(mesh):
     a, b = mesh(2)
     clock = FakeClock(0.0)
