@@ -639,6 +639,8 @@ class _Live:
     lines: list = field(default_factory=list)
     epoch: float | None = None
     cpu: dict | None = None
+    sampler: object = None
+    """The run's :class:`_CpuSampler` (its windows: :meth:`_CpuSampler.window`)."""
     wall_s: float = 0.0
     tap: dict | None = None
     error: str | None = None
@@ -700,6 +702,7 @@ def live_run(mission, d, out: Path, t_end: float, in_process: bool, timeout_s: f
     for a in mission.agents:
         live.rows[a.id] = read_tick_log(out / "agents" / f"{a.id}.jsonl")[0]
     live.epoch = _epoch(live)
+    live.sampler = sampler
     if live.epoch is not None:
         live.cpu = sampler.window(live.epoch, live.epoch + t_end)
     return live
@@ -1053,14 +1056,15 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
             ts = [r["t"] for r in ref if w0 <= r["wall"] <= w1]
             if w1 > w0 and len(ts) > 1:
                 rtf = (ts[-1] - ts[0]) / (w1 - w0)
-        ticks = sum(len(rs) for rs in rows.values())
         stub_tick = None
-        if live.cpu is not None and live.epoch is not None and ticks:
-            in_window = sum(1 for rs in rows.values() for r in rs
-                            if live.epoch <= r["wall"] <= live.epoch + t_end)
-            if in_window:
-                cpu_tick = 1e6 * live.cpu.get("self", 0.0) / in_window
-                stub_tick = 1e6 * live.cpu.get("stub", 0.0) / in_window
+        if rtf is not None:
+            # over the ticks (a lockstep run slower than real time ticks past the mission's
+            # length of wall time): the CPU and the ticks of that one window
+            cpu = live.sampler.window(w0, w1)
+            in_window = sum(1 for rs in rows.values() for r in rs if w0 <= r["wall"] <= w1)
+            if cpu is not None and in_window:
+                cpu_tick = 1e6 * cpu.get("self", 0.0) / in_window
+                stub_tick = 1e6 * cpu.get("stub", 0.0) / in_window
         batch = next((s.split("(")[1].split()[0] for _, s in live.lines
                       if s.startswith("core steps:")), "-")
         per_agent = live.loop.get("agents", {}).values()
