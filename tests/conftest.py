@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -49,6 +50,24 @@ def mission_copy(tmp_path):
 
     return make
 
+
+
+def _worker_port_range() -> None:
+    """On the suite's workers, each draws its Zenoh ports (``free_port``) from a range of its
+    own: a port is checked free and bound seconds later, and two flights running at once
+    on the two workers could otherwise be given the same one."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if not worker.startswith("gw") or count < 2 or "GFMAV_TCP_PORTS" in os.environ:
+        return
+    from gfmav.runtime.supervisor import _ephemeral_low
+
+    low, high = 20000, _ephemeral_low()
+    k, width = int(worker[2:]), (high - low) // count
+    os.environ["GFMAV_TCP_PORTS"] = f"{low + k * width}-{low + (k + 1) * width - 1}"
+
+
+_worker_port_range()
 
 # ``make test`` runs the suite on two workers (pytest-xdist, ``--dist loadgroup``), each test
 # in one of two groups, one group per worker:

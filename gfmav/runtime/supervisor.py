@@ -25,7 +25,7 @@ import numpy as np
 
 from gfmav.core.design import Design
 from gfmav.core.potential import pair_indices
-from gfmav.errors import GfmavError
+from gfmav.errors import ConfigError, GfmavError
 from gfmav.mission import Mission
 from gfmav.run import LEADER_MEASURED, RunData
 from gfmav.runtime.priority import raised_priority
@@ -46,25 +46,58 @@ def _ephemeral_low(default: int = 32768) -> int:
         return default
 
 
+PORT_HOLD_S = 600.0
+"""``free_port`` does not hand out a port again within this long (s): it checks that a port is
+free and lets it go, and the listener binds it later, seconds later on a slow machine."""
+_HANDED_OUT: dict[int, float] = {}
+
+
+def _port_range(low: int) -> tuple[int, int]:
+    """``[low, high)`` for :func:`free_port`: below the kernel's range for outgoing
+    connections, or ``GFMAV_TCP_PORTS`` (``LOW-HIGH``, both included) when set, so that jobs
+    sharing a machine (the suite's two workers) draw from ranges of their own."""
+    high = min(_ephemeral_low(), 65536)
+    spec = os.environ.get("GFMAV_TCP_PORTS")
+    if spec:
+        try:
+            a, b = (int(x) for x in spec.split("-"))
+        except ValueError:
+            raise ConfigError(f"GFMAV_TCP_PORTS={spec!r}: expected LOW-HIGH, e.g. 20000-26000") from None
+        if not 1024 <= a <= b < 65536:
+            raise ConfigError(f"GFMAV_TCP_PORTS={spec!r}: expected 1024 <= LOW <= HIGH <= 65535")
+        return a, b + 1
+    return low, high
+
+
 def free_port(low: int = 20000) -> int:
     """A free TCP port on loopback (for a Zenoh endpoint), below the kernel's range for
     outgoing connections. A port the kernel hands out for binding to port 0 is from that
     range: between its choice and the listener's bind, an outgoing connection (an agent
     connecting to the router) could take it as its source port ("address already in use",
-    seen when a slow machine took seconds to start the agent that was to listen)."""
+    seen when a slow machine took seconds to start the agent that was to listen). A port
+    handed out is not handed out again by this process for :data:`PORT_HOLD_S` (two agents
+    of one run given the same port: the second could not listen)."""
     import random
 
-    high = min(_ephemeral_low(), 65536)
+    lo, high = _port_range(low)
     rng = random.Random()
+    now = time.monotonic()
+    for port, t in list(_HANDED_OUT.items()):
+        if now - t > PORT_HOLD_S:
+            del _HANDED_OUT[port]
     for _ in range(200):
-        port = rng.randrange(low, high) if high > low else 0
+        port = rng.randrange(lo, high) if high > lo else 0
+        if port in _HANDED_OUT:
+            continue
         with socket.socket() as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
                 continue
-            return s.getsockname()[1]
-    raise GfmavError(f"no free TCP port on 127.0.0.1 in {low}-{high - 1}")
+            port = s.getsockname()[1]
+        _HANDED_OUT[port] = now
+        return port
+    raise GfmavError(f"no free TCP port on 127.0.0.1 in {lo}-{high - 1}")
 
 
 def free_udp_base(count: int, listen_offset: int = 40, low: int = 21000, high: int = 39000) -> int:
