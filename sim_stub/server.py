@@ -618,12 +618,7 @@ class StubServer:
         v.counters.physics_steps = 0
         if self.lockstep:
             # the simulation's clock goes on: the vehicle boots at its time
-            v.steps = int(math.floor((t - ep.boot_t) / v.dt + 1e-6))
-            v.t = v._x_t = v._t_requested = v._t_clock = v.steps * v.dt
-            v.boot_delay_s += v.t
-            for mid in list(v._next_due):
-                v._next_due[mid] = v.t
-            v._earliest_due = v.t
+            v.start_at(t - ep.boot_t)
         else:
             ep.boot_t = t
         ep.vehicle = v

@@ -254,6 +254,21 @@ class StubVehicle(VehiclePhysics, MavlinkProtocol, TelemetryStreams):
         its clock from 0), keeping nothing but its identity."""
         return StubVehicle(self.profile, **self._made_with)
 
+    def start_at(self, t: float) -> None:
+        """Power on at time ``t`` of a simulation that has been running (a vehicle booted under
+        a lockstep simulator takes its time from it): its clock starts at the last physics
+        step at or before ``t``, as if it had counted every step since 0, it is armable
+        ``boot_delay_s`` later, and its streams are due from then. Only before anything
+        else has happened to it (a vehicle just made or :meth:`rebooted`)."""
+        if self.steps or self.armed:
+            raise RuntimeError(f"{self.name!r}: start_at on a vehicle that has already run")
+        self.steps = int(math.floor(t / self.dt + 1e-6))
+        self.t = self._x_t = self._t_requested = self._t_clock = self.steps * self.dt
+        self.boot_delay_s += self.t
+        for mid in list(self._next_due):
+            self._next_due[mid] = self.t
+        self._earliest_due = self.t
+
     # public state ------------------------------------------------------------------------
     @property
     def position_ne_m(self) -> np.ndarray:

@@ -20,7 +20,7 @@ import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["raise_priority", "raised_priority", "RT_PRIORITY", "PRIORITY_NICE"]
+__all__ = ["raise_priority", "raised_priority", "normal_priority", "RT_PRIORITY", "PRIORITY_NICE"]
 
 RT_PRIORITY = 10
 PRIORITY_NICE = -10
@@ -62,6 +62,19 @@ def raise_priority(log=None) -> str:
         log("note: running at normal priority (no permission to raise it); "
             "a busy machine can delay ticks")
     return got
+
+
+def normal_priority(nice: int = 0) -> None:
+    """The calling thread back to the default policy, at least ``nice`` (never raised): the
+    ``preexec_fn`` of a process started within :func:`raised_priority` that is no control
+    loop, such as a computation that must not take a loop's CPU."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (PermissionError, OSError):
+        pass  # already the default policy (only a privileged thread can be real-time)
+    current = os.getpriority(os.PRIO_PROCESS, 0)
+    if nice > current:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
 
 
 def _threads() -> list[int]:

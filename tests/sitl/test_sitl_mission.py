@@ -6,14 +6,22 @@ profiles' identified inner-loop delay (the law does not know it).
 
 On the wall clock at ``--speedup 1``: every instance has a clock of its own, so the agents
 cannot tick on a shared vehicle clock.
+
+Both fleets boot together. The attitude mission flies first, alone (its margin to the
+twin is the smaller one); then the velocity mission flies while ``gfmav identify``, in a
+process of its own, fits the velocity profile on the attitude fleet's leader, left
+hovering by its flight (the same ArduCopter, parameters and GUIDED velocity control).
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -22,6 +30,7 @@ from gfmav.core.design import design
 from gfmav.metrics import metrics
 from gfmav.mission import load_mission
 from gfmav.runtime.cli import initial_states
+from gfmav.runtime.priority import normal_priority
 from gfmav.runtime.supervisor import free_port, run_mission
 from gfmav.sampled_sim import simulate_sampled
 from gfmav.sitl import SitlFleet, find_defaults, plan_fleet
@@ -29,7 +38,7 @@ from tests.sitl.conftest import ROOT, lease_instance
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
-MISSIONS = ("sitl_quad", "sitl_quad_attitude")
+MISSIONS = ("sitl_quad_attitude", "sitl_quad")   # the order they fly in
 TRACKING_LIMIT_M = 0.5
 
 
@@ -46,7 +55,7 @@ def _boot(name: str, sitl_binary, work, stack):
     return m, fleet
 
 
-def _fly(m, fleet, work, after=None):
+def _fly(m, fleet, work):
     """Fly the mission with every agent as its own process, and compute the twin from the
     measured start."""
     d = design(m.problem())
@@ -54,27 +63,31 @@ def _fly(m, fleet, work, after=None):
     result = asyncio.run(run_mission(
         m, d, work / "run", zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
         mavlink_urls=fleet.urls, log=lines.append, clock="wall"))
-    extra = after(m, fleet, work) if after is not None else None
     twin = simulate_sampled(m, d, t_end=m.horizon_s, initial_states=initial_states(m, result.run))
     live_m, twin_m = metrics(result.run), metrics(twin)
     (work / "metrics.json").write_text(json.dumps({"live": live_m, "twin": twin_m}, indent=2))
-    return m, result, live_m, twin_m, lines, extra
+    return m, result, live_m, twin_m, lines
 
 
-def _identify_twice(m, fleet, work):
-    """On the velocity mission's leader, left hovering: identify its profile from one
-    excitation, then record a second one with another seed (a fresh run to predict)."""
-    from gfmav.cli import main
-
+def _identify_twice(profile, m, fleet, work):
+    """On the leader of fleet ``m``, left hovering by its flight: identify ``profile`` from
+    one excitation, then record a second one with another seed (a fresh run to predict).
+    Each is ``gfmav identify`` as a user runs it, a process of its own at nice 10 and the
+    default policy: started while the agents' supervisor holds its threads real-time
+    (``raised_priority``), it would inherit that, and its fits would take the flying
+    instances' time (two runs in which they did: the velocity mission's tracking error
+    0.265 m and 0.943 m, against 0.152 m with nothing beside it)."""
     a = m.agent("LA")
-    url = fleet.urls[a.id]
-    common = [a.vehicle.path, "--mavlink", url, "--sysid", str(a.instance + 1), "--order", "1",
-              "--delay", "--altitude", str(a.altitude_m), "--duration", "20", "--max-distance", "15"]
-    fitted = work / "identified.toml"
-    assert main(["identify", *common, "--seed", "3", "--out", str(fitted), "--force"]) == 0
-    fresh = work / "fresh.npz"
-    assert main(["identify", *common, "--seed", "4", "--out", str(work / "second.toml"), "--force",
-                 "--save-data", str(fresh)]) == 0
+    common = [str(profile), "--mavlink", fleet.urls[a.id], "--sysid", str(a.instance + 1),
+              "--order", "1", "--delay", "--altitude", str(a.altitude_m), "--duration", "20",
+              "--max-distance", "15", "--force"]
+    fitted, fresh = work / "identified.toml", work / "fresh.npz"
+    for extra in (["--seed", "3", "--out", str(fitted)],
+                  ["--seed", "4", "--out", str(work / "second.toml"), "--save-data", str(fresh)]):
+        r = subprocess.run([sys.executable, "-m", "gfmav", "identify", *common, *extra],
+                           capture_output=True, text=True, timeout=240,
+                           preexec_fn=lambda: normal_priority(10))
+        assert r.returncode == 0, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
     return fitted, fresh
 
 
@@ -95,8 +108,16 @@ def fleets(sitl_binary, tmp_path_factory):
 @pytest.fixture(scope="module", params=MISSIONS)
 def flight(request, fleets):
     m, fleet, work = fleets[request.param]
-    after = _identify_twice if request.param == "sitl_quad" else None
-    return _fly(m, fleet, work, after)
+    if request.param != "sitl_quad":
+        return (*_fly(m, fleet, work), None)
+    # the attitude fleet has flown: its leader is identified while this mission flies (its
+    # outcome, a future, is for the test of the identified profile alone)
+    m_att, fleet_att, _ = fleets["sitl_quad_attitude"]
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        identified = pool.submit(_identify_twice, m.agent("LA").vehicle.path, m_att, fleet_att,
+                                 work)
+        flown = _fly(m, fleet, work)
+    return (*flown, identified)
 
 
 def _predict(profile, rec) -> tuple[np.ndarray, np.ndarray]:
@@ -154,10 +175,10 @@ def test_every_copter_is_left_hovering_where_it_ended(flight):
 def test_the_identified_profile_predicts_a_fresh_sitl_flight(flight):
     m, *_, extra = flight
     if extra is None:
-        pytest.skip("identified on the velocity mission's fleet")
+        pytest.skip("identified while the velocity mission flies")
     from gfmav.vehicle import load_vehicle
 
-    fitted, fresh = extra
+    fitted, fresh = extra.result()
     profile = load_vehicle(fitted)
     rec = dict(np.load(fresh))
     pred, meas = _predict(profile, rec)

@@ -201,6 +201,7 @@ def _offboard_at(profile, feeder, t0: float, speedup: float = 1.0):
     server = StubServer(ManualClock(), lockstep=True, tick_s=0.01, speedup=speedup, hold_s=HOLD,
                         gate_timeout_s=0.05)
     v = add_vehicle(server, profile("paper_follower_b"), 0, base_port=free_ports(1, span=41))
+    v.start_at(t0 - 3.0)   # powered on late in a lockstep simulation: its time is the simulation's
     f = feeder(v)
     f.send(ml.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
     f.send(ml.MAVLink_command_long_message(1, 1, ml.MAV_CMD_NAV_TAKEOFF, 0, *[math.nan] * 7))

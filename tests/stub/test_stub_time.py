@@ -60,3 +60,26 @@ def test_run_mission_stubs_prints_one_line_per_vehicle_and_a_summary(profile):
                       speedup=4.0)
     assert sum("listening on udp" in s for s in lines) == 3
     assert sum("messages in" in s for s in lines) == 3
+
+
+def test_a_vehicle_started_late_has_the_time_and_schedule_of_one_that_stepped_there(profile):
+    """``start_at`` (a vehicle powered on in a running lockstep simulation) lands on the
+    physics grid where every step since 0 would have brought it, bit for bit, and is
+    armable and streaming from then on."""
+    from sim_stub.vehicle import StubVehicle
+
+    p = profile("paper_follower_b")
+    for t in (0.0, 0.004, 7.3, 61.0 + 1e-9):
+        stepped, started = StubVehicle(p), StubVehicle(p)
+        stepped.advance(t)
+        started.start_at(t)
+        assert (started.steps, started.t) == (stepped.steps, stepped.t), t
+        assert started.t == started.steps * started.dt
+        assert started.boot_delay_s == pytest.approx(p.stub.boot_delay_s + started.t)
+        assert min(started._next_due.values()) == started.t
+    late = StubVehicle(p)
+    late.start_at(3600.0)
+    late.advance(1.0)                        # steps on from there, on the same grid
+    assert late.t == late.steps * late.dt == pytest.approx(3601.0)
+    with pytest.raises(RuntimeError, match="already run"):
+        late.start_at(7200.0)
