@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import math
 import time
@@ -168,7 +169,8 @@ def test_qgroundcontrol_handshake_capabilities_parameters_plans_and_home(vehicle
     # which the capabilities announce)
     assert vehicle.command(ml.MAV_CMD_REQUEST_PROTOCOL_VERSION).result != ml.MAV_RESULT_ACCEPTED
 
-    count, rereads = download_parameters(vehicle)
+    got = download_parameters(vehicle)
+    count, rereads = got.count, got.requests
     assert count >= 10
 
     counts = {}
@@ -193,6 +195,20 @@ def test_qgroundcontrol_handshake_capabilities_parameters_plans_and_home(vehicle
             mission_items=counts[0])
 
 
+class _NotingReads:
+    """A MAVLink sender that notes the indices read again by PARAM_REQUEST_READ."""
+
+    def __init__(self, mav, requested: set[int]):
+        self._mav, self._requested = mav, requested
+
+    def __getattr__(self, name):
+        return getattr(self._mav, name)
+
+    def param_request_read_send(self, system, component, name, index, *args, **kwargs):
+        self._requested.add(index)
+        return self._mav.param_request_read_send(system, component, name, index, *args, **kwargs)
+
+
 class _DroppingParams:
     """The client's view of ``vehicle`` with a share of the PARAM_VALUE list lost before it
     reads it: a full UDP receive buffer on a loaded machine did this to 946 of 1,363 while
@@ -203,13 +219,19 @@ class _DroppingParams:
 
         self.vehicle, self.share, self.rng = vehicle, share, random.Random(seed)
         self.dropped: set[int] = set()
+        self.requested: set[int] = set()
 
     def __getattr__(self, name):
         return getattr(self.vehicle, name)
 
+    @property
+    def mav(self):
+        return _NotingReads(self.vehicle.mav, self.requested)
+
     def recv(self, types, timeout_s: float = 10.0, cond=None):
         def keep(m):
             if m.get_type() == "PARAM_VALUE" and m.param_index not in self.dropped \
+                    and m.param_index not in self.requested \
                     and m.param_index != 0xFFFF and self.rng.random() < self.share:
                 self.dropped.add(m.param_index)
                 return False
@@ -223,25 +245,50 @@ def test_parameters_lost_on_the_way_are_read_again_by_index(vehicle, observe):
     the list, not one per batch: with a gap per batch 946 lost parameters took over 120 s)."""
     lossy = _DroppingParams(vehicle, 0.3)
     t0 = time.monotonic()
-    count, rereads = download_parameters(lossy)
+    got = download_parameters(lossy)
     took = time.monotonic() - t0
-    assert count >= 10 and lossy.dropped
-    # each lost one read again once (ArduPilot sends a parameter again when it changes, so
-    # now and then a lost one comes anyway)
-    assert len(lossy.dropped) - 5 <= rereads <= len(lossy.dropped), (rereads, len(lossy.dropped))
-    batches = math.ceil(rereads / 10)
+    assert got.count >= 10 and lossy.dropped
+    # every parameter lost here was missing when the list ended (ArduPilot sends a parameter
+    # again when it changes, so now and then a lost one comes anyway); more can be missing:
+    # on a busy machine the kernel drops datagrams of the list too (a run that counted
+    # against the losses made here alone: 480 read again for 430 lost)
+    assert len(lossy.dropped - got.listed) >= len(lossy.dropped) - 5, (got, len(lossy.dropped))
+    # each missing one read again once (an answer the kernel drops is asked for again)
+    assert got.missing - 5 <= got.reread <= got.missing and got.asked_again <= 10, \
+        (got.missing, got.reread, got.asked_again)
+    batches = math.ceil(got.requests / 10)
     assert took < vehicle.wall(2.0) * 2 + batches * 1.0, (took, batches)
-    observe(params=count, dropped=len(lossy.dropped), rereads=rereads, download_wall_s=round(took, 2))
+    observe(params=got.count, dropped=len(lossy.dropped), missing=got.missing,
+            rereads=got.requests, download_wall_s=round(took, 2))
 
 
-def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[int, int]:
+@dataclasses.dataclass
+class Download:
+    """What :func:`download_parameters` did."""
+
+    count: int
+    """Parameters the vehicle has."""
+    listed: set
+    """Indices that came in the list."""
+    missing: int
+    """Indices missing when the list was over."""
+    reread: int
+    """Distinct indices read again by index."""
+    requests: int
+    """PARAM_REQUEST_READ sent."""
+
+    @property
+    def asked_again(self) -> int:
+        return self.requests - self.reread
+
+
+def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> Download:
     """Every parameter, as QGroundControl's parameter manager reads them: PARAM_REQUEST_LIST,
     then, once the stream has been quiet for ``gap_s`` vehicle seconds, PARAM_REQUEST_READ by
     index for whatever is missing (UDP drops datagrams, and the list is sent once). ArduPilot
     queues at most 20 read requests and drops the rest
     (``libraries/GCS_MAVLink/GCS_Param.cpp``, ``param_requests(20)``), so they go out in
-    batches of ``batch``. Fails when a whole round of requests brings nothing new. Returns
-    the parameter count and how many indices had to be read again."""
+    batches of ``batch``. Fails when a whole round of requests brings nothing new."""
     def listed(m) -> bool:
         # ArduPilot announces a parameter that changes with index -1 (65535) outside the
         # list (GCS::send_parameter_value in libraries/GCS_MAVLink/GCS_Param.cpp)
@@ -249,7 +296,8 @@ def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[i
 
     vehicle.mav.param_request_list_send(vehicle.sysid, 1)
     first = vehicle.recv("PARAM_VALUE", cond=listed)
-    count, seen, rereads = first.param_count, {first.param_index}, 0
+    count, seen = first.param_count, {first.param_index}
+    asked: list[int] = []
     listing = True
     while len(seen) < count:
         if listing:
@@ -257,21 +305,24 @@ def download_parameters(vehicle, gap_s: float = 2.0, batch: int = 10) -> tuple[i
                 m = vehicle.recv("PARAM_VALUE", gap_s, cond=listed)
             except AssertionError:
                 listing = False   # the list is over: from now on, batch after batch
+                in_list, missing = set(seen), count - len(seen)
                 continue
             assert m.param_count == count
             seen.add(m.param_index)
             continue
-        missing = sorted(set(range(count)) - seen)[:batch]
+        wanted = sorted(set(range(count)) - seen)[:batch]
         before = len(seen)
-        for index in missing:
+        for index in wanted:
             vehicle.mav.param_request_read_send(vehicle.sysid, 1, b"", index)
-        rereads += len(missing)
+        asked += wanted
         with contextlib.suppress(AssertionError):
-            while len(seen) - before < len(missing):
+            while len(seen) - before < len(wanted):
                 seen.add(vehicle.recv("PARAM_VALUE", gap_s, cond=listed).param_index)
         assert len(seen) > before, f"{len(seen)} of {count} parameters; re-reads unanswered"
     assert seen == set(range(count)), sorted(seen - set(range(count)))[:5]
-    return count, rereads
+    if listing:   # nothing was missing
+        in_list, missing = seen, 0
+    return Download(count, in_list, missing, len(set(asked)), len(asked))
 
 
 class _Console:
