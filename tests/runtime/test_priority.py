@@ -71,3 +71,31 @@ def test_gfmav_priority_normal_changes_nothing(monkeypatch):
         assert got == "normal"
         assert _priority(me) == before
     assert _priority(me) == before
+
+
+@pytest.mark.parametrize("want", ["rr", "nice"])
+def test_a_process_started_in_the_block_drops_the_raised_priority_with_normal_priority(
+        monkeypatch, want):
+    """A process started within the block inherits the agents' priority; with
+    ``preexec_fn=normal_priority(n)`` it runs at the default policy and nice ``n`` instead."""
+    import subprocess
+    import sys
+
+    from gfmav.runtime.priority import normal_priority
+
+    monkeypatch.setenv("GFMAV_PRIORITY", want)
+    probe = [sys.executable, "-c", "import os; print(os.sched_getscheduler(0), "
+             "os.sched_getparam(0).sched_priority, os.getpriority(os.PRIO_PROCESS, 0))"]
+    with raised_priority() as got:
+        if got == "normal":
+            pytest.skip("no permission to raise the priority here")
+        inherited = tuple(map(int, subprocess.run(probe, capture_output=True, text=True,
+                                                  check=True).stdout.split()))
+        dropped = tuple(map(int, subprocess.run(probe, capture_output=True, text=True, check=True,
+                                                preexec_fn=lambda: normal_priority(10)
+                                                ).stdout.split()))
+    if got == "SCHED_RR":
+        assert inherited[:2] == (os.SCHED_RR, RT_PRIORITY)
+    else:
+        assert inherited[2] <= PRIORITY_NICE
+    assert dropped == (os.SCHED_OTHER, 0, 10), (inherited, dropped)
