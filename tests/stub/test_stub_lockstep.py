@@ -15,6 +15,7 @@ from gfmav.core.dynamics import zoh
 from gfmav.errors import ConfigError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.codec import position_target_type_mask
+from gfmav.runtime.priority import raised_priority
 from sim_stub.cli import add_vehicle
 from sim_stub.server import StubServer
 
@@ -24,6 +25,16 @@ pytestmark = pytest.mark.timeout(60)
 
 HOLD = 0.02
 ACC = position_target_type_mask(acc_ne=True)
+
+
+@pytest.fixture(autouse=True)
+def _at_the_stubs_priority():
+    """The stub's thread (and its client) at the priority ``gfmav stub`` takes, as the agents
+    do (SCHED_RR as root): these tests time the stub's clock against real time, and at normal
+    priority, next to the other worker's lockstep runs, a stub's free-running clock ran 0.74 s
+    in 1.21 s of wall time (a CI run)."""
+    with raised_priority():
+        yield
 
 
 def _accel(c, a, stamp_ms: int = 0) -> None:
