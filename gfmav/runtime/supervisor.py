@@ -2,10 +2,11 @@
 
 Agents run as separate processes by default (``--in-process``: one asyncio loop). The run
 listens on ``tcp/127.0.0.1:7447`` (Zenoh's usual port), every agent connects there and
-listens on a port of its own, so the agents form a full mesh and ``gfmav monitor`` (or any
-Zenoh client) connects to 7447 with no options. No multicast is used. At the end the agents'
-tick logs are merged into one run (:class:`gfmav.run.RunData`), recorded as MCAP, and the
-metrics, loop statistics and figures are written beside it.
+listens on a port of its own (port 0: the kernel picks it), so the agents form a full mesh
+and ``gfmav monitor`` (or any Zenoh client) connects to 7447 with no options. No multicast
+is used. At the end the agents' tick logs are merged into one run
+(:class:`gfmav.run.RunData`), recorded as MCAP, and the metrics, loop statistics and figures
+are written beside it.
 """
 
 from __future__ import annotations
@@ -168,9 +169,12 @@ def _router(mission: Mission, listen: str, tls) -> tuple[str, dict]:
 
 
 def _agent_listen(connect: str) -> str | None:
-    """Where an agent listens: a port of its own on a plain bus (the agents form a full mesh);
-    nowhere on a TLS bus, where every message passes the router's access control."""
-    return None if connect.startswith("tls/") else f"tcp/127.0.0.1:{free_port()}"
+    """Where an agent listens: a port of its own on a plain bus (the agents form a full mesh,
+    each learning the others' ports through the router's gossip), which the kernel picks when
+    the agent binds it (port 0): a port checked free here and bound seconds later by the
+    agent could be taken meanwhile (two flights of one CI run failed with "address already in
+    use"). Nowhere on a TLS bus, where every message passes the router's access control."""
+    return None if connect.startswith("tls/") else "tcp/127.0.0.1:0"
 
 
 async def _watch_progress(session, mission: Mission, t_end: float, update, done: asyncio.Event):
