@@ -76,8 +76,9 @@ def free_port(low: int = 20000) -> int:
     range: between its choice and the listener's bind, an outgoing connection (an agent
     connecting to the router) could take it as its source port ("address already in use",
     seen when a slow machine took seconds to start the agent that was to listen). A port
-    handed out is not handed out again by this process for :data:`PORT_HOLD_S` (two agents
-    of one run given the same port: the second could not listen)."""
+    handed out is not handed out again by this process for :data:`PORT_HOLD_S` (two listeners
+    given the same port: the second could not listen). For a listener that can take any port,
+    port 0 is better still: the kernel picks at bind time (the agents, :func:`_agent_listen`)."""
     import random
 
     lo, high = _port_range(low)
