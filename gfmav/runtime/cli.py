@@ -274,14 +274,17 @@ def fidelity(summary: dict, mission) -> list[str]:
 
 
 def initial_states(mission, run) -> list | None:
-    """The followers' measured states at the first tick of a live run (for its offline twin),
-    or None when a follower has none."""
+    """The followers' measured states at their first ticks of a live run (for its offline
+    twin), or None when a follower has none. Free-running, a follower whose loop stalled at the
+    start ticks first a few ticks late; its vehicle held its start until then (the hold
+    setpoints it streamed before the start)."""
     out = []
     for i, a in enumerate(mission.followers):
-        x = run.x[0, i, :a.vehicle.model.n]
-        if not np.all(np.isfinite(x)):
+        x = run.x[:, i, :a.vehicle.model.n]
+        ticked = np.flatnonzero(np.isfinite(x).all(axis=1))
+        if not len(ticked):
             return None
-        out.append(x)
+        out.append(x[ticked[0]])
     return out
 
 

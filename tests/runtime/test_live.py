@@ -20,7 +20,7 @@ from gfmav.runtime.agent import FREE_RUNNING_HOLD_S
 from gfmav.runtime.cli import initial_states
 from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission, wait_for_ports
 from gfmav.sampled_sim import simulate_sampled
-from tests.runtime.machine import FLOWN, KEPT_UP, skipped_fraction
+from tests.runtime.machine import FLOWN, KEPT_UP, skipped_fraction, skipped_ticks
 
 pytestmark = [pytest.mark.timeout(240)]
 
@@ -115,8 +115,15 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     1 cm from the collision barrier and the kick that separates it depends on timing.
 
     In lockstep the live run is the twin up to the first tick's timing and the neighbours'
-    data being 0 or 1 tick old (the twin: 1); free-running, the machine's stalls (tens of
-    milliseconds, several a second here) hold commands the twin does not hold.
+    data being 0 or 1 tick old (the twin: 1). Free-running, the machine's stalls (tens of
+    milliseconds, several a second here) make the agents skip ticks; the twin skips the same
+    ticks (:func:`tests.runtime.machine.skipped_ticks`). That matters most at the start, where
+    η̂ grows fastest: a CI run whose agents skipped 2.4 % of their ticks ended 0.065 of η̂'s
+    scale from a twin that skipped none. Stalls forced on this machine (two SCHED_FIFO hogs,
+    0.03-0.15 s) at the start put the run 0.045-0.20 of the scale from that twin, and
+    0.029-0.049 from the one that skips the same ticks; 0.022-0.044 for stalls later on, and
+    0.029 in runs without a stall. What is left is the ticks' timing: a tick after a stall
+    runs at the time it measured, up to a period after the twin's.
 
     Free-running, how close the run comes depends on whether the machine kept the agents'
     rate. Where they skipped less than ``KEPT_UP`` of their ticks the twin's bounds hold;
@@ -131,9 +138,12 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     run = result.run
     t_end = T_END[result.variant]
     lockstep = result.clock == "vehicle"
+    # free-running, the twin skips the ticks each follower skipped (in lockstep none is)
+    stalls = skipped_ticks(mission, result.out_dir / "agents")
+    assert not (lockstep and stalls), stalls[:5]
     twin = simulate_sampled(mission, paper_design, t_end=t_end,
                             initial_states=initial_states(mission, run),
-                            hold_s=None if lockstep else FREE_RUNNING_HOLD_S)
+                            hold_s=None if lockstep else FREE_RUNNING_HOLD_S, agent_stalls=stalls)
     # free-running, runs of skipped ticks longer than the merge's 3-tick gap are left empty
     assert np.isfinite(run.y).all(axis=2).mean() > (0.99 if lockstep else 0.85)
     skipped = skipped_fraction(result.loop)
@@ -149,7 +159,8 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     te_twin = np.nanmedian(np.nanmax(twin.tracking_error()[last], axis=1))
     print(f"{result.variant}: eta {eta_dev / eta_scale:.4f} of scale ({eta_end / eta_scale:.4f} "
           f"in the last 3 s), state observer {np.nanmax(so[run.t >= t_end - 3]):.4f}, tracking "
-          f"{te_live:.4f} (twin {te_twin:.4f}); {skipped:.1%} of the ticks skipped"
+          f"{te_live:.4f} (twin {te_twin:.4f}); {skipped:.1%} of the ticks skipped "
+          f"({len(stalls)} runs of them, flown by the twin too)"
           + ("" if kept_up else ": the machine did not keep up, the bounds of a slow machine"))
     if lockstep:
         assert eta_dev < 0.015 * eta_scale, (eta_dev, eta_scale)
@@ -157,7 +168,8 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
         assert np.nanmax(end) < 1e-3 * eta_scale, end
     elif kept_up:
         # the largest deviation comes in the first 0.2 s, where eta grows fastest and a
-        # neighbour's state now and then arrives after the next sample (then two ticks old)
+        # neighbour's state now and then arrives after the next sample (then two ticks old);
+        # without a stall at the start, around 3 s (0.022-0.030 of the scale here)
         assert eta_dev < 0.06 * eta_scale, (eta_dev, eta_scale)
     else:
         assert eta_dev < 0.25 * eta_scale and eta_end < 0.1 * eta_scale, \

@@ -23,3 +23,36 @@ def test_staggered_ticks_are_interpolated_and_gaps_stay_empty():
     assert out[0, 0] == vals[0, 0]                   # before the first tick: that tick
     assert np.isnan(out[3:8, 0]).all()               # inside the gap: nothing invented
     assert np.isnan(out[8, 0])                       # after the last tick: nothing
+
+
+def test_a_twin_of_a_run_that_stalled_starts_from_each_first_tick_and_skips_its_ticks(
+        mission, paper_design, tmp_path):
+    """Free-running, a follower whose loop stalled at the start ticks first a few ticks late,
+    and one that stalled later skips ticks: its twin starts each follower from the state of
+    its first tick and skips the ticks its log lacks (``agent_stalls``)."""
+    import json
+
+    from gfmav.runtime.cli import initial_states
+    from gfmav.runtime.supervisor import merge_logs
+    from tests.runtime.machine import skipped_ticks
+
+    dt = 1.0 / mission.rate_hz
+    late = {0: [3, 4, 5, 6, 7, 8, 9, 10], 1: [0, 1, 2, 6, 7, 8, 9, 10]}  # stalled: 0-2, 3-5
+    logs = tmp_path / "agents"
+    logs.mkdir()
+    states = {}
+    for i, a in enumerate(mission.followers):
+        n = a.vehicle.model.n
+        with open(logs / f"{a.id}.jsonl", "w") as f:
+            for k in late.get(i, range(11)):
+                x = [float(i), 0.0, 10.0 + k, 0.0][:n]
+                states.setdefault(i, x)
+                f.write(json.dumps({"k": k, "t": k * dt + 0.003, "y": [x[0], x[2]], "x": x,
+                                    "alt": 30.0}) + "\n")
+            f.write(json.dumps({"summary": {}, "agent": a.id}) + "\n")
+    run = merge_logs(mission, paper_design, logs, 10 * dt, True)
+    assert np.isnan(run.x[0, 0]).all()          # the grid has nothing before its first tick
+    start = initial_states(mission, run)
+    np.testing.assert_array_equal(start[0], states[0])          # its first tick's state
+    np.testing.assert_array_equal(start[2], states[2])
+    assert skipped_ticks(mission, logs) == ((0, 0.0, 3 * dt), (1, 3 * dt, 3 * dt))
