@@ -13,7 +13,9 @@ decode and plot them without gfmav, and gfmav reads a whole channel back with on
 ``numpy.frombuffer`` (every message of a channel has the same layout). The run description
 and the end record are JSON (``jsonschema``). The header's ``library`` field starts with
 ``gfmav/``. Chunks are zstd-compressed, at most :data:`CHUNK_SIZE` bytes before
-compression; a live recorder also closes one at least every :data:`FLUSH_PERIOD_S` of
+compression (closed after the message that passes it), and laid out as the ``mcap``
+package's ``Writer`` lays them out (:class:`gfmav.mcap_blocks.BlockWriter` writes them, a
+block of samples at a time); a live recorder also closes one at least every :data:`FLUSH_PERIOD_S` of
 mission time, so a recorder that is killed leaves a file whose complete chunks can still be
 read. Messages appear in sample order: every group, then the leaders, of sample ``k``
 before sample ``k + 1``.
@@ -88,10 +90,10 @@ import numpy as np
 from mcap.exceptions import RecordLengthLimitExceeded
 from mcap.records import Channel, Footer, Header, Message
 from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
 
 from gfmav import __version__
 from gfmav.errors import RecordingError
+from gfmav.mcap_blocks import BlockWriter
 from gfmav.run import RunData
 
 __all__ = [
@@ -110,6 +112,10 @@ FLUSH_PERIOD_S = 0.5
 """Mission time between two chunk flushes of a :class:`RunRecorder`: what a kill can lose."""
 CHUNK_SIZE = 256 * 1024
 """Upper bound on an (uncompressed) chunk, whatever the flush period."""
+ZSTD_LEVEL = 3
+"""The chunks' zstd level."""
+SLAB_BYTES = 4 << 20
+"""Messages built at a time by :meth:`RunRecorder.add_samples`."""
 
 _LIBRARY = f"gfmav/{__version__}"
 TOPIC_META = "/gfmav/meta"
@@ -377,7 +383,7 @@ class RunRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         try:
-            self._writer = Writer(self._file, chunk_size=chunk_size)
+            self._writer = BlockWriter(self._file, chunk_size=chunk_size, level=ZSTD_LEVEL)
             self._writer.start(profile="ros2", library=f"{_LIBRARY}; mcap-python")
             w = self._writer
             sid = {name: w.register_schema(name, "jsonschema", _dumps(SCHEMAS[name]))
@@ -462,22 +468,38 @@ class RunRecorder:
             self._describe({"p": y.shape[2], "n0": x0.shape[2], "n": x.shape[2],
                             "m": u.shape[2]})
         K, k0 = len(t), self.samples
-        ns = np.maximum(0, np.round(t * 1e9)).astype(np.int64).tolist()
-        msgs = []
-        for g, idx in self._groups.items():
-            rec = _cdr_records(self._layout["group"][g], k0, t, {
-                "y": y[:, idx], "h_y": h_y[:, idx], "eta": eta[:, idx], "x": x[:, idx],
-                "xhat": xhat[:, idx], "u": u[:, idx], "force": F[:, idx],
-                "alt_m": follower_alt_m[:, idx]})
-            msgs.append((self._ch_g[g], rec.tobytes(), rec.dtype.itemsize))
-        rec = _cdr_records(self._layout["leaders"], k0, t,
-                           {"x0": x0, "y0": y0, "alt_m": leader_alt_m})
-        msgs.append((self._ch_l, rec.tobytes(), rec.dtype.itemsize))
-        add = self._writer.add_message
-        for k in range(K):
-            for ch, buf, size in msgs:
-                add(ch, ns[k], buf[k * size:(k + 1) * size], ns[k], sequence=k0 + k)
-            self._sampled(float(t[k]))
+        ns = np.maximum(0, np.round(t * 1e9)).astype(np.int64)
+        layouts = [*(self._layout["group"][g] for g in self._groups), self._layout["leaders"]]
+        channels = [*(self._ch_g[g] for g in self._groups), self._ch_l]
+        # a few MiB of messages at a time: small arrays that the allocator reuses cost far
+        # less than one that spans the run (whose every page is touched fresh)
+        slab = max(1, SLAB_BYTES // sum(dt.itemsize for dt in layouts))
+        a, t_flush = 0, self._t_flush
+        while a < K:
+            # ... ending at the sample after which _sampled flushes
+            b = a
+            while b < min(K, a + slab) - 1:
+                if t_flush is None:
+                    t_flush = float(t[b])
+                elif float(t[b]) - t_flush >= self.flush_period_s:
+                    t_flush = float(t[b])
+                    break
+                b += 1
+            s = slice(a, b + 1)
+            data = []
+            for g, idx in self._groups.items():
+                data.append(_cdr_records(self._layout["group"][g], k0 + a, t[s], {
+                    "y": y[s, idx], "h_y": h_y[s, idx], "eta": eta[s, idx], "x": x[s, idx],
+                    "xhat": xhat[s, idx], "u": u[s, idx], "force": F[s, idx],
+                    "alt_m": follower_alt_m[s, idx]}))
+            data.append(_cdr_records(self._layout["leaders"], k0 + a, t[s],
+                                     {"x0": x0[s], "y0": y0[s], "alt_m": leader_alt_m[s]}))
+            self._writer.add_block(channels, [r.view(np.uint8).reshape(b + 1 - a, -1)
+                                              for r in data],
+                                   ns[s], ns[s], np.arange(k0 + a, k0 + b + 1))
+            for k in range(a, b + 1):
+                self._sampled(float(t[k]))
+            a = b + 1
 
     def _sampled(self, t: float) -> None:
         self.samples += 1

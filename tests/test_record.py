@@ -336,3 +336,49 @@ def test_metrics_of_a_run_whose_final_window_is_empty_are_null_with_a_reason():
     json.dumps(s, allow_nan=False)  # never NaN in JSON
     assert s["final_tracking_error_max"] is None
     assert "final_tracking_error_max" in s["missing"] and "degraded" in s["missing"]["final_tracking_error_max"]
+
+
+@pytest.mark.parametrize("chunk_size", [1, 700, 5000, 1 << 20])
+def test_the_block_writer_writes_the_bytes_mcap_writer_writes(tmp_path, chunk_size):
+    """``gfmav.mcap_blocks.BlockWriter`` builds message records as arrays; fed the same
+    schemas, channels, messages and flushes as ``mcap.Writer``, it must write the same file,
+    byte for byte: chunks closed after the same message (here also in the middle of a block's
+    row, and with a chunk per message), the same indexes, statistics and summary."""
+    from gfmav.mcap_blocks import BlockWriter
+
+    rng = np.random.default_rng(3)
+    sizes = [40, 0, 333, 8]             # one channel's messages are empty
+    plan = [("block", 5), ("message", 1), ("block", 1), ("flush", 0), ("flush", 0),
+            ("block", 37), ("message", 2), ("block", 3)]
+    ours, theirs = tmp_path / "ours.mcap", tmp_path / "theirs.mcap"
+    with open(ours, "wb") as fo, open(theirs, "wb") as ft:
+        a, b = BlockWriter(fo, chunk_size=chunk_size), Writer(ft, chunk_size=chunk_size)
+        for w in (a, b):
+            w.start(profile="ros2", library="test")
+        for w in (a, b):
+            sid = w.register_schema("s", "ros2msg", b"float64 v")
+            chans = [w.register_channel(f"/c{c}", "cdr", sid) for c in range(len(sizes))]
+        t, k = 10, 0
+        for what, n in plan:
+            if what == "flush":
+                a.flush(), b.flush()
+                continue
+            if what == "message":
+                data = rng.integers(0, 256, 17, dtype=np.uint8).tobytes()
+                a.add_message(chans[n], t, data, t + 1, sequence=k)
+                b.add_message(chans[n], t, data, t + 1, sequence=k)
+                t, k = t + 3, k + 1
+                continue
+            data = [rng.integers(0, 256, (n, s), dtype=np.uint8) for s in sizes]
+            times = t + 7 * np.arange(n)
+            a.add_block(chans, data, times, times + 1, k + np.arange(n))
+            for r in range(n):
+                for c, ch in enumerate(chans):
+                    b.add_message(ch, int(times[r]), data[c][r].tobytes(), int(times[r]) + 1,
+                                  sequence=k + r)
+            t, k = t + 7 * n, k + n
+        a.finish(), b.finish()
+    assert ours.read_bytes() == theirs.read_bytes()
+    with open(ours, "rb") as f:
+        read = list(make_reader(f).iter_messages())
+    assert len(read) == 46 * len(sizes) + 2
