@@ -115,7 +115,11 @@ CHUNK_SIZE = 256 * 1024
 ZSTD_LEVEL = 3
 """The chunks' zstd level."""
 SLAB_BYTES = 4 << 20
-"""Messages built at a time by :meth:`RunRecorder.add_samples`."""
+SLAB_SAMPLES = 10
+"""Messages built at a time by :meth:`RunRecorder.add_samples`: ``SLAB_BYTES`` of them, at
+least ``SLAB_SAMPLES`` samples (1,000 followers × 40 s: 0.66-0.70 s to write with 4 MiB
+slabs, 0.80-0.84 s with 16 MiB; 10,000 × 10 s: 3.1 s with 4 MiB, two samples a slab, 1.65-
+1.70 s with 16 MiB, ten)."""
 
 _LIBRARY = f"gfmav/{__version__}"
 TOPIC_META = "/gfmav/meta"
@@ -472,8 +476,9 @@ class RunRecorder:
         layouts = [*(self._layout["group"][g] for g in self._groups), self._layout["leaders"]]
         channels = [*(self._ch_g[g] for g in self._groups), self._ch_l]
         # a few MiB of messages at a time: small arrays that the allocator reuses cost far
-        # less than one that spans the run (whose every page is touched fresh)
-        slab = max(1, SLAB_BYTES // sum(dt.itemsize for dt in layouts))
+        # less than one that spans the run (whose every page is touched fresh), and enough
+        # samples that a block's work per channel is shared by many (10,000 followers: 101)
+        slab = max(SLAB_SAMPLES, SLAB_BYTES // sum(dt.itemsize for dt in layouts))
         a, t_flush = 0, self._t_flush
         while a < K:
             # ... ending at the sample after which _sampled flushes
