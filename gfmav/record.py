@@ -15,9 +15,9 @@ and the end record are JSON (``jsonschema``). The header's ``library`` field sta
 ``gfmav/``. Chunks are zstd-compressed, at most :data:`CHUNK_SIZE` bytes before
 compression (closed after the message that passes it), and laid out as the ``mcap``
 package's ``Writer`` lays them out (:class:`gfmav.mcap_blocks.BlockWriter` writes them, a
-block of samples at a time); a live recorder also closes one at least every :data:`FLUSH_PERIOD_S` of
-mission time, so a recorder that is killed leaves a file whose complete chunks can still be
-read. Messages appear in sample order: every group, then the leaders, of sample ``k``
+block of samples at a time); a live recorder also closes one at least every
+:data:`FLUSH_PERIOD_S` of mission time, so a recorder that is killed leaves a file whose
+complete chunks can still be read. Messages appear in sample order: every group, then the leaders, of sample ``k``
 before sample ``k + 1``.
 
 ``log_time`` and ``publish_time`` of every message are the mission time in nanoseconds

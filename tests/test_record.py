@@ -382,3 +382,30 @@ def test_the_block_writer_writes_the_bytes_mcap_writer_writes(tmp_path, chunk_si
     with open(ours, "rb") as f:
         read = list(make_reader(f).iter_messages())
     assert len(read) == 46 * len(sizes) + 2
+
+
+@pytest.mark.parametrize("slab", [7, 10_000])
+def test_samples_added_at_once_are_the_file_of_samples_added_one_by_one(run, tmp_path,
+                                                                        monkeypatch, slab):
+    """``add_samples`` writes many samples in slabs, each ending where a live recorder's
+    periodic flush falls: the file is the one that ``add_sample`` per sample writes, chunk
+    boundaries and all (slabs of 7 samples and of the whole run; a flush every 0.5 s, chunks
+    of at most 20 kB)."""
+    import gfmav.record as record
+
+    monkeypatch.setattr(record, "SLAB_SAMPLES", slab)
+    monkeypatch.setattr(record, "SLAB_BYTES", 0)
+    paths = tmp_path / "at_once.mcap", tmp_path / "one_by_one.mcap"
+    n = 300
+    for path in paths:
+        rec = RunRecorder(path, RunMeta.from_run(run), flush_period_s=0.5, chunk_size=20_000)
+        if path == paths[0]:
+            rec.add_samples(run.t[:n], y=run.y[:n], h_y=run.h_y[:n], eta=run.eta[:n],
+                            x=run.x[:n], xhat=run.xhat[:n], u=run.u[:n], F=run.F[:n],
+                            follower_alt_m=run.follower_alt_m[:n], x0=run.x0[:n],
+                            y0=run.y0[:n], leader_alt_m=run.leader_alt_m[:n])
+        else:
+            _feed(rec, run, n)
+        rec.close(wall_time_s=1.0)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    assert_same(run, read_run(paths[0]), prefix=n)
