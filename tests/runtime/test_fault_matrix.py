@@ -130,4 +130,12 @@ def test_an_agent_stopped_for_3_s_in_lockstep_changes_nothing(mission, paper_des
           f"{live['groups']['1']['max_distance']:.2f} m, at t = {result.run.t[k]:.2f} s every "
           f"follower within {off:.3f} m of its twin, lockstep releases {releases}")
     _check_band(mission, live)
-    assert result.run.t[k] > t_end - 1.0 and off < 1.0
+    # when the run left its twin, and what the agents said: what a failure needs explained
+    apart = np.abs(result.run.y - twin_run.y[:len(result.run.t)]).max(axis=2)  # NaN: no sample
+    left = np.flatnonzero((apart > 0.1).any(axis=1))
+    said = [ln for ln in lines if "done:" not in ln and any(
+        w in ln for w in ("fault:", "warning", "degraded", "stale", "refused", "safety event"))]
+    assert result.run.t[k] > t_end - 1.0 and off < 1.0, (
+        f"{off:.3f} m off at t = {result.run.t[k]:.2f} s; per follower "
+        f"{np.round(apart[k], 3).tolist()}; first 0.1 m apart at t = "
+        f"{result.run.t[left[0]] if len(left) else None}; the agents said: {said[:20]}")
