@@ -20,6 +20,10 @@ __all__ = ["Autopilot", "Px4", "ArduCopter", "ArduRover", "strategy_for", "READY
 
 ARMED_WAIT_S = 10.0
 """How long an accepted arming may take to show in the heartbeat."""
+DISARMED_WAIT_S = 3.0
+"""After a refused takeoff, how long a heartbeat may take to say the vehicle disarmed."""
+TAKEOFF_ATTEMPTS = 3
+"""Takeoffs asked for, arming again before each after the first (see :meth:`prepare`)."""
 READY_TIMEOUT_S = 120.0
 """How long a vehicle may take to become armable (a real SITL needs 40-60 s after boot)."""
 
@@ -162,7 +166,24 @@ class Autopilot:
         await self.before_arm(v)
         await self.arm(v)
         if self.takes_off:
-            await self.takeoff(v, alt_m)
+            for attempt in range(TAKEOFF_ATTEMPTS):
+                try:
+                    await self.takeoff(v, alt_m)
+                    break
+                except LinkError as e:
+                    # armed and idle on the ground, an autopilot disarms itself (PX4's
+                    # COM_DISARM_PRFLT; ArduPilot's DISARM_DELAY, Copter::auto_disarm_check in
+                    # ArduCopter/motors.cpp: 10 s); over a lossy link, or from a busy
+                    # machine, the takeoff can come after that: arm again and ask again
+                    if attempt == TAKEOFF_ATTEMPTS - 1:
+                        raise
+                    try:  # the heartbeat that says so comes at 1 Hz
+                        await v.wait_for(lambda: not v.armed, DISARMED_WAIT_S, "disarmed")
+                    except LinkError:
+                        raise e from None  # refused for another reason
+                    self.log(f"{e}; the vehicle disarmed before its takeoff: arming again")
+                    await self.before_arm(v)
+                    await self.arm(v)
             await v.wait_for(lambda: v.sample is not None and abs(v.sample.alt_m - alt_m) < 0.5,
                              60.0, f"altitude {alt_m:g} m")
 

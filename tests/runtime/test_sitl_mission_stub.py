@@ -107,3 +107,53 @@ def test_a_copter_left_hovering_is_taken_where_it_is_by_the_next_run():
     assert first[0] == "GUIDED" and first[1] == pytest.approx(8.0, abs=0.5)
     assert second[0] == "GUIDED" and second[1] == pytest.approx(12.0, abs=0.5)
     assert any("already flying" in s for s in said)
+
+
+@pytest.mark.parametrize("autopilot, profile, delay_param", [
+    ("ardupilot", "arducopter_velocity.toml", "DISARM_DELAY"),
+    ("px4", "multirotor_velocity.toml", "COM_DISARM_PRFLT")])
+def test_a_vehicle_that_disarmed_before_its_takeoff_is_armed_again(autopilot, profile,
+                                                                    delay_param):
+    """Armed and idle on the ground, an autopilot disarms itself after its delay (10 s by
+    default); a takeoff that reaches it later (a lossy link's retries, a busy machine) is
+    refused. ``prepare`` arms it again and takes off. Here the delay is 3 s and the first
+    takeoff waits until the vehicle has disarmed."""
+    from gfmav.mavlink.geo import GeoPoint
+    from gfmav.runtime.autopilot import strategy_for
+    from gfmav.runtime.vehicle import VehicleClient
+    from gfmav.vehicle import load_vehicle
+    from sim_stub.cli import add_vehicle
+    from sim_stub.server import StubServer, StubThread
+
+    prof = load_vehicle(ROOT / "vehicles" / profile)
+    base = free_udp_base(10, listen_offset=5)
+    server = StubServer(None)
+    origin = GeoPoint(-35.363261, 149.165230, 584.0)
+    add_vehicle(server, prof, 0, origin=origin, x0=np.zeros(4), name="c", base_port=base)
+    server.vehicles[0].params[delay_param] = 3.0
+    said: list[str] = []
+
+    async def prepare(alt):
+        v = VehicleClient(f"udpin:127.0.0.1:{base}", origin, 1)
+        await v.open()
+        try:
+            await v.wait_heartbeat(10)
+            for mid, hz in ((32, 20), (33, 5), (245, 2), (242, 1)):
+                await v.set_message_interval(mid, hz)
+            ap = strategy_for(autopilot, "multirotor", said.append)
+            takeoff, late = ap.takeoff, [True]
+
+            async def late_takeoff(v, alt_m):
+                if late.pop() if late else False:
+                    await v.wait_for(lambda: not v.armed, 10.0, "the vehicle disarmed")
+                await takeoff(v, alt_m)
+            ap.takeoff = late_takeoff
+            await ap.prepare(v, alt)
+            return v.armed, v.sample.alt_m
+        finally:
+            v.close()
+
+    with StubThread(server):
+        armed, alt = asyncio.run(prepare(6.0))
+    assert armed and alt == pytest.approx(6.0, abs=0.5)
+    assert any("disarmed before its takeoff: arming again" in s for s in said), said
