@@ -79,7 +79,7 @@ class BlockWriter:
         self._t_first = 0
         self._t_last = 0
         # the open chunk: its records' bytes, its messages' (log time, offset) per channel
-        self._parts: list[bytes | memoryview] = []
+        self._parts: list[bytes | np.ndarray] = []
         self._size = 0
         self._index: dict[int, list[np.ndarray]] = {}
         self._chunk_messages = 0

@@ -73,39 +73,54 @@ def test_every_copter_is_left_hovering_in_guided_where_it_ended(flown):
         assert any(f"[{a.id}] released in GUIDED holding" in ln for ln in lines)
 
 
-def test_a_copter_left_hovering_is_taken_where_it_is_by_the_next_run():
+def _one_vehicle(profile: str, **params):
+    """A stub server with one vehicle of ``vehicles/<profile>`` (its parameters changed by
+    ``params``), and where a client reaches it: ``(server, base port, origin)``."""
     from gfmav.mavlink.geo import GeoPoint
-    from gfmav.runtime.autopilot import strategy_for
-    from gfmav.runtime.vehicle import VehicleClient
     from gfmav.vehicle import load_vehicle
     from sim_stub.cli import add_vehicle
-    from sim_stub.server import StubServer, StubThread
+    from sim_stub.server import StubServer
 
-    prof = load_vehicle(ROOT / "vehicles" / "arducopter_velocity.toml")
     base = free_udp_base(10, listen_offset=5)
     server = StubServer(None)
     origin = GeoPoint(-35.363261, 149.165230, 584.0)
-    add_vehicle(server, prof, 0, origin=origin, x0=np.zeros(4), name="c", base_port=base)
-    said: list[str] = []
+    add_vehicle(server, load_vehicle(ROOT / "vehicles" / profile), 0, origin=origin,
+                x0=np.zeros(4), name="c", base_port=base)
+    server.vehicles[0].params.update(params)
+    return server, base, origin
 
-    async def prepare(alt):
+
+def _prepare(base: int, origin, ap, alt: float):
+    """``ap.prepare`` of the stub's vehicle to ``alt`` from a client of its own: the
+    vehicle's mode, whether it is armed, and its altitude after."""
+    from gfmav.runtime.vehicle import VehicleClient
+
+    async def run():
         v = VehicleClient(f"udpin:127.0.0.1:{base}", origin, 1)
         await v.open()
         try:
             await v.wait_heartbeat(10)
             for mid, hz in ((32, 20), (33, 5), (245, 2), (242, 1)):
                 await v.set_message_interval(mid, hz)
-            ap = strategy_for("ardupilot", "multirotor", said.append)
             await ap.prepare(v, alt)
-            return ap.mode_name(v), v.sample.alt_m
+            return ap.mode_name(v), v.armed, v.sample.alt_m
         finally:
             v.close()
+    return asyncio.run(run())
 
+
+def test_a_copter_left_hovering_is_taken_where_it_is_by_the_next_run():
+    from gfmav.runtime.autopilot import strategy_for
+    from sim_stub.server import StubThread
+
+    server, base, origin = _one_vehicle("arducopter_velocity.toml")
+    said: list[str] = []
     with StubThread(server):
-        first = asyncio.run(prepare(8.0))
-        second = asyncio.run(prepare(12.0))
-    assert first[0] == "GUIDED" and first[1] == pytest.approx(8.0, abs=0.5)
-    assert second[0] == "GUIDED" and second[1] == pytest.approx(12.0, abs=0.5)
+        first = _prepare(base, origin, strategy_for("ardupilot", "multirotor", said.append), 8.0)
+        second = _prepare(base, origin, strategy_for("ardupilot", "multirotor", said.append),
+                          12.0)
+    assert first[0] == "GUIDED" and first[2] == pytest.approx(8.0, abs=0.5)
+    assert second[0] == "GUIDED" and second[2] == pytest.approx(12.0, abs=0.5)
     assert any("already flying" in s for s in said)
 
 
@@ -118,42 +133,22 @@ def test_a_vehicle_that_disarmed_before_its_takeoff_is_armed_again(autopilot, pr
     default); a takeoff that reaches it later (a lossy link's retries, a busy machine) is
     refused. ``prepare`` arms it again and takes off. Here the delay is 3 s and the first
     takeoff waits until the vehicle has disarmed."""
-    from gfmav.mavlink.geo import GeoPoint
     from gfmav.runtime.autopilot import strategy_for
-    from gfmav.runtime.vehicle import VehicleClient
-    from gfmav.vehicle import load_vehicle
-    from sim_stub.cli import add_vehicle
-    from sim_stub.server import StubServer, StubThread
+    from sim_stub.server import StubThread
 
-    prof = load_vehicle(ROOT / "vehicles" / profile)
-    base = free_udp_base(10, listen_offset=5)
-    server = StubServer(None)
-    origin = GeoPoint(-35.363261, 149.165230, 584.0)
-    add_vehicle(server, prof, 0, origin=origin, x0=np.zeros(4), name="c", base_port=base)
-    server.vehicles[0].params[delay_param] = 3.0
+    server, base, origin = _one_vehicle(profile, **{delay_param: 3.0})
     said: list[str] = []
+    ap = strategy_for(autopilot, "multirotor", said.append)
+    takeoff, calls = ap.takeoff, []
 
-    async def prepare(alt):
-        v = VehicleClient(f"udpin:127.0.0.1:{base}", origin, 1)
-        await v.open()
-        try:
-            await v.wait_heartbeat(10)
-            for mid, hz in ((32, 20), (33, 5), (245, 2), (242, 1)):
-                await v.set_message_interval(mid, hz)
-            ap = strategy_for(autopilot, "multirotor", said.append)
-            takeoff, late = ap.takeoff, [True]
-
-            async def late_takeoff(v, alt_m):
-                if late.pop() if late else False:
-                    await v.wait_for(lambda: not v.armed, 10.0, "the vehicle disarmed")
-                await takeoff(v, alt_m)
-            ap.takeoff = late_takeoff
-            await ap.prepare(v, alt)
-            return v.armed, v.sample.alt_m
-        finally:
-            v.close()
-
+    async def late_takeoff(v, alt_m):
+        calls.append(alt_m)
+        if len(calls) == 1:
+            await v.wait_for(lambda: not v.armed, 10.0, "the vehicle disarmed")
+        await takeoff(v, alt_m)
+    ap.takeoff = late_takeoff
     with StubThread(server):
-        armed, alt = asyncio.run(prepare(6.0))
+        _, armed, alt = _prepare(base, origin, ap, 6.0)
     assert armed and alt == pytest.approx(6.0, abs=0.5)
+    assert len(calls) == 2, calls
     assert any("disarmed before its takeoff: arming again" in s for s in said), said
