@@ -103,6 +103,9 @@ class Agent:
         return self.role == "leader"
 
 
+BARRIER_KINDS = ("braking", "none")
+
+
 @dataclass(frozen=True, eq=False)
 class Group:
     id: str
@@ -116,6 +119,16 @@ class Safety:
     params: SafetyParams
     pairs: str
     """Which follower pairs carry fields: ``group`` (default), ``all`` or ``edges``."""
+    barrier: str = "braking"
+    """``braking``: law (21) filtered by the delay-aware braking barrier
+    (:mod:`gfmav.core.barrier`, ``docs/barrier.md``); ``none``: law (21) alone."""
+    barrier_margin_m: float = 0.5
+    """``D_s − D_CA,min``: what the barrier keeps beyond ``D_CA,min`` at the predicted state, m."""
+    barrier_accel_m_s2: float | None = None
+    """Braking acceleration each follower counts on, m/s²; None: 0.5 of the least any
+    follower's profile can fly (:func:`gfmav.sampled_sim.available_accel`)."""
+    barrier_gamma_per_s: float = 1.0
+    """``γ`` of the barrier condition ``ḣ ≥ −γ h``, 1/s."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -457,6 +470,13 @@ def load_mission(path: str | Path | None = None) -> Mission:
     if problems:
         raise sft.error("D_*", f"inconsistent safety distances: {problems[0]}")
     _fields(sft, params)
+    barrier = sft.str("barrier", "braking", BARRIER_KINDS)
+    margin = sft.float("barrier_margin_m", 0.5, ge=0, le=MAX_DISTANCE_M)
+    b_accel = sft.float("barrier_accel_m_s2", None, gt=0, le=1e4)
+    b_gamma = sft.float("barrier_gamma_per_s", 1.0, gt=0, le=1e3)
+    if b_gamma > rate:
+        raise sft.error("barrier_gamma_per_s", f"{b_gamma:g} 1/s exceeds the tick rate {rate:g} Hz "
+                        "(the discrete barrier needs gamma * period <= 1)")
     sft.done()
     t.done()
 
@@ -475,5 +495,6 @@ def load_mission(path: str | Path | None = None) -> Mission:
     return Mission(
         name=name, path=str(path), description=description, horizon_s=horizon, rate_hz=rate,
         A0=A0, C0=C0, Q=Q, mu=mu, origin=origin, groups=groups, agents=built, topology=topology,
-        safety=Safety(params=params, pairs=pairs),
+        safety=Safety(params=params, pairs=pairs, barrier=barrier, barrier_margin_m=margin,
+                      barrier_accel_m_s2=b_accel, barrier_gamma_per_s=b_gamma),
     )

@@ -8,12 +8,14 @@ vehicles, with neighbour data one tick old (what a live loop sees at best).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import scipy.linalg as sla
 
+from gfmav.core.barrier import BarrierParams
 from gfmav.core.design import Design
-from gfmav.core.dynamics import zoh
+from gfmav.core.plant import InnerLoop
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Bound, Peer, SampledFollower, TickInput, tick_many
 from gfmav.core.tracker import OutputTracker
@@ -21,7 +23,11 @@ from gfmav.mission import Mission
 from gfmav.run import RunData
 from gfmav.vehicle import VehicleProfile
 
-__all__ = ["bound_for", "follower_controllers", "simulate_sampled"]
+__all__ = ["available_accel", "barrier_for", "bound_for", "follower_controllers", "simulate_sampled"]
+
+BARRIER_ACCEL_FRACTION = 0.5
+"""Of the least acceleration any follower can fly, what the barrier brakes with by default:
+the rest is left to the nominal law and to what the linear model misses."""
 
 
 def bound_for(profile: VehicleProfile) -> Bound:
@@ -31,11 +37,53 @@ def bound_for(profile: VehicleProfile) -> Bound:
             "attitude": Bound("box", lim.tilt_rad)}[profile.input]
 
 
+def available_accel(profile: VehicleProfile) -> float:
+    """The horizontal acceleration a vehicle of this profile can fly in any direction, m/s²:
+    its input bound through ``C A B`` (the least singular value: a disk of inputs for
+    velocity and acceleration, the disk inside the tilt box for attitude), and the
+    autopilot's own bound (``shaping_accel_m_s2``) when it has one. Drag only helps braking."""
+    m, lim = profile.model, profile.limits
+    sigma = float(np.linalg.svd(m.C @ m.A @ m.B, compute_uv=False).min())
+    if m.C.shape[0] and np.abs(m.C @ m.B).max() > 1e-12:
+        sigma = 0.0  # relative degree one: no acceleration bound to brake with
+    bound = {"velocity": lim.speed_m_s, "acceleration": lim.accel_m_s2,
+             "attitude": lim.tilt_rad}[profile.input]
+    a = sigma * bound
+    if lim.shaping_accel_m_s2 is not None:
+        a = min(a, lim.shaping_accel_m_s2)
+    return a
+
+
+def barrier_for(mission: Mission) -> BarrierParams | None:
+    """The mission's braking barrier (one for every follower: both ends of a pair must see the
+    same ``h``), or None when the mission flies law (21) alone."""
+    s = mission.safety
+    if s.barrier == "none" or not mission.followers:
+        return None
+    a = s.barrier_accel_m_s2
+    if a is None:
+        a = BARRIER_ACCEL_FRACTION * min(available_accel(f.vehicle) for f in mission.followers)
+    return BarrierParams(D_safe_m=s.params.D_CA_min + s.barrier_margin_m, accel_m_s2=a,
+                         gamma_per_s=s.barrier_gamma_per_s, accel_limit_m_s2=None)
+
+
+def follower_barrier(mission: Mission, profile: VehicleProfile) -> BarrierParams | None:
+    """:func:`barrier_for` with this follower's own acceleration bound."""
+    b = barrier_for(mission)
+    if b is None:
+        return None
+    return replace(b, accel_limit_m_s2=profile.limits.shaping_accel_m_s2)
+
+
 def follower_controllers(mission: Mission, d: Design, period_s: float, safety: bool,
                          lead_s: float = 0.0) -> list[SampledFollower]:
     params = mission.safety.params if safety else None
     return [SampledFollower(g, d, a.formation, float(d.topology.pinning[k]), period_s,
-                            bound_for(a.vehicle), params, lead_s=lead_s)
+                            bound_for(a.vehicle), params, lead_s=lead_s,
+                            barrier=follower_barrier(mission, a.vehicle),
+                            plant_delay_s=a.vehicle.delay_s,
+                            plant_accel_m_s2=a.vehicle.limits.shaping_accel_m_s2,
+                            plant_jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3)
             for k, (a, g) in enumerate(zip(mission.followers, d.followers, strict=True))]
 
 
@@ -111,22 +159,21 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     delay = float(actuation_delay_s)
     if not 0.0 <= delay < dt:
         raise ValueError(f"actuation delay must be in [0, {dt:g}) s, got {delay:g}")
-    # every command reaches its plant after the link's delay and the profile's inner-loop
-    # delay: whole ticks (a queue of commands) plus a remainder within the tick
-    delays = [delay + (a.vehicle.delay_s if plant_delays else 0.0) for a in fol]
-    whole = [int((dl + 1e-12) // dt) for dl in delays]
-    part = [dl - q * dt for dl, q in zip(delays, whole, strict=True)]
-    queues = [[np.zeros(a.vehicle.model.m)] * (q + 1) for a, q in zip(fol, whole, strict=True)]
     if not (stall_rate_hz >= 0 and stall_s >= 0):
         raise ValueError(f"stalls need a rate and a length >= 0, got {stall_rate_hz:g} Hz, "
                          f"{stall_s:g} s")
     rng = np.random.default_rng(seed)
     stall_left = 0
     us = [np.zeros(a.vehicle.model.m) for a in fol]
-    plant = [zoh(a.vehicle.model.A, a.vehicle.model.B, dt - r) for a, r in zip(fol, part, strict=True)]
-    plant_delay = [zoh(a.vehicle.model.A, a.vehicle.model.B, r) for a, r in zip(fol, part, strict=True)]
     x = [np.asarray(s0 if initial_states is not None else a.x0, float).copy()
          for s0, a in zip(initial_states or [None] * len(fol), fol, strict=True)]
+    # every command reaches its vehicle after the link's delay and the profile's inner-loop
+    # delay, and flies within the autopilot's acceleration bound (gfmav.core.plant)
+    plants = [InnerLoop(a.vehicle.model, x[i],
+                        delay_s=delay + (a.vehicle.delay_s if plant_delays else 0.0),
+                        accel_m_s2=a.vehicle.limits.shaping_accel_m_s2 if plant_delays else None,
+                        jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3)
+              for i, a in enumerate(fol)]
     x0 = np.array([a.x0 for a in lead], float)
     EA = sla.expm(d.A0 * dt)
     nmax = max(a.vehicle.model.n for a in fol)
@@ -194,7 +241,8 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
             rec["F"][k, i] = res.F
             rec["eta"][k, i] = c.eta
             rec["xhat"][k, i, :len(c.xhat)] = c.xhat
-            new_pub[i] = Peer(y=ys[i], vel=vs[i], eta=c.eta.copy(), yhat=d.C0 @ c.eta, stamp_s=t)
+            new_pub[i] = Peer(y=ys[i], vel=vs[i], eta=c.eta.copy(), yhat=d.C0 @ c.eta, stamp_s=t,
+                              plan=res.plan)
         for i, a in enumerate(fol):
             rec["y"][k, i] = ys[i]
             rec["x"][k, i, :len(x[i])] = x[i]
@@ -202,14 +250,8 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         rec["x0"][k] = x0
         published = new_pub
         for i in range(M):
-            # queue[0]: the command acting until the remainder of the delay has passed in this
-            # tick, queue[1]: the one acting after it (this tick's when the delay is below a tick)
-            q = queues[i]
-            q.append(us[i])
-            if part[i] > 0:
-                x[i] = plant_delay[i][0] @ x[i] + plant_delay[i][1] @ q[0]
-            x[i] = plant[i][0] @ x[i] + plant[i][1] @ q[1]
-            q.pop(0)
+            plants[i].command(t, us[i])
+            x[i] = plants[i].advance(t + dt)
         x0 = x0 @ EA.T
         if progress is not None:
             progress(t)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from gfmav.core.dynamics import LinearModel
+from gfmav.core.plant import AccelShaper
 from gfmav.errors import ConfigError
 from gfmav.tomlkit import Table, read_toml
 
@@ -43,6 +44,13 @@ class Limits:
     """Largest tilt per axis (attitude input), rad."""
     climb_m_s: float = 3.0
     """Largest climb or sink rate, m/s."""
+    shaping_accel_m_s2: float | None = None
+    """The autopilot's own bound on the horizontal acceleration it flies, m/s² (ArduCopter
+    ``WPNAV_ACCEL`` in GUIDED velocity control, PX4 ``MPC_ACC_HOR``); None: the linear model
+    alone. The twin and the stub fly it (:mod:`gfmav.core.plant`), the barrier brakes within it."""
+    shaping_jerk_m_s3: float | None = None
+    """The autopilot's bound on the rate of change of that acceleration, m/s³ (ArduCopter
+    ``PSC_JERK_XY``); only with ``shaping_accel_m_s2``."""
 
 
 @dataclass(frozen=True)
@@ -194,7 +202,17 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
             accel_m_s2=lt.float("accel_m_s2", Limits.accel_m_s2, gt=0, le=1e4),
             tilt_rad=lt.float("tilt_rad", Limits.tilt_rad, gt=0, lt=np.pi / 2),
             climb_m_s=lt.float("climb_m_s", Limits.climb_m_s, gt=0, le=100),
+            shaping_accel_m_s2=lt.float("shaping_accel_m_s2", None, gt=0, le=1e4),
+            shaping_jerk_m_s3=lt.float("shaping_jerk_m_s3", None, gt=0, le=1e5),
         )
+        if limits.shaping_jerk_m_s3 is not None and limits.shaping_accel_m_s2 is None:
+            raise lt.error("shaping_jerk_m_s3", "needs shaping_accel_m_s2 (the jerk bound shapes "
+                           "the bounded acceleration)")
+        if limits.shaping_accel_m_s2 is not None:
+            try:
+                AccelShaper(LinearModel(A, B, C), limits.shaping_accel_m_s2)
+            except ValueError as e:
+                raise lt.error("shaping_accel_m_s2", str(e)) from None
         lt.done()
 
     gt = t.table("gains", None)

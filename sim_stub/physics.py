@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gfmav.core.dynamics import LinearPropagator, zoh
+from gfmav.core.plant import AccelShaper, InnerLoop
 from gfmav.core.tracker import OutputTracker, clip_norm
 from gfmav.vehicle import VehicleProfile
 from sim_stub.flavours import Behaviour
@@ -60,6 +61,32 @@ class VehiclePhysics:
         self._CA, self._CB = self.tracker.CA, self.tracker.CB
         self._alt_decay = math.exp(-self.dt / profile.stub.alt_tau_s)
         self._is_rover = profile.frame == "rover"
+        # the autopilot's inner loop as the twin flies it (gfmav.core.plant): a setpoint acts
+        # delay_s after it came, within the autopilot's acceleration bound
+        model = profile.model
+        self._delay_line = (InnerLoop(model, np.zeros(model.n), delay_s=profile.delay_s)
+                            if profile.delay_s > 0 else None)
+        accel = profile.limits.shaping_accel_m_s2
+        self._shaper = None if accel is None else AccelShaper(model, accel, profile.limits.shaping_jerk_m_s3)
+        self._accel_ne = np.zeros(2)
+        """The horizontal acceleration of the last step (the jerk bound's memory), m/s²."""
+
+    def _inner_loop(self, t: float, u: np.ndarray, h: float) -> np.ndarray:
+        """The input that acts over ``[t, t + h]``: the setpoints' ``u`` of ``delay_s`` ago
+        (the autopilot's own modes act at once), shaped to the acceleration bound."""
+        line = self._delay_line
+        if line is not None:
+            streamed = self.behaviour is Behaviour.EXTERNAL and self.target is not None \
+                and self.target.times_out
+            line.command(t if streamed else t - line.delay_s, u)
+            u = line.acting(t)
+            line.forget_before(t)
+        if self._shaper is not None and h > 0:
+            Ad, Bd = (self._Ad, self._Bd) if abs(h - self.dt) < 1e-12 else self._prop.zoh(self._B, h)
+            u = self._shaper.shape_step(self.x, u, Ad, Bd, h, self._accel_ne)
+            CA = self._CA
+            self._accel_ne = (CA @ (Ad @ self.x + Bd @ u) - CA @ self.x) / h
+        return u
 
     # time --------------------------------------------------------------------------------
     def advance(self, dt: float) -> None:
@@ -88,7 +115,7 @@ class VehiclePhysics:
         h = t - self._x_t
         if h <= 1e-9 or not self.moving:
             return
-        u = self._clamp_u(self._control())
+        u = self._inner_loop(self._x_t, self._clamp_u(self._control()), h)
         Ad, Bd = self._prop.zoh(self._B, h)
         x = Ad @ self.x + Bd @ u
         if math.isfinite(x @ x):
@@ -100,8 +127,8 @@ class VehiclePhysics:
         h = self.dt
         self._step_altitude(h)
         if self.moving:
-            u = self._clamp_u(self._control())
             h_x = (self.steps + 1) * h - self._x_t  # the part of the step not yet integrated
+            u = self._inner_loop(self._x_t, self._clamp_u(self._control()), max(h_x, 0.0))
             if abs(h_x - h) < 1e-12:
                 Ad, Bd = self._Ad, self._Bd
             else:

@@ -88,8 +88,9 @@ _worker_port_range()
 YIELDING = ("tests/core/", "tests/test_sim.py", "tests/test_sim_speed_paths.py",
             "tests/test_plots.py", "tests/test_record.py", "tests/test_report.py",
             "tests/test_fuzz_files.py", "tests/test_bad_input.py", "tests/test_lint.py",
-            "tests/test_packaging.py",
-            "tests/runtime/test_fault_matrix.py", "tests/runtime/test_sitl_mission_stub.py",
+            "tests/test_packaging.py", "tests/test_crossing_twin.py",
+            "tests/runtime/test_crossing_stub.py", "tests/runtime/test_fault_matrix.py",
+            "tests/runtime/test_sitl_mission_stub.py",
             "tests/runtime/test_forgery.py", "tests/runtime/test_secure_run.py",
             "tests/runtime/test_merge.py", "tests/runtime/test_window_min.py",
             "tests/runtime/test_follow.py", "tests/runtime/test_peers.py")
@@ -97,7 +98,7 @@ YIELDING_PARAMS = {"tests/runtime/test_live.py": ("[vehicle]", "[hosted]"),
                    "tests/runtime/test_faults.py": ("[vehicle]",)}
 YIELDING_NICE = 10
 FIRST_LOCKSTEP = ("tests/runtime/test_fault_matrix.py", "tests/runtime/test_secure_run.py",
-                  "tests/runtime/test_sitl_mission_stub.py")
+                  "tests/runtime/test_sitl_mission_stub.py", "tests/runtime/test_crossing_stub.py")
 
 
 def _group(item) -> str:
@@ -125,7 +126,7 @@ def _rank(item) -> int:
         # the runs that lose most to a busy machine first, while the other worker is lightest
         return 0 if path.startswith(FIRST_LOCKSTEP) else 1 if path.startswith("tests/runtime/") \
             else 2
-    if path.startswith("tests/sitl/test_sitl_mission.py"):
+    if path.startswith(("tests/sitl/test_sitl_mission.py", "tests/sitl/test_sitl_crossing.py")):
         return 4
     if path.startswith("tests/runtime/"):
         return 3

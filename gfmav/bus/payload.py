@@ -74,6 +74,7 @@ _TELEMETRY_LEN = struct.Struct("<H")
 _FLAG_DEGRADED = 0x01
 _FLAG_LEADER = 0x02
 _FLAG_EXTENDED = 0x04
+_FLAG_PLAN = 0x08
 
 
 class PayloadError(GfmavError, ValueError):
@@ -178,6 +179,16 @@ class StateMsg:
     28+n+24p    8 n0   ``eta``, n0 × f64 (``η̂_i``; a leader sends ``x_0``)
     ==========  =====  ===================================================
 
+    With flag bit 3 (``plan``, only beside ``extended``) a follower's barrier prediction
+    follows (:mod:`gfmav.core.barrier`): when its latest command acts, and its output and
+    output rate then:
+
+    ===============  =====  ==============================================
+    29+n+24p+8n0     8      ``plan_t``, f64 (mission time, s)
+    37+n+24p+8n0     8p     ``plan_y``, p × f64
+    37+n+32p+8n0     8p     ``plan_vel``, p × f64
+    ===============  =====  ==============================================
+
     Sequences (lists, tuples, 1-D arrays) given for `y` and `yhat` are stored as
     tuples of float.
     """
@@ -202,9 +213,23 @@ class StateMsg:
     """Optional ``y'_i`` at ``stamp_s`` (m/s); sent together with ``eta``."""
     eta: tuple[float, ...] | None = None
     """Optional ``η̂_i`` (a leader: its state ``x_0``) at ``stamp_s``."""
+    plan: tuple[float, tuple[float, ...], tuple[float, ...]] | None = None
+    """Optional barrier prediction ``(t, y, y')``: the output when the latest command acts."""
 
     def __post_init__(self) -> None:
         _set(self, "agent", _agent(self.agent))
+        if self.plan is not None:
+            if self.vel is None:
+                raise PayloadError("plan is sent only with vel and eta")
+            try:
+                t_plan, y_plan, v_plan = self.plan
+            except (TypeError, ValueError):
+                raise PayloadError("plan must be (t, y, vel)") from None
+            plan = (_float("plan_t", t_plan), _floats("plan_y", y_plan), _floats("plan_vel", v_plan))
+            if not len(plan[1]) == len(plan[2]) == len(self.y):
+                raise PayloadError(f"plan has {len(plan[1])} and {len(plan[2])} values but y has "
+                                   f"{len(self.y)}")
+            _set(self, "plan", plan)
         if (self.vel is None) != (self.eta is None):
             raise PayloadError("vel and eta are sent together or not at all")
         if self.vel is not None:
@@ -356,6 +381,9 @@ def _encode_state(msg: StateMsg) -> bytes:
         flags |= _FLAG_EXTENDED
         n0 = len(msg.eta)
         ext = struct.pack(f"<{p}dB{n0}d", *msg.vel, n0, *msg.eta)
+        if msg.plan is not None:
+            flags |= _FLAG_PLAN
+            ext += struct.pack(f"<d{2 * p}d", msg.plan[0], *msg.plan[1], *msg.plan[2])
     return b"".join(
         (
             _header(_KIND_STATE),
@@ -434,28 +462,35 @@ def _decode_state(data: bytes) -> StateMsg:
     start = _HEADER.size + _STATE_FIXED.size
     _need(data, start, "state")
     seq, stamp_s, wall_s, flags, p, n = _STATE_FIXED.unpack_from(data, _HEADER.size)
-    if flags & ~(_FLAG_DEGRADED | _FLAG_LEADER | _FLAG_EXTENDED):
+    if flags & ~(_FLAG_DEGRADED | _FLAG_LEADER | _FLAG_EXTENDED | _FLAG_PLAN):
         raise PayloadError(f"state payload has unknown flag bits 0x{flags:02x}")
     if not 1 <= p <= MAX_DIM:
         raise PayloadError(f"state payload dimension {p} is outside 1..{MAX_DIM}")
     if not 1 <= n <= MAX_NAME_LEN:
         raise PayloadError(f"state payload name length {n} is outside 1..{MAX_NAME_LEN}")
-    vel = eta = None
+    vel = eta = plan = None
+    if flags & _FLAG_PLAN and not flags & _FLAG_EXTENDED:
+        raise PayloadError("state payload has a plan without the extended fields")
     if flags & _FLAG_EXTENDED:
         base = start + n + 24 * p
         _need(data, base + 1, "state")
         n0 = data[base]
         if not 1 <= n0 <= MAX_DIM:
             raise PayloadError(f"state payload eta dimension {n0} is outside 1..{MAX_DIM}")
-        _exact(data, base + 1 + 8 * n0, "state")
+        end = base + 1 + 8 * n0
+        _exact(data, end + (8 + 16 * p if flags & _FLAG_PLAN else 0), "state")
         vel = struct.unpack_from(f"<{p}d", data, start + n + 16 * p)
         eta = struct.unpack_from(f"<{n0}d", data, base + 1)
+        if flags & _FLAG_PLAN:
+            raw = struct.unpack_from(f"<d{2 * p}d", data, end)
+            plan = (raw[0], raw[1:1 + p], raw[1 + p:])
     else:
         _exact(data, start + n + 16 * p, "state")
     values = struct.unpack_from(f"<{2 * p}d", data, start + n)
     return StateMsg(
         vel=vel,
         eta=eta,
+        plan=plan,
         agent=_name(data[start : start + n]),
         seq=seq,
         stamp_s=stamp_s,

@@ -28,10 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gfmav.core.barrier import BarrierParams, BarrierPlan, nearest_feasible, pair_constraints, state_from_output
 from gfmav.core.design import Design, FollowerGains
 from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.formation import Formation
 from gfmav.core.law import bound_box, bound_norm, control
+from gfmav.core.plant import InnerLoop
 from gfmav.core.potential import SafetyParams, force_magnitude
 
 __all__ = ["Peer", "SampledFollower", "SampledLeader", "predicted_forces", "pair_terms",
@@ -53,6 +55,8 @@ class Peer:
     """``η̂_j`` (a leader: ``x_0``) at ``stamp_s``; None when only ``yhat`` is known."""
     yhat: np.ndarray
     stamp_s: float
+    plan: BarrierPlan | None = None
+    """Its predicted output when its latest command acts (:mod:`gfmav.core.barrier`)."""
 
     def position_at(self, t: float) -> np.ndarray:
         return self.y if self.vel is None else self.y + self.vel * (t - self.stamp_s)
@@ -95,6 +99,14 @@ class TickResult:
     distances: np.ndarray | None = None
     """The distance to each of the tick's ``others`` (in their order) at the tick's time,
     as the fields measured it; None when no field was computed (safety off, no others)."""
+    plan: BarrierPlan | None = None
+    """The own predicted output when this command starts to act (barrier on)."""
+    u_nominal: np.ndarray | None = None
+    """The bounded law (21) before the barrier changed it; None when it did not."""
+    barrier_feasible: bool = True
+    """False when no command met every pair's barrier inside the limits (the least bad was sent)."""
+    barrier_h: np.ndarray | None = None
+    """Each of ``others``' barrier value ``h`` at the predicted state (barrier on)."""
 
 
 def predicted_forces(y: np.ndarray, v: np.ndarray, others_y: np.ndarray, others_v: np.ndarray,
@@ -168,7 +180,19 @@ class SampledFollower:
 
     def __init__(self, gains: FollowerGains, d: Design, formation: Formation, pinning: float,
                  period_s: float, bound: Bound, safety: SafetyParams | None,
-                 lead_s: float = 0.0):
+                 lead_s: float = 0.0, barrier: BarrierParams | None = None,
+                 plant_delay_s: float = 0.0, plant_accel_m_s2: float | None = None,
+                 plant_jerk_m_s3: float | None = None):
+        self.barrier = barrier if safety is not None else None
+        """The braking barrier over law (21) (:mod:`gfmav.core.barrier`); None: law (21) alone."""
+        self.plant_delay_s = float(plant_delay_s)
+        """The inner loop's input delay the barrier predicts over (the profile's ``delay_s``)."""
+        model = gains.model
+        self._loop = InnerLoop(model, np.zeros(model.n), delay_s=0.0, accel_m_s2=plant_accel_m_s2,
+                               jerk_m_s3=plant_jerk_m_s3)
+        """The commands sent, by the time they act, for the barrier's prediction."""
+        self._T = state_from_output(model)
+        self._CA2, self._CAB = model.C @ model.A @ model.A, model.C @ model.A @ model.B
         self.lead_s = float(lead_s)
         """Expected time from a tick to its command acting on the vehicle (compute, link and
         autopilot latency); the law is evaluated for the interval the command will act in."""
@@ -359,10 +383,68 @@ def tick_many(items) -> list[TickResult]:
             u_law = control(f.g.K1, f.g.K2, f._K3Ct, xhat_m[k], eta_m[i] + H[i], r,
                             F[i] if f.safety is not None else None)
             u, clipped = f.bound.apply(u_law)
+            extra = {}
+            if f.barrier is not None:
+                u_b, extra = _barrier_step(f, ins[i], t[i], Y[i], V[i], xh[k], u)
+                u = u_b
             f.u_old, f.u = f.u, u
             out[i] = TickResult(u=u, u_law=u_law, clipped=clipped, F=F[i], yhat=d.C0 @ f.eta,
-                                distances=dist.get(i))
+                                distances=dist.get(i), **extra)
     return out
+
+
+def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom):
+    """The braking barrier over the bounded command ``u_nom`` (:mod:`gfmav.core.barrier`):
+    the own output predicted to when this command acts, the others' from their plans, the
+    nearest command that keeps every pair's half of the barrier."""
+    b = f.barrier
+    horizon = f.lead_s + f.plant_delay_s
+    loop = f._loop
+    x_now = f._T @ np.concatenate([y, v]) if f._T is not None else np.asarray(xhat, float)
+    t_c = t + horizon
+    # the loop flies its own commands open-loop for the acceleration it is at now (the jerk
+    # bound's memory), from the measured state on
+    loop.advance(t)
+    loop.x = x_now
+    x_c = loop.predict(t_c)
+    model = f.g.model
+    y_c, v_c = model.C @ x_c, model.C @ model.A @ x_c
+    plan = BarrierPlan(t_s=t_c, y=y_c, vel=v_c)
+    extra = {"plan": plan}
+    if x.others:
+        oy, ov = [], []
+        for q in x.others:
+            if q.plan is not None:
+                py, pv = q.plan.at(t_c)
+            else:
+                pv = np.zeros_like(y) if q.vel is None else q.vel
+                py = q.position_at(t_c)
+            oy.append(py)
+            ov.append(pv)
+        e, r, h, D = pair_constraints(y_c[None, :] - np.array(oy), v_c[None, :] - np.array(ov),
+                                      b, f.period)
+        extra["barrier_h"] = h
+        near = D <= b.reach_m
+        e, r = e[near], r[near]
+        # a_i = C A² x_c + C A B u: e·a_i >= r  <=>  (e C A B) u >= r − e·C A² x_c
+        a_free = f._CA2 @ x_c
+        G = e @ f._CAB
+        c = r - e @ a_free
+        if len(G) and np.any(G @ u_nom < c - 1e-9):
+            disks, box = [], None
+            if f.bound.kind == "norm":
+                disks.append((np.zeros(2), f.bound.limit))
+            else:
+                box = f.bound.limit
+            kappa = f._CAB[0, 0]
+            if b.accel_limit_m_s2 is not None and np.allclose(f._CAB, kappa * np.eye(2)) and kappa != 0:
+                # the acceleration the autopilot flies is bounded: ask for no more
+                disks.append((-a_free / kappa, b.accel_limit_m_s2 / abs(kappa)))
+            u_b, ok = nearest_feasible(u_nom, G, c, disks, box)
+            extra.update(u_nominal=u_nom, barrier_feasible=ok)
+            u_nom = u_b
+    loop.command(t_c, u_nom)
+    return u_nom, extra
 
 
 def _own_observer_many(fs: list[SampledFollower], t: np.ndarray, Y: np.ndarray,

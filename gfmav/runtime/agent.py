@@ -43,6 +43,7 @@ from gfmav.bus.plausibility import for_mission as plausibility_for
 from gfmav.bus.presence import declare_presence
 from gfmav.bus.session import open_session
 from gfmav.bus.telemetry import TelemetryPublisher
+from gfmav.core.barrier import BarrierPlan
 from gfmav.core.design import Design, design, design_tracker
 from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.memo import IdentityMemo
@@ -57,7 +58,7 @@ from gfmav.runtime.autopilot import strategy_for
 from gfmav.runtime.follow import FollowMonitor
 from gfmav.runtime.priority import raise_priority
 from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
-from gfmav.sampled_sim import bound_for
+from gfmav.sampled_sim import bound_for, follower_barrier
 
 __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_S"]
 
@@ -415,8 +416,11 @@ class AgentProcess:
         self.index = i
         gains = d.followers[i]
         params = m.safety.params if self.opt.safety else None
-        self.controller = SampledFollower(gains, d, a.formation, float(d.topology.pinning[i]),
-                                          self.period, bound_for(a.vehicle), params)
+        self.controller = SampledFollower(
+            gains, d, a.formation, float(d.topology.pinning[i]), self.period, bound_for(a.vehicle),
+            params, barrier=follower_barrier(m, a.vehicle), plant_delay_s=a.vehicle.delay_s,
+            plant_accel_m_s2=a.vehicle.limits.shaping_accel_m_s2,
+            plant_jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3)
         adj = d.topology.adjacency
         self.comm = [(float(adj[i, j]), fids[j]) for j in np.flatnonzero(adj[i])]
         I, J = pair_indices(d.topology.group, m.safety.pairs, adj)
@@ -1109,12 +1113,14 @@ class AgentProcess:
             eta = ctl.eta
         yhat = self.d.C0 @ eta
         self._seq += 1
+        plan = getattr(res, "plan", None)
         try:
             self._state_pub.publish(StateMsg(
                 agent=self.spec.id, seq=self._seq % 2**32, stamp_s=float(t), wall_s=wall,
                 y=np.asarray(y, float), yhat=yhat, degraded=self.degraded,
                 leader=self.spec.is_leader, vel=np.asarray(vel, float),
-                eta=np.asarray(eta, float)))
+                eta=np.asarray(eta, float),
+                plan=None if plan is None else (plan.t_s, plan.y, plan.vel)))
         except GfmavError as e:
             self.log(f"state not published: {e}")
 
@@ -1257,7 +1263,12 @@ def _make_peer(msg: StateMsg) -> Peer:
     for a in arrays:
         if a is not None:
             a.flags.writeable = False
-    return Peer(y=arrays[0], vel=arrays[1], eta=arrays[2], yhat=arrays[3], stamp_s=msg.stamp_s)
+    plan = None
+    if msg.plan is not None:
+        t_plan, y_plan, v_plan = msg.plan
+        plan = BarrierPlan(t_s=t_plan, y=np.array(y_plan), vel=np.array(v_plan))
+    return Peer(y=arrays[0], vel=arrays[1], eta=arrays[2], yhat=arrays[3], stamp_s=msg.stamp_s,
+                plan=plan)
 
 
 def _tick_line(rec: dict) -> str:

@@ -45,9 +45,8 @@ def flown(request, tmp_path_factory):
                                          mavlink_urls=urls, log=lines.append, clock="vehicle"))
         modes = {v.name: (v.mode, v.armed, v.alt_m, v.target) for v in server.vehicles}
         speeds = {v.name: float(np.linalg.norm(v.velocity_ne_m_s)) for v in server.vehicles}
-    # the stub flies the profile's model without its inner-loop delay: so does this twin
-    twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run),
-                            plant_delays=False)
+    # the stub flies the profile's inner loop (delay, acceleration bound) as the twin does
+    twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run))
     return m, result, metrics(result.run), metrics(twin), lines, modes, speeds
 
 

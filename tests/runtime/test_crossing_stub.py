@@ -1,0 +1,100 @@
+"""The crossing matrix (tests/crossing.py) flown by every agent against ArduPilot-flavoured
+stub vehicles in lockstep; the stubs fly the profiles' inner-loop delay and acceleration
+bound (gfmav.core.plant) as ArduCopter does, so that a barrier that fails on SITL fails here.
+With the braking barrier no follower comes within D_CA,min; law (21) alone does."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gfmav.core.design import design
+from gfmav.metrics import metrics
+from gfmav.mission import load_mission
+from gfmav.runtime.cli import initial_states
+from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
+from gfmav.sampled_sim import simulate_sampled
+from tests.crossing import closest_by_group, mission_with_starts, starts
+
+pytestmark = [pytest.mark.timeout(240)]
+
+ROOT = Path(__file__).resolve().parents[2]
+T_END = 20.0
+
+
+def _fly(name, case, tmp_path, barrier="braking", seed=0):
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
+    shipped = ROOT / "mission" / f"{name}.toml"
+    m0 = load_mission(shipped)
+    # the agents read the mission from its file
+    m = load_mission(mission_with_starts(shipped, m0, starts(m0, case, seed), tmp_path / "m.toml",
+                                         barrier=barrier))
+    assert m.safety.barrier == barrier
+    d = design(m.problem())
+    base = free_udp_base(10 * len(m.agents), listen_offset=5)
+    server = mission_server(m, base_port=base, lockstep=True, speedup=4.0)
+    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
+    lines: list[str] = []
+    with StubThread(server):
+        result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=T_END,
+                                         zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+                                         mavlink_urls=urls, log=lines.append, clock="vehicle"))
+    twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run))
+    return m, result, twin, lines
+
+
+@pytest.mark.parametrize("name,case,seed", [("sitl_quad", "headon", 0), ("sitl_quad", "line", 0),
+                                            ("sitl_quad", "swap", 0), ("sitl_quad", "random", 3),
+                                            ("sitl_quad_attitude", "line", 0)])
+def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp_path):
+    m, result, twin, lines = _fly(name, case, tmp_path, seed=seed)
+    assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
+    flown, predicted = closest_by_group(result.run), closest_by_group(twin)
+    print(f"{name} {case}: stub {flown}, twin {predicted}")
+    for g, D in flown.items():
+        assert D > m.safety.params.D_CA_min, (g, flown, predicted)
+        # the same inner loop and the same law: the twin predicts the stub's closest approach
+        assert abs(D - predicted[g]) < 0.3, (g, flown, predicted)
+    assert metrics(result.run)["safety_violations"] == 0
+
+
+def test_law_21_alone_flies_through_on_delayed_stubs(tmp_path):
+    m, result, _, lines = _fly("sitl_quad", "headon", tmp_path, barrier="none")
+    flown = closest_by_group(result.run)
+    assert min(flown.values()) < m.safety.params.D_CA_min, flown
+    assert any("safety" in ln.lower() for ln in lines) or metrics(result.run)["safety_violations"] > 0
+
+
+def test_a_stub_reverses_its_velocity_at_the_autopilots_bound(tmp_path):
+    """5 m/s north, then -5 m/s: ArduCopter brakes at WPNAV_ACCEL (2.5 m/s^2), reached at
+    PSC_JERK_XY, after its delay; a stub without the inner loop reversed within a few tenths
+    of a second (this test's velocity was then below -4 m/s)."""
+    from gfmav.mavlink.geo import GeoPoint
+    from gfmav.vehicle import load_vehicle
+    from sim_stub.cli import add_vehicle
+    from sim_stub.physics import Setpoint
+    from sim_stub.server import StubServer
+
+    profile = load_vehicle(ROOT / "vehicles" / "arducopter_velocity.toml")
+    server = StubServer(None)
+    add_vehicle(server, profile, 0, origin=GeoPoint(-35.363261, 149.165230, 584.0),
+                x0=np.array([0.0, 5.0, 0.0, 0.0]), name="c", base_port=free_udp_base(10, listen_offset=5))
+    v = server.vehicles[0]
+    v.armed, v.alt_m = True, 10.0
+    from sim_stub.flavours import Behaviour
+    v.behaviour = Behaviour.EXTERNAL
+    v.target = Setpoint(t=0.0, vel_ne=np.array([5.0, 0.0]), u=np.array([5.0, 0.0]), times_out=True)
+    v.advance(2.0)
+    t0 = v.t
+    v.target = Setpoint(t=t0, vel_ne=np.array([-5.0, 0.0]), u=np.array([-5.0, 0.0]), times_out=True)
+    v.advance(profile.delay_s + 1.0)
+    vel = v.velocity_ne_m_s[0]
+    # one second after the delay: the deceleration ramps up at PSC_JERK_XY (5 m/s^3) to
+    # WPNAV_ACCEL (2.5 m/s^2) in 0.5 s, then holds: 5 - (2.5 * 1 - 2.5^2 / (2 * 5)) = 3.125 m/s
+    j, a = profile.limits.shaping_jerk_m_s3, profile.limits.shaping_accel_m_s2
+    assert vel == pytest.approx(5.0 - (a * 1.0 - a * a / (2 * j)), abs=0.15), vel
