@@ -23,7 +23,8 @@ from gfmav.mission import Mission
 from gfmav.run import RunData
 from gfmav.vehicle import VehicleProfile
 
-__all__ = ["available_accel", "barrier_for", "bound_for", "follower_controllers", "simulate_sampled"]
+__all__ = ["available_accel", "barrier_for", "barrier_problems", "bound_for", "follower_controllers",
+           "simulate_sampled"]
 
 BARRIER_ACCEL_FRACTION = 0.5
 """Of the least acceleration any follower can fly, what the barrier brakes with by default:
@@ -65,6 +66,39 @@ def barrier_for(mission: Mission) -> BarrierParams | None:
         a = BARRIER_ACCEL_FRACTION * min(available_accel(f.vehicle) for f in mission.followers)
     return BarrierParams(D_safe_m=s.params.D_CA_min + s.barrier_margin_m, accel_m_s2=a,
                          gamma_per_s=s.barrier_gamma_per_s, accel_limit_m_s2=None)
+
+
+def barrier_problems(mission: Mission, d: Design, samples: int = 400) -> list[str]:
+    """Where the mission breaks a condition of the braking barrier (``docs/barrier.md``), one
+    line each naming the follower or the pair: a braking acceleration a follower cannot fly,
+    ``γ · period > 1``, a pair that starts inside ``D_s``, formation slots of a pair closer
+    than ``D_s`` (the barrier and the formation would fight for ever)."""
+    b = barrier_for(mission)
+    if b is None:
+        return []
+    out = list(b.problems())
+    for f in mission.followers:
+        have = available_accel(f.vehicle)
+        if b.accel_m_s2 > have:
+            out.append(f"follower {f.id}: braking acceleration {b.accel_m_s2:g} m/s^2 exceeds the "
+                       f"{have:.3g} m/s^2 its profile {f.vehicle.name} can fly")
+    if b.gamma_per_s / mission.rate_hz > 1:
+        out.append(f"gamma * period = {b.gamma_per_s / mission.rate_hz:g} > 1")
+    I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
+    fol = mission.followers
+    ts = np.linspace(0.0, mission.horizon_s, samples)
+    for i, j in zip(I.tolist(), J.tolist(), strict=True):
+        a, c = fol[i], fol[j]
+        D0 = float(np.linalg.norm(a.vehicle.model.C @ a.x0 - c.vehicle.model.C @ c.x0))
+        if D0 < b.D_safe_m:
+            out.append(f"pair {a.id}-{c.id} starts {D0:.3g} m apart, inside the barrier's "
+                       f"D_s = {b.D_safe_m:g} m (D_CA,min + barrier_margin_m)")
+        gaps = [float(np.linalg.norm(d.C0 @ (a.formation.h(t) - c.formation.h(t)))) for t in ts]
+        k = int(np.argmin(gaps))
+        if gaps[k] < b.D_safe_m:
+            out.append(f"pair {a.id}-{c.id}: formation slots {gaps[k]:.3g} m apart at t = {ts[k]:.3g} s, "
+                       f"inside the barrier's D_s = {b.D_safe_m:g} m")
+    return out
 
 
 def follower_barrier(mission: Mission, profile: VehicleProfile) -> BarrierParams | None:

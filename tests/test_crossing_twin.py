@@ -49,3 +49,32 @@ def test_the_barrier_leaves_the_shipped_mission_as_it_was(name):
     _, without = _fly(name, "shipped", 0, barrier="none")
     a, b = metrics(with_barrier), metrics(without)
     assert a["final_tracking_error_max"] == pytest.approx(b["final_tracking_error_max"], abs=1e-3)
+
+
+def _design_line(tmp_path, edit) -> tuple[int, str]:
+    import subprocess
+    import sys
+
+    text = (ROOT / "mission" / "sitl_quad.toml").read_text()
+    path = tmp_path / "m.toml"
+    path.write_text(edit(text))
+    r = subprocess.run([sys.executable, "-m", "gfmav", "design", str(path)], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    return r.returncode, r.stdout + r.stderr
+
+
+def test_gfmav_design_refuses_a_mission_the_barrier_cannot_keep_safe(tmp_path):
+    code, out = _design_line(tmp_path, lambda t: t)
+    assert code == 0, out
+    # A1 starts 1.0 m from A2: inside D_s = 2.5 m
+    code, out = _design_line(tmp_path, lambda t: t.replace("x0 = [16.0, 0.0, 4.0, 0.0]",
+                                                           "x0 = [24.0, 0.0, -4.0, 0.0]"))
+    assert code != 0 and "pair A1-A2 starts 1 m apart" in out and "Traceback" not in out, out
+    assert len(out.strip().splitlines()) == 1, out
+    # a braking acceleration above the 2.5 m/s^2 ArduCopter flies (WPNAV_ACCEL)
+    code, out = _design_line(tmp_path, lambda t: t.replace(
+        "[safety]\n", "[safety]\nbarrier_accel_m_s2 = 4.0\n"))
+    assert code != 0 and "follower A1: braking acceleration 4 m/s^2 exceeds the 2.5" in out, out
+    # formation slots 2 m apart (radius 1 m)
+    code, out = _design_line(tmp_path, lambda t: t.replace("radius_m = 6.0", "radius_m = 1.0", 1))
+    assert code != 0 and "pair A1-A2: formation slots 2 m apart" in out, out
