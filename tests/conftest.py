@@ -98,7 +98,11 @@ YIELDING_PARAMS = {"tests/runtime/test_live.py": ("[vehicle]", "[hosted]"),
                    "tests/runtime/test_faults.py": ("[vehicle]",)}
 YIELDING_NICE = 10
 FIRST_LOCKSTEP = ("tests/runtime/test_fault_matrix.py", "tests/runtime/test_secure_run.py",
-                  "tests/runtime/test_sitl_mission_stub.py", "tests/runtime/test_crossing_stub.py")
+                  "tests/runtime/test_sitl_mission_stub.py")
+LAST_LOCKSTEP = ("tests/runtime/test_crossing_stub.py",)
+"""After the other lockstep runs: ahead of them it pushed them into the other worker's SITL
+fleets (a CI-like run: the hosted lockstep run 0.0186 of eta's scale from its twin, 0.0000
+alone)."""
 
 
 def _group(item) -> str:
@@ -124,8 +128,11 @@ def _rank(item) -> int:
     path = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
     if _group(item) == "yielding":
         # the runs that lose most to a busy machine first, while the other worker is lightest
-        return 0 if path.startswith(FIRST_LOCKSTEP) else 1 if path.startswith("tests/runtime/") \
-            else 2
+        if path.startswith(FIRST_LOCKSTEP):
+            return 0
+        if path.startswith(LAST_LOCKSTEP):
+            return 2
+        return 1 if path.startswith("tests/runtime/") else 3
     if path.startswith(("tests/sitl/test_sitl_mission.py", "tests/sitl/test_sitl_crossing.py")):
         return 4
     if path.startswith("tests/runtime/"):

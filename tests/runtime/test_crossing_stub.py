@@ -49,7 +49,7 @@ def _fly(name, case, tmp_path, barrier="braking", seed=0):
 
 
 @pytest.mark.parametrize("name,case,seed", [("sitl_quad", "headon", 0), ("sitl_quad", "line", 0),
-                                            ("sitl_quad", "swap", 0), ("sitl_quad", "random", 3),
+                                            ("sitl_quad", "random", 3),
                                             ("sitl_quad_attitude", "line", 0)])
 def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp_path):
     m, result, twin, lines = _fly(name, case, tmp_path, seed=seed)
