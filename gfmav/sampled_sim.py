@@ -45,7 +45,7 @@ def available_accel(profile: VehicleProfile) -> float:
     autopilot's own bound (``shaping_accel_m_s2``) when it has one. Drag only helps braking."""
     m, lim = profile.model, profile.limits
     sigma = float(np.linalg.svd(m.C @ m.A @ m.B, compute_uv=False).min())
-    if m.C.shape[0] and np.abs(m.C @ m.B).max() > 1e-12:
+    if np.abs(m.C @ m.B).max() > 1e-12:
         sigma = 0.0  # relative degree one: no acceleration bound to brake with
     bound = {"velocity": lim.speed_m_s, "acceleration": lim.accel_m_s2,
              "attitude": lim.tilt_rad}[profile.input]
@@ -71,8 +71,9 @@ def barrier_for(mission: Mission) -> BarrierParams | None:
 def barrier_problems(mission: Mission, d: Design, samples: int = 400) -> list[str]:
     """Where the mission breaks a condition of the braking barrier (``docs/barrier.md``), one
     line each naming the follower or the pair: a braking acceleration a follower cannot fly,
-    ``γ · period > 1``, a pair that starts inside ``D_s``, formation slots of a pair closer
-    than ``D_s`` (the barrier and the formation would fight for ever)."""
+    a pair that starts inside ``D_s``, formation slots of a pair closer than ``D_s`` (the
+    barrier and the formation would fight for ever). ``γ · period ≤ 1`` is checked when the
+    mission is read."""
     b = barrier_for(mission)
     if b is None:
         return []
@@ -82,8 +83,6 @@ def barrier_problems(mission: Mission, d: Design, samples: int = 400) -> list[st
         if b.accel_m_s2 > have:
             out.append(f"follower {f.id}: braking acceleration {b.accel_m_s2:g} m/s^2 exceeds the "
                        f"{have:.3g} m/s^2 its profile {f.vehicle.name} can fly")
-    if b.gamma_per_s / mission.rate_hz > 1:
-        out.append(f"gamma * period = {b.gamma_per_s / mission.rate_hz:g} > 1")
     I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
     fol = mission.followers
     ts = np.linspace(0.0, mission.horizon_s, samples)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gfmav.core.dynamics import LinearPropagator, zoh
-from gfmav.core.plant import AccelShaper, InnerLoop
+from gfmav.core.plant import AccelShaper, DelayLine
 from gfmav.core.tracker import OutputTracker, clip_norm
 from gfmav.vehicle import VehicleProfile
 from sim_stub.flavours import Behaviour
@@ -64,8 +64,7 @@ class VehiclePhysics:
         # the autopilot's inner loop as the twin flies it (gfmav.core.plant): a setpoint acts
         # delay_s after it came, within the autopilot's acceleration bound
         model = profile.model
-        self._delay_line = (InnerLoop(model, np.zeros(model.n), delay_s=profile.delay_s)
-                            if profile.delay_s > 0 else None)
+        self._delay_line = DelayLine(model.m, profile.delay_s) if profile.delay_s > 0 else None
         accel = profile.limits.shaping_accel_m_s2
         self._shaper = None if accel is None else AccelShaper(model, accel, profile.limits.shaping_jerk_m_s3)
         self._accel_ne = np.zeros(2)

@@ -32,9 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gfmav.core.dynamics import LinearModel
-
-__all__ = ["BarrierParams", "BarrierPlan", "pair_constraints", "nearest_feasible", "state_from_output"]
+__all__ = ["BarrierParams", "BarrierPlan", "pair_constraints", "nearest_feasible"]
 
 
 @dataclass(frozen=True)
@@ -51,8 +49,6 @@ class BarrierParams:
     """The vehicle's own bound on its acceleration (the autopilot's shaping), m/s²; the
     filtered command respects it, so that the acceleration the barrier asks for is the one
     flown."""
-    reach_m: float = math.inf
-    """Pairs farther apart than this (predicted) are left out: their barrier cannot bind."""
 
     def problems(self) -> list[str]:
         out = []
@@ -62,16 +58,7 @@ class BarrierParams:
             out.append(f"barrier braking acceleration must be > 0, got {self.accel_m_s2:g}")
         if not self.gamma_per_s > 0:
             out.append(f"barrier rate gamma must be > 0, got {self.gamma_per_s:g}")
-        if self.accel_limit_m_s2 is not None and self.accel_m_s2 > self.accel_limit_m_s2:
-            out.append(f"barrier braking acceleration {self.accel_m_s2:g} m/s^2 exceeds the "
-                       f"vehicle's bound {self.accel_limit_m_s2:g} m/s^2")
         return out
-
-    def stop_distance_m(self, closing_m_s: float) -> float:
-        """Where the barrier starts to brake a pair closing at ``closing_m_s``: ``D_s`` plus
-        both vehicles braking at ``a`` (``c² / 4a``)."""
-        c = max(0.0, float(closing_m_s))
-        return self.D_safe_m + c * c / (4 * self.accel_m_s2)
 
 
 @dataclass(frozen=True)
@@ -85,15 +72,6 @@ class BarrierPlan:
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         return self.y + self.vel * (t - self.t_s), self.vel
-
-
-def state_from_output(model: LinearModel) -> np.ndarray | None:
-    """``T`` with ``x = T [y; y']`` when the state is determined by the output and its rate
-    (``[C; C A]`` invertible: every position-velocity profile), else None."""
-    O = np.vstack([model.C, model.C @ model.A])
-    if O.shape[0] != O.shape[1] or abs(np.linalg.det(O)) < 1e-12:
-        return None
-    return np.linalg.inv(O)
 
 
 def pair_constraints(rel: np.ndarray, vrel: np.ndarray, b: BarrierParams, dt: float

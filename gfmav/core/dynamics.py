@@ -10,7 +10,7 @@ import scipy.linalg as sla
 from gfmav.core.memo import IdentityMemo
 
 __all__ = ["LinearModel", "zoh", "foh", "LinearPropagator", "is_hurwitz", "is_stabilizable",
-           "is_detectable"]
+           "is_detectable", "state_from_output"]
 
 
 def _as_matrix(name: str, value, rows: int | None = None, cols: int | None = None) -> np.ndarray:
@@ -68,6 +68,13 @@ class LinearModel:
     def output_rate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``y' = C A x + C B u``: the output's exact time derivative (velocity of a position output)."""
         return self.C @ (self.A @ x + self.B @ u)
+
+
+def state_from_output(model: LinearModel) -> np.ndarray | None:
+    """``P`` with ``x = P [y; y']`` when the output and its rate determine the state
+    (``[C; C A]`` of rank ``n``: every position-velocity profile), else None."""
+    O = np.vstack([model.C, model.C @ model.A])
+    return np.linalg.pinv(O) if np.linalg.matrix_rank(O) == model.n else None
 
 
 def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

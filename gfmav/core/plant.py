@@ -22,7 +22,7 @@ import numpy as np
 
 from gfmav.core.dynamics import LinearModel, LinearPropagator
 
-__all__ = ["AccelShaper", "InnerLoop", "SHAPING_STEP_S"]
+__all__ = ["AccelShaper", "DelayLine", "InnerLoop", "SHAPING_STEP_S"]
 
 SHAPING_STEP_S = 0.01
 """Longest integration step while the acceleration bound is in force, s (an autopilot's
@@ -95,6 +95,41 @@ class AccelShaper:
         return inv[1] @ (CA @ x + a * h - CA @ (Ad @ x))
 
 
+class DelayLine:
+    """Commands by the time they act: sent at ``t``, in force from ``t + delay_s`` until the
+    next one acts."""
+
+    def __init__(self, m: int, delay_s: float = 0.0):
+        self.delay_s = float(delay_s)
+        self._sent: deque[tuple[float, np.ndarray]] = deque([(-np.inf, np.zeros(m))])
+
+    def command(self, t_sent: float, u) -> None:
+        """``u`` is sent at ``t_sent`` (not before the last command's time)."""
+        t_act = float(t_sent) + self.delay_s
+        u = np.asarray(u, float).copy()
+        while self._sent and self._sent[-1][0] >= t_act:
+            self._sent.pop()   # a newer command sent at the same time replaces it
+        self._sent.append((t_act, u))
+
+    def acting(self, t: float) -> np.ndarray:
+        """The command in force at ``t``."""
+        u = self._sent[0][1]
+        for t_act, v in self._sent:
+            if t_act > t + 1e-12:
+                break
+            u = v
+        return u
+
+    def changes(self, t0: float, t1: float) -> list[float]:
+        """When a command starts to act within ``(t0, t1)``."""
+        return [ta for ta, _ in self._sent if t0 < ta < t1]
+
+    def forget_before(self, t: float) -> None:
+        """Drop the commands superseded before ``t`` (the one in force at ``t`` stays)."""
+        while len(self._sent) > 1 and self._sent[1][0] <= t + 1e-12:
+            self._sent.popleft()
+
+
 class InnerLoop:
     """One vehicle's horizontal state under delayed, acceleration-bounded commands.
 
@@ -115,42 +150,23 @@ class InnerLoop:
         self.model = model
         self.x = np.asarray(x0, float).copy()
         self.t = float(t0)
-        self.delay_s = float(delay_s)
+        self.line = DelayLine(model.m, delay_s)
         self.shaper = None if accel_m_s2 is None else AccelShaper(model, accel_m_s2, jerk_m_s3)
         self.a = np.zeros(model.C.shape[0])
         """The output's mean acceleration over the last step (the jerk bound's memory)."""
+        self._CA = model.C @ model.A
         self._prop = LinearPropagator(model.A)
-        self._sent: deque[tuple[float, np.ndarray]] = deque([(-np.inf, np.zeros(model.m))])
-        """Commands by the time they take effect (sent + delay), oldest first."""
 
     def command(self, t_sent: float, u) -> None:
         """``u`` is sent at ``t_sent`` (not before the last command's time)."""
-        t_act = float(t_sent) + self.delay_s
-        u = np.asarray(u, float).copy()
-        while self._sent and self._sent[-1][0] >= t_act:
-            self._sent.pop()   # a newer command sent at the same time replaces it
-        self._sent.append((t_act, u))
-
-    def acting(self, t: float) -> np.ndarray:
-        """The command in force at ``t`` (before shaping)."""
-        u = self._sent[0][1]
-        for t_act, v in self._sent:
-            if t_act > t + 1e-12:
-                break
-            u = v
-        return u
+        self.line.command(t_sent, u)
 
     def advance(self, t: float) -> np.ndarray:
         """Integrate to ``t``; returns the state."""
         self.x, self.a = self._integrate(self.x, self.t, float(t), self.a)
         self.t = max(self.t, float(t))
-        self.forget_before(self.t)
+        self.line.forget_before(self.t)
         return self.x
-
-    def forget_before(self, t: float) -> None:
-        """Drop the commands superseded before ``t`` (the one in force at ``t`` stays)."""
-        while len(self._sent) > 1 and self._sent[1][0] <= t + 1e-12:
-            self._sent.popleft()
 
     def predict(self, t: float, x: np.ndarray | None = None, t_from: float | None = None) -> np.ndarray:
         """The state at ``t`` under the commands already sent, from ``x`` at ``t_from``
@@ -161,11 +177,11 @@ class InnerLoop:
     def _integrate(self, x: np.ndarray, t0: float, t1: float, a: np.ndarray):
         if t1 <= t0:
             return x.copy(), a
-        edges = [t0] + [ta for ta, _ in self._sent if t0 < ta < t1] + [t1]
+        edges = [t0] + self.line.changes(t0, t1) + [t1]
         B = self.model.B
         acc = a
         for a, b in zip(edges, edges[1:], strict=False):
-            u = self.acting(a)
+            u = self.line.acting(a)
             if self.shaper is None:
                 Ad, Bd = self._prop.zoh(B, b - a)
                 x = Ad @ x + Bd @ u
@@ -173,7 +189,7 @@ class InnerLoop:
             k = max(1, int(np.ceil((b - a) / SHAPING_STEP_S - 1e-9)))
             h = (b - a) / k
             Ad, Bd = self._prop.zoh(B, h)
-            CA = self.model.C @ self.model.A
+            CA = self._CA
             for _ in range(k):
                 x_new = Ad @ x + Bd @ self.shaper.shape_step(x, u, Ad, Bd, h, acc)
                 acc = (CA @ x_new - CA @ x) / h

@@ -28,9 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gfmav.core.barrier import BarrierParams, BarrierPlan, nearest_feasible, pair_constraints, state_from_output
+from gfmav.core.barrier import BarrierParams, BarrierPlan, nearest_feasible, pair_constraints
 from gfmav.core.design import Design, FollowerGains
-from gfmav.core.dynamics import LinearPropagator
+from gfmav.core.dynamics import LinearPropagator, state_from_output
 from gfmav.core.formation import Formation
 from gfmav.core.law import bound_box, bound_norm, control
 from gfmav.core.plant import InnerLoop
@@ -101,12 +101,10 @@ class TickResult:
     as the fields measured it; None when no field was computed (safety off, no others)."""
     plan: BarrierPlan | None = None
     """The own predicted output when this command starts to act (barrier on)."""
-    u_nominal: np.ndarray | None = None
-    """The bounded law (21) before the barrier changed it; None when it did not."""
+    barrier_acted: bool = False
+    """True when the barrier changed the bounded law (21)."""
     barrier_feasible: bool = True
     """False when no command met every pair's barrier inside the limits (the least bad was sent)."""
-    barrier_h: np.ndarray | None = None
-    """Each of ``others``' barrier value ``h`` at the predicted state (barrier on)."""
 
 
 def predicted_forces(y: np.ndarray, v: np.ndarray, others_y: np.ndarray, others_v: np.ndarray,
@@ -193,6 +191,12 @@ class SampledFollower:
         """The commands sent, by the time they act, for the barrier's prediction."""
         self._T = state_from_output(model)
         self._CA2, self._CAB = model.C @ model.A @ model.A, model.C @ model.A @ model.B
+        kappa = float(self._CAB[0, 0])
+        self._accel_disk = (1.0 / kappa if self.barrier is not None and self.barrier.accel_limit_m_s2
+                            is not None and kappa != 0 and np.allclose(self._CAB, kappa * np.eye(2))
+                            else None)
+        """``1/κ`` when ``C A B = κ I``: the commands within the autopilot's acceleration bound are
+        then a disk (None: no bound, or not a disk)."""
         self.lead_s = float(lead_s)
         """Expected time from a tick to its command acting on the vehicle (compute, link and
         autopilot latency); the law is evaluated for the interval the command will act in."""
@@ -421,28 +425,23 @@ def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom)
                 py = q.position_at(t_c)
             oy.append(py)
             ov.append(pv)
-        e, r, h, D = pair_constraints(y_c[None, :] - np.array(oy), v_c[None, :] - np.array(ov),
+        e, r, _, _ = pair_constraints(y_c[None, :] - np.array(oy), v_c[None, :] - np.array(ov),
                                       b, f.period)
-        extra["barrier_h"] = h
-        near = D <= b.reach_m
-        e, r = e[near], r[near]
         # a_i = C A² x_c + C A B u: e·a_i >= r  <=>  (e C A B) u >= r − e·C A² x_c
         a_free = f._CA2 @ x_c
         G = e @ f._CAB
         c = r - e @ a_free
-        if len(G) and np.any(G @ u_nom < c - 1e-9):
+        if np.any(G @ u_nom < c - 1e-9):
             disks, box = [], None
             if f.bound.kind == "norm":
                 disks.append((np.zeros(2), f.bound.limit))
             else:
                 box = f.bound.limit
-            kappa = f._CAB[0, 0]
-            if b.accel_limit_m_s2 is not None and np.allclose(f._CAB, kappa * np.eye(2)) and kappa != 0:
+            if f._accel_disk is not None:
                 # the acceleration the autopilot flies is bounded: ask for no more
-                disks.append((-a_free / kappa, b.accel_limit_m_s2 / abs(kappa)))
-            u_b, ok = nearest_feasible(u_nom, G, c, disks, box)
-            extra.update(u_nominal=u_nom, barrier_feasible=ok)
-            u_nom = u_b
+                disks.append((-a_free * f._accel_disk, b.accel_limit_m_s2 * abs(f._accel_disk)))
+            u_nom, extra["barrier_feasible"] = nearest_feasible(u_nom, G, c, disks, box)
+            extra["barrier_acted"] = True
     loop.command(t_c, u_nom)
     return u_nom, extra
 

@@ -45,7 +45,7 @@ from gfmav.bus.session import open_session
 from gfmav.bus.telemetry import TelemetryPublisher
 from gfmav.core.barrier import BarrierPlan
 from gfmav.core.design import Design, design, design_tracker
-from gfmav.core.dynamics import LinearPropagator
+from gfmav.core.dynamics import LinearPropagator, state_from_output
 from gfmav.core.memo import IdentityMemo
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Peer, SampledFollower, SampledLeader, TickInput, tick_many
@@ -204,6 +204,10 @@ class LoopStats:
     compute_ms: list = field(default_factory=list)
     ticks: int = 0
     clipped: int = 0
+    barrier: int = 0
+    """Ticks whose command the braking barrier changed."""
+    barrier_infeasible: int = 0
+    """Ticks on which no command kept every pair's barrier (the least bad one was sent)."""
     degraded_ticks: int = 0
     skipped: int = 0
     resent: int = 0
@@ -226,6 +230,8 @@ class LoopStats:
             "compute_p50_ms": p(self.compute_ms, 50),
             "compute_p99_ms": p(self.compute_ms, 99),
             "clipped_ticks": self.clipped,
+            "barrier_ticks": self.barrier,
+            "barrier_infeasible_ticks": self.barrier_infeasible,
             "degraded_ticks": self.degraded_ticks,
             "skipped_ticks": self.skipped,
             "resent_setpoints": self.resent,
@@ -1040,6 +1046,12 @@ class AgentProcess:
                else await batcher.step(self.controller, step))
         if res.clipped:
             self.stats.clipped += 1
+        self.stats.barrier += res.barrier_acted
+        if not res.barrier_feasible:
+            if not self.stats.barrier_infeasible:
+                self.log(f"warning: at t = {t:.2f} s no command keeps every pair's braking barrier "
+                         "within the vehicle's limits; the least bad one is sent")
+            self.stats.barrier_infeasible += 1
         self._emit(res, stamp, wall, t, y, vel)
         self._check_follow(at, x_meas, vel, res.u)
         self._count_events(y, named, t, res.distances)
@@ -1050,7 +1062,7 @@ class AgentProcess:
                 "x": None if x_meas is None else x_meas.tolist(), "alt": self.vehicle.sample.alt_m,
                 "x0_leader": None if leader is None or leader.eta is None else
                 (ctl._P0.expm(t - leader.stamp_s) @ leader.eta).tolist(),
-                "clipped": res.clipped, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
+                "clipped": res.clipped, "barrier": res.barrier_acted, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
                 "missing": [n for n in self.watch if n not in peers and n not in self._degraded_peers],
                 "degraded_peers": list(self._degraded_peers)}
 
@@ -1302,7 +1314,6 @@ def _state_from_output(model, y, vel) -> np.ndarray | None:
     that determines it (position-velocity models); None otherwise."""
     key = id(model)
     if key not in _RECONSTRUCT:
-        O = np.vstack([model.C, model.C @ model.A])
-        _RECONSTRUCT[key] = np.linalg.pinv(O) if np.linalg.matrix_rank(O) == model.n else None
+        _RECONSTRUCT[key] = state_from_output(model)
     P = _RECONSTRUCT[key]
     return None if P is None else P @ np.concatenate([y, vel])

@@ -113,7 +113,8 @@ def counters(result) -> dict:
     """Every agent's counters summed over the run (and who failed), for ``metrics.json``."""
     per = result.loop.get("agents", {})
     out = {k: int(sum(a.get(k) or 0 for a in per.values()))
-           for k in ("degraded_ticks", "clipped_ticks", "skipped_ticks")}
+           for k in ("degraded_ticks", "clipped_ticks", "skipped_ticks", "barrier_ticks",
+                     "barrier_infeasible_ticks")}
     for k in ("malformed", "refused", "lost"):
         out[f"neighbour_states_{k}"] = int(sum(n.get(k) or 0 for a in per.values()
                                                for n in (a.get("neighbours") or {}).values()))

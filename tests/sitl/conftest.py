@@ -306,3 +306,17 @@ def reset_after(backend):
         v.reset()
     finally:
         v.close()
+
+
+def boot_fleet(m, sitl_binary, work, stack):
+    """One SITL per agent of mission ``m``, homes from its ``x0``, on leased instance numbers
+    (released with ``stack``); started, not yet armable."""
+    from gfmav.sitl import SitlFleet, find_defaults, plan_fleet
+
+    leases = [stack.enter_context(lease_instance()) for _ in m.agents]
+    planned = plan_fleet(m, work)
+    # the leased instance numbers and ports; system ids as the mission expects them
+    instances = [dataclasses.replace(p, instance=i, serial0_port=port)
+                 for p, (i, port) in zip(planned, leases, strict=True)]
+    return stack.enter_context(SitlFleet(instances, binary=sitl_binary,
+                                         defaults=find_defaults(sitl_binary), detach=False))

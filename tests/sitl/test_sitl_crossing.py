@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import json
 
 import pytest
@@ -21,9 +20,8 @@ from gfmav.mission import load_mission
 from gfmav.runtime.cli import initial_states
 from gfmav.runtime.supervisor import free_port, run_mission
 from gfmav.sampled_sim import simulate_sampled
-from gfmav.sitl import SitlFleet, find_defaults, plan_fleet
 from tests.crossing import closest_by_group, mission_with_starts, starts
-from tests.sitl.conftest import ROOT, lease_instance
+from tests.sitl.conftest import ROOT, boot_fleet
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
@@ -40,12 +38,7 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, sitl_
     d = design(m.problem())
     lines: list[str] = []
     with contextlib.ExitStack() as stack:
-        leases = [stack.enter_context(lease_instance()) for _ in m.agents]
-        planned = plan_fleet(m, tmp_path)
-        instances = [dataclasses.replace(p, instance=i, serial0_port=port)
-                     for p, (i, port) in zip(planned, leases, strict=True)]
-        fleet = stack.enter_context(SitlFleet(instances, binary=sitl_binary,
-                                              defaults=find_defaults(sitl_binary), detach=False))
+        fleet = boot_fleet(m, sitl_binary, tmp_path, stack)
         fleet.wait_armable(120.0)
         result = asyncio.run(run_mission(
             m, d, tmp_path / "run", t_end=T_END, zenoh_listen=f"tcp/127.0.0.1:{free_port()}",

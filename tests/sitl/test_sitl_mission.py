@@ -18,7 +18,6 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
-import dataclasses
 import json
 import subprocess
 import sys
@@ -33,8 +32,7 @@ from gfmav.runtime.cli import initial_states
 from gfmav.runtime.priority import normal_priority
 from gfmav.runtime.supervisor import free_port, run_mission
 from gfmav.sampled_sim import simulate_sampled
-from gfmav.sitl import SitlFleet, find_defaults, plan_fleet
-from tests.sitl.conftest import ROOT, lease_instance
+from tests.sitl.conftest import ROOT, boot_fleet
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
@@ -45,14 +43,7 @@ TRACKING_LIMIT_M = 0.5
 def _boot(name: str, sitl_binary, work, stack):
     """One SITL per agent (homes from the mission's x0), started (not yet armable)."""
     m = load_mission(ROOT / "mission" / f"{name}.toml")
-    leases = [stack.enter_context(lease_instance()) for _ in m.agents]
-    planned = plan_fleet(m, work)
-    # the leased instance numbers and ports; system ids as the mission expects them
-    instances = [dataclasses.replace(p, instance=i, serial0_port=port)
-                 for p, (i, port) in zip(planned, leases, strict=True)]
-    fleet = stack.enter_context(SitlFleet(instances, binary=sitl_binary,
-                                          defaults=find_defaults(sitl_binary), detach=False))
-    return m, fleet
+    return m, boot_fleet(m, sitl_binary, work, stack)
 
 
 def _fly(m, fleet, work):
