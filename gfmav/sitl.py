@@ -58,6 +58,7 @@ from pathlib import Path
 
 from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
+from gfmav.runtime.priority import autopilot_priority
 
 __all__ = [
     "ENV_BINARY", "SitlInstance", "SitlFleet", "VehicleStatus", "find_binary", "find_defaults",
@@ -332,10 +333,19 @@ class SitlFleet:
     detach : bool
         True: each instance is re-parented to init and outlives this process (the CLI).
         False: it is this process's child, and SITL ends itself when this process dies (tests).
+    priority : {"above-agents", "normal"}
+        ``above-agents`` (the default): at ``--speedup`` 1 each instance runs above the agents
+        of the same host (:func:`gfmav.runtime.priority.autopilot_priority`), so that agents
+        at real-time priority and other work cannot slow its clock; faster than real time it
+        runs as fast as it can, and stays at the normal priority. ``normal``: as started by
+        hand. What was obtained is in :attr:`priority_obtained` and ``pids.json``.
     """
 
+    PRIORITIES = ("above-agents", "normal")
+
     def __init__(self, instances: Iterable[SitlInstance], *, binary=None, defaults=None,
-                 speedup: float = 1.0, root: str | os.PathLike | None = None, detach: bool = True):
+                 speedup: float = 1.0, root: str | os.PathLike | None = None, detach: bool = True,
+                 priority: str = "above-agents"):
         self.instances = list(instances)
         if not self.instances:
             raise ConfigError("no SITL instance to launch")
@@ -346,6 +356,10 @@ class SitlFleet:
         self.speedup = float(speedup)
         self.root = Path(root) if root is not None else self.instances[0].workdir.parent
         self.detach = detach
+        if priority not in self.PRIORITIES:
+            raise ConfigError(f"--priority must be one of {', '.join(self.PRIORITIES)}, got {priority!r}")
+        self.priority = priority
+        self.priority_obtained = "normal"
         self.status = {i.agent_id: VehicleStatus() for i in self.instances}
         self._procs: dict[str, _Proc] = {}
         self._t_start: float | None = None
@@ -389,7 +403,11 @@ class SitlFleet:
         try:
             for inst in self.instances:
                 inst.workdir.mkdir(parents=True, exist_ok=True)
-                self._procs[inst.agent_id] = self._launch(inst)
+                proc = self._procs[inst.agent_id] = self._launch(inst)
+                if self.priority == "above-agents" and self.speedup <= 1.0:
+                    # set before the binary execs (its threads inherit it): the detached
+                    # launch sleeps first, the child one is raised within milliseconds
+                    self.priority_obtained = autopilot_priority(proc.pid)
             deadline = time.monotonic() + _EXEC_DELAY_S + 10.0
             while not all(p.execed() or not p.alive() for p in self._procs.values()):
                 if time.monotonic() > deadline:
@@ -422,7 +440,8 @@ class SitlFleet:
 
     def _write_pids(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
-        doc = {"binary": str(self.binary), "speedup": self.speedup, "instances": [
+        doc = {"binary": str(self.binary), "speedup": self.speedup,
+               "priority": self.priority_obtained, "instances": [
             {"agent": i.agent_id, "instance": i.instance, "sysid": i.system_id,
              "pid": self._procs[i.agent_id].pid, "url": i.url, "workdir": str(i.workdir)}
             for i in self.instances if i.agent_id in self._procs]}
@@ -606,7 +625,7 @@ def cmd_sitl(args) -> int:
     workdir = Path(args.workdir) if args.workdir else default_out("sitl", m.name)
     plan = plan_fleet(m, workdir, base_port=args.base_port, agents=agents, note=notes.append)
     fleet = SitlFleet(plan, binary=args.binary, defaults=args.defaults, speedup=args.speedup,
-                      root=workdir, detach=True)
+                      root=workdir, detach=True, priority=args.priority)
     out = sys.stderr if args.json else sys.stdout
     for n in notes:
         print(f"gfmav sitl: {n}", file=out, flush=True)
@@ -618,7 +637,8 @@ def cmd_sitl(args) -> int:
     try:
         fleet.start()
         print(f"gfmav sitl: {len(plan)} ArduCopter SITL instance(s) of {fleet.binary} at speedup "
-              f"{fleet.speedup:g}, PIDs in {workdir / 'pids.json'}", file=out, flush=True)
+              f"{fleet.speedup:g}, priority {_priority_words(fleet)}, PIDs in "
+              f"{workdir / 'pids.json'}", file=out, flush=True)
         if args.wait:
             fleet.wait_armable(args.timeout, on_ready=lambda i, st: print(
                 status_line(i, st, fleet.pids.get(i.agent_id)), file=out, flush=True))
@@ -664,6 +684,16 @@ def cmd_sitl(args) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+def _priority_words(fleet: SitlFleet) -> str:
+    if fleet.priority_obtained != "normal":
+        return f"{fleet.priority_obtained} above the agents'"
+    if fleet.priority == "normal":
+        return "normal (--priority normal)"
+    if fleet.speedup > 1.0:
+        return "normal (faster than real time it takes what it can)"
+    return "normal (no permission to raise it: agents on this host can slow its clock)"
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -681,6 +711,10 @@ def add_subcommands(sub) -> None:
     s.add_argument("--binary", metavar="PATH",
                    help=f"arducopter SITL binary (default: ${ENV_BINARY} or ../shared/sitl/arducopter)")
     s.add_argument("--defaults", metavar="FILE", help="parameter defaults (default: copter.parm by the binary)")
+    s.add_argument("--priority", choices=SitlFleet.PRIORITIES, default="above-agents",
+                   help="above-agents (default): at --speedup 1 each instance runs above the "
+                        "agents' real-time priority, so they cannot slow its clock; normal: as "
+                        "started by hand")
     s.add_argument("--speedup", type=_positive_float, default=1.0, metavar="K",
                    help="simulated seconds per wall second (default 1; above 1 fly with --clock vehicle)")
     s.add_argument("--base-port", type=int, default=None, metavar="P",

@@ -56,6 +56,7 @@ from gfmav.mission import Agent as AgentSpec
 from gfmav.mission import Mission
 from gfmav.runtime.autopilot import strategy_for
 from gfmav.runtime.follow import FollowMonitor
+from gfmav.runtime.preflight import wait_verdict
 from gfmav.runtime.priority import raise_priority
 from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
 from gfmav.sampled_sim import bound_for, follower_barrier
@@ -88,6 +89,11 @@ telemetry already says the link is up, and a heartbeat only adds its mode."""
 NEIGHBOUR_WAIT_S = 0.01
 """On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s)."""
 STALLED_CLOCK_S = 20.0
+REAL_TIME_MIN = 0.9
+"""On the wall clock, a vehicle whose clock runs slower than this against ours (over
+:class:`~gfmav.runtime.vehicle.ClockRate`'s window) is reported behind real time: a
+simulated autopilot its host starves answers every command late, which no delay the
+profile was identified with allows for."""
 """On the vehicles' clock, the run ends once the mission's clock (the vehicle's, or with it
 silent the neighbours') has not moved for this long (real s). A lockstep clock may run far
 slower than real time (it waits for the slowest controller and for lost datagrams), but it
@@ -139,6 +145,9 @@ class AgentOptions:
     t_end: float | None = None
     max_neighbour_age_s: float = 0.5
     start_timeout_s: float = 180.0
+    preflight: bool = False
+    """Wait for the supervisor's pre-flight verdict before the start barrier
+    (:mod:`gfmav.runtime.preflight`); refused, exit 2 with its line."""
     barrier_lead_s: float = 3.0
     lead_s: float | None = None
     """Actuation latency the law compensates (default: measured, :meth:`AgentProcess._lead`)."""
@@ -212,6 +221,10 @@ class LoopStats:
     skipped: int = 0
     resent: int = 0
     """Setpoints repeated while waiting for the vehicle's clock (lost datagrams)."""
+    behind_real_time_s: float = 0.0
+    """Seconds (ours) during which the vehicle's clock ran below ``REAL_TIME_MIN`` of ours."""
+    vehicle_rate_min: float | None = None
+    """The slowest the vehicle's clock ran against ours over a window (1: real time)."""
     t_first: float | None = None
     t_last: float | None = None
 
@@ -235,6 +248,8 @@ class LoopStats:
             "degraded_ticks": self.degraded_ticks,
             "skipped_ticks": self.skipped,
             "resent_setpoints": self.resent,
+            "behind_real_time_s": round(self.behind_real_time_s, 2),
+            "vehicle_rate_min": self.vehicle_rate_min,
             "cpu_s": time.process_time(),
         }
 
@@ -362,6 +377,8 @@ class AgentProcess:
         if options.clock not in ("wall", "vehicle"):
             raise ValueError(f"clock must be 'wall' or 'vehicle', got {options.clock!r}")
         self.vehicle_clock = options.clock == "vehicle"
+        self._rate_checked: float | None = None
+        self._behind_real_time = False
         # on the vehicle's clock every tick falls on a sample: no stagger
         self.phase_s = (0.0 if self.vehicle_clock else
                         self.period * self.spec.instance / len(mission.agents)
@@ -552,6 +569,10 @@ class AgentProcess:
         early = self.vehicle_clock and self.opt.engage_early
         ok = False
         try:
+            if self.opt.preflight:
+                verdict = await self._until(wait_verdict(session, m.name, self.opt.start_timeout_s))
+                if not verdict.ok:
+                    raise GfmavError(verdict.line)
             if early:
                 # the external mode needs setpoints streaming already (PX4: "Offboard
                 # denied: no setpoint in the last COM_OF_LOSS_T"): 15 of them, so that a
@@ -860,6 +881,8 @@ class AgentProcess:
             tm = at - self.epoch  # the tick's mission time, as measured
             moved_wall, moved_t = wall, max(moved_t, tm)
             self._check_link(wall)
+            if not self.vehicle_clock:
+                self._check_real_time(wall)
             if self.vehicle_clock and not self.degraded and k > 0:
                 await self._await_neighbours(tm)
             rec = await self._tick(tm, wall, k, at)
@@ -923,6 +946,30 @@ class AgentProcess:
         if self.vehicle_clock and (age := v.heartbeat_vehicle_age()) is not None:
             return age
         return v.heartbeat_age(wall)
+
+    def _check_real_time(self, wall: float) -> None:
+        """Once a second on the wall clock: is the vehicle's clock keeping up with ours? Said
+        when it falls below ``REAL_TIME_MIN`` and when it is back; the time spent behind and
+        the slowest rate go into the summary."""
+        last = self._rate_checked
+        if last is not None and wall - last < 1.0:
+            return
+        self._rate_checked = wall
+        rate = self.vehicle.clock_rate.rate()
+        if rate is None:
+            return
+        st = self.stats
+        st.vehicle_rate_min = rate if st.vehicle_rate_min is None else min(st.vehicle_rate_min, rate)
+        slow = rate < REAL_TIME_MIN
+        if slow and last is not None:
+            st.behind_real_time_s += wall - last
+        if slow != self._behind_real_time:
+            self._behind_real_time = slow
+            sysid = self.vehicle.sysid
+            self.log(f"vehicle {sysid}'s clock runs at {rate:.2f}x real time over the last "
+                     f"{self.vehicle.clock_rate.window_s:g} s: its commands act late (is the host "
+                     f"starving its autopilot?)" if slow else
+                     f"vehicle {sysid} keeps real time again ({rate:.2f}x)")
 
     def _check_link(self, wall: float, clock_behind_s: float = 0.0) -> None:
         """Degraded while the vehicle is silent (or, on its clock, when fresh samples come

@@ -76,7 +76,7 @@ def cmd_agent(args) -> int:
         safety=not args.no_safety, on_exit=args.on_exit,
         log_path=Path(args.log) if args.log else None, t_end=args.t_end, clock=args.clock,
         barrier_hold_s=args.barrier_hold, plausibility=not args.no_plausibility,
-        zenoh_loss=args.zenoh_loss, zenoh_tls=args.zenoh_tls)
+        zenoh_loss=args.zenoh_loss, zenoh_tls=args.zenoh_tls, preflight=args.preflight)
     agent = AgentProcess(m, args.id, opt, log=lambda s: print(s, flush=True), d=d)
     with link_signing(key):
         return asyncio.run(agent.run())
@@ -119,6 +119,10 @@ def counters(result) -> dict:
         out[f"neighbour_states_{k}"] = int(sum(n.get(k) or 0 for a in per.values()
                                                for n in (a.get("neighbours") or {}).values()))
     out["safety_events_reported"] = int(sum(a.get("safety_events") or 0 for a in per.values()))
+    behind = {k: a["behind_real_time_s"] for k, a in per.items() if a.get("behind_real_time_s")}
+    out["vehicles_behind_real_time_s"] = dict(sorted(behind.items()))
+    rates = [a["vehicle_rate_min"] for a in per.values() if a.get("vehicle_rate_min") is not None]
+    out["vehicle_rate_min"] = round(min(rates), 3) if rates else None
     out["agents_failed"] = sorted(k for k, c in result.exit_codes.items() if c != 0)
     out["agents_without_summary"] = sorted(set(result.exit_codes) - set(per))
     return out
@@ -245,6 +249,11 @@ def _report(summary, result, out, as_json) -> None:
     print(f"loop: {lp['rate_hz'] or 0:.1f} Hz, period p99 {lp['period_p99_ms'] or 0:.1f} ms, "
           f"setpoint gap max {lp['setpoint_gap_max_ms'] or 0:.1f} ms, "
           f"neighbour age p99 {lp['neighbour_age_p99_ms'] or 0:.1f} ms")
+    behind = summary["counters"].get("vehicles_behind_real_time_s") or {}
+    if behind:
+        print(f"vehicles behind real time (their commands acted late): "
+              f"{', '.join(f'{k} {s:.0f} s' for k, s in behind.items())}; slowest clock "
+              f"{summary['counters']['vehicle_rate_min']:.2f}x")
     bad = {k: c for k, c in result.exit_codes.items() if c != 0}
     if bad:
         print(f"agents that failed: {', '.join(f'{k} (exit {c})' for k, c in bad.items())}")
@@ -428,6 +437,9 @@ def add_subcommands(sub) -> None:
                    help="tick on this computer's clock (default; real vehicles) or on the "
                         "vehicle's time stamps (simulated vehicles sharing one clock, "
                         "gfmav stub --lockstep)")
+    s.add_argument("--preflight", action="store_true",
+                   help="wait for the supervisor's pre-flight verdict before the start "
+                        "(gfmav run gives this; see gfmav run --help)")
     s.add_argument("--barrier-hold", type=_positive, default=None, metavar="S",
                    help="horizon over which the barrier is predicted, i.e. the longest a "
                         "command may be held (default: one period on the vehicle's clock; 0.2 s "
@@ -448,6 +460,11 @@ def add_subcommands(sub) -> None:
         s.add_argument("--zenoh-listen", default=DEFAULT_ZENOH_LISTEN, metavar="EP")
         s.add_argument("--zenoh-tls", "--secure", metavar="DIR",
                        help=_TLS_HELP + "; the run listens on tls/ as the mission router")
+        s.add_argument("--no-preflight", action="store_true",
+                       help="start without the pre-flight check (default: before the start the "
+                            "sampled twin is flown from where the vehicles are, and a predicted "
+                            "entry into D_CA,min or break of D_CM,max refuses the start, naming "
+                            "the pair and the time)")
         s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
         s.add_argument("--verbose", action="store_true", help="print every agent's log lines")
         if name == "run":

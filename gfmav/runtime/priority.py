@@ -20,10 +20,16 @@ import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["raise_priority", "raised_priority", "normal_priority", "RT_PRIORITY", "PRIORITY_NICE"]
+__all__ = ["raise_priority", "raised_priority", "normal_priority", "autopilot_priority",
+           "RT_PRIORITY", "PRIORITY_NICE", "AUTOPILOT_RT_PRIORITY", "AUTOPILOT_NICE"]
 
 RT_PRIORITY = 10
 PRIORITY_NICE = -10
+AUTOPILOT_RT_PRIORITY = RT_PRIORITY + 10
+AUTOPILOT_NICE = PRIORITY_NICE - 5
+"""A simulated autopilot on the agents' host runs above them: its clock is the vehicle's,
+and an agent that takes its CPU makes every command act late (issue: agents at real-time
+priority slowed SITL to 0.53-0.88x real time on a loaded host)."""
 
 
 def _wanted() -> str:
@@ -62,6 +68,28 @@ def raise_priority(log=None) -> str:
         log("note: running at normal priority (no permission to raise it); "
             "a busy machine can delay ticks")
     return got
+
+
+def autopilot_priority(pid: int) -> str:
+    """Put process ``pid`` (a SITL autopilot, before it starts its threads) above the agents:
+    ``SCHED_RR`` at ``AUTOPILOT_RT_PRIORITY`` where the agents get ``SCHED_RR``, else nice
+    ``AUTOPILOT_NICE``; returns what was obtained. Only for an autopilot that keeps real time
+    and sleeps between its steps: one running as fast as it can would take every CPU."""
+    want = _wanted()
+    if want == "normal":
+        return "normal"
+    if want == "rr":
+        try:
+            os.sched_setscheduler(pid, os.SCHED_RR, os.sched_param(AUTOPILOT_RT_PRIORITY))
+            return "SCHED_RR"
+        except (PermissionError, OSError, AttributeError):
+            pass
+    try:
+        if os.getpriority(os.PRIO_PROCESS, pid) > AUTOPILOT_NICE:
+            os.setpriority(os.PRIO_PROCESS, pid, AUTOPILOT_NICE)
+        return "nice"
+    except (PermissionError, OSError, AttributeError):
+        return "normal"
 
 
 def normal_priority(nice: int = 0) -> None:

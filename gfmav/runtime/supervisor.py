@@ -236,14 +236,18 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                       progress=None, log=print, agent_extra: list[str] | None = None,
                       clock: str = "wall", on_exit: str = "hold",
                       faults: Faults | None = None,
-                      zenoh_tls: str | Path | None = None) -> RunResult:
+                      zenoh_tls: str | Path | None = None, preflight: bool = True) -> RunResult:
     """Run every agent of ``mission`` against the vehicles that answer at their links
     (``clock``: :attr:`gfmav.runtime.agent.AgentOptions.clock`), injecting ``faults``.
 
     With ``zenoh_tls`` (a ``gfmav keys`` folder) this session is the mission's Zenoh router on
     ``tls/`` (a ``tcp/`` ``zenoh_listen`` becomes ``tls/`` on the same address), requiring a
     certificate of the mission CA and enforcing :func:`gfmav.security.access_control`; every
-    agent is its client with its own identity and listens on nothing."""
+    agent is its client with its own identity and listens on nothing.
+
+    With ``preflight`` the start waits for :mod:`gfmav.runtime.preflight`'s check from where
+    the vehicles are; a refusal stops the agents before the start and raises
+    :class:`GfmavError` with its line."""
     from gfmav.bus.session import open_session
 
     faults = faults or Faults()
@@ -270,15 +274,24 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
         if progress is not None:
             watcher = asyncio.create_task(_watch_progress(session, mission, horizon, progress, done))
         stopping = asyncio.Event()
+        gate = gate_task = None
+        if preflight:
+            from gfmav.runtime.preflight import PreflightGate
+
+            gate = PreflightGate(session, mission, d, log=log, t_end=horizon)
+            gate_task = asyncio.create_task(gate.run())
         try:
             procs: dict = {}
             staller = None
             if in_process:
                 work = _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
                                        mavlink_urls or {}, log, clock, on_exit, stopping,
-                                       faults.zenoh_loss, zenoh_tls=zenoh_tls)
+                                       faults.zenoh_loss, zenoh_tls=zenoh_tls,
+                                       preflight=preflight)
             else:
                 extra = ["--on-exit", on_exit] + (agent_extra or [])
+                if preflight:
+                    extra.append("--preflight")
                 if zenoh_tls is not None:
                     extra += ["--zenoh-tls", str(zenoh_tls)]
                 if faults.zenoh_loss:
@@ -300,6 +313,12 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
             done.set()
             if watcher is not None:
                 await asyncio.gather(watcher, return_exceptions=True)
+            if gate_task is not None:
+                gate_task.cancel()
+                await asyncio.gather(gate_task, return_exceptions=True)
+                gate.close()
+    if gate is not None and gate.verdict is not None and not gate.verdict.ok:
+        raise GfmavError(gate.verdict.line)
     if interrupted:
         # what was flown until the stop, recorded like a whole run
         horizon = min(horizon, _flown(logs, mission.rate_hz))
@@ -397,7 +416,8 @@ def hosted_barrier_lead_s(agents: int) -> float:
 
 async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                           clock, on_exit, stopping: asyncio.Event,
-                          zenoh_loss: float = 0.0, zenoh_tls=None) -> dict[str, int]:
+                          zenoh_loss: float = 0.0, zenoh_tls=None,
+                          preflight: bool = False) -> dict[str, int]:
     from gfmav.bus.neighbours import StateFeed
     from gfmav.bus.session import open_session
     from gfmav.runtime.agent import AgentOptions, AgentProcess, HostedStart, TickBatcher
@@ -432,6 +452,7 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                                # vehicles' clock the link's delay is only reported
                                timesync_hz=1.0 if clock == "vehicle" else 4.0,
                                barrier_lead_s=lead, start=start, resend_s=HOSTED_RESEND_S,
+                               preflight=preflight,
                                only_read_streams=True)
             agents[a.id] = AgentProcess(mission, a.id, opt, log=log, d=d)
         runs = asyncio.ensure_future(asyncio.gather(*(ag.run() for ag in agents.values())))

@@ -25,7 +25,7 @@ from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
 from gfmav.runtime.link import MavlinkLink
 
-__all__ = ["VehicleClient", "Sample", "HEARTBEAT_TIMEOUT_S"]
+__all__ = ["VehicleClient", "Sample", "ClockRate", "HEARTBEAT_TIMEOUT_S"]
 
 HEARTBEAT_TIMEOUT_S = 2.0
 """A vehicle silent for longer than this is reported lost (issue: detected within 2 s)."""
@@ -120,6 +120,38 @@ class _WindowMin:
         return bool(self._q)
 
 
+class ClockRate:
+    """How fast the vehicle's clock (``time_boot_ms``) runs against ours over the last
+    ``window_s``: 1 for an autopilot that keeps real time, less for a simulated one its host
+    starves (a SITL process behind other work runs its physics and its controllers slower
+    than the wall clock an agent ticks on, so every command acts late). One point per
+    ``every_s``; ``rate()`` is None until the window spans ``min_span_s``, and after a
+    restart (the clock went back) it starts again."""
+
+    def __init__(self, window_s: float = 5.0, every_s: float = 0.1, min_span_s: float = 4.0):
+        self.window_s, self.every_s, self.min_span_s = window_s, every_s, min_span_s
+        self._points: deque = deque()
+
+    def add(self, t_vehicle: float, t_rx: float) -> None:
+        pts = self._points
+        if pts and t_vehicle < pts[-1][0]:
+            pts.clear()
+        if pts and t_rx - pts[-1][1] < self.every_s:
+            return
+        pts.append((t_vehicle, t_rx))
+        while t_rx - pts[0][1] > self.window_s:
+            pts.popleft()
+
+    def rate(self) -> float | None:
+        pts = self._points
+        if len(pts) < 2:
+            return None
+        span = pts[-1][1] - pts[0][1]
+        if span < self.min_span_s:
+            return None
+        return (pts[-1][0] - pts[0][0]) / span
+
+
 class VehicleClient:
     """The agent's view of one vehicle.
 
@@ -161,6 +193,8 @@ class VehicleClient:
         self.reboots = 0
         """Times the vehicle's clock (``time_boot_ms``) started again: it was restarted."""
         self._last_boot_ms: int | None = None
+        self.clock_rate = ClockRate()
+        """The vehicle's clock against ours (:class:`ClockRate`)."""
 
     async def open(self) -> VehicleClient:
         await self.link.open()
@@ -244,6 +278,7 @@ class VehicleClient:
         self._last_boot_ms = m.time_boot_ms
         if last is not None and m.time_boot_ms + 1000 < last:
             self._restarted(m.time_boot_ms)
+        self.clock_rate.add(m.time_boot_ms * 1e-3, t_rx)
         local_ne = np.array([m.x, m.y])
         vel = np.array([m.vx, m.vy])
         g = self._last_global

@@ -308,9 +308,9 @@ def reset_after(backend):
         v.close()
 
 
-def boot_fleet(m, sitl_binary, work, stack):
+def boot_fleet(m, sitl_binary, work, stack, priority="above-agents"):
     """One SITL per agent of mission ``m``, homes from its ``x0``, on leased instance numbers
-    (released with ``stack``); started, not yet armable."""
+    (released with ``stack``); started, not yet armable; ``priority`` as ``gfmav sitl``'s."""
     from gfmav.sitl import SitlFleet, find_defaults, plan_fleet
 
     leases = [stack.enter_context(lease_instance()) for _ in m.agents]
@@ -319,4 +319,5 @@ def boot_fleet(m, sitl_binary, work, stack):
     instances = [dataclasses.replace(p, instance=i, serial0_port=port)
                  for p, (i, port) in zip(planned, leases, strict=True)]
     return stack.enter_context(SitlFleet(instances, binary=sitl_binary,
-                                         defaults=find_defaults(sitl_binary), detach=False))
+                                         defaults=find_defaults(sitl_binary), detach=False,
+                                         priority=priority))

@@ -1,0 +1,111 @@
+"""The pre-flight check (gfmav.runtime.preflight): before the start the supervisor flies the
+sampled twin from where the vehicles are, and refuses a start that the twin predicts leaves
+the band, naming the pair, the time and the bound; agents exit 2 before the start, their
+vehicles holding. Flown against stub vehicles placed elsewhere than the mission's starts (as
+an earlier mission could leave them), the agents reading the shipped mission."""
+
+from __future__ import annotations
+
+import asyncio
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gfmav.bus.payload import StateMsg
+from gfmav.core.design import design
+from gfmav.errors import GfmavError
+from gfmav.mission import load_mission
+from gfmav.runtime.preflight import Verdict, predict
+from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
+from tests.crossing import mission_with_starts
+
+pytestmark = [pytest.mark.timeout(180)]
+
+ROOT = Path(__file__).resolve().parents[2]
+QUAD = ROOT / "mission" / "sitl_quad.toml"
+
+
+def _states(m, positions: dict[str, tuple[float, float]]) -> dict[str, StateMsg]:
+    out = {}
+    for a in m.agents:
+        y = positions.get(a.id, tuple(np.asarray(a.vehicle.model.C @ a.x0, float))
+                          if not a.is_leader else (0.0, 0.0))
+        out[a.id] = StateMsg(agent=a.id, seq=1, stamp_s=0.0, wall_s=0.0, y=tuple(y),
+                             yhat=(0.0, 0.0), leader=a.is_leader, vel=(0.0, 0.0),
+                             eta=(0.0,) * 4)
+    return out
+
+
+@pytest.fixture(scope="module")
+def quad():
+    m = load_mission(QUAD)
+    return m, design(m.problem())
+
+
+def test_go_from_the_mission_starts(quad):
+    m, d = quad
+    v = predict(m, d, _states(m, {}))
+    assert v.ok, v.line
+    closest = float(re.search(r"closest ([0-9.]+) m", v.line).group(1))
+    assert closest > m.safety.params.D_CA_min
+
+
+def test_refused_when_two_followers_start_inside_d_ca_min(quad):
+    m, d = quad
+    a1 = m.agent("A1")
+    y1 = np.asarray(a1.vehicle.model.C @ a1.x0, float)
+    v = predict(m, d, _states(m, {"A2": tuple(y1 + [1.0, 0.0])}))
+    assert not v.ok
+    assert re.search(r"brings A1 and A2 to 1\.[0-9]{2} m at t = 0\.0 s \(D_CA,min 2 m", v.line), v.line
+
+
+def test_refused_when_a_follower_starts_out_of_range(quad):
+    m, d = quad
+    v = predict(m, d, _states(m, {"B2": (80.0, 0.0)}))
+    assert not v.ok and "D_CM,max 40 m" in v.line and "B2" in v.line, v.line
+
+
+def test_a_verdict_survives_its_wire_form_and_garbage_is_refused():
+    v = Verdict(False, "pre-flight: no")
+    assert Verdict.decode(v.encode()) == v
+    for junk in (b"{}", b"[1]", b'{"ok": 1, "line": "x"}'):
+        with pytest.raises(ValueError):
+            Verdict.decode(junk)
+
+
+def _fly(m_agents, m_vehicles, tmp_path, clock):
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
+    d = design(m_agents.problem())
+    base = free_udp_base(10 * len(m_agents.agents), listen_offset=5)
+    server = mission_server(m_vehicles, base_port=base, lockstep=clock == "vehicle", speedup=4.0)
+    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m_agents.agents}
+    lines: list[str] = []
+    with StubThread(server):
+        try:
+            result = asyncio.run(run_mission(m_agents, d, tmp_path / "run", t_end=8.0,
+                                             zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+                                             mavlink_urls=urls, log=lines.append, clock=clock))
+        except GfmavError as e:
+            return e, lines
+    return result, lines
+
+
+def test_a_start_from_elsewhere_is_refused_before_anything_flies(quad, tmp_path):
+    m, _ = quad
+    x0 = [np.asarray(a.x0, float).copy() for a in m.followers]
+    ia1, ia2 = [k for k, a in enumerate(m.followers) if a.id in ("A1", "A2")]
+    C = m.followers[ia1].vehicle.model.C
+    # the vehicles: A2 parked 1 m north of A1's start
+    x0[ia2] = np.linalg.pinv(C) @ (C @ x0[ia1] + [1.0, 0.0])
+    vehicles = load_mission(mission_with_starts(QUAD, m, x0, tmp_path / "parked.toml"))
+    e, lines = _fly(m, vehicles, tmp_path, "vehicle")
+    assert isinstance(e, GfmavError), "the run started"
+    assert str(e).startswith("pre-flight:") and "A1 and A2" in str(e), e
+    refused = [s for s in lines if "exit 2" in s or str(e) in s]
+    assert refused, lines[-20:]
+    ticks = (tmp_path / "run" / "agents").glob("*.jsonl")
+    assert all(p.stat().st_size == 0 for p in ticks), "an agent ticked"
