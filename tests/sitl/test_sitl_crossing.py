@@ -11,13 +11,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 
 import pytest
 
 from gfmav.core.design import design
 from gfmav.metrics import metrics
 from gfmav.mission import load_mission
-from gfmav.runtime.cli import initial_states
+from gfmav.runtime.cli import counters, initial_states
+from gfmav.runtime.priority import AUTOPILOT_NICE, AUTOPILOT_RT_PRIORITY, PRIORITY_NICE, RT_PRIORITY
 from gfmav.runtime.supervisor import free_port, run_mission
 from gfmav.sampled_sim import simulate_sampled
 from tests.crossing import closest_by_group, mission_with_starts, starts
@@ -27,6 +29,16 @@ pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
 PREDICTION_M = 1.0   # the issue asks 0.3 m; see the README: head-on group A was 0.8 m off
 T_END = 25.0
+
+
+def _check_above_the_agents(fleet) -> None:
+    """At --speedup 1 every instance runs above the agents' priority (gfmav sitl's default)."""
+    for agent, pid in fleet.pids.items():
+        if fleet.priority_obtained == "SCHED_RR":
+            assert os.sched_getscheduler(pid) == os.SCHED_RR, agent
+            assert os.sched_getparam(pid).sched_priority == AUTOPILOT_RT_PRIORITY > RT_PRIORITY
+        elif fleet.priority_obtained == "nice":
+            assert os.getpriority(os.PRIO_PROCESS, pid) <= AUTOPILOT_NICE < PRIORITY_NICE
 
 
 @pytest.mark.parametrize("name,case", [("sitl_quad", "headon"), ("sitl_quad", "line")])
@@ -40,6 +52,7 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, sitl_
     with contextlib.ExitStack() as stack:
         fleet = boot_fleet(m, sitl_binary, tmp_path, stack)
         fleet.wait_armable(120.0)
+        _check_above_the_agents(fleet)
         result = asyncio.run(run_mission(
             m, d, tmp_path / "run", t_end=T_END, zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
             mavlink_urls=fleet.urls, log=lines.append, clock="wall"))
@@ -47,7 +60,8 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, sitl_
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)
     live = metrics(result.run)
     report = {"case": case, "closest_sitl": flown, "closest_twin": predicted,
-              "events": live["safety_violations"], "final": live["final_tracking_error_max"]}
+              "events": live["safety_violations"], "final": live["final_tracking_error_max"],
+              "vehicle_clock_min": counters(result)["vehicle_rate_min"]}
     (tmp_path / "crossing.json").write_text(json.dumps(report, indent=2))
     print(f"{name} {case}: {report}")
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
