@@ -1,4 +1,13 @@
-"""``gfmav sitl``: one real ArduCopter SITL per ArduPilot agent of a mission, ready to fly.
+"""``gfmav sitl``: one real SITL per ArduPilot or PX4 agent of a mission, ready to fly.
+
+A profile's ``autopilot`` chooses: ArduCopter SITL for ``ardupilot``, PX4 SITL with its
+built-in SIH physics for ``px4`` (``../shared/sitl/px4/``, ``--px4`` or ``$GFMAV_PX4``), so a
+mission of both kinds of followers gets both. A PX4 agent of instance ``I`` (0..9) gets
+``px4 -d -i I`` in its own folder with ``PX4_HOME_*`` at the mission origin plus its start,
+``PX4_SIM_SPEED_FACTOR`` from ``--speedup`` and no ULog files; PX4 streams to UDP 14540+I
+(the agent's default port), binds 14580+I, 18570+I, 14280+I and 13030+I, sets
+``MAV_SYS_ID = I + 1`` and holds ``/tmp/px4_lock-I`` host-wide, all checked free first. Its
+readiness is the pre-arm bit of SYS_STATUS and a global position (GLOBAL_POSITION_INT).
 
 Each ArduPilot multirotor agent of the mission gets an ``arducopter`` process (instance
 ``I = agent.instance``, system id ``I + 1``, its own working folder) whose home is the
@@ -61,7 +70,8 @@ from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
 from gfmav.runtime.priority import autopilot_priority
 
 __all__ = [
-    "ENV_BINARY", "SitlInstance", "SitlFleet", "VehicleStatus", "find_binary", "find_defaults",
+    "ENV_BINARY", "ENV_PX4", "SitlInstance", "SitlFleet", "VehicleStatus", "find_binary",
+    "find_defaults", "find_px4", "px4_ports", "px4_instance_taken",
     "plan_fleet", "instance_ports", "ports_in_use", "run_command", "status_line", "add_subcommands",
 ]
 
@@ -132,6 +142,107 @@ def find_defaults(binary: Path, explicit: str | os.PathLike | None = None) -> Pa
     return p.resolve()
 
 
+SITL_AUTOPILOTS = ("ardupilot", "px4")
+"""Profiles' autopilots ``gfmav sitl`` has a SITL for."""
+
+ENV_PX4 = "GFMAV_PX4"
+"""Environment variable naming PX4 SITL's ``run_instance.sh`` (``../shared/sitl/px4/``)."""
+
+PX4_MAX_INSTANCE = 9
+"""From instance 10 on every PX4 instance's API link goes to one port (``px4-rc.mavlink``)."""
+
+
+def find_px4(explicit: str | os.PathLike | None = None) -> Path:
+    """PX4 SITL's launcher ``run_instance.sh`` (with ``bin/px4`` and ``etc/`` beside it):
+    ``explicit``, ``$GFMAV_PX4``, ``../shared/sitl/px4/run_instance.sh`` from the current
+    folder or the repository.
+
+    Raises
+    ------
+    GfmavError
+        Not found, or not executable (one line).
+    """
+    def check(path: Path, origin: str) -> Path:
+        if not path.is_file() or not os.access(path, os.X_OK):
+            raise GfmavError(f"PX4 SITL launcher {path} ({origin}) not found or not executable")
+        if not (path.parent / "bin" / "px4").is_file():
+            raise GfmavError(f"PX4 SITL launcher {path} ({origin}) has no bin/px4 beside it")
+        return path.resolve()
+
+    if explicit is not None:
+        return check(Path(explicit), "--px4")
+    env = os.environ.get(ENV_PX4)
+    if env:
+        return check(Path(env), f"${ENV_PX4}")
+    looked = []
+    for base in (Path.cwd(), _repo_root()):
+        for rel in ("../shared/sitl/px4/run_instance.sh", "shared/sitl/px4/run_instance.sh"):
+            p = (base / rel).resolve()
+            if p not in looked:
+                looked.append(p)
+            if p.is_file() and os.access(p, os.X_OK) and (p.parent / "bin" / "px4").is_file():
+                return p
+    raise GfmavError(f"no PX4 SITL found (looked for {', '.join(map(str, looked))}); give --px4 "
+                     f"or set ${ENV_PX4}")
+
+
+def px4_bin(launcher: Path, root: Path) -> Path:
+    """A ``bin/`` PX4 can start from: its ``px4`` plus a ``px4-<module>`` command per module.
+
+    PX4's start-up script runs each module as ``px4-<module>``, a symbolic link to ``px4``
+    (``platforms/posix/src/px4/common/main.cpp``: a binary named ``px4-*`` is a client of
+    the running server). A copy of the build that lost its links (each became a 3-byte file
+    reading ``px4``) answers every one of them with "Permission denied" and boots nothing.
+    So the links are made again in ``root/px4-bin`` (``px4`` itself a link to the real
+    binary: PX4 finds its commands beside ``argv[0]``), and ``px4-alias.sh`` beside them."""
+    src = launcher.parent / "bin"
+    probe = src / "px4-param"
+    if probe.is_symlink() or (probe.is_file() and os.access(probe, os.X_OK)):
+        return src
+    out = root / "px4-bin"
+    out.mkdir(parents=True, exist_ok=True)
+    for f in src.iterdir():
+        target = out / f.name
+        if target.is_symlink() or target.exists():
+            continue
+        if f.name == "px4" or f.name.endswith(".sh"):
+            target.symlink_to(f.resolve())
+        elif f.name.startswith("px4-"):
+            target.symlink_to("px4")
+    return out
+
+
+def px4_ports(instance: int) -> list[tuple[str, int]]:
+    """``(protocol, port)`` PX4 SITL instance ``I`` binds (``etc/init.d-posix/px4-rc.mavlink``):
+    UDP 14580+I (API link), 18570+I (GCS link), 14280+I (payload), 13030+I (gimbal)."""
+    return [("udp", 14580 + instance), ("udp", 18570 + instance), ("udp", 14280 + instance),
+            ("udp", 13030 + instance)]
+
+
+def px4_instance_taken(instance: int) -> bool:
+    """Whether a PX4 server of instance ``I`` runs on this host: it holds an exclusive
+    ``flock`` on ``/tmp/px4_lock-I`` while it runs (``platforms/posix/src/px4/common/main.cpp``,
+    ``get_server_running``), whatever network namespace it is in."""
+    import fcntl
+
+    path = f"/tmp/px4_lock-{instance}"
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return False
+    except OSError:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
+
+
 def instance_ports(instance: int) -> list[tuple[str, int]]:
     """``(protocol, port)`` an ArduPilot SITL instance binds besides its SERIAL0 target:
     UDP 5501+10 I (simulator input) and TCP 5760..5763+10 I (SERIAL0..2 and their spare)."""
@@ -159,21 +270,30 @@ def ports_in_use(ports: Iterable[tuple[str, int]]) -> list[tuple[str, int]]:
 
 @dataclass(frozen=True)
 class SitlInstance:
-    """The launch plan of one ArduCopter SITL instance."""
+    """The launch plan of one SITL instance: ArduCopter (``autopilot="ardupilot"``) or PX4
+    with its SIH physics (``"px4"``)."""
 
     agent_id: str
     instance: int
-    """SITL's ``-I``: moves its fixed ports by 10 per instance."""
+    """ArduCopter's ``-I`` (moves its fixed ports by 10 per instance) or PX4's ``-i``
+    (moves its ports by 1, 0..9, and names its host-wide ``/tmp/px4_lock-I``)."""
     system_id: int
-    """``--sysid`` (MAV_SYSID)."""
+    """``--sysid`` (MAV_SYSID); PX4 sets ``MAV_SYS_ID = I + 1`` itself (``rcS``)."""
     home: GeoPoint
-    """Where it boots: ``--home LAT,LON,ALT,HEADING``."""
+    """Where it boots: ``--home LAT,LON,ALT,HEADING``, PX4's ``PX4_HOME_*``."""
     serial0_port: int
-    """UDP port on ``host`` SERIAL0 sends to (``--serial0 udpclient:HOST:PORT``)."""
+    """UDP port on ``host`` the vehicle sends its telemetry to, which the agent binds:
+    ArduCopter's SERIAL0 (``--serial0 udpclient:HOST:PORT``), PX4's API link 14540+I."""
     workdir: Path
-    """Its own folder (``eeprom.bin``, logs, ``sitl.log``)."""
+    """Its own folder (ArduCopter: ``eeprom.bin``, logs; PX4: ``parameters.bson``, ``eeprom/``;
+    ``sitl.log``)."""
     host: str = "127.0.0.1"
     heading_deg: float = 0.0
+    autopilot: str = "ardupilot"
+
+    @property
+    def kind(self) -> str:
+        return "PX4" if self.autopilot == "px4" else "ArduCopter"
 
     @property
     def url(self) -> str:
@@ -186,9 +306,28 @@ class SitlInstance:
 
     def ports(self) -> list[tuple[str, int]]:
         """Every ``(protocol, port)`` that must be free before it starts, SERIAL0's first."""
-        return [("udp", self.serial0_port)] + instance_ports(self.instance)
+        own = px4_ports(self.instance) if self.autopilot == "px4" else instance_ports(self.instance)
+        return [("udp", self.serial0_port)] + own
+
+    def env(self, speedup: float) -> dict[str, str]:
+        """PX4's start-up environment (``etc/init.d-posix/rcS``, ``px4-rc.sihsim``): home,
+        speed factor, and no ULog files (8 MB a flight); nothing for ArduCopter."""
+        if self.autopilot != "px4":
+            return {}
+        h = self.home
+        out = {"PX4_HOME_LAT": f"{h.lat_deg:.8f}", "PX4_HOME_LON": f"{h.lon_deg:.8f}",
+               "PX4_HOME_ALT": f"{h.alt_m:.2f}", "PX4_PARAM_SDLOG_MODE": "-1"}
+        if speedup != 1.0:
+            out["PX4_SIM_SPEED_FACTOR"] = f"{speedup:g}"
+        out.update(PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim")
+        return out
 
     def argv(self, binary: Path, defaults: Path | None, speedup: float) -> list[str]:
+        if self.autopilot == "px4":
+            # what run_instance.sh runs (binary: px4 in a bin/ of its commands, px4_bin),
+            # started in the instance's folder: -d no shell, -i the instance, the ROMFS
+            return [str(binary / "px4"), "-d", "-i", str(self.instance),
+                    str(Path(defaults) / "etc")]
         h = self.home
         out = [str(binary), "-w", "--model", "+", "--speedup", f"{speedup:g}", "-I", str(self.instance),
                "--sysid", str(self.system_id),
@@ -202,13 +341,15 @@ class SitlInstance:
 def plan_fleet(mission, workdir: str | os.PathLike, *, base_port: int | None = None,
                agents: Iterable[str] | None = None, note: Callable[[str], None] | None = None
                ) -> list[SitlInstance]:
-    """One :class:`SitlInstance` per ArduPilot multirotor agent of ``mission`` (or of
-    ``agents``, a subset of its ids).
+    """One :class:`SitlInstance` per ArduPilot or PX4 multirotor agent of ``mission`` (or of
+    ``agents``, a subset of its ids): ArduCopter SITL for an ArduPilot profile, PX4 SITL
+    (SIH) for a PX4 one, so a mission of both kinds (heterogeneous followers) gets both.
 
     Raises
     ------
     ConfigError
-        An unknown or non-ArduPilot id in ``agents``, or no ArduPilot multirotor at all.
+        An unknown id or one without a SITL in ``agents``, a PX4 agent of instance above 9,
+        or no agent with a SITL at all.
     """
     from gfmav.runtime.agent import default_mavlink_url
     from gfmav.runtime.link import parse_url
@@ -218,21 +359,26 @@ def plan_fleet(mission, workdir: str | os.PathLike, *, base_port: int | None = N
         wanted = [a.strip() for a in agents if a.strip()]
         chosen = [mission.agent(a) for a in wanted]  # one-line error for an unknown id
         for a in chosen:
-            if a.vehicle.autopilot != "ardupilot":
+            if a.vehicle.autopilot not in SITL_AUTOPILOTS:
                 raise ConfigError(f"{mission.path}: agent {a.id!r} flies {a.vehicle.name!r} "
-                                  f"(autopilot {a.vehicle.autopilot}), not an ArduPilot profile")
+                                  f"(autopilot {a.vehicle.autopilot}), not an ArduPilot or PX4 "
+                                  f"profile")
     copters = []
     for a in chosen:
-        if a.vehicle.autopilot != "ardupilot":
+        if a.vehicle.autopilot not in SITL_AUTOPILOTS:
             continue
         if a.vehicle.frame != "multirotor":
             if note is not None:
-                note(f"agent {a.id}: {a.vehicle.frame} profile skipped (this is ArduCopter SITL)")
+                note(f"agent {a.id}: {a.vehicle.frame} profile skipped (SITL here flies multirotors)")
             continue
+        if a.vehicle.autopilot == "px4" and a.instance > PX4_MAX_INSTANCE:
+            raise ConfigError(f"{mission.path}: agent {a.id!r} is instance {a.instance}; PX4 SITL "
+                              f"takes instances 0..{PX4_MAX_INSTANCE} (from 10 on every API link "
+                              f"goes to one port, px4-rc.mavlink)")
         copters.append(a)
     if not copters:
         autopilots = sorted({a.vehicle.autopilot for a in chosen})
-        raise ConfigError(f"{mission.path}: no agent flies an ArduPilot multirotor profile "
+        raise ConfigError(f"{mission.path}: no agent flies an ArduPilot or PX4 multirotor profile "
                           f"(autopilots here: {', '.join(autopilots) or 'none'}); nothing to launch")
     o = mission.origin
     plane = LocalTangentPlane(GeoPoint(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)))
@@ -241,13 +387,15 @@ def plan_fleet(mission, workdir: str | os.PathLike, *, base_port: int | None = N
     for a in copters:
         north, east = (a.vehicle.model.C @ a.x0)[:2]
         lat, lon, alt = plane.to_geodetic(float(north), float(east), 0.0)
-        port = (parse_url(default_mavlink_url(a)).port if base_port is None
+        px4 = a.vehicle.autopilot == "px4"
+        # PX4's API link is 14540+I whatever --base-port says (px4-rc.mavlink)
+        port = (parse_url(default_mavlink_url(a)).port if base_port is None or px4
                 else base_port + 10 * a.instance)
         if not 0 < port < 65536:
             raise ConfigError(f"--base-port {base_port} gives agent {a.id} port {port}, outside 1..65535")
         plan.append(SitlInstance(agent_id=a.id, instance=a.instance, system_id=a.instance + 1,
                                  home=GeoPoint(lat, lon, alt), serial0_port=port,
-                                 workdir=root / f"inst-{a.id}"))
+                                 workdir=root / f"inst-{a.id}", autopilot=a.vehicle.autopilot))
     return plan
 
 
@@ -270,6 +418,15 @@ class VehicleStatus:
     @property
     def armable(self) -> bool:
         return self.heartbeat and self.prearm_ok and self.ekf_ok
+
+
+def _die_with_parent() -> None:
+    """A child's ``preexec_fn``: SIGTERM when its parent dies (``PR_SET_PDEATHSIG``), as
+    ArduCopter SITL does by itself; PX4 would fly on after a test's process is killed."""
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
 
 
 class _Proc:
@@ -325,7 +482,9 @@ class SitlFleet:
         The plan (:func:`plan_fleet`, or built by hand).
     binary, defaults : path
         The ``arducopter`` binary and its parameter defaults (``None``: :func:`find_binary`,
-        :func:`find_defaults`).
+        :func:`find_defaults`); looked up only when an instance is ArduCopter.
+    px4 : path
+        PX4's ``run_instance.sh`` (``None``: :func:`find_px4`); only when an instance is PX4.
     speedup : float
         SITL's ``--speedup``: simulated seconds per wall second.
     root : path, optional
@@ -345,14 +504,19 @@ class SitlFleet:
 
     def __init__(self, instances: Iterable[SitlInstance], *, binary=None, defaults=None,
                  speedup: float = 1.0, root: str | os.PathLike | None = None, detach: bool = True,
-                 priority: str = "above-agents"):
+                 priority: str = "above-agents", px4=None):
         self.instances = list(instances)
         if not self.instances:
             raise ConfigError("no SITL instance to launch")
         if not (speedup > 0):
             raise ConfigError(f"--speedup must be > 0, got {speedup:g}")
-        self.binary = find_binary(binary)
-        self.defaults = find_defaults(self.binary, defaults)
+        kinds = {i.autopilot for i in self.instances}
+        self.binary = self.defaults = self.px4 = None
+        if "ardupilot" in kinds:
+            self.binary = find_binary(binary)
+            self.defaults = find_defaults(self.binary, defaults)
+        if "px4" in kinds:
+            self.px4 = find_px4(px4)
         self.speedup = float(speedup)
         self.root = Path(root) if root is not None else self.instances[0].workdir.parent
         self.detach = detach
@@ -390,6 +554,9 @@ class SitlFleet:
                                     f"{p[1]}; choose another --base-port")
                 owner[p] = inst.agent_id
         for inst in self.instances:
+            if inst.autopilot == "px4" and px4_instance_taken(inst.instance):
+                raise LinkError(f"SITL {inst.agent_id}: PX4 instance {inst.instance} already runs "
+                                f"on this host (/tmp/px4_lock-{inst.instance} is held)")
             taken = ports_in_use(inst.ports())
             if taken:
                 proto, port = taken[0]
@@ -419,30 +586,39 @@ class SitlFleet:
         self._write_pids()
 
     def _launch(self, inst: SitlInstance) -> _Proc:
-        argv = inst.argv(self.binary, self.defaults, self.speedup)
+        if inst.autopilot == "px4":
+            bin_dir = px4_bin(self.px4, self.root)
+            launcher = program = bin_dir / "px4"
+            argv = inst.argv(bin_dir, self.px4.parent, self.speedup)
+        else:
+            launcher = program = self.binary
+            argv = inst.argv(self.binary, self.defaults, self.speedup)
+        env = dict(os.environ, **inst.env(self.speedup))
         if not self.detach:
             with open(inst.log_path, "wb") as log:
                 p = subprocess.Popen(argv, cwd=inst.workdir, stdin=subprocess.DEVNULL, stdout=log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
-            return _Proc(p.pid, self.binary, popen=p)
+                                     stderr=subprocess.STDOUT, start_new_session=True, env=env,
+                                     preexec_fn=_die_with_parent if inst.autopilot == "px4" else None)
+            return _Proc(p.pid, program, popen=p)
         # The outer shell prints the PID of a background subshell and exits, so the subshell
         # is re-parented to init before it execs the binary (keeping its PID).
         script = (f'cd "$1" || exit 1; shift; {{ sleep {_EXEC_DELAY_S:g}; exec "$@"; }} '
                   '</dev/null >sitl.log 2>&1 & echo $!')
         r = subprocess.run(["sh", "-c", script, "sh", str(inst.workdir), *argv], capture_output=True,
-                           text=True, start_new_session=True, timeout=10)
+                           text=True, start_new_session=True, timeout=10, env=env)
         try:
             pid = int(r.stdout.strip())
         except ValueError:
-            raise GfmavError(f"SITL {inst.agent_id}: could not start {self.binary} "
+            raise GfmavError(f"SITL {inst.agent_id}: could not start {launcher} "
                              f"({r.stderr.strip() or 'no PID'})") from None
-        return _Proc(pid, self.binary)
+        return _Proc(pid, program)
 
     def _write_pids(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
-        doc = {"binary": str(self.binary), "speedup": self.speedup,
+        doc = {"binary": str(self.binary), "px4": str(self.px4), "speedup": self.speedup,
                "priority": self.priority_obtained, "instances": [
-            {"agent": i.agent_id, "instance": i.instance, "sysid": i.system_id,
+            {"agent": i.agent_id, "autopilot": i.autopilot, "instance": i.instance,
+             "sysid": i.system_id,
              "pid": self._procs[i.agent_id].pid, "url": i.url, "workdir": str(i.workdir)}
             for i in self.instances if i.agent_id in self._procs]}
         (self.root / "pids.json").write_text(json.dumps(doc, indent=2) + "\n")
@@ -502,6 +678,8 @@ class SitlFleet:
                 sock.sendto(codec.encode(msg), st.addr)
 
         def streams(agent_id, start: bool):
+            if by_id[agent_id].autopilot == "px4":
+                return  # PX4 streams its API link's set at once and keeps it for the agent
             sysid = by_id[agent_id].system_id
             ids = _STATUS_STREAMS if start else (ml.MAV_DATA_STREAM_ALL,)
             for stream in ids:
@@ -549,7 +727,7 @@ class SitlFleet:
                         if m.get_srcSystem() != inst.system_id:
                             continue
                         was_ready = st.armable
-                        self._observe(st, m, addr, ml)
+                        self._observe(st, m, addr, ml, inst.autopilot)
                         if st.armable and not was_ready:
                             st.ready_s = time.monotonic() - (self._t_start or time.monotonic())
                             streams(inst.agent_id, False)
@@ -557,8 +735,13 @@ class SitlFleet:
                                 on_ready(inst, st)
 
     @staticmethod
-    def _observe(st: VehicleStatus, m, addr, ml) -> None:
+    def _observe(st: VehicleStatus, m, addr, ml, autopilot: str = "ardupilot") -> None:
         kind = m.get_type()
+        if autopilot == "px4" and kind == "GLOBAL_POSITION_INT":
+            # sent on each vehicle_global_position (src/modules/mavlink/streams/
+            # GLOBAL_POSITION_INT.hpp), which EKF2 publishes once it has a global origin and
+            # its yaw aligned (src/modules/ekf2/EKF2.cpp, PublishGlobalPosition)
+            st.ekf_ok = True
         if kind == "HEARTBEAT":
             st.heartbeat = True
             st.addr = addr
@@ -597,7 +780,7 @@ def status_line(inst: SitlInstance, st: VehicleStatus, pid: int | None) -> str:
     h = inst.home
     state = (f"armable after {st.ready_s:.1f} s" if st.armable and st.ready_s is not None
              else "armable" if st.armable else "started")
-    return (f"sitl {inst.agent_id}: instance {inst.instance}, sysid {inst.system_id}, {inst.url}, home "
+    return (f"sitl {inst.agent_id}: {inst.kind} instance {inst.instance}, sysid {inst.system_id}, {inst.url}, home "
             f"{h.lat_deg:.7f},{h.lon_deg:.7f},{h.alt_m:.1f}, pid {pid}: {state}")
 
 
@@ -625,7 +808,7 @@ def cmd_sitl(args) -> int:
     workdir = Path(args.workdir) if args.workdir else default_out("sitl", m.name)
     plan = plan_fleet(m, workdir, base_port=args.base_port, agents=agents, note=notes.append)
     fleet = SitlFleet(plan, binary=args.binary, defaults=args.defaults, speedup=args.speedup,
-                      root=workdir, detach=True, priority=args.priority)
+                      root=workdir, detach=True, priority=args.priority, px4=args.px4)
     out = sys.stderr if args.json else sys.stdout
     for n in notes:
         print(f"gfmav sitl: {n}", file=out, flush=True)
@@ -636,9 +819,11 @@ def cmd_sitl(args) -> int:
     previous = signal.signal(signal.SIGTERM, terminate)
     try:
         fleet.start()
-        print(f"gfmav sitl: {len(plan)} ArduCopter SITL instance(s) of {fleet.binary} at speedup "
-              f"{fleet.speedup:g}, priority {_priority_words(fleet)}, PIDs in "
-              f"{workdir / 'pids.json'}", file=out, flush=True)
+        kinds = [f"{n} {kind} SITL instance(s) of {path}" for kind, path in
+                 (("ArduCopter", fleet.binary), ("PX4", fleet.px4))
+                 if (n := sum(i.kind == kind for i in plan))]
+        print(f"gfmav sitl: {' and '.join(kinds)} at speedup {fleet.speedup:g}, priority "
+              f"{_priority_words(fleet)}, PIDs in {workdir / 'pids.json'}", file=out, flush=True)
         if args.wait:
             fleet.wait_armable(args.timeout, on_ready=lambda i, st: print(
                 status_line(i, st, fleet.pids.get(i.agent_id)), file=out, flush=True))
@@ -649,9 +834,11 @@ def cmd_sitl(args) -> int:
         command = run_command(args.mission, plan, args.base_port, fleet.speedup)
         if args.json:
             print(json.dumps({
-                "ready": bool(args.wait), "binary": str(fleet.binary), "speedup": fleet.speedup,
+                "ready": bool(args.wait), "binary": str(fleet.binary), "px4": str(fleet.px4),
+                "speedup": fleet.speedup,
                 "workdir": str(workdir), "run": command,
-                "vehicles": [{"agent": i.agent_id, "instance": i.instance, "sysid": i.system_id,
+                "vehicles": [{"agent": i.agent_id, "autopilot": i.autopilot,
+                              "instance": i.instance, "sysid": i.system_id,
                               "url": i.url, "pid": fleet.pids.get(i.agent_id),
                               "home": [i.home.lat_deg, i.home.lon_deg, i.home.alt_m],
                               "ready_s": fleet.status[i.agent_id].ready_s, "log": str(i.log_path)}
@@ -706,11 +893,15 @@ def _positive_float(text: str) -> float:
 
 def add_subcommands(sub) -> None:
     """Register ``gfmav sitl`` on the CLI's subparsers."""
-    s = sub.add_parser("sitl", help="launch one ArduCopter SITL per ArduPilot agent of a mission")
+    s = sub.add_parser("sitl", help="launch one ArduCopter SITL per ArduPilot agent and one PX4 "
+                                    "SITL (SIH) per PX4 agent of a mission")
     s.add_argument("mission", nargs="?", help="mission file (default: the embedded default)")
     s.add_argument("--binary", metavar="PATH",
                    help=f"arducopter SITL binary (default: ${ENV_BINARY} or ../shared/sitl/arducopter)")
     s.add_argument("--defaults", metavar="FILE", help="parameter defaults (default: copter.parm by the binary)")
+    s.add_argument("--px4", metavar="PATH",
+                   help=f"PX4 SITL's run_instance.sh (default: ${ENV_PX4} or "
+                        "../shared/sitl/px4/run_instance.sh)")
     s.add_argument("--priority", choices=SitlFleet.PRIORITIES, default="above-agents",
                    help="above-agents (default): at --speedup 1 each instance runs above the "
                         "agents' real-time priority, so they cannot slow its clock; normal: as "
@@ -718,10 +909,12 @@ def add_subcommands(sub) -> None:
     s.add_argument("--speedup", type=_positive_float, default=1.0, metavar="K",
                    help="simulated seconds per wall second (default 1; above 1 fly with --clock vehicle)")
     s.add_argument("--base-port", type=int, default=None, metavar="P",
-                   help="SERIAL0 of instance I goes to udp P+10 I (default 14550)")
+                   help="ArduCopter: SERIAL0 of instance I goes to udp P+10 I (default 14550); "
+                        "PX4's API link is 14540+I whatever this says")
     s.add_argument("--workdir", metavar="DIR", help="instance folders and pids.json "
                    "(default: runs/<time>-sitl-<mission>)")
-    s.add_argument("--agents", metavar="ID,ID...", help="only these agents (default: every ArduPilot one)")
+    s.add_argument("--agents", metavar="ID,ID...",
+                   help="only these agents (default: every ArduPilot and PX4 one)")
     s.add_argument("--wait", action=argparse.BooleanOptionalAction, default=True,
                    help="wait until every vehicle is armable (default: wait)")
     s.add_argument("--timeout", type=_positive_float, default=READY_TIMEOUT_S, metavar="S",

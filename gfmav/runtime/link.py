@@ -141,6 +141,13 @@ class MavlinkLink:
         self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=self.signing)
         self.transport = None
         self.peer = None
+        """Where a ``udpin`` link sends: the address of the latest datagram that carried a
+        message of its vehicle (:attr:`vehicle_sysid`), decoded and, when signing is on,
+        accepted. Never set by a datagram that carried none: junk, another system's
+        traffic (a PX4 GCS link shares port 14550) or a refused signature cannot take the
+        vehicle's setpoints away."""
+        self.vehicle_sysid: int | None = None
+        """The vehicle's system id, once known (None: any system but a ground station)."""
         self.connected = False
         self.errors = 0
         self.bad_frames = 0
@@ -201,9 +208,10 @@ class MavlinkLink:
     def _received(self, data: bytes, addr, datagram: bool) -> None:
         t = time.time()
         self.rx_bytes += len(data)
-        if addr is not None and self.address.kind == "udpin":
-            self.peer = addr
         dec = self.codec.decode(data, datagram=datagram)
+        if addr is not None and self.address.kind == "udpin" and addr != self.peer \
+                and any(self._from_vehicle(m) for m in dec.messages):
+            self.peer = addr
         self.bad_frames += dec.bad_frames
         self.unknown += len(dec.unknown)
         if dec.rejected:
@@ -213,6 +221,13 @@ class MavlinkLink:
                 self.on_message(m, t)
             except Exception:  # a handler bug must not stop the link
                 self.errors += 1
+
+    def _from_vehicle(self, m) -> bool:
+        src = m.get_srcSystem()
+        if self.vehicle_sysid is not None:
+            return src == self.vehicle_sysid
+        return src != GCS_SYSTEM_ID and not (
+            m.get_msgId() == 0 and getattr(m, "type", None) == 6)  # MAV_TYPE_GCS heartbeat
 
     def _report_rejected(self, rejected: list) -> None:
         if self._key_log is None or self.signing.rejected > len(rejected):

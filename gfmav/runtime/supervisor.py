@@ -236,7 +236,8 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                       progress=None, log=print, agent_extra: list[str] | None = None,
                       clock: str = "wall", on_exit: str = "hold",
                       faults: Faults | None = None,
-                      zenoh_tls: str | Path | None = None, preflight: bool = True) -> RunResult:
+                      zenoh_tls: str | Path | None = None, preflight: bool = True,
+                      system_ids: dict[str, int] | None = None) -> RunResult:
     """Run every agent of ``mission`` against the vehicles that answer at their links
     (``clock``: :attr:`gfmav.runtime.agent.AgentOptions.clock`), injecting ``faults``.
 
@@ -244,6 +245,9 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
     ``tls/`` (a ``tcp/`` ``zenoh_listen`` becomes ``tls/`` on the same address), requiring a
     certificate of the mission CA and enforcing :func:`gfmav.security.access_control`; every
     agent is its client with its own identity and listens on nothing.
+
+    ``system_ids`` gives an agent's vehicle another MAVLink system id than its instance + 1
+    (a PX4 SITL sets ``MAV_SYS_ID`` from its own instance number).
 
     With ``preflight`` the start waits for :mod:`gfmav.runtime.preflight`'s check from where
     the vehicles are; a refusal stops the agents before the start and raises
@@ -287,7 +291,7 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                 work = _run_in_process(mission, d, logs, safety, t_end, zenoh_listen,
                                        mavlink_urls or {}, log, clock, on_exit, stopping,
                                        faults.zenoh_loss, zenoh_tls=zenoh_tls,
-                                       preflight=preflight)
+                                       preflight=preflight, system_ids=system_ids or {})
             else:
                 extra = ["--on-exit", on_exit] + (agent_extra or [])
                 if preflight:
@@ -297,7 +301,8 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                 if faults.zenoh_loss:
                     extra += ["--zenoh-loss", repr(faults.zenoh_loss)]
                 work = _run_processes(mission, logs, safety, t_end, zenoh_listen,
-                                      mavlink_urls or {}, log, extra, clock, stopping, procs)
+                                      mavlink_urls or {}, log, extra, clock, stopping, procs,
+                                      system_ids or {})
                 if faults.stalls:
                     staller = asyncio.create_task(
                         _stall_agents(faults.stalls, procs, session, mission, log))
@@ -354,7 +359,8 @@ def _flown(logs: Path, rate_hz: float) -> float:
 
 
 async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra,
-                         clock, stopping: asyncio.Event, procs: dict) -> dict[str, int]:
+                         clock, stopping: asyncio.Event, procs: dict,
+                         system_ids: dict[str, int]) -> dict[str, int]:
     """Each agent in a process of its own (``procs`` gets them as they start)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for a in mission.agents:
@@ -362,6 +368,8 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
                            logs / f"{a.id}.jsonl", safety, t_end, extra, clock)
         if a.id in urls:
             argv += ["--mavlink", urls[a.id]]
+        if a.id in system_ids:
+            argv += ["--sysid", str(system_ids[a.id])]
         procs[a.id] = await asyncio.create_subprocess_exec(
             *argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, env=env)
 
@@ -417,7 +425,7 @@ def hosted_barrier_lead_s(agents: int) -> float:
 async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
                           clock, on_exit, stopping: asyncio.Event,
                           zenoh_loss: float = 0.0, zenoh_tls=None,
-                          preflight: bool = False) -> dict[str, int]:
+                          preflight: bool = False, system_ids=None) -> dict[str, int]:
     from gfmav.bus.neighbours import StateFeed
     from gfmav.bus.session import open_session
     from gfmav.runtime.agent import AgentOptions, AgentProcess, HostedStart, TickBatcher
@@ -440,6 +448,7 @@ async def _run_in_process(mission, d, logs, safety, t_end, connect, urls, log,
             # an agent on the shared session opens no session: no port of its own to listen on
             listen = () if session is not None else tuple(filter(None, [_agent_listen(connect)]))
             opt = AgentOptions(mavlink_url=urls.get(a.id), zenoh_connect=(connect,),
+                               system_id=(system_ids or {}).get(a.id),
                                zenoh_listen=listen,
                                zenoh_tls=zenoh_tls, safety=safety,
                                log_path=logs / f"{a.id}.jsonl", t_end=t_end, clock=clock,

@@ -171,6 +171,7 @@ class VehicleClient:
         self.plane = LocalTangentPlane(origin)
         self.origin = origin
         self.expected_sysid = system_id
+        self.link.vehicle_sysid = system_id  # the link answers only this system's address
         self.sysid: int | None = None
         self.clock = clock
         self.heartbeat: Heartbeat | None = None
@@ -212,6 +213,7 @@ class VehicleClient:
                 return  # another ground station
             if self.sysid is None and (self.expected_sysid in (None, src)):
                 self.sysid = src
+                self.link.vehicle_sysid = src
             if src != self.sysid:
                 self.foreign += 1
                 return

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 T_END = 20.0
 
 
-def _fly(name, case, tmp_path, barrier="braking", seed=0):
+def _fly(name, case, tmp_path, barrier="braking", seed=0, preflight=True):
     from sim_stub.cli import mission_server
     from sim_stub.server import StubThread
 
@@ -43,7 +43,8 @@ def _fly(name, case, tmp_path, barrier="braking", seed=0):
     with StubThread(server):
         result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=T_END,
                                          zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
-                                         mavlink_urls=urls, log=lines.append, clock="vehicle"))
+                                         mavlink_urls=urls, log=lines.append, clock="vehicle",
+                                         preflight=preflight))
     twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run))
     return m, result, twin, lines
 
@@ -64,7 +65,8 @@ def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp
 
 
 def test_law_21_alone_flies_through_on_delayed_stubs(tmp_path):
-    m, result, _, lines = _fly("sitl_quad", "headon", tmp_path, barrier="none")
+    # without the barrier the pre-flight check would refuse this start (what it is for)
+    m, result, _, lines = _fly("sitl_quad", "headon", tmp_path, barrier="none", preflight=False)
     flown = closest_by_group(result.run)
     assert min(flown.values()) < m.safety.params.D_CA_min, flown
     assert any("safety" in ln.lower() for ln in lines) or metrics(result.run)["safety_violations"] > 0

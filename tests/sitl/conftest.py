@@ -9,6 +9,12 @@ binds is free: UDP 5501+10 I, TCP 5760..5763+10 I and its SERIAL0 target UDP
 a port held by anything else makes the run move on to the next number. SITL runs as a
 child of the test process (``detach=False``): it exits by itself if pytest is killed.
 
+PX4 SITL instances take a number in 0..9 (:data:`PX4_INSTANCES`: from 10 on PX4's API links
+share one port), reserved the same way on ``$TMPDIR/gfmav-px4-instance-I.lock`` and only when
+no PX4 of that number runs on the host (its ``/tmp/px4_lock-I``, host-wide even across network
+namespaces) and its ports (UDP 14540+I, 14580+I, 18570+I, 14280+I, 13030+I) are free. PX4
+sets ``MAV_SYS_ID = I + 1`` itself, so its agent is told that system id.
+
 ``gfmav sitl`` itself launches the fixed instance numbers of its mission; its end-to-end test
 (``test_sitl_cli.py``) runs it in a private network namespace (``unshare -n``) instead.
 """
@@ -29,7 +35,17 @@ import pytest
 from gfmav.errors import GfmavError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint
-from gfmav.sitl import SitlFleet, SitlInstance, find_binary, find_defaults, instance_ports, ports_in_use
+from gfmav.sitl import (
+    SitlFleet,
+    SitlInstance,
+    find_binary,
+    find_defaults,
+    find_px4,
+    instance_ports,
+    ports_in_use,
+    px4_instance_taken,
+    px4_ports,
+)
 from tests.stub.conftest import free_ports
 
 HERE = Path(__file__).resolve().parent
@@ -37,6 +53,7 @@ ROOT = HERE.parents[1]
 SPEEDUP = 5.0
 """Simulated seconds per wall second, on SITL and on the stub."""
 INSTANCES = range(20, 60)
+PX4_INSTANCES = range(0, 10)
 SERIAL0_BASE = 25000
 HOME = GeoPoint(-35.363262, 149.165237, 584.0)
 GCS_SYSID = 255
@@ -79,6 +96,36 @@ def lease_instance():
             os.close(fd)
         return
     pytest.skip(f"no free SITL instance in {INSTANCES.start}..{INSTANCES.stop - 1}")
+
+
+@contextlib.contextmanager
+def lease_px4_instance():
+    """A PX4 instance number no other test run holds, no PX4 on the host runs, with its ports free."""
+    for i in PX4_INSTANCES:
+        path = Path(tempfile.gettempdir()) / f"gfmav-px4-instance-{i}.lock"
+        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        if px4_instance_taken(i) or ports_in_use([("udp", 14540 + i)] + px4_ports(i)):
+            os.close(fd)
+            continue
+        try:
+            yield i
+        finally:
+            os.close(fd)
+        return
+    pytest.skip(f"no free PX4 SITL instance in {PX4_INSTANCES.start}..{PX4_INSTANCES.stop - 1}")
+
+
+@pytest.fixture(scope="session")
+def px4_launcher() -> Path:
+    try:
+        return find_px4()
+    except GfmavError as e:
+        pytest.skip(f"no PX4 SITL: {e}")
 
 
 @pytest.fixture(scope="session")
@@ -309,15 +356,25 @@ def reset_after(backend):
 
 
 def boot_fleet(m, sitl_binary, work, stack, priority="above-agents"):
-    """One SITL per agent of mission ``m``, homes from its ``x0``, on leased instance numbers
-    (released with ``stack``); started, not yet armable; ``priority`` as ``gfmav sitl``'s."""
+    """One SITL per agent of mission ``m`` (ArduCopter or PX4 as its profile says), homes from
+    its ``x0``, on leased instance numbers (released with ``stack``); started, not yet
+    armable; ``priority`` as ``gfmav sitl``'s. ``fleet.system_ids``: the agents whose
+    vehicle's system id is not the mission's (PX4's is its leased instance + 1)."""
     from gfmav.sitl import SitlFleet, find_defaults, plan_fleet
 
-    leases = [stack.enter_context(lease_instance()) for _ in m.agents]
-    planned = plan_fleet(m, work)
-    # the leased instance numbers and ports; system ids as the mission expects them
-    instances = [dataclasses.replace(p, instance=i, serial0_port=port)
-                 for p, (i, port) in zip(planned, leases, strict=True)]
-    return stack.enter_context(SitlFleet(instances, binary=sitl_binary,
-                                         defaults=find_defaults(sitl_binary), detach=False,
-                                         priority=priority))
+    instances, ids = [], {}
+    for p in plan_fleet(m, work):
+        if p.autopilot == "px4":
+            i = stack.enter_context(lease_px4_instance())
+            p = dataclasses.replace(p, instance=i, serial0_port=14540 + i, system_id=i + 1)
+            ids[p.agent_id] = p.system_id
+        else:
+            # the leased instance number and port; the system id as the mission expects it
+            i, port = stack.enter_context(lease_instance())
+            p = dataclasses.replace(p, instance=i, serial0_port=port)
+        instances.append(p)
+    fleet = stack.enter_context(SitlFleet(
+        instances, binary=sitl_binary, defaults=find_defaults(sitl_binary), detach=False,
+        priority=priority, px4=find_px4() if ids else None))
+    fleet.system_ids = ids
+    return fleet

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gfmav.errors import ConfigError
 from gfmav.mavlink.geo import GeoPoint, LocalTangentPlane
 from gfmav.mission import load_mission
 from gfmav.sitl import plan_fleet, run_command
@@ -56,7 +57,7 @@ def test_plan_puts_each_copter_at_origin_plus_its_initial_output_on_its_own_port
 
 
 @pytest.mark.parametrize("args,env,message", [
-    ((), {}, "no agent flies an ArduPilot multirotor profile"),
+    (("--agents", "1"), {}, "flies 'paper_follower_a' (autopilot stub), not an ArduPilot or PX4 profile"),
     ((str(MISSION), "--binary", "/nonexistent/arducopter"), {}, "/nonexistent/arducopter (--binary) not found"),
     ((str(MISSION),), {"GFMAV_SITL": str(MISSION)}, "($GFMAV_SITL) is not executable"),
     ((str(MISSION), "--agents", "F,nobody"), {}, "no agent 'nobody'"),
@@ -147,3 +148,40 @@ def test_gfmav_sitl_launches_waits_armable_releases_the_port_and_stops_on_sigter
         for pid in pids:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_a_mixed_mission_plans_arducopter_and_px4_each_from_its_profile(tmp_path):
+    from gfmav.sitl import SitlInstance, px4_ports
+
+    m = load_mission(Path(__file__).parent / "sitl_mixed.toml")
+    plan = {p.agent_id: p for p in plan_fleet(m, tmp_path, base_port=30000)}
+    L, F = plan["L"], plan["F"]
+    assert (L.autopilot, L.kind, L.serial0_port) == ("ardupilot", "ArduCopter", 30000)
+    # PX4's API link is 14540+I whatever --base-port says; it sets MAV_SYS_ID = I + 1 itself
+    assert (F.autopilot, F.kind, F.instance, F.system_id) == ("px4", "PX4", 1, 2)
+    assert F.url == "udpin:127.0.0.1:14541" and F.ports() == [("udp", 14541)] + px4_ports(1)
+    env = F.env(1.0)
+    plane = LocalTangentPlane(GeoPoint(m.origin.lat_deg, m.origin.lon_deg, m.origin.alt_m))
+    north, east, _ = plane.to_ned(float(env["PX4_HOME_LAT"]), float(env["PX4_HOME_LON"]),
+                                  float(env["PX4_HOME_ALT"]))
+    a = m.agent("F")
+    assert np.allclose([north, east], (a.vehicle.model.C @ a.x0)[:2], atol=0.01)
+    assert env["PX4_PARAM_SDLOG_MODE"] == "-1" and "PX4_SIM_SPEED_FACTOR" not in env
+    assert F.env(4.0)["PX4_SIM_SPEED_FACTOR"] == "4" and L.env(4.0) == {}
+    argv = F.argv(tmp_path / "bin", tmp_path / "px4", 1.0)
+    assert argv == [str(tmp_path / "bin" / "px4"), "-d", "-i", "1", str(tmp_path / "px4" / "etc")]
+    assert isinstance(F, SitlInstance)
+
+
+def test_a_px4_agent_above_instance_9_is_one_line(tmp_path):
+    text = (Path(__file__).parent / "sitl_mixed.toml").read_text()
+    path = tmp_path / "m.toml"
+    # ten more PX4 followers push F's instance past 9
+    extra = "".join(f'\n[[followers]]\nid = "G{k}"\ngroup = "g"\nvehicle = "multirotor_velocity"\n'
+                    f'x0 = [{3.0 * k}, 0.0, -8.0, 0.0]\n' for k in range(10))
+    path.write_text(text.replace("[topology]", extra + "\n[topology]"))
+    (tmp_path / "vehicles").mkdir()
+    (tmp_path / "vehicles" / "ardupilot_copter.toml").write_text(
+        (Path(__file__).parent / "vehicles" / "ardupilot_copter.toml").read_text())
+    with pytest.raises(ConfigError, match=r"PX4 SITL takes instances 0\.\.9"):
+        plan_fleet(load_mission(path), tmp_path)
