@@ -93,7 +93,8 @@ YIELDING = ("tests/core/", "tests/test_sim.py", "tests/test_sim_speed_paths.py",
             "tests/runtime/test_sitl_mission_stub.py",
             "tests/runtime/test_forgery.py", "tests/runtime/test_secure_run.py",
             "tests/runtime/test_merge.py", "tests/runtime/test_window_min.py",
-            "tests/runtime/test_follow.py", "tests/runtime/test_peers.py")
+            "tests/runtime/test_follow.py", "tests/runtime/test_peers.py",
+            "tests/runtime/test_preflight.py")
 YIELDING_PARAMS = {"tests/runtime/test_live.py": ("[vehicle]", "[hosted]"),
                    "tests/runtime/test_faults.py": ("[vehicle]",)}
 YIELDING_NICE = 10

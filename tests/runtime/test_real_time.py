@@ -35,31 +35,33 @@ def test_clock_rate_is_the_slope_of_vehicle_time_against_ours():
     assert r.rate() is None
 
 
-@pytest.mark.parametrize("speedup", [0.6, 1.0])
-def test_a_vehicle_behind_real_time_is_reported(speedup, tmp_path):
+def test_a_vehicle_behind_real_time_is_reported_and_one_keeping_it_is_not(tmp_path):
+    """The leader's stub keeps real time, the follower's runs at 0.6x (two stub servers,
+    one run): only the follower's agent says so."""
     from sim_stub.cli import mission_server
     from sim_stub.server import StubThread
 
     m = load_mission(PAIR)
     d = design(m.problem())
-    base = free_udp_base(10 * len(m.agents), listen_offset=5)
-    server = mission_server(m, base_port=base, speedup=speedup)
-    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
+    slow = 0.6
+    servers, urls = {}, {}
+    for agent, speedup in (("L", 1.0), ("F", slow)):
+        base = free_udp_base(10 * len(m.agents), listen_offset=5)
+        servers[agent] = mission_server(m, base_port=base, speedup=speedup)
+        urls[agent] = f"udpin:127.0.0.1:{base + 10 * m.agent(agent).instance}"
     lines: list[str] = []
-    with StubThread(server):
-        result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=10.0,
+    with StubThread(servers["L"]), StubThread(servers["F"]):
+        result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=8.0,
                                          zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
                                          mavlink_urls=urls, log=lines.append, clock="wall"))
     c = counters(result)
+    per = result.loop["agents"]
     said = [s for s in lines if "x real time over the last" in s]
-    print(speedup, c["vehicle_rate_min"], c["vehicles_behind_real_time_s"], said[:2])
-    if speedup < 1:
-        assert sorted(c["vehicles_behind_real_time_s"]) == ["F", "L"], (c, lines[-20:])
-        assert min(c["vehicles_behind_real_time_s"].values()) >= 2.0, c
-        assert c["vehicle_rate_min"] == pytest.approx(speedup, abs=0.08), c
-        assert len(said) == 2, said                          # once per vehicle, at the drop
-        rates = [float(re.search(r"runs at ([0-9.]+)x", s).group(1)) for s in said]
-        assert rates == pytest.approx([speedup] * 2, abs=0.08), said
-    else:
-        assert c["vehicles_behind_real_time_s"] == {} and not said, (c, said)
-        assert c["vehicle_rate_min"] == pytest.approx(1.0, abs=0.05), c
+    print(c["vehicle_rate_min"], c["vehicles_behind_real_time_s"], said)
+    assert list(c["vehicles_behind_real_time_s"]) == ["F"], (c, lines[-20:])
+    assert c["vehicles_behind_real_time_s"]["F"] >= 2.0, c
+    assert per["F"]["vehicle_rate_min"] == pytest.approx(slow, abs=0.08), per["F"]
+    assert per["L"]["vehicle_rate_min"] == pytest.approx(1.0, abs=0.05), per["L"]
+    assert len(said) == 1 and said[0].startswith("[F] vehicle 2's clock"), said  # once, at the drop
+    rate = float(re.search(r"runs at ([0-9.]+)x", said[0]).group(1))
+    assert rate == pytest.approx(slow, abs=0.08), said
