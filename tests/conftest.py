@@ -134,7 +134,8 @@ def _rank(item) -> int:
         if path.startswith(LAST_LOCKSTEP):
             return 2
         return 1 if path.startswith("tests/runtime/") else 3
-    if path.startswith(("tests/sitl/test_sitl_mission.py", "tests/sitl/test_sitl_crossing.py")):
+    if path.startswith(("tests/sitl/test_sitl_mission.py", "tests/sitl/test_sitl_crossing.py",
+                        "tests/sitl/test_sitl_mixed.py")):
         return 4
     if path.startswith("tests/runtime/"):
         return 3

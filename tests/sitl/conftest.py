@@ -35,6 +35,7 @@ import pytest
 from gfmav.errors import GfmavError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint
+from gfmav.mission import load_mission
 from gfmav.sitl import (
     SitlFleet,
     SitlInstance,
@@ -378,3 +379,43 @@ def boot_fleet(m, sitl_binary, work, stack, priority="above-agents"):
         priority=priority, px4=find_px4() if ids else None))
     fleet.system_ids = ids
     return fleet
+
+
+FLIGHTS = ("headon", "line", "mixed")
+"""The fleets :func:`flight_fleets` boots at once: the crossing cases of ``sitl_quad``
+(``test_sitl_crossing.py``) and the mixed ArduCopter + PX4 pair (``test_sitl_mixed.py``)."""
+
+
+@pytest.fixture(scope="session")
+def flight_fleets(sitl_binary, tmp_path_factory):
+    """``{name: (mission, fleet)}`` for :data:`FLIGHTS`, every fleet started together and
+    armable: an ArduCopter takes some 40 s to become armable, mostly waiting, so booting the
+    three fleets side by side instead of one after another saves two of those waits in the
+    suite's real-time worker. Each test flies its fleet once (and may stop it)."""
+    from tests.crossing import mission_with_starts, starts
+
+    with contextlib.ExitStack() as stack:
+        out = {}
+        work = tmp_path_factory.mktemp("flights")
+        quad = ROOT / "mission" / "sitl_quad.toml"
+        for name in FLIGHTS:
+            if name == "mixed":
+                if not _px4_available():
+                    continue
+                m = load_mission(HERE / "sitl_mixed.toml")
+            else:
+                m0 = load_mission(quad)
+                m = load_mission(mission_with_starts(quad, m0, starts(m0, name),
+                                                     work / f"sitl_quad_{name}.toml"))
+            out[name] = (m, boot_fleet(m, sitl_binary, work / name, stack))
+        for _, fleet in out.values():
+            fleet.wait_armable(150.0)
+        yield out
+
+
+def _px4_available() -> bool:
+    try:
+        find_px4()
+    except GfmavError:
+        return False
+    return True

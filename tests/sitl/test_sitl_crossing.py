@@ -3,13 +3,13 @@ each other's slot (head-on) or 3 m apart on the line between their slots must ne
 within ``D_CA,min`` of each other, and the twin, flown from the measured start with the
 profile's delay and acceleration bound, must predict the closest approach within 0.3 m.
 
-One fleet per case, booted at the case's starts (SITL homes), ``--speedup 1``, wall clock,
-every agent its own process, as a user flies it (``gfmav sitl`` + ``gfmav run``)."""
+One fleet per case, booted at the case's starts (SITL homes; all booted together,
+``flight_fleets``), ``--speedup 1``, wall clock, every agent its own process, as a user flies
+it (``gfmav sitl`` + ``gfmav run``)."""
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import os
 
@@ -17,13 +17,11 @@ import pytest
 
 from gfmav.core.design import design
 from gfmav.metrics import metrics
-from gfmav.mission import load_mission
 from gfmav.runtime.cli import counters, initial_states
 from gfmav.runtime.priority import AUTOPILOT_NICE, AUTOPILOT_RT_PRIORITY, PRIORITY_NICE, RT_PRIORITY
 from gfmav.runtime.supervisor import free_port, run_mission
 from gfmav.sampled_sim import simulate_sampled
-from tests.crossing import closest_by_group, mission_with_starts, starts
-from tests.sitl.conftest import ROOT, boot_fleet
+from tests.crossing import closest_by_group
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
@@ -42,20 +40,17 @@ def _check_above_the_agents(fleet) -> None:
 
 
 @pytest.mark.parametrize("name,case", [("sitl_quad", "headon"), ("sitl_quad", "line")])
-def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, sitl_binary, tmp_path):
-    shipped = ROOT / "mission" / f"{name}.toml"
-    m0 = load_mission(shipped)
-    path = mission_with_starts(shipped, m0, starts(m0, case), tmp_path / f"{name}_{case}.toml")
-    m = load_mission(path)
+def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, flight_fleets, tmp_path):
+    m, fleet = flight_fleets[case]
     d = design(m.problem())
     lines: list[str] = []
-    with contextlib.ExitStack() as stack:
-        fleet = boot_fleet(m, sitl_binary, tmp_path, stack)
-        fleet.wait_armable(120.0)
-        _check_above_the_agents(fleet)
+    _check_above_the_agents(fleet)
+    try:
         result = asyncio.run(run_mission(
             m, d, tmp_path / "run", t_end=T_END, zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
             mavlink_urls=fleet.urls, log=lines.append, clock="wall"))
+    finally:
+        fleet.stop()  # flown once; the others' flights need the CPU
     twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run))
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)
     live = metrics(result.run)

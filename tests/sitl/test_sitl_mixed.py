@@ -11,7 +11,6 @@ leader flies 0.1 m/s)."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 
 import numpy as np
@@ -19,11 +18,9 @@ import pytest
 
 from gfmav.core.design import design
 from gfmav.metrics import metrics
-from gfmav.mission import load_mission
 from gfmav.runtime.cli import counters, initial_states
 from gfmav.runtime.supervisor import free_port, run_mission
 from gfmav.sampled_sim import simulate_sampled
-from tests.sitl.conftest import HERE, boot_fleet
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(400)]
 
@@ -35,19 +32,21 @@ tens of seconds: 0.59 m after 30 s in one flight, 2.06 m after 25 s in another).
 0.3 m needs a loop that absorbs the gain error (the open PX4 issue's item 4)."""
 
 
-def test_an_arducopter_leader_and_a_px4_follower_fly_one_mission(sitl_binary, px4_launcher, tmp_path):
-    m = load_mission(HERE / "sitl_mixed.toml")
+def test_an_arducopter_leader_and_a_px4_follower_fly_one_mission(px4_launcher, flight_fleets,
+                                                                  tmp_path):
+    m, fleet = flight_fleets["mixed"]
     assert {a.vehicle.autopilot for a in m.agents} == {"ardupilot", "px4"}
+    assert sorted(i.kind for i in fleet.instances) == ["ArduCopter", "PX4"]
+    status = fleet.status
     d = design(m.problem())
     lines: list[str] = []
-    with contextlib.ExitStack() as stack:
-        fleet = boot_fleet(m, sitl_binary, tmp_path, stack)
-        assert sorted(i.kind for i in fleet.instances) == ["ArduCopter", "PX4"]
-        status = fleet.wait_armable(150.0)
+    try:
         result = asyncio.run(run_mission(
             m, d, tmp_path / "run", t_end=T_END, zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
             mavlink_urls=fleet.urls, log=lines.append, clock="wall",
             system_ids=fleet.system_ids))
+    finally:
+        fleet.stop()
     live = metrics(result.run)
     err = result.run.tracking_error().max(axis=1)
     early = float(np.nanmax(err[(result.run.t > 2.5) & (result.run.t < 3.5)]))
