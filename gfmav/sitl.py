@@ -814,9 +814,14 @@ def cmd_sitl(args) -> int:
         print(f"gfmav sitl: {n}", file=out, flush=True)
 
     def terminate(signum, frame):
+        # the first Ctrl-C or SIGTERM stops the fleet; a second one (a `timeout` that also
+        # signals, an impatient user) must not cut that stop short and leave instances running
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, terminate)
+    previous_int = signal.signal(signal.SIGINT, terminate)
     try:
         fleet.start()
         kinds = [f"{n} {kind} SITL instance(s) of {path}" for kind, path in
@@ -863,11 +868,12 @@ def cmd_sitl(args) -> int:
         return 0
     finally:
         # a second Ctrl-C or SIGTERM must not cut the stop short and leave instances running
-        held = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
         try:
             fleet.stop()
         finally:
-            signal.signal(signal.SIGINT, held[signal.SIGINT])
+            signal.signal(signal.SIGINT, previous_int)
             signal.signal(signal.SIGTERM, previous)
 
 
