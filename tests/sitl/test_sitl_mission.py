@@ -41,9 +41,15 @@ TRACKING_LIMIT_M = 0.5
 
 
 def _boot(name: str, sitl_binary, work, stack):
-    """One SITL per agent (homes from the mission's x0), started (not yet armable)."""
+    """One SITL per agent (homes from the mission's x0), started (not yet armable), at the
+    normal priority: with these twelve instances above the agents (``gfmav sitl``'s default,
+    flown by the crossing tier), ``gfmav identify`` beside them at the normal policy went
+    0.9-1.0 s without running during its excitation in 3 of 5 runs ("vehicle telemetry lost",
+    once with this module alone); at the normal priority it has not (the last stops' CI runs,
+    and one run with GFMAV_PRIORITY=nice). Why twelve mostly idle instances starve it is
+    not found."""
     m = load_mission(ROOT / "mission" / f"{name}.toml")
-    return m, boot_fleet(m, sitl_binary, work, stack)
+    return m, boot_fleet(m, sitl_binary, work, stack, priority="normal")
 
 
 def _fly(m, fleet, work):
@@ -67,7 +73,8 @@ def _identify_twice(profile, m, fleet, work):
     default policy: started while the agents' supervisor holds its threads real-time
     (``raised_priority``), it would inherit that, and its fits would take the flying
     instances' time (two runs in which they did: the velocity mission's tracking error
-    0.265 m and 0.943 m, against 0.152 m with nothing beside it)."""
+    0.265 m and 0.943 m, against 0.152 m with nothing beside it). The instances here run at
+    the normal priority (:func:`_boot`)."""
     a = m.agent("LA")
     common = [str(profile), "--mavlink", fleet.urls[a.id], "--sysid", str(a.instance + 1),
               "--order", "1", "--delay", "--altitude", str(a.altitude_m), "--duration", "20",
