@@ -97,6 +97,20 @@ def _repo_root() -> Path:
     return Path(__file__).resolve().parent.parent
 
 
+def _shared_sitl(name: str, usable) -> tuple[Path | None, list[Path]]:
+    """``shared/sitl/<name>`` beside (``../``) or inside the current folder or the repository:
+    the first that ``usable`` accepts (None if none), and every place looked at."""
+    looked: list[Path] = []
+    for base in (Path.cwd(), _repo_root()):
+        for rel in (f"../shared/sitl/{name}", f"shared/sitl/{name}"):
+            p = (base / rel).resolve()
+            if p not in looked:
+                looked.append(p)
+            if usable(p):
+                return p, looked
+    return None, looked
+
+
 def find_binary(explicit: str | os.PathLike | None = None) -> Path:
     """The ``arducopter`` SITL binary: ``explicit``, ``$GFMAV_SITL``, ``../shared/sitl/arducopter``
     from the current folder or the repository, ``arducopter`` on ``PATH``.
@@ -118,14 +132,9 @@ def find_binary(explicit: str | os.PathLike | None = None) -> Path:
     env = os.environ.get(ENV_BINARY)
     if env:
         return check(Path(env), f"${ENV_BINARY}")
-    looked = []
-    for base in (Path.cwd(), _repo_root()):
-        for rel in ("../shared/sitl/arducopter", "shared/sitl/arducopter"):
-            p = (base / rel).resolve()
-            if p not in looked:
-                looked.append(p)
-            if p.is_file() and os.access(p, os.X_OK):
-                return p
+    found, looked = _shared_sitl("arducopter", lambda p: p.is_file() and os.access(p, os.X_OK))
+    if found is not None:
+        return found
     on_path = shutil.which("arducopter")
     if on_path:
         return Path(on_path).resolve()
@@ -174,14 +183,10 @@ def find_px4(explicit: str | os.PathLike | None = None) -> Path:
     env = os.environ.get(ENV_PX4)
     if env:
         return check(Path(env), f"${ENV_PX4}")
-    looked = []
-    for base in (Path.cwd(), _repo_root()):
-        for rel in ("../shared/sitl/px4/run_instance.sh", "shared/sitl/px4/run_instance.sh"):
-            p = (base / rel).resolve()
-            if p not in looked:
-                looked.append(p)
-            if p.is_file() and os.access(p, os.X_OK) and (p.parent / "bin" / "px4").is_file():
-                return p
+    found, looked = _shared_sitl("px4/run_instance.sh", lambda p: p.is_file() and os.access(
+        p, os.X_OK) and (p.parent / "bin" / "px4").is_file())
+    if found is not None:
+        return found
     raise GfmavError(f"no PX4 SITL found (looked for {', '.join(map(str, looked))}); give --px4 "
                      f"or set ${ENV_PX4}")
 

@@ -77,40 +77,19 @@ def _sitl_binary() -> Path:
 
 
 @contextlib.contextmanager
-def lease_instance():
-    """An instance number (and its SERIAL0 port) no other test run holds and whose ports are free."""
-    for i in INSTANCES:
-        path = Path(tempfile.gettempdir()) / f"gfmav-sitl-instance-{i}.lock"
+def _lease(kind: str, numbers: range, busy):
+    """The first number of ``numbers`` that no other test run holds (an exclusive ``flock`` on
+    ``$TMPDIR/gfmav-<kind>-instance-I.lock``, held until the block ends) and ``busy(I)`` does
+    not call taken; skips the test when there is none."""
+    for i in numbers:
+        path = Path(tempfile.gettempdir()) / f"gfmav-{kind}-instance-{i}.lock"
         fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             os.close(fd)
             continue
-        serial0 = SERIAL0_BASE + 10 * i
-        if ports_in_use(instance_ports(i) + [("udp", serial0)]):
-            os.close(fd)
-            continue
-        try:
-            yield i, serial0
-        finally:
-            os.close(fd)
-        return
-    pytest.skip(f"no free SITL instance in {INSTANCES.start}..{INSTANCES.stop - 1}")
-
-
-@contextlib.contextmanager
-def lease_px4_instance():
-    """A PX4 instance number no other test run holds, no PX4 on the host runs, with its ports free."""
-    for i in PX4_INSTANCES:
-        path = Path(tempfile.gettempdir()) / f"gfmav-px4-instance-{i}.lock"
-        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        if px4_instance_taken(i) or ports_in_use([("udp", 14540 + i)] + px4_ports(i)):
+        if busy(i):
             os.close(fd)
             continue
         try:
@@ -118,7 +97,27 @@ def lease_px4_instance():
         finally:
             os.close(fd)
         return
-    pytest.skip(f"no free PX4 SITL instance in {PX4_INSTANCES.start}..{PX4_INSTANCES.stop - 1}")
+    pytest.skip(f"no free {kind} instance in {numbers.start}..{numbers.stop - 1}")
+
+
+@contextlib.contextmanager
+def lease_instance():
+    """An instance number (and its SERIAL0 port) no other test run holds and whose ports are free."""
+    def busy(i):
+        return bool(ports_in_use(instance_ports(i) + [("udp", SERIAL0_BASE + 10 * i)]))
+
+    with _lease("sitl", INSTANCES, busy) as i:
+        yield i, SERIAL0_BASE + 10 * i
+
+
+@contextlib.contextmanager
+def lease_px4_instance():
+    """A PX4 instance number no other test run holds, no PX4 on the host runs, with its ports free."""
+    def busy(i):
+        return px4_instance_taken(i) or bool(ports_in_use([("udp", 14540 + i)] + px4_ports(i)))
+
+    with _lease("px4", PX4_INSTANCES, busy) as i:
+        yield i
 
 
 @pytest.fixture(scope="session")
