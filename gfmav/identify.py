@@ -24,6 +24,11 @@ The excitation, per axis, is ``u = amplitude · s(t) + feedback``:
   ``--max-distance`` from the start along that axis points back towards it;
 - ``chirp``: a logarithmic sweep from 0.1 to 2 Hz, north sweeping up and east down, with
   1 s ramps at either end;
+- ``reversals`` (velocity inputs): large reversals and stops at the full amplitude
+  (:data:`REVERSAL_BLOCK`, default amplitude ``--max-speed``), the regime in which an
+  autopilot's acceleration and jerk bounds decide how fast a vehicle brakes; the fit keeps the
+  starting profile's lag and delay and fits ``shaping_accel_m_s2`` and ``shaping_jerk_m_s3``
+  (:func:`gfmav.core.identify.fit_shaping`), with the delay refitted when ``--delay`` is given;
 - the feedback pulls towards the start point: ``−0.3 e`` (m/s per m) for a velocity input,
   ``−1.0 e − 1.4 v`` (m/s², divided by g for a tilt) for an acceleration or attitude input.
 
@@ -52,6 +57,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import math
 import re
@@ -70,7 +76,7 @@ from gfmav.vehicle import MAX_DELAY_S as PROFILE_MAX_DELAY_S
 __all__ = ["IdentifyPlan", "Flight", "Excitation", "fly_excitation", "identify", "shaped_velocity",
            "default_max_delay", "profile_toml", "fit_json", "fit_text", "add_subcommands", "EXCITATIONS"]
 
-EXCITATIONS = ("steps", "chirp")
+EXCITATIONS = ("steps", "chirp", "reversals")
 TELEMETRY_HZ = 50.0
 """Rate requested for LOCAL_POSITION_NED during the flight."""
 HOLD_BEFORE_ENGAGE_S = 1.5
@@ -103,6 +109,15 @@ accumulated position error drives the vehicle against the current level; a first
 of such a flight is meaningless."""
 STEP_BLOCK = (1.0, -1.0, 0.0)
 """Levels, times ``s``, of one block of a one-axis-at-a-time step excitation."""
+REVERSAL_BLOCK = ((1.0, 1.0), (-1.0, 2.0), (1.0, 1.0), (0.0, 1.0))
+"""Levels and holds, in units of the amplitude and :data:`REVERSAL_LEG_S`, of one block of the
+``reversals`` excitation: out at full speed, back through the start at full speed the other
+way (a reversal of twice the amplitude, as two followers meeting head-on brake), out again to
+the start, and stop (a brake from full speed to rest). Blocks go north, east, then along the
+diagonal."""
+REVERSAL_LEG_S = 3.0
+"""Hold of one leg of the ``reversals`` excitation, s: long enough to reach the full speed
+under ArduCopter's acceleration bound (3 m/s at 2.5 m/s² takes 1.2 s, plus the jerk ramp)."""
 CHIRP_HZ = (0.1, 2.0)
 CHIRP_RAMP_S = 1.0
 RETURN_FRACTION = 0.4
@@ -213,6 +228,8 @@ class Excitation:
             return np.zeros(2)
         if self.kind == "chirp":
             return self.amplitude * self._chirp(t)
+        if self.kind == "reversals":
+            return self.amplitude * reversal_level(t)
         if self.one_axis:
             while t >= self._k_end:
                 self._advance(offset_ne)
@@ -251,6 +268,21 @@ class Excitation:
         down = 2 * math.pi * f1 * -math.expm1(-r * t) / r
         ramp = min(1.0, t / CHIRP_RAMP_S, (T - t) / CHIRP_RAMP_S)
         return ramp * np.array([math.sin(up), math.sin(down)])
+
+
+def reversal_level(t: float) -> np.ndarray:
+    """``s(t)`` of the ``reversals`` excitation (north, east), ``t`` s after its start."""
+    legs = [(level, hold * REVERSAL_LEG_S) for level, hold in REVERSAL_BLOCK]
+    block_s = sum(h for _, h in legs)
+    block, r = divmod(t, block_s)
+    level = 0.0
+    for value, hold in legs:
+        level = value
+        if r < hold:
+            break
+        r -= hold
+    direction = (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([1.0, 1.0]) / math.sqrt(2.0))
+    return level * direction[int(block) % 3]
 
 
 def shaped_velocity(profile: VehicleProfile) -> bool:
@@ -479,8 +511,11 @@ async def _request_streams(v, log) -> None:
     await v.request_streams(TELEMETRY_HZ, log)
 
 
-def default_amplitude(profile: VehicleProfile) -> float:
-    """The excitation amplitude without ``--amplitude``, in the input's unit."""
+def default_amplitude(profile: VehicleProfile, plan: IdentifyPlan | None = None) -> float:
+    """The excitation amplitude without ``--amplitude``, in the input's unit (``reversals``:
+    ``--max-speed``)."""
+    if plan is not None and plan.excitation == "reversals":
+        return min(plan.max_speed_m_s, profile.limits.speed_m_s)
     return ARDUPILOT_VELOCITY_AMPLITUDE if shaped_velocity(profile) else DEFAULT_AMPLITUDE[profile.input]
 
 
@@ -496,7 +531,7 @@ async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
     from gfmav.runtime.autopilot import strategy_for
     from gfmav.runtime.vehicle import VehicleClient
 
-    amplitude = plan.amplitude if plan.amplitude is not None else default_amplitude(profile)
+    amplitude = plan.amplitude if plan.amplitude is not None else default_amplitude(profile, plan)
     shaped = shaped_velocity(profile)
     excitation = Excitation(plan.excitation, amplitude, plan.duration_s, plan.max_distance_m, plan.seed,
                             dwell_s=ARDUPILOT_STEP_DWELL_S if shaped else STEP_DWELL_S, one_axis=shaped)
@@ -573,6 +608,24 @@ def identify(profile: VehicleProfile, flight: Flight, order: int, estimate_delay
         return fit_closed_loop(t, flight.u, pos, vel, t_u=flight.t_u, input_kind=profile.input,
                                order=order, estimate_delay=estimate_delay,
                                max_delay_s=default_max_delay(profile) if max_delay_s is None else max_delay_s)
+    except ValueError as e:
+        raise GfmavError(f"the flight's recording cannot be fitted: {e}") from None
+
+
+def identify_shaping(profile: VehicleProfile, flight: Flight, fit_delay: bool,
+                     max_delay_s: float | None = None):
+    """The shaping bounds of a ``reversals`` flight (:func:`gfmav.core.identify.fit_shaping`),
+    the profile's lag kept."""
+    from gfmav.core.identify import fit_shaping
+
+    t = flight.t
+    ok = np.concatenate([[True], np.diff(t) > 0]) if t.shape[0] > 1 else np.ones(t.shape[0], bool)
+    lim = profile.limits
+    try:
+        return fit_shaping(profile.model, flight.t_u, flight.u, t[ok], flight.pos_ne[ok], flight.vel_ne[ok],
+                           delay_s=profile.delay_s, accel_m_s2=lim.shaping_accel_m_s2,
+                           jerk_m_s3=lim.shaping_jerk_m_s3, fit_delay=fit_delay,
+                           max_delay_s=default_max_delay(profile) if max_delay_s is None else max_delay_s)
     except ValueError as e:
         raise GfmavError(f"the flight's recording cannot be fitted: {e}") from None
 
@@ -659,10 +712,86 @@ def profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
     ]
     lim = profile.limits
     lines += [f"{k} = {_num(getattr(lim, k))}" for k in ("speed_m_s", "accel_m_s2", "tilt_rad", "climb_m_s")]
+    lines += [f"{k} = {_num(getattr(lim, k))}" for k in ("shaping_accel_m_s2", "shaping_jerk_m_s3")
+              if getattr(lim, k) is not None]
     lines += ["", "[stub]"]
     st = profile.stub
     lines += [f"{k} = {_num(getattr(st, k))}" for k in ("alt_tau_s", "tracker_kp", "tracker_kv", "boot_delay_s")]
     return "\n".join(lines) + "\n"
+
+
+def _set_key(text: str, key: str, value: str, table: str | None, after: str | None = None) -> str:
+    """``key = value`` in ``table`` (None: the top level) of a profile's text: replaced where
+    it is, else inserted after the line starting with ``after`` or at the table's start."""
+    lines = text.splitlines()
+    current, first, anchor = None, None, None
+    for k, line in enumerate(lines):
+        stripped = line.strip()
+        if stripped.startswith("[") and not stripped.startswith("[["):
+            current = stripped.strip("[]").strip()
+            if current == table:
+                first = k
+            continue
+        if current == table and re.match(rf"{re.escape(key)}\s*=", stripped):
+            lines[k] = f"{key} = {value}"
+            return "\n".join(lines) + "\n"
+        if current == table and after is not None and stripped.startswith(after):
+            anchor = k
+    if anchor is None:
+        if table is None:
+            raise GfmavError(f"profile text has no line starting {after!r} to put {key} after")
+        if first is None:
+            lines += ["", f"[{table}]"]
+            first = len(lines) - 1
+        anchor = first
+    lines.insert(anchor + 1, f"{key} = {value}")
+    return "\n".join(lines) + "\n"
+
+
+def shaping_profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
+                         fit_delay: bool, date: str | None = None) -> str:
+    """The starting profile's text with the fitted shaping bounds (and delay), its name and
+    description replaced, its model, limits and comments kept."""
+    date = date or time.strftime("%Y-%m-%d")
+    duration = f"{flight.t_end - flight.t_start:.1f} s of " if flight is not None else ""
+    description = (f"{profile.name} with the shaping bounds gfmav identify fitted on {date} to {duration}"
+                   f"reversals: accel {fit.accel_m_s2:.4g} m/s^2, jerk {fit.jerk_m_s3:.4g} m/s^3, delay "
+                   f"{fit.delay_s:.4g} s{'' if fit_delay else ' (kept)'}; velocity residual "
+                   f"{fit.residual_vel_rms_m_s:.3g} m/s ({fit.start_residual_vel_rms_m_s:.3g} before)")
+    text = Path(profile.path).read_text()
+    header = (f"# Shaping bounds fitted by gfmav identify --excitation reversals on {date} "
+              f"(the lag below kept from {profile.name}).\n")
+    text = header + text
+    text = _set_key(text, "name", json.dumps(name), None, after="name")
+    text = _set_key(text, "description", json.dumps(description), None, after="name")
+    if fit_delay:
+        text = _set_key(text, "delay_s", _num(fit.delay_s), None, after="input")
+    text = _set_key(text, "shaping_accel_m_s2", _num(fit.accel_m_s2), "limits")
+    text = _set_key(text, "shaping_jerk_m_s3", _num(fit.jerk_m_s3), "limits")
+    return text
+
+
+def shaping_text(fit, profile: VehicleProfile, flight: Flight | None, plan: IdentifyPlan) -> str:
+    from gfmav.core.identify import SHAPING_WINDOW_S
+
+    out = [f"shaping bounds of {profile.name} from {plan.excitation} ({fit.windows} windows of "
+           f"{SHAPING_WINDOW_S:g} s, each from the measured state)",
+           f"  accel    : {fit.accel_m_s2:.4g} m/s^2 (was {_or_none(profile.limits.shaping_accel_m_s2)})",
+           f"  jerk     : {fit.jerk_m_s3:.4g} m/s^3 (was {_or_none(profile.limits.shaping_jerk_m_s3)})",
+           f"  delay    : {fit.delay_s:.4g} s (was {profile.delay_s:.4g})",
+           f"  residual : velocity {fit.residual_vel_rms_m_s:.4g} m/s (the profile as it was: "
+           f"{fit.start_residual_vel_rms_m_s:.4g}), R2 {fit.r2_vel:.5f}"]
+    if fit.at_bound:
+        out.append("  warning  : the search ended at a bound of a parameter: the flight does not "
+                   "pin it down (a larger --amplitude, a longer --duration)")
+    if flight is not None:
+        out.append(f"  flight   : max distance {flight.max_distance_m:.2f} m (limit {plan.max_distance_m:g}), "
+                   f"max speed {flight.max_speed_m_s:.2f} m/s (limit {plan.max_speed_m_s:g})")
+    return "\n".join(out)
+
+
+def _or_none(x) -> str:
+    return "none" if x is None else f"{x:.4g}"
 
 
 def _structure(fit) -> str:
@@ -738,6 +867,9 @@ def _plan(args, profile: VehicleProfile) -> IdentifyPlan:
             raise ConfigError(f"{flag} must be {bound}, got {value:g}")
     if args.order not in (1, 2):
         raise ConfigError(f"--order must be 1 or 2, got {args.order}")
+    if args.excitation == "reversals" and profile.input != "velocity":
+        raise ConfigError(f"--excitation reversals flies velocity setpoints; {profile.name} takes "
+                          f"{profile.input} input")
     if args.max_delay is not None and not (math.isfinite(args.max_delay) and 0 < args.max_delay <= PROFILE_MAX_DELAY_S):
         raise ConfigError(f"--max-delay must be in (0, {PROFILE_MAX_DELAY_S:g}] s, got {args.max_delay:g}")
     if args.amplitude is not None:
@@ -772,8 +904,12 @@ def cmd_identify(args) -> int:
     flight = asyncio.run(fly_excitation(profile, args.mavlink, plan, args.sysid, log))
     if args.save_data:
         flight.save(Path(args.save_data))
-    fit = identify(profile, flight, args.order, args.delay, plan.max_delay_s)
-    text = profile_toml(fit, profile, name, flight, plan.excitation, pade=args.pade)
+    if plan.excitation == "reversals":
+        fit = identify_shaping(profile, flight, args.delay, plan.max_delay_s)
+        text = shaping_profile_toml(fit, profile, name, flight, args.delay)
+    else:
+        fit = identify(profile, flight, args.order, args.delay, plan.max_delay_s)
+        text = profile_toml(fit, profile, name, flight, plan.excitation, pade=args.pade)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.partial.toml")  # a profile file the loader reads
     tmp.write_text(text)
@@ -783,6 +919,12 @@ def cmd_identify(args) -> int:
         tmp.unlink()
         raise GfmavError(f"the identified profile does not load: {e}") from None
     tmp.replace(out)
+    if plan.excitation == "reversals":
+        print(json.dumps({"profile": str(out), **dataclasses.asdict(fit)}) if args.json
+              else shaping_text(fit, profile, flight, plan))
+        if not args.json:
+            print(f"profile written to {out}")
+        return 0
     if args.json:
         print(json.dumps(fit_json(fit, flight, str(out))))
     else:

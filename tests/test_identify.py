@@ -5,6 +5,7 @@ Both flights run at once (about 20 s of wall time together). Then the command's 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -40,11 +41,32 @@ pytestmark = [pytest.mark.timeout(120)]
 
 
 FLIGHTS = {
-    # case: (profile, --max-distance)
-    "velocity": ("multirotor_velocity", MAX_DISTANCE_M),
-    "attitude": ("multirotor_attitude", MAX_DISTANCE_M),
-    "abort": ("multirotor_velocity", 0.3),
+    # case: (profile, --max-distance, further arguments)
+    "velocity": ("multirotor_velocity", MAX_DISTANCE_M, []),
+    "attitude": ("multirotor_attitude", MAX_DISTANCE_M, []),
+    "abort": ("multirotor_velocity", 0.3, []),
+    # the stub flies arducopter_velocity's bounds; identify starts from wrong ones
+    "reversals": ("arducopter_velocity", 10.0, ["--excitation", "reversals", "--duration", "15"]),
 }
+WRONG_SHAPING = {"shaping_accel_m_s2": 1.2, "shaping_jerk_m_s3": 12.0}
+
+
+def _flavour(name: str):
+    from sim_stub.flavours import flavour_for
+
+    p = load_vehicle(ROOT / "vehicles" / f"{name}.toml")
+    return flavour_for(p.autopilot, p.frame)
+
+
+def _wrong_shaping_profile(out: Path) -> Path:
+    """arducopter_velocity with :data:`WRONG_SHAPING` instead of its bounds."""
+    text = (ROOT / "vehicles" / "arducopter_velocity.toml").read_text()
+    for key, value in WRONG_SHAPING.items():
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
+        assert n == 1, key
+    path = out / "arducopter_velocity_wrong.toml"
+    path.write_text(text)
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -54,15 +76,17 @@ def flights(tmp_path_factory):
     base = free_udp_base(len(FLIGHTS))
     stubs, procs = [], {}
     try:
-        for i, (name, _) in enumerate(FLIGHTS.values()):
+        for i, (name, _, _) in enumerate(FLIGHTS.values()):
             stubs.append(subprocess.Popen(
                 [sys.executable, "-m", "sim_stub", "--profile", str(ROOT / "vehicles" / f"{name}.toml"),
                  "--base-port", str(base + i), "--duration", "100"],
                 stdout=open(out / f"stub-{i}.log", "w"), stderr=subprocess.STDOUT))
-        wait_for_ports([base + 40 + i for i in range(len(FLIGHTS))], 20.0)
-        for i, (case, (name, max_distance)) in enumerate(FLIGHTS.items()):
+        wait_for_ports([base + i + _flavour(name).ports.local_offset
+                        for i, (name, _, _) in enumerate(FLIGHTS.values())], 20.0)
+        for i, (case, (name, max_distance, extra)) in enumerate(FLIGHTS.items()):
+            start = _wrong_shaping_profile(out) if case == "reversals" else ROOT / "vehicles" / f"{name}.toml"
             procs[case] = subprocess.Popen(
-                [sys.executable, "-m", "gfmav", "identify", str(ROOT / "vehicles" / f"{name}.toml"),
+                [sys.executable, "-m", "gfmav", "identify", str(start), *extra,
                  "--mavlink", f"udpin:127.0.0.1:{base + i}", "--duration", str(DURATION_S),
                  "--altitude", "2", "--max-distance", str(max_distance), "--timeout", "20",
                  "--out", str(out / f"{case}.toml"), "--save-data", str(out / f"{case}.npz"), "--json"],
@@ -79,6 +103,21 @@ def flights(tmp_path_factory):
         for s in stubs:
             s.terminate()
             s.wait(10)
+
+
+def test_reversals_recover_the_stubs_shaping_bounds_from_wrong_ones(flights):
+    """The stub flies arducopter_velocity's acceleration and jerk bounds (2.5 m/s², 5 m/s³);
+    the reversals flight, fitted from 1.2 and 12, gives them back and keeps the lag."""
+    code, fit, stderr, out = flights["reversals"]
+    assert code == 0, stderr
+    truth = load_vehicle(ROOT / "vehicles" / "arducopter_velocity.toml")
+    fitted = load_vehicle(out / "reversals.toml")
+    assert fitted.limits.shaping_accel_m_s2 == pytest.approx(truth.limits.shaping_accel_m_s2, rel=0.05)
+    assert fitted.limits.shaping_jerk_m_s3 == pytest.approx(truth.limits.shaping_jerk_m_s3, rel=0.2)
+    np.testing.assert_array_equal(fitted.model.A, truth.model.A)
+    assert fitted.delay_s == truth.delay_s            # --delay not given: kept
+    assert fit["residual_vel_rms_m_s"] < 0.5 * fit["start_residual_vel_rms_m_s"], fit
+    print(f"reversals on the stub: {fit}")
 
 
 def _rel_error(a: np.ndarray, b: np.ndarray) -> float:

@@ -50,7 +50,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-__all__ = ["ClosedLoopFit", "fit_closed_loop", "closed_loop_blocks", "INPUT_KINDS",
+__all__ = ["ClosedLoopFit", "fit_closed_loop", "closed_loop_blocks", "ShapingFit", "fit_shaping",
+           "shaping_residuals", "INPUT_KINDS",
            "DELAY_MIN_S", "MAX_DELAY_S"]
 
 INPUT_KINDS = ("velocity", "acceleration", "attitude")
@@ -601,3 +602,110 @@ def _result(data: _Data, order: int, theta: np.ndarray, d: float, offset: bool, 
         r2_vel=_r2(res_v, data.v), r2_pos=_r2(res_p, data.p),
         n_samples=int(data.t.shape[0]), duration_s=float(data.t[-1] - data.t[0]),
         at_bound=at_bound, max_delay_s=float(max_d))
+
+
+# --------------------------------------------------------------------------- shaping bounds
+
+
+SHAPING_WINDOW_S = 3.0
+"""Length of one shooting window of :func:`fit_shaping`, s: each starts from the measured state,
+so a wrong bound shows as that window's velocity error, not as drift over the flight."""
+
+
+@dataclass(frozen=True)
+class ShapingFit:
+    """The autopilot's acceleration and jerk bounds (and optionally its delay) fitted to a
+    flight of large reversals, the profile's lag held (:func:`fit_shaping`)."""
+
+    accel_m_s2: float
+    jerk_m_s3: float
+    delay_s: float
+    residual_vel_rms_m_s: float
+    """Velocity residual of the fitted bounds, over every window."""
+    start_residual_vel_rms_m_s: float
+    """The same with the bounds (or none) and delay the profile had."""
+    r2_vel: float
+    windows: int
+    at_bound: bool
+    """The search ended at a bound of one of its parameters."""
+
+
+def shaping_residuals(model, t_u, u, t, pos, vel, delay_s: float, accel_m_s2: float | None,
+                      jerk_m_s3: float | None, window_s: float = SHAPING_WINDOW_S):
+    """Velocity residuals (measured − simulated, ``(N', 2)``) of the profile's inner loop
+    (:class:`gfmav.core.plant.InnerLoop`: ``model``, ``delay_s``, the bounds) flown over the
+    recorded commands in windows of ``window_s``, each from the measured position, velocity
+    and acceleration at its start."""
+    from gfmav.core.dynamics import state_from_output
+    from gfmav.core.plant import InnerLoop
+
+    P = state_from_output(model)
+    if P is None:
+        raise ValueError("the profile's state is not its position and velocity ([C; C A] of rank n)")
+    t_u, u, t = np.asarray(t_u, float), np.asarray(u, float), np.asarray(t, float)
+    pos, vel = np.asarray(pos, float), np.asarray(vel, float)
+    CA = model.C @ model.A
+    out = []
+    starts = np.arange(t[0], t[-1] - 0.5, window_s)
+    for t0 in starts:
+        i0 = int(np.searchsorted(t, t0))
+        i1 = int(np.searchsorted(t, t0 + window_s))
+        if i1 - i0 < 5 or i0 < 2 or i0 + 2 >= len(t):
+            continue
+        a0 = (vel[i0 + 2] - vel[i0 - 2]) / (t[i0 + 2] - t[i0 - 2])
+        loop = InnerLoop(model, P @ np.concatenate([pos[i0], vel[i0]]), delay_s=delay_s,
+                         accel_m_s2=accel_m_s2, t0=t[i0], jerk_m_s3=jerk_m_s3)
+        loop.a = a0
+        k0 = max(int(np.searchsorted(t_u, t[i0] - delay_s)) - 1, 0)
+        k1 = int(np.searchsorted(t_u, t[i1 - 1]))
+        for k in range(k0, k1):
+            loop.command(t_u[k], u[k])
+        for i in range(i0 + 1, i1):
+            x = loop.advance(t[i])
+            out.append(vel[i] - CA @ x)
+    if not out:
+        raise ValueError(f"the flight is shorter than one {window_s:g} s window")
+    return np.array(out)
+
+
+def fit_shaping(model, t_u, u, t, pos, vel, *, delay_s: float, accel_m_s2: float | None = None,
+                jerk_m_s3: float | None = None, fit_delay: bool = False, max_delay_s: float = 1.0,
+                window_s: float = SHAPING_WINDOW_S) -> ShapingFit:
+    """Fit the acceleration bound, its jerk bound and (``fit_delay``) the input delay of a
+    profile's inner loop to a flight: output error in shooting windows
+    (:func:`shaping_residuals`), Nelder-Mead on their logarithms (delay: on itself, within
+    ``[0, max_delay_s]``), started from the profile's values (2.5 m/s², 5 m/s³ without)."""
+    from scipy.optimize import minimize
+
+    args = (model, t_u, u, t, pos, vel)
+    start = shaping_residuals(*args, delay_s, accel_m_s2, jerk_m_s3, window_s)
+    a0 = accel_m_s2 if accel_m_s2 is not None else 2.5
+    j0 = jerk_m_s3 if jerk_m_s3 is not None else 5.0
+    lo = np.log([0.2, 0.5])
+    hi = np.log([20.0, 200.0])
+
+    def unpack(z):
+        la, lj = np.clip(z[:2], lo, hi)
+        d = float(np.clip(z[2], 0.0, max_delay_s)) if fit_delay else delay_s
+        return float(np.exp(la)), float(np.exp(lj)), d
+
+    def cost(z):
+        a, j, d = unpack(z)
+        r = shaping_residuals(*args, d, a, j, window_s)
+        return float(np.mean(r * r))
+
+    z0 = np.array([math.log(a0), math.log(j0)] + ([delay_s] if fit_delay else []))
+    simplex = np.vstack([z0] + [z0 + np.eye(len(z0))[k] * (0.3 if k < 2 else 0.1) for k in range(len(z0))])
+    res = minimize(cost, z0, method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-7, "maxfev": 400})
+    a, j, d = unpack(res.x)
+    r = shaping_residuals(*args, d, a, j, window_s)
+    vel_arr = np.asarray(vel, float)
+    spread = float(np.mean((vel_arr - vel_arr.mean(axis=0)) ** 2))
+    at_bound = bool(np.any(np.isclose(np.log([a, j]), lo, atol=1e-3) | np.isclose(np.log([a, j]), hi, atol=1e-3))
+                    or (fit_delay and (d <= 1e-3 or d >= max_delay_s - 1e-3)))
+    return ShapingFit(accel_m_s2=a, jerk_m_s3=j, delay_s=d,
+                      residual_vel_rms_m_s=float(np.sqrt(np.mean(r * r))),
+                      start_residual_vel_rms_m_s=float(np.sqrt(np.mean(start * start))),
+                      r2_vel=1.0 - float(np.mean(r * r)) / spread if spread > 0 else float("nan"),
+                      windows=len(np.arange(t[0], t[-1] - 0.5, window_s)), at_bound=at_bound)
