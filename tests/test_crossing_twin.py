@@ -12,6 +12,7 @@ from gfmav.core.design import design
 from gfmav.metrics import metrics
 from gfmav.mission import load_mission
 from gfmav.sampled_sim import simulate_sampled
+from gfmav.vehicle import load_vehicle
 from tests.crossing import CASES, RANDOM_STARTS, closest_by_group, starts
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,10 +72,11 @@ def test_gfmav_design_refuses_a_mission_the_barrier_cannot_keep_safe(tmp_path):
                                                            "x0 = [24.0, 0.0, -4.0, 0.0]"))
     assert code != 0 and "pair A1-A2 starts 1 m apart" in out and "Traceback" not in out, out
     assert len(out.strip().splitlines()) == 1, out
-    # a braking acceleration above the 2.5 m/s^2 ArduCopter flies (WPNAV_ACCEL)
+    # a braking acceleration above the one ArduCopter flies (its profile's shaping bound)
+    flies = load_vehicle("arducopter_velocity").limits.shaping_accel_m_s2
     code, out = _design_line(tmp_path, lambda t: t.replace(
         "[safety]\n", "[safety]\nbarrier_accel_m_s2 = 4.0\n"))
-    assert code != 0 and "follower A1: braking acceleration 4 m/s^2 exceeds the 2.5" in out, out
+    assert code != 0 and f"follower A1: braking acceleration 4 m/s^2 exceeds the {flies:.3g}" in out, out
     # formation slots 2 m apart (radius 1 m)
     code, out = _design_line(tmp_path, lambda t: t.replace("radius_m = 6.0", "radius_m = 1.0", 1))
     assert code != 0 and "pair A1-A2: formation slots 2 m apart" in out, out

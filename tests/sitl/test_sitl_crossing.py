@@ -25,7 +25,7 @@ from tests.crossing import closest_by_group
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
-PREDICTION_M = 1.0   # the issue asks 0.3 m; see the README: head-on group A was 0.8 m off
+PREDICTION_M = 0.3   # with the bounds fitted to reversals: 0.17 m off at most (head-on A), 0.88 m before
 T_END = 25.0
 
 
