@@ -10,8 +10,11 @@ the end it lets the vehicle hold (HOLD/LOITER), fits the closed-loop model with
 :func:`gfmav.vehicle.load_vehicle` reads (the limits and stub parameters of the starting
 profile, no gains: those of the old model would not fit the new one).
 
-Times: a sample's time is the vehicle's ``time_boot_ms`` plus the smallest ``t_received −
-t_vehicle`` of the flight (one offset, so the samples stay in order); a setpoint's time is
+Times: a sample's time is the vehicle's ``time_boot_ms`` carried to the wall clock by the
+line under the ``t_received − t_vehicle`` of the flight (the least-squares line through the
+smallest of each :data:`CLOCK_BIN_S`, lowered to pass under them all: an offset and a rate,
+so the samples stay in order; PX4 SIH's lockstep clock drifted 0.38 s against the wall clock
+over a 40 s flight, which one offset took for a delay that changed sign); a setpoint's time is
 when it was sent plus the link's one-way delay, the median over the flight of TIMESYNC
 round trips on the same clock, i.e. when the vehicle acted on it. A millisecond of error
 here is a millisecond of apparent delay: against the stub it moves a fitted ``tau`` of
@@ -161,8 +164,8 @@ class Flight:
     u: np.ndarray
     """(M, 2) setpoints sent, input units."""
     t: np.ndarray
-    """(N,) sample times: the vehicle's time stamps plus the smallest observed
-    ``t_received − t_vehicle`` of the flight (wall time)."""
+    """(N,) sample times: the vehicle's time stamps on the wall clock (the clock line, see
+    the module's text)."""
     pos_ne: np.ndarray
     """(N, 2) position, m (north, east)."""
     vel_ne: np.ndarray
@@ -177,6 +180,9 @@ class Flight:
     """Largest horizontal speed measured during the excitation, m/s."""
     link_delay_s: float = 0.0
     """One-way delay of a setpoint to the vehicle (TIMESYNC), added to ``t_u``, s."""
+    params: dict = dataclasses.field(default_factory=dict)
+    """The autopilot parameters that shape its response (:data:`SHAPING_PARAMS`), as the
+    vehicle answered them: written as the profile's ``[identified_at]``."""
 
     def save(self, path: Path) -> None:
         """The recording as ``.npz`` (``t_u, u, t, pos_ne, vel_ne, start_ne, link_delay_s``)."""
@@ -432,16 +438,43 @@ class _Tap:
               and m.get_srcSystem() == self.v.sysid):
             self.timesync.append((m.tc1 * 1e-9, m.ts1 * 1e-9))
 
-    def clock_offset(self) -> float:
-        """Wall time minus vehicle time: the smallest ``t_rx − t_vehicle`` of the samples."""
-        return min((s.t_rx - s.t_vehicle for s in self.samples), default=0.0)
+    def clock_map(self):
+        """Wall time of a vehicle time: ``t ↦ t + c0 + c1 t`` (see the module's text)."""
+        return clock_map([s.t_vehicle for s in self.samples], [s.t_rx for s in self.samples])
 
-    def link_delay(self, offset: float) -> float:
+    def link_delay(self, to_wall) -> float:
         """Median one-way delay of our messages to the vehicle's handling of them, on the
-        clock ``vehicle time + offset`` (0 without TIMESYNC replies)."""
-        delays = [tc1 + offset - ts1 for tc1, ts1 in self.timesync]
+        clock ``to_wall(vehicle time)`` (0 without TIMESYNC replies)."""
+        delays = [to_wall(tc1) - ts1 for tc1, ts1 in self.timesync]
         delays = [d for d in delays if -0.005 < d < 0.5]
         return max(float(np.median(delays)), 0.0) if delays else 0.0
+
+
+SHAPING_PARAMS = {"ardupilot": ("WP_ACC", "PSC_JERK_NE", "WPNAV_ACCEL", "PSC_JERK_XY"),
+                  "px4": ("MPC_ACC_HOR", "MPC_JERK_MAX")}
+"""Parameters read before the excitation and recorded in the profile's ``[identified_at]``:
+ArduCopter's GUIDED shaping (4.8 names, then the older ones), PX4's horizontal acceleration and
+jerk limits of its offboard velocity control. Those a vehicle does not answer are left out."""
+CLOCK_BIN_S = 2.0
+"""Width of the bins whose smallest ``t_received − t_vehicle`` set the clock line, s."""
+
+
+def clock_map(t_vehicle, t_received):
+    """``t ↦ t + c0 + c1 t``: vehicle time to wall time, under every ``t_received − t_vehicle``
+    and through the smallest of each :data:`CLOCK_BIN_S` (one offset when the flight spans
+    fewer than two bins)."""
+    tv = np.asarray(t_vehicle, float)
+    if tv.size == 0:
+        return lambda t: float(t)
+    d = np.asarray(t_received, float) - tv
+    bins = np.floor((tv - tv[0]) / CLOCK_BIN_S).astype(int)
+    lows = [int(np.flatnonzero(bins == b)[np.argmin(d[bins == b])]) for b in np.unique(bins)]
+    if len(lows) >= 2:
+        c1, c0 = np.polyfit(tv[lows], d[lows], 1)
+    else:
+        c1, c0 = 0.0, float(d.min())
+    c0 -= max(float(np.max(c0 + c1 * tv - d)), 0.0)
+    return lambda t: float(t) + c0 + c1 * float(t)
 
 
 async def _gcs_heartbeat(v, timesync: bool = False) -> None:
@@ -549,6 +582,9 @@ async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
         log(f"preparing vehicle {v.sysid} ({strategy.name}): arm"
             + (f", climb to {alt:g} m" if strategy.takes_off else ""))
         await strategy.prepare(v, alt)
+        params = await v.read_params(SHAPING_PARAMS.get(profile.autopilot, ()), timeout_s=0.7, rounds=2)
+        if params:
+            log("parameters: " + ", ".join(f"{k} {val:g}" for k, val in params.items()))
         centre = v.sample.pos_ne.copy()
         streamer = _Streamer(v, strategy, profile, plan, excitation, centre, alt)
         tasks.append(asyncio.create_task(streamer.run()))
@@ -575,21 +611,21 @@ async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
         for task in tasks:
             task.cancel()
         v.close()
-    # one offset for the whole flight (the smallest observed delay) keeps the vehicle's
+    # one clock line for the whole flight (under the observed delays) keeps the vehicle's
     # time stamps in order on the wall clock; a setpoint acts when the vehicle handles it,
     # the link's one-way delay (TIMESYNC, on the same clock) after it was sent
-    offset = tap.clock_offset()
-    keep = [s for s in tap.samples if t_start <= s.t_vehicle + offset <= t_end]
-    link = tap.link_delay(offset)
+    to_wall = tap.clock_map()
+    keep = [s for s in tap.samples if t_start <= to_wall(s.t_vehicle) <= t_end]
+    link = tap.link_delay(to_wall)
     t_u = np.array(streamer.t_u) + link
     sent = t_u <= t_end
     return Flight(
         t_u=t_u[sent], u=np.array(streamer.u)[sent].reshape(-1, 2),
-        t=np.array([s.t_vehicle + offset for s in keep]),
+        t=np.array([to_wall(s.t_vehicle) for s in keep]),
         pos_ne=np.array([s.pos_ne for s in keep]).reshape(-1, 2),
         vel_ne=np.array([s.vel_ne for s in keep]).reshape(-1, 2), start_ne=streamer.centre,
         t_start=t_start, t_end=t_end, max_distance_m=streamer.max_distance,
-        max_speed_m_s=streamer.max_speed, link_delay_s=link)
+        max_speed_m_s=streamer.max_speed, link_delay_s=link, params=params)
 
 
 def identify(profile: VehicleProfile, flight: Flight, order: int, estimate_delay: bool,
@@ -717,6 +753,8 @@ def profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
     lines += ["", "[stub]"]
     st = profile.stub
     lines += [f"{k} = {_num(getattr(st, k))}" for k in ("alt_tau_s", "tracker_kp", "tracker_kv", "boot_delay_s")]
+    if flight is not None and flight.params:
+        lines += ["", "[identified_at]"] + [f"{k} = {_num(val)}" for k, val in sorted(flight.params.items())]
     return "\n".join(lines) + "\n"
 
 
@@ -768,6 +806,8 @@ def shaping_profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight
         text = _set_key(text, "delay_s", _num(fit.delay_s), None, after="input")
     text = _set_key(text, "shaping_accel_m_s2", _num(fit.accel_m_s2), "limits")
     text = _set_key(text, "shaping_jerk_m_s3", _num(fit.jerk_m_s3), "limits")
+    for key, value in sorted((flight.params if flight is not None else {}).items()):
+        text = _set_key(text, key, _num(value), "identified_at")
     return text
 
 

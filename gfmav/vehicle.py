@@ -23,6 +23,8 @@ __all__ = [
 AUTOPILOTS = ("px4", "ardupilot", "stub")
 FRAMES = ("multirotor", "rover")
 INPUT_KINDS = ("velocity", "acceleration", "attitude")
+PARAM_NAME = re.compile(r"[A-Z][A-Z0-9_]{0,15}")
+"""A MAVLink parameter id as ArduPilot and PX4 name them."""
 GRAVITY_M_S2 = 9.80665
 MAX_DELAY_S = 2.0
 """Longest inner-loop input delay a profile may declare, s."""
@@ -103,6 +105,10 @@ class VehicleProfile:
     """Input delay of the autopilot's inner loop, s (``gfmav identify --delay`` fits it): the
     model's ``u`` acts this much after it is sent. The offline twin applies it; the law
     and the stub do not."""
+    identified_at: dict[str, float] = field(default_factory=dict)
+    """``[identified_at]``: autopilot parameters the profile's model and bounds were
+    identified at (``WP_ACC = 2.5``); before it arms, an agent reads them from its vehicle
+    and refuses to fly one where they differ (:mod:`gfmav.runtime.vehicle_params`)."""
 
 
 def vehicle_dirs() -> list[Path]:
@@ -235,9 +241,17 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
             boot_delay_s=st.float("boot_delay_s", StubParams.boot_delay_s, ge=0, le=600),
         )
         st.done()
+    it = t.table("identified_at", None)
+    identified_at: dict[str, float] = {}
+    if it is not None:
+        for key in sorted(it.data):
+            if not PARAM_NAME.fullmatch(key):
+                raise it.error(key, "not a MAVLink parameter name (1 to 16 of A-Z, 0-9, '_')")
+            identified_at[key] = it.float(key, ge=-1e9, le=1e9)
+        it.done()
     t.done()
     return VehicleProfile(
         name=name, path=str(path), autopilot=autopilot, frame=frame, input=kind,
         model=LinearModel(A, B, C), limits=limits, K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R,
-        description=description, stub=stub, delay_s=delay_s,
+        description=description, stub=stub, delay_s=delay_s, identified_at=identified_at,
     )

@@ -116,6 +116,7 @@ def test_reversals_recover_the_stubs_shaping_bounds_from_wrong_ones(flights):
     assert fitted.limits.shaping_jerk_m_s3 == pytest.approx(truth.limits.shaping_jerk_m_s3, rel=0.2)
     np.testing.assert_array_equal(fitted.model.A, truth.model.A)
     assert fitted.delay_s == truth.delay_s            # --delay not given: kept
+    assert fitted.identified_at == {"WP_ACC": 2.5, "PSC_JERK_NE": 5.0}    # as the stub answered
     assert fit["residual_vel_rms_m_s"] < 0.5 * fit["start_residual_vel_rms_m_s"], fit
     print(f"reversals on the stub: {fit}")
 
@@ -335,3 +336,21 @@ def test_url_nobody_answers_is_one_line_and_exit_2(capsys, tmp_path):
     _one_line_error(capsys, ["identify", "multirotor_velocity", "--mavlink", f"udpin:127.0.0.1:{port}",
                              "--timeout", "1", "--out", str(tmp_path / "x.toml")], "no heartbeat")
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_the_clock_line_follows_a_vehicle_clock_that_drifts():
+    """PX4 SIH's clock drifted 0.38 s against the wall clock over a 40 s flight: the map from
+    vehicle to wall time is a line under every sample's reception, within 2 ms of the truth
+    (one offset would be 0.4 s off at the end)."""
+    from gfmav.identify import clock_map
+
+    rng = np.random.default_rng(3)
+    tv = np.arange(0.0, 40.0, 0.02) + 100.0
+    wall = 5000.0 + 1.0095 * tv                             # the vehicle's clock 0.95 % slow
+    latency = 0.001 + rng.exponential(0.004, tv.size)       # never negative, mostly small
+    to_wall = clock_map(tv, wall + latency)
+    err = np.array([to_wall(t) for t in tv]) - wall
+    assert np.all(err <= latency + 1e-9)                    # under every reception
+    assert np.abs(err).max() < 0.002, np.abs(err).max()
+    one_offset = (wall + latency - tv).min() + tv - wall
+    assert np.abs(one_offset).max() > 0.3

@@ -648,9 +648,9 @@ def shaping_residuals(model, t_u, u, t, pos, vel, delay_s: float, accel_m_s2: fl
     out = []
     starts = np.arange(t[0], t[-1] - 0.5, window_s)
     for t0 in starts:
-        i0 = int(np.searchsorted(t, t0))
+        i0 = max(int(np.searchsorted(t, t0)), 2)   # two samples either side for the acceleration
         i1 = int(np.searchsorted(t, t0 + window_s))
-        if i1 - i0 < 5 or i0 < 2 or i0 + 2 >= len(t):
+        if i1 - i0 < 5 or i0 + 2 >= len(t):
             continue
         a0 = (vel[i0 + 2] - vel[i0 - 2]) / (t[i0 + 2] - t[i0 - 2])
         loop = InnerLoop(model, P @ np.concatenate([pos[i0], vel[i0]]), delay_s=delay_s,

@@ -59,6 +59,7 @@ from gfmav.runtime.follow import FollowMonitor
 from gfmav.runtime.preflight import wait_verdict
 from gfmav.runtime.priority import raise_priority
 from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
+from gfmav.runtime.vehicle_params import read_and_check
 from gfmav.sampled_sim import bound_for, follower_barrier
 
 __all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_S"]
@@ -225,6 +226,8 @@ class LoopStats:
     """Seconds (ours) during which the vehicle's clock ran below ``REAL_TIME_MIN`` of ours."""
     vehicle_rate_min: float | None = None
     """The slowest the vehicle's clock ran against ours over a window (1: real time)."""
+    vehicle_params: dict | None = None
+    """The autopilot parameters read before arming (:mod:`gfmav.runtime.vehicle_params`)."""
     t_first: float | None = None
     t_last: float | None = None
 
@@ -250,6 +253,7 @@ class LoopStats:
             "resent_setpoints": self.resent,
             "behind_real_time_s": round(self.behind_real_time_s, 2),
             "vehicle_rate_min": self.vehicle_rate_min,
+            "vehicle_params": self.vehicle_params,
             "cpu_s": time.process_time(),
         }
 
@@ -559,6 +563,10 @@ class AgentProcess:
             raise LinkError(f"vehicle {v.sysid} on {v.link.url} reports autopilot {hb.autopilot}, "
                             f"the profile {self.profile.name} expects {self.profile.autopilot}")
         await self._request_streams()
+        check = await self._until(read_and_check(v, self.profile, self.profile.autopilot,
+                                                 f"agent {a.id} (vehicle {v.sysid})"))
+        self.stats.vehicle_params = check.values
+        self.log(f"vehicle {v.sysid} parameters: {check.summary}")
         self.log(f"heartbeat from system {v.sysid}; preparing (arm, climb to {a.altitude_m:g} m)")
         await self._until(self.strategy.prepare(v, a.altitude_m))
         self.log(f"ready at {v.sample.alt_m:.1f} m; waiting at the start barrier")

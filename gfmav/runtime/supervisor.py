@@ -284,6 +284,7 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
 
             gate = PreflightGate(session, mission, d, log=log, t_end=horizon)
             gate_task = asyncio.create_task(gate.run())
+        refusal: dict[str, str] = {}
         try:
             procs: dict = {}
             staller = None
@@ -302,7 +303,9 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                     extra += ["--zenoh-loss", repr(faults.zenoh_loss)]
                 work = _run_processes(mission, logs, safety, t_end, zenoh_listen,
                                       mavlink_urls or {}, log, extra, clock, stopping, procs,
-                                      system_ids or {})
+                                      system_ids or {},
+                                      before_start=None if gate is None else (lambda: gate.verdict is None),
+                                      refusal=refusal)
                 if faults.stalls:
                     staller = asyncio.create_task(
                         _stall_agents(faults.stalls, procs, session, mission, log))
@@ -324,6 +327,8 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                 gate.close()
     if gate is not None and gate.verdict is not None and not gate.verdict.ok:
         raise GfmavError(gate.verdict.line)
+    if refusal:
+        raise GfmavError(refusal["line"])
     if interrupted:
         # what was flown until the stop, recorded like a whole run
         horizon = min(horizon, _flown(logs, mission.rate_hz))
@@ -360,8 +365,11 @@ def _flown(logs: Path, rate_hz: float) -> float:
 
 async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra,
                          clock, stopping: asyncio.Event, procs: dict,
-                         system_ids: dict[str, int]) -> dict[str, int]:
-    """Each agent in a process of its own (``procs`` gets them as they start)."""
+                         system_ids: dict[str, int], before_start=None,
+                         refusal: dict | None = None) -> dict[str, int]:
+    """Each agent in a process of its own (``procs`` gets them as they start). When
+    ``before_start()`` says the start is not yet agreed, an agent that exits with an error
+    stops every agent: the start waits for all of them and would wait in vain."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for a in mission.agents:
         argv = _agent_argv(mission.path, a.id, connect, _agent_listen(connect),
@@ -377,10 +385,19 @@ async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra
         # every line names its agent: its own log lines do, anything else it writes (a
         # traceback, a library's warning) gets the name here
         own = f"[{name}]"
+        error = None
         async for line in p.stdout:
             text = line.decode(errors="replace").rstrip()
             log(text if text.startswith(own) else f"{own} {text}")
-        return await p.wait()
+            if text.startswith(f"{own} error: "):
+                error = text[len(own) + len(" error: "):]
+        code = await p.wait()
+        if code and before_start is not None and before_start() and not stopping.is_set():
+            log(f"agent {name} exited {code} before the start: stopping every agent")
+            if refusal is not None:
+                refusal["line"] = error or f"agent {name} exited {code} before the start"
+            stopping.set()
+        return code
 
     tasks = {n: asyncio.create_task(pump(n, p)) for n, p in procs.items()}
     everyone = asyncio.ensure_future(asyncio.gather(*tasks.values()))

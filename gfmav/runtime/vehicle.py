@@ -196,6 +196,9 @@ class VehicleClient:
         self._last_boot_ms: int | None = None
         self.clock_rate = ClockRate()
         """The vehicle's clock against ours (:class:`ClockRate`)."""
+        self.params: dict[str, tuple[float, int]] = {}
+        """PARAM_VALUE heard: name → (the float on the wire, ``MAV_PARAM_TYPE``)."""
+        self.new_param = asyncio.Event()
 
     async def open(self) -> VehicleClient:
         await self.link.open()
@@ -244,6 +247,10 @@ class VehicleClient:
                     self.link_delays.append(max(delay, 0.0))
         elif mid == ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self.landed_state = m.landed_state
+        elif mid == ml.MAVLINK_MSG_ID_PARAM_VALUE:
+            name = m.param_id if isinstance(m.param_id, str) else bytes(m.param_id).decode("ascii", "replace")
+            self.params[name.rstrip("\x00")] = (float(m.param_value), int(m.param_type))
+            self.new_param.set()
         elif mid == ml.MAVLINK_MSG_ID_HOME_POSITION:
             try:
                 self.home = GeoPoint(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
@@ -376,6 +383,37 @@ class VehicleClient:
             return res
         raise LinkError(f"vehicle {self.sysid}: no COMMAND_ACK for command {command} "
                         f"after {retries} tries")
+
+    async def read_params(self, names, timeout_s: float = 1.0, rounds: int = 3) -> dict[str, float | int]:
+        """The values of the parameters ``names`` (PARAM_REQUEST_READ by name, asked again
+        for those unanswered, ``rounds`` times ``timeout_s``); a parameter the vehicle does
+        not have is left out. Integers decoded as the autopilot sends them (PX4 bytewise,
+        ArduPilot cast: :func:`gfmav.mavlink.codec.param_from_wire`)."""
+        from gfmav.mavlink.codec import param_from_wire
+
+        names = list(dict.fromkeys(names))
+        for _ in range(rounds):
+            missing = [n for n in names if n not in self.params]
+            if not missing:
+                break
+            for n in missing:
+                self.send(self.link.mav.param_request_read_encode(self.sysid or 1, 1, n.encode(), -1))
+            deadline = asyncio.get_running_loop().time() + timeout_s
+            while any(n not in self.params for n in missing):
+                left = deadline - asyncio.get_running_loop().time()
+                if left <= 0:
+                    break
+                self.new_param.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self.new_param.wait(), left)
+        bytewise = self.heartbeat is not None and self.heartbeat.autopilot == ml.MAV_AUTOPILOT_PX4
+        out: dict[str, float | int] = {}
+        for n in names:
+            if n in self.params:
+                wire, kind = self.params[n]
+                with contextlib.suppress(ValueError):
+                    out[n] = param_from_wire(wire, kind, bytewise)
+        return out
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> int:
         return await self.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz)
