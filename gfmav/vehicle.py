@@ -107,7 +107,7 @@ class VehicleProfile:
     and the stub do not."""
     identified_at: dict[str, float] = field(default_factory=dict)
     """``[identified_at]``: autopilot parameters the profile's model and bounds were
-    identified at (``WP_ACC = 2.5``); before it arms, an agent reads them from its vehicle
+    identified at (``WP_ACC = 2.5``); before the start an agent reads them from its vehicle
     and refuses to fly one where they differ (:mod:`gfmav.runtime.vehicle_params`)."""
 
 

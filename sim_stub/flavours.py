@@ -435,8 +435,10 @@ class Px4Flavour(Flavour):
                   doc="Default acceptance radius, m (rc.mc_defaults: 2 m)"),
         # read by an agent before it arms (gfmav.runtime.vehicle_params); defaults as PX4
         # v1.16.2 SITL (SIH) answers them
-        ParamSpec("MPC_XY_VEL_MAX", 12.0, _REAL32, 0.0, 20.0, doc="Maximum horizontal velocity, m/s"),
-        ParamSpec("MPC_TILTMAX_AIR", 45.0, _REAL32, 20.0, 89.0, doc="Maximum tilt in the air, deg"),
+        # (the speed and tilt caps are raised to what the vehicle's profile flies:
+        # StubVehicle._caps_from_profile)
+        ParamSpec("MPC_XY_VEL_MAX", 12.0, _REAL32, 0.0, 1000.0, doc="Maximum horizontal velocity, m/s"),
+        ParamSpec("MPC_TILTMAX_AIR", 45.0, _REAL32, 20.0, 90.0, doc="Maximum tilt in the air, deg"),
         ParamSpec("COM_RCL_EXCEPT", 0, _INT32, 0, 7, doc="RC loss exceptions (bit 2: offboard)"),
         ParamSpec("NAV_DLL_ACT", 0, _INT32, 0, 6, doc="GCS link loss action (0: disabled)"),
         ParamSpec("COM_LOW_BAT_ACT", 3, _INT32, 0, 3, doc="Low battery action"),
@@ -831,14 +833,14 @@ class ArduCopterFlavour(_ArduPilotFlavour):
         ParamSpec("RTL_CONE_SLOPE", 3.0, _REAL32, 0.0, 10.0,
                   doc="RTL cone slope (< 0.5: no cone)"),
         ParamSpec("RTL_SPEED", 0, _INT16, 0, 2000, doc="RTL speed, cm/s (0: WPNAV_SPEED)"),
-        ParamSpec("WPNAV_SPEED", 1000.0, _REAL32, 20.0, 2000.0,
+        ParamSpec("WPNAV_SPEED", 1000.0, _REAL32, 20.0, 100000.0,
                   doc="Horizontal speed of AUTO, GUIDED position targets and RTL, cm/s"),
         ParamSpec("WPNAV_RADIUS", 200.0, _REAL32, 5.0, 1000.0,
                   doc="Waypoint radius, cm"),
         # read by an agent before it arms (gfmav.runtime.vehicle_params), under the names and
         # defaults ArduCopter 4.8.0-dev SITL answers (the stub's WPNAV_* above are the older
         # names the agent also reads)
-        ParamSpec("ATC_ANGLE_MAX", 30.0, _REAL32, 10.0, 80.0, doc="Maximum lean angle, deg"),
+        ParamSpec("ATC_ANGLE_MAX", 30.0, _REAL32, 10.0, 90.0, doc="Maximum lean angle, deg"),
         ParamSpec("FS_GCS_ENABLE", 0, _INT8, 0, 7, doc="Ground station failsafe (0: disabled)"),
         ParamSpec("WP_ACC", 2.5, _REAL32, 0.5, 10.0,
                   doc="Horizontal acceleration of GUIDED's shaping, m/s^2 (not flown by the stub: "

@@ -219,6 +219,7 @@ class StubVehicle(VehiclePhysics, MavlinkProtocol, TelemetryStreams):
 
         self.params = {p.name: float(p.default) for p in self.flavour.params}
         self._param_specs = {p.name: p for p in self.flavour.params}
+        self._caps_from_profile()
         self.streams: dict[int, float] = {}
         self.stream_rates_hz: dict[int, float] = {}
         """Stream-group rates (MAV_DATA_STREAM -> Hz) for flavours with stream groups."""
@@ -303,6 +304,21 @@ class StubVehicle(VehiclePhysics, MavlinkProtocol, TelemetryStreams):
 
     def param(self, name: str) -> float:
         return self.params[name]
+
+    def _caps_from_profile(self) -> None:
+        """The autopilot's speed and tilt caps raised to what the profile flies: the stub
+        flies its profile's model as it is (the paper's leaders at 80 m/s, followers at up to
+        1000 m/s²), so it says so to an agent that reads them (gfmav.runtime.vehicle_params);
+        a real vehicle's defaults are the ParamSpecs'."""
+        from gfmav.runtime.vehicle_params import needed_tilt_deg
+
+        lim = self.profile.limits
+        tilt = needed_tilt_deg(self.profile)
+        caps = {"MPC_XY_VEL_MAX": lim.speed_m_s, "WPNAV_SPEED": lim.speed_m_s * 100.0,
+                "MPC_TILTMAX_AIR": tilt, "ATC_ANGLE_MAX": tilt}
+        for name, need in caps.items():
+            if name in self.params and need is not None and need > self.params[name]:
+                self.params[name] = float(need)
 
     # lockstep ----------------------------------------------------------------------------
     def gate_t(self) -> float:

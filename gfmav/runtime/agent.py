@@ -227,7 +227,7 @@ class LoopStats:
     vehicle_rate_min: float | None = None
     """The slowest the vehicle's clock ran against ours over a window (1: real time)."""
     vehicle_params: dict | None = None
-    """The autopilot parameters read before arming (:mod:`gfmav.runtime.vehicle_params`)."""
+    """The autopilot parameters read before the start (:mod:`gfmav.runtime.vehicle_params`)."""
     t_first: float | None = None
     t_last: float | None = None
 
@@ -563,10 +563,6 @@ class AgentProcess:
             raise LinkError(f"vehicle {v.sysid} on {v.link.url} reports autopilot {hb.autopilot}, "
                             f"the profile {self.profile.name} expects {self.profile.autopilot}")
         await self._request_streams()
-        check = await self._until(read_and_check(v, self.profile, self.profile.autopilot,
-                                                 f"agent {a.id} (vehicle {v.sysid})"))
-        self.stats.vehicle_params = check.values
-        self.log(f"vehicle {v.sysid} parameters: {check.summary}")
         self.log(f"heartbeat from system {v.sysid}; preparing (arm, climb to {a.altitude_m:g} m)")
         await self._until(self.strategy.prepare(v, a.altitude_m))
         self.log(f"ready at {v.sample.alt_m:.1f} m; waiting at the start barrier")
@@ -577,6 +573,12 @@ class AgentProcess:
         early = self.vehicle_clock and self.opt.engage_early
         ok = False
         try:
+            # the parameters, read while the vehicle holds (a read that waits for lost replies
+            # does not hold up its arming and takeoff); a refusal leaves it holding
+            check = await self._until(read_and_check(v, self.profile, self.profile.autopilot,
+                                                     f"agent {a.id} (vehicle {v.sysid})"))
+            self.stats.vehicle_params = check.values
+            self.log(f"vehicle {v.sysid} parameters: {check.summary}")
             if self.opt.preflight:
                 verdict = await self._until(wait_verdict(session, m.name, self.opt.start_timeout_s))
                 if not verdict.ok:

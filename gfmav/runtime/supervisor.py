@@ -304,7 +304,7 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                 work = _run_processes(mission, logs, safety, t_end, zenoh_listen,
                                       mavlink_urls or {}, log, extra, clock, stopping, procs,
                                       system_ids or {},
-                                      before_start=None if gate is None else (lambda: gate.verdict is None),
+                                      before_start=lambda: _nothing_ticked(logs),
                                       refusal=refusal)
                 if faults.stalls:
                     staller = asyncio.create_task(
@@ -363,13 +363,19 @@ def _flown(logs: Path, rate_hz: float) -> float:
     return max(1.0 / rate_hz, math.floor(last * rate_hz) / rate_hz)
 
 
+def _nothing_ticked(logs: Path) -> bool:
+    """No agent has written a tick yet: the start has not happened."""
+    return all(p.stat().st_size == 0 for p in logs.glob("*.jsonl"))
+
+
 async def _run_processes(mission, logs, safety, t_end, connect, urls, log, extra,
                          clock, stopping: asyncio.Event, procs: dict,
                          system_ids: dict[str, int], before_start=None,
                          refusal: dict | None = None) -> dict[str, int]:
-    """Each agent in a process of its own (``procs`` gets them as they start). When
-    ``before_start()`` says the start is not yet agreed, an agent that exits with an error
-    stops every agent: the start waits for all of them and would wait in vain."""
+    """Each agent in a process of its own (``procs`` gets them as they start). While
+    ``before_start()`` (no agent has ticked), an agent that exits with an error stops every
+    agent: the start waits for all of them and would wait in vain; ``refusal`` gets its
+    line."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     for a in mission.agents:
         argv = _agent_argv(mission.path, a.id, connect, _agent_listen(connect),

@@ -1,5 +1,6 @@
-"""The autopilot parameters an offboard swarm flight depends on, read from each vehicle before
-it arms, checked against its profile and printed in the agent's pre-flight line.
+"""The autopilot parameters an offboard swarm flight depends on, read from each vehicle once it
+holds at its altitude, before the start, checked against its profile and printed in the
+agent's pre-flight line (a refusal leaves the vehicle holding, as the pre-flight check's).
 
 Three kinds of parameter:
 
@@ -13,6 +14,7 @@ Three kinds of parameter:
   ArduCopter's ``WP_ACC`` and ``PSC_JERK_NE``, which set the acceleration and jerk bounds
   the barrier counts on): a vehicle whose value differs by more than 1 % is refused, since
   the profile does not describe it;
+- (a profile of ``autopilot = "stub"`` has no autopilot's caps: printed, not judged;)
 - **failsafes**, printed, not judged (each is a choice of the user's): ArduCopter
   ``GUID_TIMEOUT``, ``FS_GCS_ENABLE``; PX4 ``COM_OF_LOSS_T``, ``COM_OBL_RC_ACT``,
   ``COM_RCL_EXCEPT``, ``NAV_DLL_ACT``, ``COM_LOW_BAT_ACT``.
@@ -100,6 +102,7 @@ def check_params(profile: VehicleProfile, autopilot: str, read: dict[str, float]
     missing: list[str] = []
     parts: list[str] = []
     values: dict[str, float] = {}
+    judge = profile.autopilot in ("px4", "ardupilot")   # a "stub" profile: no autopilot's caps
     for p in PARAMS.get(autopilot, PARAMS["px4"]):
         hit = next(((n, scale) for n, scale in p.names if n in read), None)
         if hit is None:
@@ -110,11 +113,11 @@ def check_params(profile: VehicleProfile, autopilot: str, read: dict[str, float]
         values[name] = raw
         si = raw * scale
         parts.append(f"{name} {_fmt(raw)}" + (f" {p.unit}" if p.unit and scale == 1.0 else ""))
-        if p.role == "speed" and profile.input == "velocity" and si < profile.limits.speed_m_s:
+        if judge and p.role == "speed" and profile.input == "velocity" and si < profile.limits.speed_m_s:
             errors.append(f"{who}: {name} = {_fmt(raw)} caps the vehicle at {si:g} m/s, below the "
                           f"{profile.limits.speed_m_s:g} m/s its profile {profile.name} lets the law "
                           f"command (limits.speed_m_s): raise {name} or lower the profile's limit")
-        if p.role == "tilt":
+        if judge and p.role == "tilt":
             need = needed_tilt_deg(profile)
             if need is not None and si < need:
                 errors.append(f"{who}: {name} = {_fmt(raw)} caps the tilt at {si:g} deg, below the "

@@ -1,4 +1,4 @@
-"""The autopilot parameters an agent reads before arming (gfmav.runtime.vehicle_params): a
+"""The autopilot parameters an agent reads before the start (gfmav.runtime.vehicle_params): a
 speed or tilt limit below what the profile lets the law command, or a parameter other than
 the one the profile was identified at, is refused naming the parameter; the rest is printed.
 Judged on parameter sets, then flown: stub vehicles answer over real MAVLink, one set to a
@@ -90,3 +90,18 @@ def test_a_stub_vehicle_off_its_identified_parameters_is_not_flown(tmp_path):
     assert any("parameters: WPNAV_SPEED 1000" in s and "WP_ACC 2.5" in s for s in lines), lines[-40:]
     ticks = (tmp_path / "run" / "agents").glob("*.jsonl")
     assert all(p.stat().st_size == 0 for p in ticks), "an agent ticked"
+
+
+def test_the_stub_says_it_flies_what_its_profile_flies():
+    """The paper's leader profile (PX4, 80 m/s) would be refused by a real PX4's 12 m/s cap;
+    the stub flies it as it is and answers a cap that says so; a profile within PX4's
+    defaults gets the defaults."""
+    from sim_stub.vehicle import StubVehicle
+
+    leader = load_vehicle("paper_leader")
+    assert check_params(leader, "px4", PX4_1_16, "agent L1").errors
+    v = StubVehicle(leader)
+    assert v.param("MPC_XY_VEL_MAX") == leader.limits.speed_m_s
+    assert check_params(leader, "px4", {**PX4_1_16, "MPC_XY_VEL_MAX": v.param("MPC_XY_VEL_MAX")}, "L1").errors == []
+    generic = StubVehicle(load_vehicle("multirotor_velocity"))
+    assert generic.param("MPC_XY_VEL_MAX") == 12.0 and generic.param("MPC_TILTMAX_AIR") == 45.0

@@ -61,7 +61,7 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, fligh
     (tmp_path / "crossing.json").write_text(json.dumps(report, indent=2))
     print(f"{name} {case}: {report}")
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
-    # the profile's [identified_at] parameters, read from the real ArduCopter 4.8 before arming
+    # the profile's [identified_at] parameters, read from the real ArduCopter 4.8 before the start
     params = [s for s in lines if "parameters:" in s]
     assert len(params) == len(m.agents) and all("WP_SPD 10 m/s" in s for s in params), params
     assert all("WP_ACC 2.5" in s and "PSC_JERK_NE 5" in s for s in params if "[A" in s or "[B" in s), params

@@ -60,7 +60,7 @@ def test_an_arducopter_leader_and_a_px4_follower_fly_one_mission(px4_launcher, f
     print(f"mixed fleet: {report}")
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
     assert any("OFFBOARD confirmed" in s for s in lines) and any("GUIDED confirmed" in s for s in lines)
-    # each read its autopilot's parameters before arming, under the names each answers
+    # each read its autopilot's parameters before the start, under the names each answers
     assert any("[F] vehicle" in s and "MPC_XY_VEL_MAX 12 m/s" in s and "COM_OF_LOSS_T 1 s" in s
                for s in lines), [s for s in lines if "parameters" in s]
     assert any("[L] vehicle" in s and "GUID_TIMEOUT 3 s" in s for s in lines), [s for s in lines if "parameters" in s]
