@@ -698,6 +698,12 @@ def _state_names(fit, pade: bool = False) -> list[str]:
     return names
 
 
+def _when(flight: Flight | None, date: str | None) -> tuple[str, str]:
+    """The date a profile is written (today by default) and ``"N s of "`` of its flight."""
+    duration = f"{flight.t_end - flight.t_start:.1f} s of " if flight is not None else ""
+    return date or time.strftime("%Y-%m-%d"), duration
+
+
 def profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
                  excitation: str, date: str | None = None, pade: bool = False) -> str:
     """The text of a vehicle profile holding ``fit``, with the limits of ``profile``.
@@ -706,8 +712,7 @@ def profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight | None,
     ``pade`` the delay (from :data:`gfmav.core.identify.DELAY_MIN_S` on) is a Padé state of
     the model instead, and no ``delay_s`` is written.
     """
-    date = date or time.strftime("%Y-%m-%d")
-    duration = f"{flight.t_end - flight.t_start:.1f} s of " if flight is not None else ""
+    date, duration = _when(flight, date)
     description = (f"Identified by gfmav identify on {date} from {duration}{excitation} excitation "
                    f"of {profile.name} ({profile.input} input): order {fit.order}, {_params_text(fit)}; "
                    f"residual {fit.residual_vel_rms_m_s:.3g} m/s, {fit.residual_pos_rms_m:.3g} m; "
@@ -790,8 +795,7 @@ def shaping_profile_toml(fit, profile: VehicleProfile, name: str, flight: Flight
                          fit_delay: bool, date: str | None = None) -> str:
     """The starting profile's text with the fitted shaping bounds (and delay), its name and
     description replaced, its model, limits and comments kept."""
-    date = date or time.strftime("%Y-%m-%d")
-    duration = f"{flight.t_end - flight.t_start:.1f} s of " if flight is not None else ""
+    date, duration = _when(flight, date)
     description = (f"{profile.name} with the shaping bounds gfmav identify fitted on {date} to {duration}"
                    f"reversals: accel {fit.accel_m_s2:.4g} m/s^2, jerk {fit.jerk_m_s3:.4g} m/s^3, delay "
                    f"{fit.delay_s:.4g} s{'' if fit_delay else ' (kept)'}; velocity residual "
@@ -944,7 +948,8 @@ def cmd_identify(args) -> int:
     flight = asyncio.run(fly_excitation(profile, args.mavlink, plan, args.sysid, log))
     if args.save_data:
         flight.save(Path(args.save_data))
-    if plan.excitation == "reversals":
+    reversals = plan.excitation == "reversals"
+    if reversals:
         fit = identify_shaping(profile, flight, args.delay, plan.max_delay_s)
         text = shaping_profile_toml(fit, profile, name, flight, args.delay)
     else:
@@ -959,16 +964,11 @@ def cmd_identify(args) -> int:
         tmp.unlink()
         raise GfmavError(f"the identified profile does not load: {e}") from None
     tmp.replace(out)
-    if plan.excitation == "reversals":
-        print(json.dumps({"profile": str(out), **dataclasses.asdict(fit)}) if args.json
-              else shaping_text(fit, profile, flight, plan))
-        if not args.json:
-            print(f"profile written to {out}")
-        return 0
     if args.json:
-        print(json.dumps(fit_json(fit, flight, str(out))))
+        print(json.dumps({"profile": str(out), **dataclasses.asdict(fit)} if reversals
+                         else fit_json(fit, flight, str(out))))
     else:
-        print(fit_text(fit, profile, flight, plan))
+        print(shaping_text(fit, profile, flight, plan) if reversals else fit_text(fit, profile, flight, plan))
         print(f"profile written to {out}")
     return 0
 

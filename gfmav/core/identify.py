@@ -636,6 +636,12 @@ def shaping_residuals(model, t_u, u, t, pos, vel, delay_s: float, accel_m_s2: fl
     (:class:`gfmav.core.plant.InnerLoop`: ``model``, ``delay_s``, the bounds) flown over the
     recorded commands in windows of ``window_s``, each from the measured position, velocity
     and acceleration at its start."""
+    return np.concatenate(_window_residuals(model, t_u, u, t, pos, vel, delay_s, accel_m_s2,
+                                            jerk_m_s3, window_s))
+
+
+def _window_residuals(model, t_u, u, t, pos, vel, delay_s, accel_m_s2, jerk_m_s3, window_s) -> list:
+    """:func:`shaping_residuals` per window flown (a window of fewer than 5 samples is not)."""
     from gfmav.core.dynamics import state_from_output
     from gfmav.core.plant import InnerLoop
 
@@ -660,12 +666,10 @@ def shaping_residuals(model, t_u, u, t, pos, vel, delay_s: float, accel_m_s2: fl
         k1 = int(np.searchsorted(t_u, t[i1 - 1]))
         for k in range(k0, k1):
             loop.command(t_u[k], u[k])
-        for i in range(i0 + 1, i1):
-            x = loop.advance(t[i])
-            out.append(vel[i] - CA @ x)
+        out.append(np.array([vel[i] - CA @ loop.advance(t[i]) for i in range(i0 + 1, i1)]))
     if not out:
         raise ValueError(f"the flight is shorter than one {window_s:g} s window")
-    return np.array(out)
+    return out
 
 
 def fit_shaping(model, t_u, u, t, pos, vel, *, delay_s: float, accel_m_s2: float | None = None,
@@ -699,7 +703,8 @@ def fit_shaping(model, t_u, u, t, pos, vel, *, delay_s: float, accel_m_s2: float
     res = minimize(cost, z0, method="Nelder-Mead",
                    options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-7, "maxfev": 400})
     a, j, d = unpack(res.x)
-    r = shaping_residuals(*args, d, a, j, window_s)
+    per_window = _window_residuals(*args, d, a, j, window_s)
+    r = np.concatenate(per_window)
     vel_arr = np.asarray(vel, float)
     spread = float(np.mean((vel_arr - vel_arr.mean(axis=0)) ** 2))
     at_bound = bool(np.any(np.isclose(np.log([a, j]), lo, atol=1e-3) | np.isclose(np.log([a, j]), hi, atol=1e-3))
@@ -708,4 +713,4 @@ def fit_shaping(model, t_u, u, t, pos, vel, *, delay_s: float, accel_m_s2: float
                       residual_vel_rms_m_s=float(np.sqrt(np.mean(r * r))),
                       start_residual_vel_rms_m_s=float(np.sqrt(np.mean(start * start))),
                       r2_vel=1.0 - float(np.mean(r * r)) / spread if spread > 0 else float("nan"),
-                      windows=len(np.arange(t[0], t[-1] - 0.5, window_s)), at_bound=at_bound)
+                      windows=len(per_window), at_bound=at_bound)
