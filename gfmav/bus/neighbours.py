@@ -12,7 +12,9 @@ different machines need not share a clock for staleness to be judged. The messag
 ``stamp_s`` travels for the control law's use.
 """
 
+import math
 import random
+import struct
 import threading
 import time
 from collections import deque
@@ -102,6 +104,15 @@ class NeighbourStats:
     """Arrivals dropped on purpose by the table's fault injection (``loss``)."""
 
 
+def _stamp_of(payload: bytes) -> float:
+    """A state payload's ``stamp_s`` (:class:`~gfmav.bus.payload.StateMsg`'s layout), or
+    -inf when it is too short to hold one."""
+    try:
+        return struct.unpack_from("<d", payload, 8)[0]
+    except struct.error:
+        return -math.inf
+
+
 class _Track:
     """Mutable per-agent bookkeeping, guarded by the table's lock."""
 
@@ -120,6 +131,7 @@ class _Track:
         "last_refusal",
         "reference",
         "dropped",
+        "dropped_stamp_s",
     )
 
     def __init__(self) -> None:
@@ -133,6 +145,7 @@ class _Track:
         self.duplicates = 0
         self.restarts = 0
         self.last_error: str | None = None
+        self.dropped_stamp_s = -math.inf
         self.refused = 0
         self.last_refusal: str | None = None
         self.reference: StateMsg | None = None
@@ -228,7 +241,13 @@ class NeighbourTable:
         # thread-safe; the loss generator and `dropped` have one writer per table. `msg`:
         # the payload already decoded (a feed's own agent's message, which decodes to it)
         if self.loss and self._loss_rng.random() < self.loss:
-            self._tracks[agent].dropped += 1
+            track = self._tracks[agent]
+            track.dropped += 1
+            # what the injected loss took (no state of that time is on its way): the stamp
+            # only, read without decoding the rest
+            stamp = msg.stamp_s if msg is not None else _stamp_of(payload)
+            if stamp > track.dropped_stamp_s:
+                track.dropped_stamp_s = stamp
             return
         self._inbox[agent].append((payload, self._clock(), msg))
 
@@ -344,12 +363,14 @@ class NeighbourTable:
 
     def any_ticking_before(self, since_s: float, due_s: float) -> bool:
         """Whether a neighbour's latest valid state, not degraded, is stamped in
-        ``[since_s, due_s)``: one still ticking whose state for ``due_s`` has not come."""
+        ``[since_s, due_s)``: one still ticking whose state for ``due_s`` has not come (and
+        was not taken by the table's own loss injection)."""
         with self._lock:
             self._drain()
             for t in self._tracks.values():
                 m = t.latest
-                if m is not None and not m.degraded and since_s <= m.stamp_s < due_s:
+                if m is not None and not m.degraded and since_s <= m.stamp_s < due_s \
+                        and t.dropped_stamp_s < due_s:
                     return True
         return False
 

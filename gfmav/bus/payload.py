@@ -68,7 +68,7 @@ _KIND_READY = 3
 
 _HEADER = struct.Struct("<2sBB")
 _STATE_FIXED = struct.Struct("<IddBBB")  # seq, stamp_s, wall_s, flags, p, name length
-_READY_FIXED = struct.Struct("<dBB")  # start_epoch_s, ready, name length
+_READY_FIXED = struct.Struct("<ddBB")  # start_epoch_s, own_s, ready, name length
 _TELEMETRY_LEN = struct.Struct("<H")
 
 _FLAG_DEGRADED = 0x01
@@ -252,15 +252,16 @@ class StateMsg:
 class ReadyMsg:
     """One agent's vote in the start barrier, on ``.../<agent>/ready``.
 
-    Layout after the 4-byte header (little endian), ``14 + n`` bytes in all:
+    Layout after the 4-byte header (little endian), ``22 + n`` bytes in all:
 
     ======  ====  ===================================================
     offset  size  field
     ======  ====  ===================================================
     4       8     ``start_epoch_s``, f64
-    12      1     ``ready``, 0 or 1
-    13      1     ``n``, u8, 1 to 64
-    14      n     ``agent``, ASCII
+    12      8     ``own_s``, f64
+    20      1     ``ready``, 0 or 1
+    21      1     ``n``, u8, 1 to 64
+    22      n     ``agent``, ASCII
     ======  ====  ===================================================
     """
 
@@ -270,11 +271,16 @@ class ReadyMsg:
     """True while the agent takes part in the barrier; False when it withdraws."""
     start_epoch_s: float
     """The start time this agent proposes, unix time in s (see :mod:`gfmav.bus.barrier`)."""
+    own_s: float | None = None
+    """The agent's own first proposal, fixed for its barrier's life (None: ``start_epoch_s``).
+    The epoch must be one of the agents' own proposals, each as its agent sends it."""
 
     def __post_init__(self) -> None:
         _set(self, "agent", _agent(self.agent))
         _set(self, "ready", _bool("ready", self.ready))
         _set(self, "start_epoch_s", _float("start_epoch_s", self.start_epoch_s))
+        _set(self, "own_s", self.start_epoch_s if self.own_s is None
+             else _float("own_s", self.own_s))
 
 
 @dataclass(frozen=True)
@@ -397,7 +403,7 @@ def _encode_state(msg: StateMsg) -> bytes:
 
 def _encode_ready(msg: ReadyMsg) -> bytes:
     name = msg.agent.encode("ascii")
-    fixed = _READY_FIXED.pack(msg.start_epoch_s, int(msg.ready), len(name))
+    fixed = _READY_FIXED.pack(msg.start_epoch_s, msg.own_s, int(msg.ready), len(name))
     return _header(_KIND_READY) + fixed + name
 
 
@@ -505,14 +511,15 @@ def _decode_state(data: bytes) -> StateMsg:
 def _decode_ready(data: bytes) -> ReadyMsg:
     start = _HEADER.size + _READY_FIXED.size
     _need(data, start, "ready")
-    start_epoch_s, ready, n = _READY_FIXED.unpack_from(data, _HEADER.size)
+    start_epoch_s, own_s, ready, n = _READY_FIXED.unpack_from(data, _HEADER.size)
     if ready not in (0, 1):
         raise PayloadError(f"ready payload has ready byte {ready}, expected 0 or 1")
     if not 1 <= n <= MAX_NAME_LEN:
         raise PayloadError(f"ready payload name length {n} is outside 1..{MAX_NAME_LEN}")
     _exact(data, start + n, "ready")
     return ReadyMsg(
-        agent=_name(data[start : start + n]), ready=bool(ready), start_epoch_s=start_epoch_s
+        agent=_name(data[start : start + n]), ready=bool(ready), start_epoch_s=start_epoch_s,
+        own_s=own_s,
     )
 
 

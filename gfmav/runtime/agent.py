@@ -87,8 +87,12 @@ lost in a row at 1 Hz, one in 10 million on a link losing 20 % (about 1 in 3,000
 At 5 s (five in a row, one in 3,125) the 20 % loss fault test, about 100 heartbeats of nine
 agents, would take a vehicle for lost about once in 30 runs (its CI run did); fresh
 telemetry already says the link is up, and a heartbeat only adds its mode."""
-NEIGHBOUR_WAIT_S = 0.01
-"""On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s)."""
+NEIGHBOUR_WAIT_S = 0.3
+"""On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s).
+The clock waits for this tick's setpoint meanwhile, so the wait costs real time only. At
+10 ms a loaded host (a SITL tier beside the lockstep one) left neighbours 100-150 ms old at
+the 99th percentile, two and three ticks where the twin has one, and a crossing run 0.73 m
+from its twin; a neighbour that stops is waited for on at most ten ticks (3 s in all)."""
 STALLED_CLOCK_S = 20.0
 REAL_TIME_MIN = 0.9
 """On the wall clock, a vehicle whose clock runs slower than this against ours (over
@@ -242,6 +246,7 @@ class LoopStats:
             "period_max_ms": max(self.periods_ms) if self.periods_ms else None,
             "setpoint_gap_max_ms": max(self.setpoint_gaps_ms) if self.setpoint_gaps_ms else None,
             "neighbour_age_p99_ms": p(self.neighbour_ages_ms, 99),
+            "neighbour_age_max_ms": max(self.neighbour_ages_ms) if self.neighbour_ages_ms else None,
             "late_p99_ms": p(self.late_ms, 99),
             "compute_p50_ms": p(self.compute_ms, 50),
             "compute_p99_ms": p(self.compute_ms, 99),
@@ -305,6 +310,19 @@ class HostedStart:
             # keep answering until the other processes have agreed too
             self._closing = loop.call_later(5.0, self.close)
         return epoch
+
+    @property
+    def conflict(self) -> str | None:
+        """:attr:`gfmav.bus.barrier.StartBarrier.conflict` of the process's barrier."""
+        return self._barrier.conflict if self._barrier is not None else None
+
+    @property
+    def refused(self) -> int:
+        return self._barrier.refused if self._barrier is not None else 0
+
+    @property
+    def last_refusal(self) -> str | None:
+        return self._barrier.last_refusal if self._barrier is not None else None
 
     def close(self) -> None:
         if self._barrier is not None:
@@ -420,6 +438,8 @@ class AgentProcess:
         to a tick."""
         self._plant = LinearPropagator(self.profile.model.A)
         self._hold_gains = None
+        self._start_barrier = None
+        """The start barrier (own or the process's) once joined: a split seen before the start."""
         self.follow = FollowMonitor(self.profile.model)
         self.exit_code = 0
         self._build_controller()
@@ -590,18 +610,24 @@ class AgentProcess:
                 await asyncio.sleep(15 * self.period)
                 await self._engage()
             if self.opt.start is not None:
+                self._start_barrier = self.opt.start
                 self.epoch = await self._until(self.opt.start.wait(
                     a.id, self._barrier_clock, self.opt.start_timeout_s))
             else:
                 barrier = StartBarrier(session, m.name, a.id, [x.id for x in m.agents],
                                        clock=self._barrier_clock,
                                        lead_s=self.opt.barrier_lead_s)
+                self._start_barrier = barrier
                 try:
                     self.epoch = await self._until(asyncio.to_thread(
                         barrier.wait, self.opt.start_timeout_s))
                 finally:
                     # keep answering until everybody has agreed, then let the thread go
                     asyncio.get_running_loop().call_later(5.0, barrier.close)
+            b = self._start_barrier
+            if b.refused:
+                self.log(f"start barrier: refused {b.refused} ready message(s), the latest: "
+                         f"{b.last_refusal}")
             lead = self.epoch - self._now()
             if self.vehicle_clock and lead > self.opt.barrier_lead_s + CLOCK_SPREAD_S:
                 raise ConfigError(
@@ -612,6 +638,7 @@ class AgentProcess:
                      + (" (vehicle time)" if self.vehicle_clock else ""))
             before = min(1.0, max(lead - 0.2, 0.0))
             await self._until(self._wait_clock(self.epoch - before))
+            self._refuse_a_split_start()
             if not early:
                 # otherwise the external mode shortly before the start
                 await self._engage()
@@ -621,6 +648,15 @@ class AgentProcess:
                 streamer.cancel()
         # the hold stream goes on until the first tick: no gap in the setpoints
         await self._ticks(logf, streamer)
+
+    def _refuse_a_split_start(self) -> None:
+        """Before the start: a start barrier that has seen two own proposals of one agent
+        since it agreed (:mod:`gfmav.bus.barrier`) means the others may start at another
+        time, or not at all; the vehicle holds (``--on-exit``) and the agent says why."""
+        b = self._start_barrier
+        why = b.conflict if b is not None else None
+        if why is not None:
+            raise GfmavError(f"agent {self.spec.id}: not starting: {why}")
 
     async def _engage(self) -> None:
         """The external mode, confirmed by a heartbeat or, on the vehicles' clock, no longer
@@ -873,6 +909,7 @@ class AgentProcess:
             else:
                 await self._sleep_until(self.epoch + t)
             if k == 0:
+                self._refuse_a_split_start()
                 streamer.cancel()
             wall = time.time()
             at = v.sample.t_vehicle if self.vehicle_clock else wall
@@ -1093,8 +1130,9 @@ class AgentProcess:
         leader = peers.get(self.leader_id)
         named = [(n, peers[n]) for n in self.partners if n in peers]
         others = [p for _, p in named]
-        for n in list(peers):
-            self.stats.neighbour_ages_ms.append((t - peers[n].stamp_s) * 1e3)
+        if k > 0:  # the first tick reads the states published while holding
+            for n in list(peers):
+                self.stats.neighbour_ages_ms.append((t - peers[n].stamp_s) * 1e3)
         self.controller.lead_s = lead = self._lead()
         self.controller.hold_s = self._barrier_hold()
         step = TickInput(t, y, vel, comm, leader if self.pinned else None, others)

@@ -608,7 +608,8 @@ def _on_grid(grid: np.ndarray, t: np.ndarray, vals: np.ndarray, max_gap: float) 
 
 def loop_summary(logs: Path) -> dict:
     """``rate_hz`` (slowest agent), ``period_p99_ms``, ``setpoint_gap_max_ms`` and
-    ``neighbour_age_p99_ms`` (worst agent), plus per-agent figures."""
+    ``neighbour_age_p99_ms`` and ``neighbour_age_max_ms`` (worst agent), plus per-agent
+    figures."""
     per = {}
     for path in sorted(logs.glob("*.jsonl")):
         _, s = read_tick_log(path)
@@ -623,6 +624,7 @@ def loop_summary(logs: Path) -> dict:
     return {"rate_hz": worst("rate_hz", min), "period_p99_ms": worst("period_p99_ms", max),
             "setpoint_gap_max_ms": worst("setpoint_gap_max_ms", max),
             "neighbour_age_p99_ms": worst("neighbour_age_p99_ms", max),
+            "neighbour_age_max_ms": worst("neighbour_age_max_ms", max),
             "compute_p99_ms": worst("compute_p99_ms", max), "agents": per}
 
 

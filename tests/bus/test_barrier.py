@@ -1,5 +1,7 @@
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import pytest
 
@@ -72,11 +74,73 @@ def test_a_late_agent_with_a_later_proposal_does_not_change_an_agreed_epoch(mesh
         StartBarrier(b, MISSION, "b", expected, clock=lambda: 11.0) as second,
     ):
         assert _wait_all([first, second]) == [13.0, 13.0]
-        # "b" restarts elsewhere, after the others agreed, and proposes a later start.
+        # "b" starts again elsewhere, after the others agreed, and proposes a later start:
+        # it hears the first "b" on its own key, and the others hear two b's
         with StartBarrier(c, MISSION, "b", expected, clock=lambda: 20.0, period_s=0.02) as late:
-            with pytest.raises(BarrierError, match=r"not agreeing with 22\.000: a \(13\.000\)"):
-                late.wait(0.3)
+            with pytest.raises(BarrierError, match=r"on b's own key that it did not send "
+                                                   r"\(own proposal 13\.000, its own 22\.000\)"):
+                late.wait(2.0)
+            wait_until(lambda: first.conflict is not None, what="a's conflict")
         assert first.epoch_s == second.epoch_s == 13.0
+        assert "b's ready messages carry two own proposals (13.000 and 22.000)" in first.conflict
+        assert "\n" not in first.conflict
+
+
+def test_a_far_future_epoch_is_refused_and_counted_and_the_start_is_agreed(mesh):
+    """A forged ready for b at 1e12 (the measured attack: every agent waited for it and
+    exited 2) on a plain bus, before b arrives and while it runs."""
+    a, b, forger = mesh(3)
+    with StartBarrier(a, MISSION, "a", ("a", "b"), clock=lambda: 100.0, period_s=0.02) as first:
+        as_b = _matched_publisher(forger, ready_key(MISSION, "b"))
+        as_b.put(encode(ReadyMsg("b", True, 1e12)))
+        wait_until(lambda: first.refused == 1, what="the refusal")
+        with StartBarrier(b, MISSION, "b", ("a", "b"), clock=lambda: 101.0) as second:
+            as_b.put(encode(ReadyMsg("b", True, 1e12)))
+            assert _wait_all([first, second]) == [103.0, 103.0]
+        assert first.refused == 2 and first.conflict is None
+        assert "1000000000000.000" in first.last_refusal and "forgery" in first.last_refusal
+        # 10 s beyond the clock plus the lead is still taken (clock offsets)
+        as_b.put(encode(ReadyMsg("b", True, 111.9, own_s=111.9)))
+        wait_until(lambda: first.conflict is not None, what="b's second own proposal")
+        assert first.refused == 2
+
+
+def test_a_mirrored_proposal_for_an_agent_not_there_yet_is_seen_when_it_arrives(mesh):
+    """The measured split start: a forger mirrors the largest proposal on the keys of the
+    agents still missing; the early ones agreed and flew, the late ones timed out. The early
+    ones now learn of the conflict as soon as a late one speaks (before the start: they hold)."""
+    a, b, c, forger = mesh(4)
+    names = ("a", "b", "c")
+    with StartBarrier(a, MISSION, "a", names, clock=lambda: 10.0, period_s=0.02) as first, \
+            StartBarrier(b, MISSION, "b", names, clock=lambda: 11.0, period_s=0.02) as second:
+        as_c = _matched_publisher(forger, ready_key(MISSION, "c"))
+        with _putting(as_c, ReadyMsg("c", True, 13.0)):  # b's proposal, as c's own
+            assert _wait_all([first, second]) == [13.0, 13.0]
+            assert first.conflict is None
+            with StartBarrier(c, MISSION, "c", names, clock=lambda: 12.0) as late:
+                wait_until(lambda: first.conflict is not None and second.conflict is not None,
+                           what="the conflict")
+                with pytest.raises(BarrierError, match=r"on c's own key that it did not send "
+                                                       r"\(own proposal 13\.000, its own 14"):
+                    late.wait(2.0)
+        assert "c's ready messages carry two own proposals (13.000 and 14.000)" in first.conflict
+
+
+@contextmanager
+def _putting(publisher, msg, period_s=0.02):
+    """A forger that keeps putting ``msg`` (as the genuine agents put theirs)."""
+    stop = threading.Event()
+
+    def run():
+        while not stop.wait(period_s):
+            publisher.put(encode(msg))
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 def _matched_publisher(session, key):

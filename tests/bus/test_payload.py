@@ -98,8 +98,10 @@ def test_state_layout_matches_documented_table():
 
 
 def test_ready_layout_matches_documented_table():
-    data = encode(ReadyMsg(agent="f1", ready=True, start_epoch_s=100.5))
-    assert data == b"GF\x01\x03" + struct.pack("<dBB", 100.5, 1, 2) + b"f1"
+    data = encode(ReadyMsg(agent="f1", ready=True, start_epoch_s=100.5, own_s=99.0))
+    assert data == b"GF\x01\x03" + struct.pack("<ddBB", 100.5, 99.0, 1, 2) + b"f1"
+    assert encode(ReadyMsg(agent="f1", ready=True, start_epoch_s=100.5))[12:20] == \
+        struct.pack("<d", 100.5)  # own_s defaults to the proposal
 
 
 def test_state_arrays_become_float_tuples():

@@ -56,7 +56,11 @@ def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp
     m, result, twin, lines = _fly(name, case, tmp_path, seed=seed)
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)
-    print(f"{name} {case}: stub {flown}, twin {predicted}")
+    age = result.loop["neighbour_age_max_ms"]
+    print(f"{name} {case}: stub {flown}, twin {predicted}, neighbour age max {age:.1f} ms")
+    # lockstep's contract with the twin: every neighbour one tick old (a loaded host once left
+    # them 2-3 ticks old, and the run 0.73 m from its twin)
+    assert age == pytest.approx(1e3 / m.rate_hz, abs=0.5), (age, result.loop["agents"])
     for g, D in flown.items():
         assert D > m.safety.params.D_CA_min, (g, flown, predicted)
         # the same inner loop and the same law: the twin predicts the stub's closest approach

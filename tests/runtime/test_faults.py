@@ -128,8 +128,10 @@ def test_a_dead_neighbour_does_not_stop_the_others(faulty):
         ticks = _ticks(logs / f"{agent}.jsonl")
         assert ticks[-1]["t"] >= T_END - 0.1
     # agent 5 saw its neighbour 6 go missing and carried on without it
+    # (a tick whose own vehicle was late, on a loaded host, reads no neighbours: degraded)
     late = [r for r in _ticks(logs / "5.jsonl") if r["t"] > events["killed"] + 1.0]
-    assert late and all("6" in r["missing"] for r in late)
+    flown = [r for r in late if not r.get("degraded")]
+    assert len(flown) > 0.8 * len(late) and all("6" in r["missing"] for r in flown)
     # in lockstep the stub stopped waiting for the dead agent's (and the silent vehicle's)
     # setpoints; nobody else's
     if result.clock == "vehicle":

@@ -1,6 +1,8 @@
 """Forged neighbour states on an open Zenoh network (no credentials needed): copies of
 leader L1's state with y and eta_hat = 1e300, then shifted 20 m north with the sequence
-number + 1, at L1's rate. With plausibility at the receivers (on by default) the followers
+number + 1, at L1's rate; and, from before the start, a ready message for every agent at
+a far-future epoch (measured before the barrier refused them: every agent waited for that
+epoch and exited 2). With plausibility at the receivers (on by default) the followers
 refuse them, count them, and group 1 stays in its band with no safety violation. The whole
 live chain in lockstep on the stubs' clock, one process per agent."""
 
@@ -13,9 +15,9 @@ import time
 
 import pytest
 
-from gfmav.bus.keys import state_key
+from gfmav.bus.keys import ready_key, state_key
 from gfmav.bus.neighbours import StatePublisher
-from gfmav.bus.payload import PayloadError, decode
+from gfmav.bus.payload import PayloadError, ReadyMsg, decode, encode
 from gfmav.bus.session import open_session
 from gfmav.metrics import metrics
 from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, run_mission
@@ -34,10 +36,11 @@ FORGED_WALL_S = 1.0
 class Forger:
     """Publishes a forged copy of every state L1 publishes, as the attacks of the table."""
 
-    def __init__(self, endpoint: str, mission: str):
+    def __init__(self, endpoint: str, mission: str, agents: list[str]):
         self.session = open_session(connect=(endpoint,))
         self.pub = StatePublisher(self.session, mission, "L1")
-        self.sent = {"huge": 0, "shifted": 0}
+        self.ready = {a: self.session.declare_publisher(ready_key(mission, a)) for a in agents}
+        self.sent = {"huge": 0, "shifted": 0, "ready": 0}
         self._lock = threading.Lock()
         self._latest = None
         self.session.declare_subscriber(state_key(mission, "L1"), self._on_state)
@@ -58,6 +61,9 @@ class Forger:
 
     def _loop(self):
         while not self._stop.is_set():
+            for a, pub in self.ready.items():
+                pub.put(encode(ReadyMsg(a, True, 1e12)))
+                self.sent["ready"] += 1
             with self._lock:
                 msg = self._latest
             if msg is not None:
@@ -82,6 +88,8 @@ class Forger:
         self._stop.set()
         self._thread.join(2)
         self.pub.close()
+        for pub in self.ready.values():
+            pub.undeclare()
         self.session.close()
 
 
@@ -100,7 +108,8 @@ def test_forged_leader_states_are_refused_and_group_1_keeps_its_band(mission, pa
     async def main():
         async def start_forger():
             await asyncio.sleep(3.0)  # once the run's endpoint listens
-            forger.append(await asyncio.to_thread(Forger, endpoint, mission.name))
+            forger.append(await asyncio.to_thread(Forger, endpoint, mission.name,
+                                                  [a.id for a in mission.agents]))
 
         task = asyncio.create_task(start_forger())
         result = await run_mission(mission, paper_design, tmp_path, t_end=T_END, zenoh_listen=endpoint,
@@ -130,3 +139,7 @@ def test_forged_leader_states_are_refused_and_group_1_keeps_its_band(mission, pa
     l1 = end["neighbours"]["L1"]
     assert l1["refused"] >= 0.8 * (sent["huge"] + sent["shifted"]), (l1, sent)
     assert any("[1] warning: refusing states of L1" in ln for ln in lines)
+    # the far-future ready messages were refused, counted and said, and the mission flew
+    refusals = [ln for ln in lines if "start barrier: refused" in ln]
+    assert refusals and "1000000000000.000" in refusals[0] and "forgery" in refusals[0], \
+        [ln for ln in lines if "barrier" in ln][:5]
