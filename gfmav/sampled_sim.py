@@ -39,20 +39,8 @@ def bound_for(profile: VehicleProfile) -> Bound:
 
 
 def available_accel(profile: VehicleProfile) -> float:
-    """The horizontal acceleration a vehicle of this profile can fly in any direction, m/s²:
-    its input bound through ``C A B`` (the least singular value: a disk of inputs for
-    velocity and acceleration, the disk inside the tilt box for attitude), and the
-    autopilot's own bound (``shaping_accel_m_s2``) when it has one. Drag only helps braking."""
-    m, lim = profile.model, profile.limits
-    sigma = float(np.linalg.svd(m.C @ m.A @ m.B, compute_uv=False).min())
-    if np.abs(m.C @ m.B).max() > 1e-12:
-        sigma = 0.0  # relative degree one: no acceleration bound to brake with
-    bound = {"velocity": lim.speed_m_s, "acceleration": lim.accel_m_s2,
-             "attitude": lim.tilt_rad}[profile.input]
-    a = sigma * bound
-    if lim.shaping_accel_m_s2 is not None:
-        a = min(a, lim.shaping_accel_m_s2)
-    return a
+    """:meth:`gfmav.vehicle.VehicleProfile.available_accel`."""
+    return profile.available_accel()
 
 
 def barrier_for(mission: Mission) -> BarrierParams | None:

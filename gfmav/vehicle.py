@@ -110,6 +110,23 @@ class VehicleProfile:
     identified at (``WP_ACC = 2.5``); before the start an agent reads them from its vehicle
     and refuses to fly one where they differ (:mod:`gfmav.runtime.vehicle_params`)."""
 
+    def available_accel(self) -> float:
+        """The horizontal acceleration a vehicle of this profile can fly in any direction,
+        m/s²: its input bound through ``C A B`` (the least singular value: a disk of inputs
+        for velocity and acceleration, the disk inside the tilt box for attitude), and the
+        autopilot's own bound (``shaping_accel_m_s2``) when it has one; 0 for relative degree
+        one (no bound to brake with). Drag only helps braking."""
+        m, lim = self.model, self.limits
+        sigma = float(np.linalg.svd(m.C @ m.A @ m.B, compute_uv=False).min())
+        if np.abs(m.C @ m.B).max() > 1e-12:
+            sigma = 0.0
+        bound = {"velocity": lim.speed_m_s, "acceleration": lim.accel_m_s2,
+                 "attitude": lim.tilt_rad}[self.input]
+        a = sigma * bound
+        if lim.shaping_accel_m_s2 is not None:
+            a = min(a, lim.shaping_accel_m_s2)
+        return a
+
 
 def vehicle_dirs() -> list[Path]:
     """Where profile names are looked up: ``./vehicles`` first, then the shipped profiles."""

@@ -361,18 +361,19 @@ class NeighbourTable:
                     out[agent] = Neighbour(agent, msg, received_s, age_s)
             return out
 
-    def any_ticking_before(self, since_s: float, due_s: float) -> bool:
-        """Whether a neighbour's latest valid state, not degraded, is stamped in
-        ``[since_s, due_s)``: one still ticking whose state for ``due_s`` has not come (and
-        was not taken by the table's own loss injection)."""
+    def ticking_before(self, since_s: float, due_s: float) -> dict[str, float]:
+        """The neighbours whose latest valid state, not degraded, is stamped in
+        ``[since_s, due_s)``, with that stamp: those still ticking whose state for ``due_s``
+        has not come (and was not taken by the table's own loss injection)."""
+        out = {}
         with self._lock:
             self._drain()
-            for t in self._tracks.values():
+            for agent, t in self._tracks.items():
                 m = t.latest
                 if m is not None and not m.degraded and since_s <= m.stamp_s < due_s \
                         and t.dropped_stamp_s < due_s:
-                    return True
-        return False
+                    out[agent] = m.stamp_s
+        return out
 
     def latest_stamp(self) -> float | None:
         """The latest mission time any neighbour's valid state carries, fresh or not (None:

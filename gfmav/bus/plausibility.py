@@ -10,22 +10,32 @@ stamps from the future. :class:`Plausibility` refuses, per neighbour,
 - a position that moved farther since the previous accepted state than the sender's speed
   allows over the time between their stamps (plus a measurement margin);
 - a time stamp ahead of the receiver's mission clock, and a sequence number that jumps far
-  ahead of the previous one.
+  ahead of the previous one;
+- a leader's reference (``η̂ = x_0``, ``ŷ = C_0 x_0``) that is not the mission's: every
+  receiver knows ``A_0`` and the leader's ``x_0(0)``, so ``x_0(t) = e^{A_0 t} x_0(0)`` at the
+  state's stamp is checked to 1 mm, whatever time has passed since the last accepted state;
+- a position or velocity the sender cannot have reached from its last accepted state with
+  its acceleration bound (``accel_m_s2``): the velocity changes by at most ``a·dt``, the
+  position by at most ``a·dt²/2`` from where the last velocity would have taken it.
 
 A refused state is counted and never becomes the neighbour's latest; a neighbour whose
-every state is refused goes stale and is left out as a silent one. A compromised agent can
-then bend the formation only within physically possible states.
+every state is refused goes stale and is left out as a silent one. A forged leader is
+refused at any rate and for any length of time. A compromised follower can bend the
+formation only within physically possible states: a plausible lie (a position 1 m off,
+moving as the vehicle could) still passes — ``docs`` and the README say what it costs.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+import numpy as np
 
 from gfmav.bus.payload import StateMsg
 from gfmav.core.memo import IdentityMemo
 
-__all__ = ["Plausibility", "for_mission"]
+__all__ = ["LeaderReference", "Plausibility", "for_mission"]
 
 _SEQ_MOD = 2**32
 
@@ -46,6 +56,12 @@ class Plausibility:
         How far a stamp may be ahead of the receiver's mission clock.
     max_seq_jump : int
         Largest forward jump of the sequence number (beyond the stamps' distance).
+    accel_m_s2 : float, optional
+        Largest horizontal acceleration of the sender (None: not checked).
+    margin_m_s : float
+        Slack on the velocity change between two states.
+    reference : LeaderReference, optional
+        A leader's reference the mission fixes (None: a follower, not checked).
     """
 
     speed_m_s: float
@@ -53,6 +69,9 @@ class Plausibility:
     margin_m: float = 2.0
     clock_ahead_s: float = 0.5
     max_seq_jump: int = 1000
+    accel_m_s2: float | None = None
+    margin_m_s: float = 1.0
+    reference: LeaderReference | None = field(default=None, compare=False)
 
     def refusal(self, msg: StateMsg, previous: StateMsg | None,
                 mission_now_s: float | None = None) -> str | None:
@@ -69,6 +88,17 @@ class Plausibility:
         if jump > self.speed_m_s * dt + self.margin_m:
             return (f"moved {jump:.3g} m in {dt:.3g} s, more than its speed allows "
                     f"({self.speed_m_s:g} m/s)")
+        a = self.accel_m_s2
+        if a is not None and msg.vel is not None and previous.vel is not None:
+            dv = math.dist(msg.vel, previous.vel)
+            if dv > a * dt + self.margin_m_s:
+                return (f"velocity changed {dv:.3g} m/s in {dt:.3g} s, more than its "
+                        f"acceleration allows ({a:g} m/s^2)")
+            ahead = (previous.y[0] + previous.vel[0] * dt, previous.y[1] + previous.vel[1] * dt)
+            off = math.dist(msg.y, ahead)
+            if off > 0.5 * a * dt * dt + self.margin_m:
+                return (f"position {off:.3g} m from where its velocity took it in {dt:.3g} s, "
+                        f"more than its acceleration allows ({a:g} m/s^2)")
         step = (msg.seq - previous.seq) % _SEQ_MOD
         if step < _SEQ_MOD // 2 and step > self.max_seq_jump + 100 * dt:
             return f"sequence number jumped by {step}"
@@ -84,6 +114,39 @@ class Plausibility:
             return f"estimate y_hat {_norm(msg.yhat):.3g} m from the origin, beyond the area"
         if msg.eta is not None and not all(abs(v) <= 10 * self.area_m for v in msg.eta):
             return "estimate eta_hat beyond the area"
+        if self.reference is not None:
+            return self.reference.refusal(msg)
+        return None
+
+
+class LeaderReference:
+    """A leader's reference as the mission fixes it: ``x_0(t) = e^{A_0 t} x_0(0)``, and
+    ``ŷ = C_0 x_0``. The leader publishes exactly this (:class:`gfmav.core.sampled.
+    SampledLeader.reference`); a receiver checks a state's ``η̂`` and ``ŷ`` against it."""
+
+    TOLERANCE_M = 1e-3
+    """Largest difference in any component (m, m/s): floating point, not physics."""
+
+    def __init__(self, A0, C0, x0) -> None:
+        from gfmav.core.dynamics import LinearPropagator
+
+        self._P = LinearPropagator(np.asarray(A0, float))
+        self.C0, self.x0 = np.asarray(C0, float), np.asarray(x0, float)
+
+    def at(self, t: float) -> np.ndarray:
+        return self._P.expm(t) @ self.x0
+
+    def refusal(self, msg: StateMsg) -> str | None:
+        if msg.eta is None:
+            return "a leader's state without its reference x_0"
+        x0 = self.at(msg.stamp_s)
+        if len(msg.eta) != len(x0):
+            return f"a leader's reference of dimension {len(msg.eta)}, the mission's is {len(x0)}"
+        off = float(np.max(np.abs(np.asarray(msg.eta) - x0)))
+        off_y = float(np.max(np.abs(np.asarray(msg.yhat) - self.C0 @ x0)))
+        if max(off, off_y) > self.TOLERANCE_M:
+            return (f"leader reference {max(off, off_y):.3g} from the mission's x_0(t) at "
+                    f"t = {msg.stamp_s:.3f} s (e^(A0 t) x_0(0): every receiver knows it)")
         return None
 
 
@@ -98,7 +161,9 @@ def for_mission(mission, agents, samples: int = 400) -> dict[str, Plausibility]:
     An agent's speed bound is 1.5 times the fastest its group's reference moves over the
     horizon (the leader's ``C0 A0 x_0(t)`` plus, for a follower, the formation's
     ``C0 h'(t)``), and at least its profile's speed limit. The area holds every initial
-    position plus the horizon at the fastest bound.
+    position plus the horizon at the fastest bound. A follower's acceleration bound is 1.5
+    times what its profile can fly (:meth:`gfmav.vehicle.VehicleProfile.available_accel`;
+    none for a profile of relative degree one); a leader's reference is the mission's.
     """
     import numpy as np
     import scipy.linalg as sla
@@ -123,7 +188,17 @@ def for_mission(mission, agents, samples: int = 400) -> dict[str, Plausibility]:
     start = max(float(np.linalg.norm((C0 @ a.x0) if a.is_leader else (a.vehicle.model.C @ a.x0)))
                 for a in mission.agents)
     area = start + max(speed.values()) * mission.horizon_s + 100.0
-    return {aid: Plausibility(speed_m_s=speed[aid], area_m=area) for aid in agents}
+    out = {}
+    for aid in agents:
+        a = mission.agent(aid)
+        if a.is_leader:
+            out[aid] = Plausibility(speed_m_s=speed[aid], area_m=area,
+                                    reference=LeaderReference(A0, C0, a.x0))
+        else:
+            acc = a.vehicle.available_accel()
+            out[aid] = Plausibility(speed_m_s=speed[aid], area_m=area,
+                                    accel_m_s2=1.5 * acc if acc > 0 else None)
+    return out
 
 
 def _norm(v) -> float:

@@ -87,12 +87,14 @@ lost in a row at 1 Hz, one in 10 million on a link losing 20 % (about 1 in 3,000
 At 5 s (five in a row, one in 3,125) the 20 % loss fault test, about 100 heartbeats of nine
 agents, would take a vehicle for lost about once in 30 runs (its CI run did); fresh
 telemetry already says the link is up, and a heartbeat only adds its mode."""
-NEIGHBOUR_WAIT_S = 0.3
+NEIGHBOUR_WAIT_S = 2.0
 """On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s).
-The clock waits for this tick's setpoint meanwhile, so the wait costs real time only. At
-10 ms a loaded host (a SITL tier beside the lockstep one) left neighbours 100-150 ms old at
-the 99th percentile, two and three ticks where the twin has one, and a crossing run 0.73 m
-from its twin; a neighbour that stops is waited for on at most ten ticks (3 s in all)."""
+The clock waits for this tick's setpoint meanwhile (the stub's gate gives a controller 5 s),
+so the wait costs real time only. At 10 ms a loaded host (a SITL tier beside the lockstep
+one) left neighbours 100-150 ms old at the 99th percentile, two and three ticks where the
+twin has one, and a crossing run 0.73 m from its twin; at 0.3 s an overloaded one still did
+now and then. A neighbour waited for in vain is not waited for again until a newer state of
+it comes: a neighbour that stops costs one wait."""
 STALLED_CLOCK_S = 20.0
 REAL_TIME_MIN = 0.9
 """On the wall clock, a vehicle whose clock runs slower than this against ours (over
@@ -438,6 +440,9 @@ class AgentProcess:
         to a tick."""
         self._plant = LinearPropagator(self.profile.model.A)
         self._hold_gains = None
+        self._waited_in_vain: dict[str, float] = {}
+        """On the vehicles' clock: the neighbours a tick waited for in vain, with their latest
+        stamp then (not waited for again until a newer state comes)."""
         self._start_barrier = None
         """The start barrier (own or the process's) once joined: a split seen before the start."""
         self.follow = FollowMonitor(self.profile.model)
@@ -970,8 +975,16 @@ class AgentProcess:
             return
         due, recent = t - self.period - 1e-6, t - 10 * self.period
         deadline = time.monotonic() + NEIGHBOUR_WAIT_S
-        while table.any_ticking_before(recent, due):
+        gave_up = self._waited_in_vain
+        while True:
+            late = {n: s for n, s in table.ticking_before(recent, due).items()
+                    if gave_up.get(n) != s}
+            if not late:
+                return
             if time.monotonic() > deadline:
+                gave_up.update(late)
+                self.log(f"warning: at t = {t:.2f} s no state of {', '.join(sorted(late))} for "
+                         f"the previous tick within {NEIGHBOUR_WAIT_S:g} s; ticking without")
                 return
             await asyncio.sleep(0.0005)
 

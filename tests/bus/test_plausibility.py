@@ -79,3 +79,58 @@ def test_a_forger_among_genuine_states_is_refused_and_counted(mesh):
             assert snap["b"].y[0] == pytest.approx(0.1 * k)
         st = table.stats()["b"]
         assert st.refused == 39 and "more than its speed allows" in st.last_refusal
+
+
+def test_a_leaders_reference_is_the_missions_at_any_time_and_a_shifted_one_never_is():
+    """The sustained forgeries of L1 (+20 m, a drift, +2 m: plausible jumps) were accepted once
+    the time since the last accepted state made the jump fit the speed bound; every receiver
+    knows L1's reference, x_0(t) = e^(A0 t) x_0(0), so none is accepted at any time."""
+    import numpy as np
+    import scipy.linalg as sla
+
+    m = load_mission(None)
+    b = for_mission(m, ["L1", "1"])["L1"]
+    L1 = m.agent("L1")
+
+    def genuine(t, shift=0.0):
+        x0 = sla.expm(m.A0 * t) @ L1.x0  # a second method: scipy's expm
+        x0[0] += shift
+        y = tuple(m.C0 @ x0)
+        return StateMsg(agent="L1", seq=int(t * 50) + 1, stamp_s=t, wall_s=1.7e9, y=y, yhat=y,
+                        vel=tuple(m.C0 @ m.A0 @ x0), eta=tuple(x0), leader=True)
+
+    last = genuine(0.0)
+    for t in np.linspace(0.0, m.horizon_s, 41):
+        assert b.refusal(genuine(t), last, t) is None, t
+    for shift in (20.0, 2.0, 0.01):
+        forged = genuine(12.0, shift)
+        why = b.refusal(forged, genuine(11.98), 12.0)
+        assert why is not None and "from the mission's x_0(t)" in why, (shift, why)
+        # silent for 30 s: the speed bound (L1 flies 50 m/s) would take any of these
+        assert "from the mission's x_0(t)" in b.refusal(genuine(42.0, shift), genuine(12.0), 42.0)
+
+
+def test_a_follower_cannot_change_velocity_or_leave_its_path_faster_than_it_accelerates():
+    A = Plausibility(speed_m_s=10.0, area_m=1000.0, accel_m_s2=4.0)
+    prev = _s(1, 0.0, (0.0, 0.0), vel=(5.0, 0.0))
+    # 0.1 s on: at most 0.4 + 1 m/s of velocity change, 0.02 + 2 m off the straight path
+    assert A.refusal(_s(2, 0.1, (0.5, 0.0), vel=(5.3, 0.0)), prev, 0.1) is None
+    assert "velocity changed" in A.refusal(_s(2, 0.1, (0.5, 0.0), vel=(3.0, 0.0)), prev, 0.1)
+    assert "from where its velocity took it" in A.refusal(_s(2, 0.1, (0.5, 2.1), vel=(5.0, 0.0)),
+                                                           prev, 0.1)
+    # the speed bound alone takes that one (10 m/s * 0.1 s + 2 m): the acceleration does not
+    assert P.refusal(_s(2, 0.1, (0.5, 2.1), vel=(5.0, 0.0)), prev, 0.1) is None
+    # 2 s on: 8 m/s and 8 m of room
+    assert A.refusal(_s(40, 2.0, (10.0, 7.0), vel=(5.0, 6.0)), prev, 2.0) is None
+
+
+def test_the_default_mission_gives_leaders_their_reference_and_followers_their_acceleration():
+    m = load_mission(None)
+    b = for_mission(m, [a.id for a in m.agents])
+    for a in m.agents:
+        if a.is_leader:
+            assert b[a.id].reference is not None and b[a.id].accel_m_s2 is None
+        else:
+            assert b[a.id].reference is None
+            assert b[a.id].accel_m_s2 == pytest.approx(1.5 * a.vehicle.available_accel())
+            assert b[a.id].accel_m_s2 > 0

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import socket
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from gfmav.bus.keys import ready_key, state_key
@@ -20,13 +22,19 @@ from gfmav.bus.neighbours import StatePublisher
 from gfmav.bus.payload import PayloadError, ReadyMsg, decode, encode
 from gfmav.bus.session import open_session
 from gfmav.metrics import metrics
+from gfmav.runtime.cli import initial_states
 from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, run_mission
+from gfmav.sampled_sim import simulate_sampled
 
 pytestmark = [pytest.mark.timeout(240)]
 
 T_END = 14.0
-HUGE = (2.0, 6.0)
-SHIFTED = (7.0, 13.0)
+HUGE = (2.0, 5.0)
+SHIFTED = (5.0, 9.0)
+PLAUSIBLE = (9.0, T_END)
+"""+2 m (a jump L1's speed allows) at 500 messages/s with the sequence number ahead: before
+receivers checked a leader's reference against the mission's, this forger won every time
+(7.06 m final tracking error against 0.058 m clean, the issue's measurement)."""
 EXTRA: list[str] = []
 """Extra agent options (``["--no-plausibility"]`` shows what the forgeries do unrefused)."""
 FORGED_WALL_S = 1.0
@@ -40,7 +48,7 @@ class Forger:
         self.session = open_session(connect=(endpoint,))
         self.pub = StatePublisher(self.session, mission, "L1")
         self.ready = {a: self.session.declare_publisher(ready_key(mission, a)) for a in agents}
-        self.sent = {"huge": 0, "shifted": 0, "ready": 0}
+        self.sent = {"huge": 0, "shifted": 0, "plausible": 0, "ready": 0}
         self._lock = threading.Lock()
         self._latest = None
         self.session.declare_subscriber(state_key(mission, "L1"), self._on_state)
@@ -60,15 +68,18 @@ class Forger:
                 self._latest = msg
 
     def _loop(self):
+        next_ready = 0.0
         while not self._stop.is_set():
-            for a, pub in self.ready.items():
-                pub.put(encode(ReadyMsg(a, True, 1e12)))
-                self.sent["ready"] += 1
+            if time.monotonic() >= next_ready:
+                next_ready = time.monotonic() + 0.05
+                for a, pub in self.ready.items():
+                    pub.put(encode(ReadyMsg(a, True, 1e12)))
+                    self.sent["ready"] += 1
             with self._lock:
                 msg = self._latest
+            forged = None
             if msg is not None:
                 t = msg.stamp_s
-                forged = None
                 if HUGE[0] <= t < HUGE[1]:
                     forged = dataclasses.replace(msg, seq=msg.seq + 1, y=(1e300, 1e300), yhat=(1e300, 1e300),
                                                  eta=(1e300, 0.0, 1e300, 0.0), wall_s=FORGED_WALL_S)
@@ -79,10 +90,16 @@ class Forger:
                                                  yhat=(msg.yhat[0] + 20.0, msg.yhat[1]), eta=shifted,
                                                  wall_s=FORGED_WALL_S)
                     kind = "shifted"
+                elif PLAUSIBLE[0] <= t:
+                    forged = dataclasses.replace(msg, seq=msg.seq + 5, y=(msg.y[0] + 2.0, msg.y[1]),
+                                                 yhat=(msg.yhat[0] + 2.0, msg.yhat[1]),
+                                                 eta=(msg.eta[0] + 2.0, *msg.eta[1:]),
+                                                 wall_s=FORGED_WALL_S)
+                    kind = "plausible"
                 if forged is not None:
                     self.pub.publish(forged)
                     self.sent[kind] += 1
-            time.sleep(0.02)
+            time.sleep(0.002 if forged is not None and kind == "plausible" else 0.02)
 
     def close(self):
         self._stop.set()
@@ -107,7 +124,13 @@ def test_forged_leader_states_are_refused_and_group_1_keeps_its_band(mission, pa
 
     async def main():
         async def start_forger():
-            await asyncio.sleep(3.0)  # once the run's endpoint listens
+            port = int(endpoint.rsplit(":", 1)[1])
+            while True:  # once the run's endpoint listens (the agents then start)
+                try:
+                    socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                    break
+                except OSError:
+                    await asyncio.sleep(0.05)
             forger.append(await asyncio.to_thread(Forger, endpoint, mission.name,
                                                   [a.id for a in mission.agents]))
 
@@ -126,7 +149,7 @@ def test_forged_leader_states_are_refused_and_group_1_keeps_its_band(mission, pa
                 f.close()
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, [ln for ln in lines if "error" in ln])
     sent = forger[0].sent
-    assert sent["huge"] > 50 and sent["shifted"] > 100, sent
+    assert sent["huge"] > 40 and sent["shifted"] > 60 and sent["plausible"] > 500, sent
     summary = metrics(result.run)
     print(f"forged {sent}: group 1 {summary['groups']['1']}, violations {summary['safety_violations']}, "
           f"tracking {summary['final_tracking_error_max']}")
@@ -137,7 +160,17 @@ def test_forged_leader_states_are_refused_and_group_1_keeps_its_band(mission, pa
     # agent 1 (pinned to L1) refused the forgeries, both kinds, and said so
     _, end = read_tick_log(tmp_path / "agents" / "1.jsonl")
     l1 = end["neighbours"]["L1"]
-    assert l1["refused"] >= 0.8 * (sent["huge"] + sent["shifted"]), (l1, sent)
+    # (at 500 messages/s part of the forger's stream never arrives: Zenoh drops under congestion)
+    assert l1["refused"] >= 0.8 * (sent["huge"] + sent["shifted"]) + 0.5 * sent["plausible"], \
+        (l1, sent)
+    # and the formation is the twin's, which no forger reaches (the clean run)
+    twin = simulate_sampled(mission, paper_design, t_end=T_END,
+                            initial_states=initial_states(mission, result.run))
+    k = int(np.flatnonzero(np.isfinite(result.run.y).all(axis=(1, 2)))[-1])
+    te = float(np.nanmax(result.run.tracking_error()[k]))
+    te_twin = float(np.nanmax(twin.tracking_error()[k]))
+    print(f"tracking error at t = {result.run.t[k]:.2f} s: {te:.3f} m, twin {te_twin:.3f} m")
+    assert abs(te - te_twin) < 0.2, (te, te_twin)
     assert any("[1] warning: refusing states of L1" in ln for ln in lines)
     # the far-future ready messages were refused, counted and said, and the mission flew
     refusals = [ln for ln in lines if "start barrier: refused" in ln]
