@@ -11,7 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from gfmav import __version__
+from gfmav.cli_common import default_out, load_and_design, progress
 from gfmav.errors import GfmavError
+
+_load, _progress = load_and_design, progress  # the names the subcommands here use
 
 __all__ = ["main"]
 
@@ -54,18 +57,6 @@ def design_text(m, d) -> str:
     return "\n".join(out)
 
 
-def _load(mission_path):
-    from gfmav.core.design import design
-    from gfmav.mission import load_mission
-
-    m = load_mission(mission_path)
-    try:
-        d = design(m.problem())
-    except GfmavError as e:
-        raise type(e)(f"{m.path}: {e}") from None
-    return m, d
-
-
 def cmd_design(args) -> int:
     from gfmav.errors import DesignError
     from gfmav.sampled_sim import barrier_problems
@@ -80,47 +71,6 @@ def cmd_design(args) -> int:
     else:
         print(design_text(m, d))
     return 0
-
-
-def default_out(kind: str, mission: str) -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = Path("runs") / f"{stamp}-{kind}-{mission}"
-    out, k = base, 1
-    while out.exists():
-        k += 1
-        out = Path(f"{base}-{k}")
-    return out
-
-
-def _progress(total: float, description: str, enabled: bool):
-    """A rich progress bar on stderr, or a no-op."""
-    from contextlib import nullcontext
-
-    if not enabled:
-        return nullcontext(lambda t: None)
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    class _Bar:
-        def __enter__(self):
-            from rich.console import Console
-
-            self.p = Progress(TextColumn("{task.description}"), BarColumn(),
-                              TextColumn("{task.completed:5.1f}/{task.total:.0f} s"),
-                              TimeElapsedColumn(), console=Console(stderr=True), transient=True)
-            self.p.__enter__()
-            self.task = self.p.add_task(description, total=total)
-            last = [0.0]
-
-            def update(t):
-                if t - last[0] >= total / 200 or t >= total:
-                    last[0] = t
-                    self.p.update(self.task, completed=min(float(t), total))
-            return update
-
-        def __exit__(self, *exc):
-            return self.p.__exit__(*exc)
-
-    return _Bar()
 
 
 def cmd_simulate(args) -> int:
@@ -237,7 +187,7 @@ def _register_extras():
     import importlib
 
     for module in ("sim_stub.cli", "gfmav.runtime.cli", "gfmav.monitor", "gfmav.report",
-                   "gfmav.identify", "gfmav.sitl", "gfmav.security"):
+                   "gfmav.identify", "gfmav.sitl", "gfmav.bus.security"):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:

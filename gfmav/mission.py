@@ -26,7 +26,7 @@ from gfmav.core.formation import (
 from gfmav.core.graph import Topology
 from gfmav.core.potential import PAIR_MODES, SafetyParams
 from gfmav.errors import ConfigError
-from gfmav.tomlkit import Table, check_number, read_toml, show_value
+from gfmav.strict_toml import Table, check_number, read_toml, show_value
 from gfmav.vehicle import MAX_STATES, VehicleProfile, load_vehicle, resolve_vehicle
 
 __all__ = ["Agent", "Group", "Origin", "Safety", "Mission", "load_mission", "default_mission_path"]

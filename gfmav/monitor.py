@@ -803,7 +803,7 @@ def cmd_monitor(args) -> int:
     secure = {}
     if args.secure is not None:
         # the read-only monitor identity of the mission's key folder, through its router
-        from gfmav.security import MONITOR, load_keys
+        from gfmav.bus.security import MONITOR, load_keys
 
         secure = {"tls": load_keys(args.secure, info.name).identity(MONITOR)}
         connect = [e.replace("tcp/", "tls/", 1) if e.startswith("tcp/") else e for e in connect]

@@ -207,6 +207,16 @@ def format_comparison(diff: dict[str, dict], a_name: str = "run",
 
 
 def _cmd_report(args) -> int:
+    folder = Path(args.run)
+    if folder.is_dir() and not (folder / "run.mcap").exists() and (folder / "started.json").exists():
+        # a live run whose supervisor was killed: the agents' tick logs hold what was flown
+        from gfmav.runtime.run_files import rebuild_run
+
+        rebuilt = rebuild_run(folder)["rebuilt"]
+        print(f"gfmav: {folder}: no run.mcap (its supervisor ended first); rebuilt "
+              f"{rebuilt['flown_s']:g} s from agents/*.jsonl"
+              + (f"; no summary from {', '.join(rebuilt['agents_without_summary'])}"
+                 if rebuilt["agents_without_summary"] else ""), file=sys.stderr)
     r = report(args.run, out_dir=args.out, compare_path=args.compare,
                counterpart_path=args.counterpart)
     for w in r["warnings"]:

@@ -804,7 +804,7 @@ def run_command(mission_arg: str | None, plan: list[SitlInstance], base_port: in
 
 
 def cmd_sitl(args) -> int:
-    from gfmav.cli import default_out
+    from gfmav.cli_common import default_out
     from gfmav.mission import load_mission
 
     m = load_mission(args.mission)

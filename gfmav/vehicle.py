@@ -13,7 +13,7 @@ import numpy as np
 from gfmav.core.dynamics import LinearModel
 from gfmav.core.plant import AccelShaper
 from gfmav.errors import ConfigError
-from gfmav.tomlkit import Table, read_toml
+from gfmav.strict_toml import Table, read_toml
 
 __all__ = [
     "AUTOPILOTS", "FRAMES", "INPUT_KINDS", "Limits", "StubParams", "VehicleProfile",

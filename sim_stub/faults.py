@@ -150,7 +150,7 @@ class RebootSchedule:
         """Called every tick of the server's loop."""
         if not self.pending:
             return
-        from sim_stub.flavours import Behaviour
+        from sim_stub.modes import Behaviour
         for ep in server.endpoints:
             v = ep.vehicle
             name = v.name

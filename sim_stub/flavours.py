@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -34,6 +33,7 @@ from gfmav.mavlink.modes import (
     px4_custom_mode,
 )
 from sim_stub.mission import ARDUPILOT_MISSION_RULES, PX4_MISSION_RULES, MissionRules
+from sim_stub.modes import FORCE_MAGIC, Behaviour
 from sim_stub.navigator import Plan, copter_rtl_legs, mission_legs, px4_rtl_legs
 
 if TYPE_CHECKING:
@@ -48,26 +48,6 @@ __all__ = [
 PILOT_SPEED_UP_M_S = 2.5
 """ArduCopter's default PILOT_SPEED_UP (250 cm/s), the descent rate of LOITER with the
 throttle at minimum when PILOT_SPEED_DN is 0 (its default)."""
-
-FORCE_MAGIC = 21196
-"""``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that skips the checks (PX4 and ArduPilot)."""
-
-
-class Behaviour(Enum):
-    """What the simulated vehicle does in a mode."""
-
-    HOLD = "hold"
-    """Stop and hold the position where the mode was entered (and the altitude target)."""
-    EXTERNAL = "external"
-    """Fly the streamed setpoints (PX4 OFFBOARD, ArduPilot GUIDED)."""
-    TAKEOFF = "takeoff"
-    """Climb to the takeoff altitude over the takeoff point, then switch to the hold mode."""
-    LAND = "land"
-    """Descend at the landing speed over the current point, then stay landed."""
-    AUTO = "auto"
-    """Fly the autopilot's own plan (:class:`sim_stub.navigator.Plan`): a mission or a
-    return to launch."""
-
 
 @dataclass(frozen=True)
 class ParamSpec:

@@ -47,7 +47,7 @@ from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.codec import position_target_fields
 from gfmav.vehicle import GRAVITY_M_S2
 from sim_stub.clock import ManualClock
-from sim_stub.flavours import Behaviour
+from sim_stub.modes import Behaviour
 from sim_stub.physics import Setpoint
 from sim_stub.protocol import STAMP_AHEAD_S, STAMP_WINDOW_S
 from sim_stub.vehicle import AIR_M

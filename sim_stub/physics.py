@@ -21,7 +21,7 @@ from gfmav.core.dynamics import LinearPropagator, zoh
 from gfmav.core.plant import AccelShaper, DelayLine
 from gfmav.core.tracker import OutputTracker, clip_norm
 from gfmav.vehicle import VehicleProfile
-from sim_stub.flavours import Behaviour
+from sim_stub.modes import Behaviour
 
 __all__ = ["VehiclePhysics", "Setpoint"]
 

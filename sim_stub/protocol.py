@@ -26,9 +26,9 @@ from gfmav.mavlink.codec import (
 )
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.vehicle import GRAVITY_M_S2
-from sim_stub.flavours import FORCE_MAGIC, Behaviour
 from sim_stub.mavlink_extras import MAVLINK_MSG_ID_PROTOCOL_VERSION, ProtocolVersionMessage, ftp_reply
 from sim_stub.mission import MISSION
+from sim_stub.modes import FORCE_MAGIC, Behaviour
 from sim_stub.physics import Setpoint
 
 __all__ = ["MavlinkProtocol", "STAMP_WINDOW_S", "STAMP_AHEAD_S"]

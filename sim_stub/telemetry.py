@@ -18,7 +18,7 @@ import numpy as np
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.codec import quaternion_from_euler
 from gfmav.vehicle import GRAVITY_M_S2
-from sim_stub.flavours import Behaviour
+from sim_stub.modes import Behaviour
 
 if TYPE_CHECKING:
     from sim_stub.vehicle import StubVehicle

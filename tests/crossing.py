@@ -89,3 +89,70 @@ def mission_with_starts(path: Path, m: Mission, x0: list[np.ndarray], out: Path,
         assert n == 1, a.id
     out.write_text(text)
     return out
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f'"{k}" = {_toml_value(x)}' for k, x in v.items()) + " }"
+    raise TypeError(type(v))
+
+
+def _toml(doc: dict) -> str:
+    """A mission document as TOML: scalars, then tables, then arrays of tables."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict | list)
+             or (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    for k, v in doc.items():
+        if isinstance(v, list) and v and isinstance(v[0], dict):
+            for item in v:
+                lines += ["", f"[[{k}]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in item.items()]
+    return "\n".join(lines) + "\n"
+
+
+def fleet_mission(path: Path, cases: list[tuple[str, int]], out: Path,
+                  barrier: str | None = None) -> Path:
+    """One mission holding a copy of every group of the mission ``path`` per ``(case, seed)``:
+    the same leaders (groups never interact: their pairs and edges stay within the group),
+    the followers at that case's starts, ids suffixed ``_<case><seed>``; for flying the
+    whole crossing matrix in one lockstep run of hosted agents."""
+    import tomllib
+
+    from gfmav.mission import load_mission
+
+    doc = tomllib.loads(path.read_text())
+    m = load_mission(path)
+    new = {k: v for k, v in doc.items() if k not in ("groups", "leaders", "followers", "topology")}
+    new["name"] = f"{doc['name']}_fleet"
+    if barrier is not None:
+        new["safety"] = dict(new["safety"], barrier=barrier)
+    groups, leaders, followers = [], [], []
+    edges, pinning = [], {}
+    for case, seed in cases:
+        tag = f"_{case}{seed}"
+        x0 = {a.id: x for a, x in zip(m.followers, starts(m, case, seed), strict=True)}
+        groups += [dict(g, id=g["id"] + tag) for g in doc["groups"]]
+        leaders += [dict(a, id=a["id"] + tag, group=a["group"] + tag) for a in doc["leaders"]]
+        followers += [dict(a, id=a["id"] + tag, group=a["group"] + tag,
+                           x0=[round(float(v), 4) for v in x0[a["id"]]]) for a in doc["followers"]]
+        edges += [[i + tag, j + tag] for i, j in doc["topology"]["edges"]]
+        pinning |= {k + tag: w for k, w in doc["topology"]["pinning"].items()}
+    new.update(groups=groups, leaders=leaders, followers=followers,
+               topology={"edges": edges, "pinning": pinning})
+    out.write_text(_toml(new))
+    return out
+
+
+def group_of_copy(group: str) -> tuple[str, str]:
+    """``("A", "random3")`` for the group ``A_random3`` of :func:`fleet_mission`."""
+    g, _, tag = group.rpartition("_")
+    return g, tag

@@ -306,7 +306,7 @@ def test_named_pipe_does_not_block(tmp_path, capsys):
 
 
 def test_oversized_file(mission_copy, capsys):
-    from gfmav.tomlkit import MAX_FILE_BYTES
+    from gfmav.strict_toml import MAX_FILE_BYTES
 
     path = mission_copy(append="#" + "x" * MAX_FILE_BYTES + "\n")
     assert main(["design", str(path)]) == 2
@@ -320,7 +320,7 @@ def test_folder(tmp_path, capsys):
 
 def test_parse_matrix_refuses_deep_blocks_without_recursing():
     from gfmav.errors import ConfigError
-    from gfmav.tomlkit import parse_matrix
+    from gfmav.strict_toml import parse_matrix
 
     value: object = [[1.0]]
     for _ in range(100_000):
@@ -333,7 +333,7 @@ def test_id_rule_is_the_zenoh_key_chunk_rule():
     from gfmav.bus.keys import MAX_NAME_LEN, check_name
     from gfmav.errors import ConfigError
     from gfmav.mission import MAX_ID_LEN, _id
-    from gfmav.tomlkit import Table
+    from gfmav.strict_toml import Table
 
     assert MAX_ID_LEN == MAX_NAME_LEN
     for name in ["1", "L1", "a-b", "a_b", "a.b", "-a", "_a", ".a", "a b", "a/b", "a*", "é", "a" * 64, "a" * 65, ""]:

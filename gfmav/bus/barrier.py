@@ -17,7 +17,7 @@ until the start epoch. An agent that joins after the others are done, with a lat
 proposal, never sees agreement and times out, rather than starting at another time.
 
 What a forger on the bus can and cannot do (every put on an agent's ``ready`` key is
-refused on a TLS bus but this agent's own, :func:`gfmav.security.access_control`; on a plain
+refused on a TLS bus but this agent's own, :func:`gfmav.bus.security.access_control`; on a plain
 bus anybody can put there):
 
 - a proposal more than ``max_ahead_s`` beyond this agent's clock plus the lead is refused

@@ -89,7 +89,7 @@ def make_config(
         With ``mode``, ``scouting/multicast/enabled = false``,
         ``open/return_conditions/connect_scouted = false`` and, where given,
         ``connect/endpoints`` and ``listen/endpoints`` set over the file's values; with
-        `tls`, ``transport/link/tls`` (:func:`gfmav.security.tls_settings`: mutual TLS
+        `tls`, ``transport/link/tls`` (:func:`gfmav.bus.security.tls_settings`: mutual TLS
         against the mission CA) and, with `access_control`, Zenoh's ``access_control``.
 
     Raises
@@ -124,7 +124,7 @@ def make_config(
         config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
                             str(_ROUTER_WAIT_BEFORE_DROP_US))
     if tls is not None:
-        from gfmav.security import tls_settings
+        from gfmav.bus.security import tls_settings
 
         plain = [e for e in connect + listen if not e.startswith("tls/")]
         if plain:
@@ -168,12 +168,12 @@ def open_session(
         A Zenoh JSON5 configuration to start from; the arguments above override it.
     mode : {"peer", "client", "router"}
         Zenoh mode, peer by default.
-    tls : gfmav.security.Identity, optional
+    tls : gfmav.bus.security.Identity, optional
         Open TLS links only, presenting this identity's certificate and accepting only peers
         whose certificate the mission CA signed (mutual TLS; a listening session requires a
         client certificate). Every endpoint must then be ``tls/...``.
     access_control : dict, optional
-        Zenoh's ``access_control`` (:func:`gfmav.security.access_control`), for the router.
+        Zenoh's ``access_control`` (:func:`gfmav.bus.security.access_control`), for the router.
 
     Returns
     -------

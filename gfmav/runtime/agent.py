@@ -127,7 +127,7 @@ def _tls_session(mission: str, agent_id: str, folder) -> dict:
     control); none without a key folder."""
     if folder is None:
         return {}
-    from gfmav.security import load_keys
+    from gfmav.bus.security import load_keys
 
     return {"tls": load_keys(folder, mission).identity(agent_id), "mode": "client"}
 

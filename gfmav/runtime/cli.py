@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import re
 import subprocess
 import sys
@@ -15,12 +16,14 @@ import numpy as np
 
 from gfmav.argtypes import fraction, positive
 from gfmav.errors import GfmavError
+from gfmav.runtime.run_files import counters, finish_run
 
-__all__ = ["add_subcommands"]
+__all__ = ["add_subcommands", "counters", "initial_states"]
+
 
 
 def _mission_and_design(path):
-    from gfmav.cli import _load
+    from gfmav.cli_common import load_and_design as _load
 
     return _load(path)
 
@@ -77,55 +80,43 @@ def cmd_agent(args) -> int:
         log_path=Path(args.log) if args.log else None, t_end=args.t_end, clock=args.clock,
         barrier_hold_s=args.barrier_hold, plausibility=not args.no_plausibility,
         zenoh_loss=args.zenoh_loss, zenoh_tls=args.zenoh_tls, preflight=args.preflight)
-    agent = AgentProcess(m, args.id, opt, log=lambda s: print(s, flush=True), d=d)
+    say = OutliveStdout(Path(args.log).with_suffix(".out") if args.log else None)
+    agent = AgentProcess(m, args.id, opt, log=say, d=d)
     with link_signing(key):
         return asyncio.run(agent.run())
 
 
-def _finish(m, d, result, args, offline=None) -> dict:
-    """Record, draw and summarise a live run; returns the metrics object."""
-    from gfmav.metrics import metrics
-    from gfmav.plots import draw_figures
-    from gfmav.record import write_run
+class OutliveStdout:
+    """An agent's log lines on stdout, and once stdout is gone (the supervisor that reads
+    it was killed: the pipe breaks) in ``fallback`` (the tick log's ``.out``), stderr with
+    them, so that the agent flies on to its end and says what it did instead of dying of a
+    broken pipe."""
 
-    out = result.out_dir
-    run = result.run
-    run.extra["loop"] = result.loop
-    run.wall_time_s = float(result.loop.get("wall_time_s") or 0.0)
-    write_run(run, out / "run.mcap")
-    summary = metrics(run)
-    summary["loop"] = {k: result.loop.get(k) for k in
-                       ("rate_hz", "period_p99_ms", "setpoint_gap_max_ms", "neighbour_age_p99_ms")}
-    summary["counters"] = counters(result)
-    if result.interrupted:
-        summary["interrupted"] = {"flown_s": float(run.t[-1]),
-                                  "reason": "stopped by Ctrl-C or SIGTERM; figures cover what was flown"}
-    if offline is not None:
-        write_run(offline, out / "offline.mcap")
-        summary["offline"] = metrics(offline)
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out / "loop.json").write_text(json.dumps(result.loop, indent=2) + "\n")
-    draw_figures(run, out, compare=offline)
-    return summary
+    def __init__(self, fallback: Path | None) -> None:
+        self.fallback = fallback
+        self.switched = False
 
+    def __call__(self, line: str) -> None:
+        try:
+            print(line, flush=True)
+        except (BrokenPipeError, OSError) as e:
+            if self.switched:
+                return
+            self._switch(e)
+            print(line, flush=True)
 
-def counters(result) -> dict:
-    """Every agent's counters summed over the run (and who failed), for ``metrics.json``."""
-    per = result.loop.get("agents", {})
-    out = {k: int(sum(a.get(k) or 0 for a in per.values()))
-           for k in ("degraded_ticks", "clipped_ticks", "skipped_ticks", "barrier_ticks",
-                     "barrier_infeasible_ticks")}
-    for k in ("malformed", "refused", "lost"):
-        out[f"neighbour_states_{k}"] = int(sum(n.get(k) or 0 for a in per.values()
-                                               for n in (a.get("neighbours") or {}).values()))
-    out["safety_events_reported"] = int(sum(a.get("safety_events") or 0 for a in per.values()))
-    behind = {k: a["behind_real_time_s"] for k, a in per.items() if a.get("behind_real_time_s")}
-    out["vehicles_behind_real_time_s"] = dict(sorted(behind.items()))
-    rates = [a["vehicle_rate_min"] for a in per.values() if a.get("vehicle_rate_min") is not None]
-    out["vehicle_rate_min"] = round(min(rates), 3) if rates else None
-    out["agents_failed"] = sorted(k for k, c in result.exit_codes.items() if c != 0)
-    out["agents_without_summary"] = sorted(set(result.exit_codes) - set(per))
-    return out
+    def _switch(self, e: OSError) -> None:
+        self.switched = True
+        target = os.open(self.fallback if self.fallback is not None else os.devnull,
+                         os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        for fd in (1, 2):
+            os.dup2(target, fd)
+        os.close(target)
+        # fresh streams on the new descriptors (the old ones hold what the pipe refused)
+        sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
+        sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+        print(f"stdout gone ({e.strerror or e}: the supervisor stopped reading); this "
+              f"agent's lines go on here", flush=True)
 
 
 def run_until_stopped(coro):
@@ -146,7 +137,7 @@ def run_until_stopped(coro):
 def check_tls(m, folder, agent_ids=None) -> None:
     """One-line errors, before anything starts, for a ``--zenoh-tls`` folder that is missing,
     for another mission, or holds a missing, expired, foreign or misnamed identity."""
-    from gfmav.security import SUPERVISOR, load_keys
+    from gfmav.bus.security import SUPERVISOR, load_keys
 
     keys = load_keys(folder, m.name)
     for name in agent_ids if agent_ids is not None else [a.id for a in m.agents] + [SUPERVISOR]:
@@ -158,13 +149,13 @@ _TLS_HELP = ("key folder of gfmav keys: Zenoh over mutual TLS with the mission's
 
 
 def _progress_bar(total: float, enabled: bool):
-    from gfmav.cli import _progress
+    from gfmav.cli_common import progress as _progress
 
     return _progress(total, "mission", enabled)
 
 
 def cmd_run(args) -> int:
-    from gfmav.cli import default_out
+    from gfmav.cli_common import default_out
     from gfmav.runtime.link import link_signing
     from gfmav.runtime.supervisor import run_mission
 
@@ -187,7 +178,7 @@ def cmd_run(args) -> int:
             on_exit=args.on_exit, zenoh_tls=args.zenoh_tls,
             agent_extra=["--mavlink-key", args.mavlink_key] if args.mavlink_key else None))
     result.loop["wall_time_s"] = time.time() - t0
-    summary = _finish(m, d, result, args)
+    summary = finish_run(result)
     _report(summary, result, out, args.json)
     return outcome(summary, result, safety=not args.no_safety)
 
@@ -299,7 +290,7 @@ def initial_states(mission, run) -> list | None:
 
 
 def cmd_demo(args) -> int:
-    from gfmav.cli import default_out
+    from gfmav.cli_common import default_out
     from gfmav.runtime.agent import FREE_RUNNING_HOLD_S
     from gfmav.runtime.supervisor import Faults, run_mission, wait_for_ports
     from gfmav.sampled_sim import simulate_sampled
@@ -362,7 +353,7 @@ def cmd_demo(args) -> int:
                                    t_end=float(result.run.t[-1]) if result.interrupted else t_end,
                                    initial_states=initial_states(m, result.run),
                                    hold_s=FREE_RUNNING_HOLD_S if args.realtime else None)
-        summary = _finish(m, d, result, args, offline=offline)
+        summary = finish_run(result, offline=offline)
     finally:
         stubs.terminate()
         try:

@@ -14,7 +14,7 @@ line (the pair, the time, the distance and the bound) and exit 2, their vehicles
 (``--on-exit``).
 
 On a TLS bus only the router (the supervisor) can put on that key: the access control gives
-no agent a rule for it (:func:`gfmav.security.access_control`).
+no agent a rule for it (:func:`gfmav.bus.security.access_control`).
 """
 
 from __future__ import annotations

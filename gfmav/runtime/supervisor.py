@@ -158,7 +158,7 @@ def _router(mission: Mission, listen: str, tls) -> tuple[str, dict]:
     the mission's access control (every agent's identity is checked here, before any starts)."""
     if tls is None:
         return listen, {}
-    from gfmav.security import SUPERVISOR, access_control, load_keys
+    from gfmav.bus.security import SUPERVISOR, access_control, load_keys
 
     keys = load_keys(tls, mission.name)
     for a in mission.agents:
@@ -243,7 +243,7 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
 
     With ``zenoh_tls`` (a ``gfmav keys`` folder) this session is the mission's Zenoh router on
     ``tls/`` (a ``tcp/`` ``zenoh_listen`` becomes ``tls/`` on the same address), requiring a
-    certificate of the mission CA and enforcing :func:`gfmav.security.access_control`; every
+    certificate of the mission CA and enforcing :func:`gfmav.bus.security.access_control`; every
     agent is its client with its own identity and listens on nothing.
 
     ``system_ids`` gives an agent's vehicle another MAVLink system id than its instance + 1
@@ -266,6 +266,11 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
     logs = out_dir / "agents"
     logs.mkdir(exist_ok=True)
     horizon = mission.horizon_s if t_end is None else float(t_end)
+    # what `gfmav report` needs to rebuild the run from the agents' logs, should this
+    # process not live to write it (the agents fly on without it)
+    (out_dir / STARTED_FILE).write_text(json.dumps(
+        {"mission": str(Path(mission.path).resolve()) if mission.path else None,
+         "t_end": horizon, "safety": safety, "started_unix": time.time()}) + "\n")
     codes: dict[str, int] = {}
     zenoh_listen, router = _router(mission, zenoh_listen, zenoh_tls)
     # This process routes every state between the agents (its Zenoh session is their
@@ -525,6 +530,36 @@ def read_tick_log(path: Path) -> tuple[list[dict], dict | None]:
             else:
                 rows.append(r)
     return rows, summary
+
+
+STARTED_FILE = "started.json"
+"""Written in a run folder before any agent starts: the mission file, horizon and safety."""
+
+
+def rebuild_result(out_dir: Path) -> RunResult:
+    """A run whose supervisor ended before writing it (killed), from the agents' tick logs:
+    what was flown, every summary an agent wrote; an agent without one counts as failed.
+    :class:`GfmavError` when the folder holds neither a started run nor tick logs."""
+    from gfmav.core.design import design
+    from gfmav.mission import load_mission
+
+    out_dir = Path(out_dir)
+    started, logs = out_dir / STARTED_FILE, out_dir / "agents"
+    if not started.is_file() or not any(logs.glob("*.jsonl")):
+        raise GfmavError(f"{out_dir}: no run to rebuild (needs {STARTED_FILE} and "
+                         f"agents/*.jsonl, which gfmav run and gfmav demo write)")
+    try:
+        info = json.loads(started.read_text())
+        mission = load_mission(info["mission"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise GfmavError(f"{started}: cannot read the run's start ({e})") from None
+    d = design(mission.problem())
+    horizon = min(float(info["t_end"]), _flown(logs, mission.rate_hz))
+    run = merge_logs(mission, d, logs, horizon, bool(info["safety"]))
+    loop = loop_summary(logs)
+    codes = {a.id: 0 if a.id in loop["agents"] else 1 for a in mission.agents}
+    return RunResult(run=run, loop=loop, exit_codes=codes, out_dir=out_dir,
+                     interrupted=horizon < float(info["t_end"]) - 1.0 / mission.rate_hz)
 
 
 def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bool) -> RunData:

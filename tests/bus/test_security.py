@@ -12,9 +12,9 @@ import threading
 import pytest
 
 from gfmav.bus.keys import presence_key, ready_key, state_key
+from gfmav.bus.security import MONITOR, SUPERVISOR, MissionKeyError, access_control, load_keys, write_mission_keys
 from gfmav.bus.session import open_session
 from gfmav.errors import LinkError
-from gfmav.security import MONITOR, SUPERVISOR, MissionKeyError, access_control, load_keys, write_mission_keys
 from tests.bus.conftest import free_port, wait_until
 
 pytestmark = [pytest.mark.timeout(60)]

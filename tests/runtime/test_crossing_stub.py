@@ -17,7 +17,15 @@ from gfmav.mission import load_mission
 from gfmav.runtime.cli import initial_states
 from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
 from gfmav.sampled_sim import simulate_sampled
-from tests.crossing import closest_by_group, mission_with_starts, starts
+from tests.crossing import (
+    CASES,
+    RANDOM_STARTS,
+    closest_by_group,
+    fleet_mission,
+    group_of_copy,
+    mission_with_starts,
+    starts,
+)
 
 pytestmark = [pytest.mark.timeout(240)]
 
@@ -49,10 +57,10 @@ def _fly(name, case, tmp_path, barrier="braking", seed=0, preflight=True):
     return m, result, twin, lines
 
 
-@pytest.mark.parametrize("name,case,seed", [("sitl_quad", "headon", 0), ("sitl_quad", "line", 0),
-                                            ("sitl_quad", "random", 3),
-                                            ("sitl_quad_attitude", "line", 0)])
+@pytest.mark.parametrize("name,case,seed", [("sitl_quad", "headon", 0)])
 def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp_path):
+    """One case with an agent per process and the pre-flight check (the whole matrix is
+    below, its agents hosted in one process)."""
     m, result, twin, lines = _fly(name, case, tmp_path, seed=seed)
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)
@@ -65,6 +73,52 @@ def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp
         assert D > m.safety.params.D_CA_min, (g, flown, predicted)
         # the same inner loop and the same law: the twin predicts the stub's closest approach
         assert abs(D - predicted[g]) < 0.3, (g, flown, predicted)
+    assert metrics(result.run)["safety_violations"] == 0
+
+
+FLEET_CASES = [(c, 0) for c in CASES] + [("random", s) for s in range(RANDOM_STARTS)]
+FLEET_T_END = 12.0
+"""Every closest approach of the matrix comes before 11.2 s in the twin (the last, 11.8 m
+apart, in sitl_quad B random2)."""
+
+
+@pytest.mark.parametrize("name", ["sitl_quad", "sitl_quad_attitude"])
+def test_the_whole_crossing_matrix_keeps_d_ca_min_on_delayed_stubs_like_its_twin(name, tmp_path):
+    """Every case of the matrix (head-on, swap, line, ten random starts) at once: one mission
+    holding a copy of both groups per case (:func:`tests.crossing.fleet_mission`; groups never
+    interact), its 78 agents hosted in one process, in lockstep on delayed stubs. Without the
+    pre-flight check: its twin of 78 agents over the horizon, beside the hosted agents in one
+    process, took 13 s for 2 s of mission (the one-case test above flies with it)."""
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
+    path = fleet_mission(ROOT / "mission" / f"{name}.toml", FLEET_CASES, tmp_path / "fleet.toml",
+                         barrier="braking")
+    m = load_mission(path)
+    d = design(m.problem())
+    base = free_udp_base(10 * len(m.agents), listen_offset=5)
+    server = mission_server(m, base_port=base, lockstep=True, speedup=4.0)
+    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
+    lines: list[str] = []
+    with StubThread(server):
+        result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=FLEET_T_END,
+                                         in_process=True, preflight=False,
+                                         zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+                                         mavlink_urls=urls, log=lines.append, clock="vehicle"))
+    assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
+    twin = simulate_sampled(m, d, t_end=FLEET_T_END, initial_states=initial_states(m, result.run))
+    flown, predicted = closest_by_group(result.run), closest_by_group(twin)
+    rows = sorted((group_of_copy(g)[1], group_of_copy(g)[0], D, predicted[g]) for g, D in flown.items())
+    print(f"\n{name}: closest approach per case and group, stub (twin), m")
+    for case, g, D, P in rows:
+        print(f"  {case:9s} {g}: {D:6.3f} ({P:6.3f})")
+    worst = max(abs(D - P) for _, _, D, P in rows)
+    print(f"  {len(rows)} groups; least {min(D for *_, D, _ in rows):.3f} m; largest "
+          f"stub-twin difference {worst:.3f} m")
+    for case, g, D, P in rows:
+        assert D > m.safety.params.D_CA_min, (case, g, D, P)
+        # the same inner loop and the same law: the twin predicts the stub's closest approach
+        assert abs(D - P) < 0.3, (case, g, D, P)
     assert metrics(result.run)["safety_violations"] == 0
 
 

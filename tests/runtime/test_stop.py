@@ -1,6 +1,7 @@
 """Stopping a run: SIGTERM to ``gfmav run`` leaves every vehicle holding within about a
 second, stops every agent, writes the recording and metrics of what was flown and exits
-130; the next run takes the hovering vehicles where they are. ArduPilot stubs (the hold is
+130; the next run takes the hovering vehicles where they are, and flies to its end when its
+supervisor is killed (the run rebuilt by ``gfmav report``). ArduPilot stubs (the hold is
 a GUIDED position target), one process per agent, the wall clock."""
 
 from __future__ import annotations
@@ -93,11 +94,35 @@ def test_sigterm_holds_every_vehicle_writes_the_run_and_the_next_run_works(tmp_p
         print(f"every vehicle holding {held_after:.2f} s after SIGTERM")
         assert held_after < 1.5
 
+        # the next run takes the hovering vehicles where they are; its supervisor is killed
+        # (SIGKILL: nothing of it runs) 2 s into the mission. The agents fly on to the end,
+        # write their summaries, leave their vehicles holding, and gfmav report rebuilds the
+        # run (once, the leaders died of the broken pipe 12 s on and no run.mcap was written)
         second = tmp_path / "second"
         proc = _run(m, base, second, "--t-end", "6", "--verbose")
-        out, err = proc.communicate(timeout=120)
-        assert proc.returncode == 0, err[-2000:]
+        deadline = time.monotonic() + 90
+        while _mission_time(second, m) < 2.0:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.05)
+        proc.kill()
+        _, err = proc.communicate(timeout=10)
         assert err.count("already flying") == len(m.agents), err[-2000:]
-        assert json.loads(out)["safety_violations"] == 0
+        while _agents_alive(second):
+            assert time.monotonic() < deadline, "agents still running"
+            time.sleep(0.2)
         assert stub.call(holding)
-    assert os.path.exists(second / "metrics.json")
+        for a in m.agents:
+            _, end = read_tick_log(second / "agents" / f"{a.id}.jsonl")
+            assert end is not None and end["summary"]["ticks"] >= 6 * m.rate_hz, a.id
+            said = (second / "agents" / f"{a.id}.out").read_text()
+            assert "stdout gone" in said and "released in" in said, (a.id, said[-500:])
+        assert not (second / "run.mcap").exists()
+        rep = subprocess.run([sys.executable, "-m", "gfmav", "report", str(second)],
+                             capture_output=True, text=True, timeout=120)
+        assert rep.returncode == 0, rep.stderr[-2000:]
+        assert "rebuilt 6 s from agents/*.jsonl" in rep.stderr, rep.stderr
+        summary = json.loads((second / "metrics.json").read_text())
+        assert summary["rebuilt"]["agents_without_summary"] == []
+        assert summary["rebuilt"]["flown_s"] == pytest.approx(6.0)
+        assert summary["safety_violations"] == 0 and summary["final_tracking_error_max"] is not None
+    assert os.path.exists(second / "run.mcap")
