@@ -2,16 +2,15 @@
 
 Each agent proposes ``clock() + lead_s`` once, when its barrier is created, and from
 then on publishes a :class:`~gfmav.bus.payload.ReadyMsg` on
-``gfmav/<mission>/<agent>/ready`` carrying the *largest* proposal it has seen, its own
-included: every ``period_s``, and at once when that largest value changes or a new
+``gfmav/<mission>/<agent>/ready`` carrying its own proposal and the *largest* own proposal
+it has heard, its own included: every ``period_s``, and at once when that largest value changes or a new
 peer is heard. An agent is done when every expected agent's latest message carries the
 same value as its own.
 
-Why the value is the same everywhere: proposals only grow, and each is the maximum of
-some agents' initial proposals. When agent *i* sees every agent publish ``P``, every
-initial proposal is at most ``P`` (an agent never publishes less than its own), and
-``P`` is one of them, so ``P`` is the maximum of all initial proposals, which is what
-every other agent converges to. Once done, an agent freezes ``P`` and keeps
+Why the value is the same everywhere: an agent is done only once it has heard every
+expected agent's own proposal and every one of them publishes the same ``P``, its own
+largest; so ``P`` is the maximum of all own proposals, which is what every other agent
+arrives at too. Once done, an agent freezes ``P`` and keeps
 publishing it until closed, so that slower agents finish too: keep the barrier open
 until the start epoch. An agent that joins after the others are done, with a later
 proposal, never sees agreement and times out, rather than starting at another time.
@@ -225,18 +224,22 @@ class StartBarrier:
                 if not msg.ready:
                     self._votes.pop(sender, None)
                     self._own.pop(sender, None)
-                    continue
-                own = self._own.setdefault(sender, msg.own_s)
-                if own != msg.own_s:
-                    self._conflict(f"{sender}'s ready messages carry two own proposals "
-                                   f"({own:.3f} and {msg.own_s:.3f}): a forged ready, or "
-                                   f"{sender} restarted without withdrawing")
-                    continue
-                urgent |= sender not in self._votes
-                self._votes[sender] = msg.start_epoch_s
-                if self._epoch_s is None and msg.start_epoch_s > self._proposal_s:
-                    self._proposal_s = msg.start_epoch_s
-                    urgent = True
+                else:
+                    own = self._own.setdefault(sender, msg.own_s)
+                    if own != msg.own_s:
+                        self._conflict(f"{sender}'s ready messages carry two own proposals "
+                                       f"({own:.3f} and {msg.own_s:.3f}): a forged ready, or "
+                                       f"{sender} restarted without withdrawing")
+                        continue
+                    urgent |= sender not in self._votes
+                    self._votes[sender] = msg.start_epoch_s
+                if self._epoch_s is None:
+                    # the largest own proposal heard, each as its agent sends it: a vote
+                    # (which a forger may set) never raises it
+                    largest = max([self.own_proposal_s, *self._own.values()])
+                    if largest != self._proposal_s:
+                        self._proposal_s = largest
+                        urgent = True
         return urgent
 
     def _beyond_window(self, sender: str, msg: ReadyMsg) -> bool:
@@ -265,10 +268,8 @@ class StartBarrier:
             others = self.expected - self.mine
             if not all(a in self._own for a in others):
                 return
-            # the epoch is the largest own proposal, each as its agent sent it
-            largest = max([self.own_proposal_s, *(self._own[a] for a in others)])
-            if largest == self._proposal_s and \
-                    all(self._votes.get(a) == self._proposal_s for a in others):
+            # the epoch is the largest own proposal (_absorb keeps it), agreed by everybody
+            if all(self._votes.get(a) == self._proposal_s for a in others):
                 self._epoch_s = self._proposal_s
                 self._done.set()
 

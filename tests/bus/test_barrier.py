@@ -217,3 +217,17 @@ def test_a_hosted_barrier_times_out_naming_only_the_other_processes_agents(mesh)
     with StartBarrier(host, MISSION, "a", ("a", "b", "c"), hosted=["b"], period_s=0.02) as barrier:
         with pytest.raises(BarrierError, match=r"no ready message from c$"):
             barrier.wait(0.2)
+
+
+def test_a_forged_vote_with_the_genuine_own_proposal_never_moves_the_epoch(mesh):
+    """A forger that copies b's own proposal but votes for a later start (within the window):
+    before votes were kept apart from own proposals, a adopted the forged vote as its
+    proposal, b adopted it from a, and both agreed on the forger's epoch."""
+    a, b, forger = mesh(3)
+    with StartBarrier(a, MISSION, "a", ("a", "b"), clock=lambda: 100.0, period_s=0.02) as first:
+        as_b = _matched_publisher(forger, ready_key(MISSION, "b"))
+        as_b.put(encode(ReadyMsg("b", True, 108.0, own_s=101.0)))
+        wait_until(lambda: "b" in first._votes, what="the forged vote")
+        with StartBarrier(b, MISSION, "b", ("a", "b"), clock=lambda: 99.0) as second:
+            assert _wait_all([first, second]) == [102.0, 102.0]
+        assert first.conflict is None
