@@ -56,7 +56,7 @@ from gfmav.mission import Agent as AgentSpec
 from gfmav.mission import Mission
 from gfmav.runtime.autopilot import strategy_for
 from gfmav.runtime.follow import FollowMonitor
-from gfmav.runtime.preflight import wait_verdict
+from gfmav.runtime.preflight import PHASES, Verdict, VerdictFollower
 from gfmav.runtime.priority import raise_priority
 from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
 from gfmav.runtime.vehicle_params import read_and_check
@@ -605,7 +605,17 @@ class AgentProcess:
             self.stats.vehicle_params = check.values
             self.log(f"vehicle {v.sysid} parameters: {check.summary}")
             if self.opt.preflight:
-                verdict = await self._until(wait_verdict(session, m.name, self.opt.start_timeout_s))
+                follower = VerdictFollower(session, m.name)
+                try:
+                    verdict = await self._until(follower.first(self.opt.start_timeout_s))
+                    if not verdict.final:
+                        # the supervisor assembles the formation first (--assemble)
+                        streamer.cancel()
+                        verdict = await self._until(self._assemble(follower))
+                        hold = v.sample.pos_ne.copy()
+                        streamer = asyncio.create_task(self._stream_hold(hold))
+                finally:
+                    follower.close()
                 if not verdict.ok:
                     raise GfmavError(verdict.line)
             if early:
@@ -653,6 +663,49 @@ class AgentProcess:
                 streamer.cancel()
         # the hold stream goes on until the first tick: no gap in the setpoints
         await self._ticks(logf, streamer)
+
+    async def _assemble(self, follower) -> Verdict:
+        """Fly the supervisor's assembly (:mod:`gfmav.runtime.preflight`): a position target
+        for each phase, streamed until the verdict is final; telemetry at 5 Hz says where the
+        vehicle is. The external mode is asked for once targets stream (PX4's OFFBOARD needs
+        them; ArduPilot is in GUIDED since its takeoff)."""
+        v, a = self.vehicle, self.spec
+        said = [0]
+
+        async def stream():
+            next_tele = 0.0
+            while True:
+                verdict = follower.latest
+                target = verdict.targets.get(a.id) if not verdict.final else None
+                if verdict.final:
+                    return
+                if target is None:
+                    raise GfmavError(f"agent {a.id}: the supervisor's assembly has no target "
+                                     f"for it")
+                if verdict.phase != said[0]:
+                    said[0] = verdict.phase
+                    self.log(f"assembling: phase {verdict.phase}/3 "
+                             f"({PHASES[verdict.phase - 1]}), to {target[0]:.1f} m N, "
+                             f"{target[1]:.1f} m E, {target[2]:.1f} m")
+                if v.sample is not None:
+                    self._last_frame = self.strategy.position_setpoint(
+                        v, np.array(target[:2]), target[2])
+                    v.send(self._last_frame)
+                    self._publish_state(None, time.time(), pre_start=True)
+                    if time.monotonic() >= next_tele:
+                        next_tele = time.monotonic() + 0.2
+                        self._publish_telemetry(0.0, time.time(), None)
+                await asyncio.sleep(self.period)
+
+        task = asyncio.create_task(stream())
+        try:
+            await asyncio.sleep(15 * self.period)
+            if not task.done():
+                await self._engage()
+            await task
+        finally:
+            task.cancel()
+        return follower.latest
 
     def _refuse_a_split_start(self) -> None:
         """Before the start: a start barrier that has seen two own proposals of one agent

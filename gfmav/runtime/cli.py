@@ -175,7 +175,8 @@ def cmd_run(args) -> int:
             m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
             zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t),
             log=log if not show else (lambda s: None), clock=args.clock, mavlink_urls=urls,
-            on_exit=args.on_exit, zenoh_tls=args.zenoh_tls,
+            on_exit=args.on_exit, zenoh_tls=args.zenoh_tls, preflight=not args.no_preflight,
+            assemble=args.assemble,
             agent_extra=["--mavlink-key", args.mavlink_key] if args.mavlink_key else None))
     result.loop["wall_time_s"] = time.time() - t0
     summary = finish_run(result)
@@ -345,7 +346,8 @@ def cmd_demo(args) -> int:
             result = run_until_stopped(run_mission(
                 m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
                 zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log,
-                clock=clock, faults=faults, zenoh_tls=args.zenoh_tls))
+                clock=clock, faults=faults, zenoh_tls=args.zenoh_tls,
+                preflight=not args.no_preflight, assemble=args.assemble))
         agent_log.close()
         result.loop["wall_time_s"] = time.time() - t0
         # the twin predicts the barrier over the horizon the agents used
@@ -456,6 +458,10 @@ def add_subcommands(sub) -> None:
                             "sampled twin is flown from where the vehicles are, and a predicted "
                             "entry into D_CA,min or break of D_CM,max refuses the start, naming "
                             "the pair and the time)")
+        s.add_argument("--assemble", action="store_true",
+                       help="when the pre-flight check refuses the start, fly every vehicle to "
+                            "its start first (up to a transit altitude of its own, across, "
+                            "down) and check again")
         s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
         s.add_argument("--verbose", action="store_true", help="print every agent's log lines")
         if name == "run":

@@ -237,7 +237,8 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
                       clock: str = "wall", on_exit: str = "hold",
                       faults: Faults | None = None,
                       zenoh_tls: str | Path | None = None, preflight: bool = True,
-                      system_ids: dict[str, int] | None = None) -> RunResult:
+                      system_ids: dict[str, int] | None = None,
+                      assemble: bool = False) -> RunResult:
     """Run every agent of ``mission`` against the vehicles that answer at their links
     (``clock``: :attr:`gfmav.runtime.agent.AgentOptions.clock`), injecting ``faults``.
 
@@ -251,7 +252,8 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
 
     With ``preflight`` the start waits for :mod:`gfmav.runtime.preflight`'s check from where
     the vehicles are; a refusal stops the agents before the start and raises
-    :class:`GfmavError` with its line."""
+    :class:`GfmavError` with its line. With ``assemble`` a refused start is flown to the
+    mission's starts first (staggered altitudes) and checked again."""
     from gfmav.bus.session import open_session
 
     faults = faults or Faults()
@@ -287,7 +289,7 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
         if preflight:
             from gfmav.runtime.preflight import PreflightGate
 
-            gate = PreflightGate(session, mission, d, log=log, t_end=horizon)
+            gate = PreflightGate(session, mission, d, log=log, t_end=horizon, assemble=assemble)
             gate_task = asyncio.create_task(gate.run())
         refusal: dict[str, str] = {}
         try:

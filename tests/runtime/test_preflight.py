@@ -16,6 +16,7 @@ import pytest
 from gfmav.bus.payload import StateMsg
 from gfmav.core.design import design
 from gfmav.errors import GfmavError
+from gfmav.metrics import metrics
 from gfmav.mission import load_mission
 from gfmav.runtime.preflight import Verdict, predict
 from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
@@ -109,3 +110,72 @@ def test_a_start_from_elsewhere_is_refused_before_anything_flies(quad, tmp_path)
     assert refused, lines[-20:]
     ticks = (tmp_path / "run" / "agents").glob("*.jsonl")
     assert all(p.stat().st_size == 0 for p in ticks), "an agent ticked"
+
+
+def test_with_assemble_a_start_from_elsewhere_is_flown_to_the_starts_first(quad, tmp_path):
+    """The same refused start with --assemble: every vehicle climbs to a transit altitude of
+    its own, flies to its start, descends; the check then says go and the mission flies. No
+    two vehicles come closer in 3-D than they started (A1 and A2 were parked 1 m apart) or
+    than D_CA,min."""
+    import threading
+
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
+    m, d = quad
+    x0 = [np.asarray(a.x0, float).copy() for a in m.followers]
+    ia1, ia2 = [k for k, a in enumerate(m.followers) if a.id in ("A1", "A2")]
+    C = m.followers[ia1].vehicle.model.C
+    x0[ia2] = np.linalg.pinv(C) @ (C @ x0[ia1] + [1.0, 0.0])
+    vehicles = load_mission(mission_with_starts(QUAD, m, x0, tmp_path / "parked.toml"))
+    base = free_udp_base(10 * len(m.agents), listen_offset=5)
+    server = mission_server(vehicles, base_port=base, lockstep=True, speedup=4.0)
+    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
+    lines: list[str] = []
+    track: list[np.ndarray] = []
+    stop = threading.Event()
+
+    def where():
+        return np.array([[*v.position_ne_m, v.alt_m] for v in server.vehicles])
+
+    with StubThread(server) as stub:
+        def sample():
+            while not stop.wait(0.02):
+                track.append(stub.call(where))
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        try:
+            result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=8.0, assemble=True,
+                                             zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+                                             mavlink_urls=urls, log=lines.append, clock="vehicle"))
+        finally:
+            stop.set()
+            sampler.join()
+    said = [s for s in lines if "pre-flight" in s]
+    assert any("assembling instead" in s for s in said), said
+    assert [f"phase {k}/3" in " ".join(said) for k in (1, 2, 3)] == [True] * 3, said
+    assert any("go after assembly" in s for s in said), said
+    assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-10:])
+    assert metrics(result.run)["safety_violations"] == 0
+    # in 3-D, from all holding at their altitudes (before the assembly) on: nobody closer than
+    # it was then, or than D_CA,min
+    P = np.array(track)
+    alt = np.array([a.altitude_m for a in m.agents])
+    ready = np.flatnonzero((np.abs(P[:, :, 2] - alt) < 0.6).all(axis=1))
+    P = P[ready[0]:]
+    n = P.shape[1]
+    closest = min(float(np.linalg.norm(P[:, i] - P[:, j], axis=1).min())
+                  for i in range(n) for j in range(i + 1, n)
+                  if np.linalg.norm(P[0, i] - P[0, j]) >= m.safety.params.D_CA_min)
+    print("\n".join(s for s in said if "phase" in s or "go after" in s))
+    print(f"closest 3-D approach during the assembly of pairs that began >= D_CA,min apart: "
+          f"{closest:.2f} m")
+    for i in range(n):
+        for j in range(i + 1, n):
+            D = np.linalg.norm(P[:, i] - P[:, j], axis=1)
+            assert D.min() >= min(D[0], m.safety.params.D_CA_min) - 0.1, (i, j, D[0], D.min())
+    # every follower flew the mission at its altitude
+    end = P[-1]
+    for k, a in enumerate(m.agents):
+        if not a.is_leader:
+            assert abs(end[k, 2] - a.altitude_m) < 1.0, (a.id, end[k])
