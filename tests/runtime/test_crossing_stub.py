@@ -6,6 +6,7 @@ With the braking barrier no follower comes within D_CA,min; law (21) alone does.
 from __future__ import annotations
 
 import asyncio
+import os
 from pathlib import Path
 
 import numpy as np
@@ -57,10 +58,11 @@ def _fly(name, case, tmp_path, barrier="braking", seed=0, preflight=True):
     return m, result, twin, lines
 
 
-@pytest.mark.parametrize("name,case,seed", [("sitl_quad", "headon", 0)])
+@pytest.mark.parametrize("name,case,seed", [("sitl_quad", "headon", 0),
+                                            ("sitl_quad_attitude", "line", 0)])
 def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp_path):
-    """One case with an agent per process and the pre-flight check (the whole matrix is
-    below, its agents hosted in one process)."""
+    """Two cases with an agent per process and the pre-flight check (the whole matrix is
+    below: ``make test-matrix``)."""
     m, result, twin, lines = _fly(name, case, tmp_path, seed=seed)
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)
@@ -82,13 +84,20 @@ FLEET_T_END = 12.0
 apart, in sitl_quad B random2)."""
 
 
+@pytest.mark.skipif(not os.environ.get("GFMAV_MATRIX"),
+                    reason="the whole crossing matrix on the stubs: make test-matrix")
 @pytest.mark.parametrize("name", ["sitl_quad", "sitl_quad_attitude"])
 def test_the_whole_crossing_matrix_keeps_d_ca_min_on_delayed_stubs_like_its_twin(name, tmp_path):
     """Every case of the matrix (head-on, swap, line, ten random starts) at once: one mission
     holding a copy of both groups per case (:func:`tests.crossing.fleet_mission`; groups never
     interact), its 78 agents hosted in one process, in lockstep on delayed stubs. Without the
     pre-flight check: its twin of 78 agents over the horizon, beside the hosted agents in one
-    process, took 13 s for 2 s of mission (the one-case test above flies with it)."""
+    process, took 13 s for 2 s of mission (the tests above fly with it).
+
+    Not in ``make test``: 40-50 s each on a quiet machine, but in a CI run beside the SITL
+    tier the one process hosting 78 agents and their stubs fell behind (a vehicle without
+    telemetry for 10 s before the start; the stubs' gates giving up on late setpoints, and a
+    group 1.0 m from its twin), and the suite's 20 minutes do not hold it."""
     from sim_stub.cli import mission_server
     from sim_stub.server import StubThread
 
