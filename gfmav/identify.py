@@ -376,6 +376,16 @@ class _Streamer:
             raise _Abort(f"vehicle at {speed:.2f} m/s, beyond {limit:g} m/s (--max-speed "
                          f"{plan.max_speed_m_s:g})")
 
+    def see(self, s) -> None:
+        """Every sample the link hands over (:class:`_Tap`), not only the one a command reads:
+        a sample between two commands once went 0.6 mm beyond --max-distance unchecked."""
+        if self.exciting and self.abort is None:
+            try:
+                self._check(s, s.t_rx)
+            except _Abort as e:
+                self.abort = e
+                self.aborted.set()
+
     def command(self, now: float) -> np.ndarray:
         s = self.v.sample
         offset = s.pos_ne - self.centre
@@ -420,6 +430,8 @@ class _Tap:
         self.v = v
         self.recording = False
         self.samples: list = []
+        self.on_sample = None
+        """Called with every recorded sample (the streamer's limits)."""
         self.timesync: list[tuple[float, float]] = []
         """``(tc1, ts1)`` in s: when the vehicle handled our request (its clock), when we sent it."""
         self._local, self._sync = ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, ml.MAVLINK_MSG_ID_TIMESYNC
@@ -434,6 +446,8 @@ class _Tap:
         mid = m.get_msgId()
         if mid == self._local and self.v.sample is not before:
             self.samples.append(self.v.sample)
+            if self.on_sample is not None:
+                self.on_sample(self.v.sample)
         elif (mid == self._sync and m.tc1 != 0 and m.ts1 > 0 and self.v.sysid is not None
               and m.get_srcSystem() == self.v.sysid):
             self.timesync.append((m.tc1 * 1e-9, m.ts1 * 1e-9))
@@ -587,6 +601,7 @@ async def fly_excitation(profile: VehicleProfile, url: str, plan: IdentifyPlan,
             log("parameters: " + ", ".join(f"{k} {val:g}" for k, val in params.items()))
         centre = v.sample.pos_ne.copy()
         streamer = _Streamer(v, strategy, profile, plan, excitation, centre, alt)
+        tap.on_sample = streamer.see
         tasks.append(asyncio.create_task(streamer.run()))
         await asyncio.sleep(HOLD_BEFORE_ENGAGE_S)
         await strategy.engage(v)
