@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from gfmav.mission import Mission
+from tests.toml_dump import dump
 
 CASES = ("headon", "swap", "line")
 RANDOM_STARTS = 10
@@ -91,34 +92,6 @@ def mission_with_starts(path: Path, m: Mission, x0: list[np.ndarray], out: Path,
     return out
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f'"{k}" = {_toml_value(x)}' for k, x in v.items()) + " }"
-    raise TypeError(type(v))
-
-
-def _toml(doc: dict) -> str:
-    """A mission document as TOML: scalars, then tables, then arrays of tables."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict | list)
-             or (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
-    for k, v in doc.items():
-        if isinstance(v, dict):
-            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-    for k, v in doc.items():
-        if isinstance(v, list) and v and isinstance(v[0], dict):
-            for item in v:
-                lines += ["", f"[[{k}]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in item.items()]
-    return "\n".join(lines) + "\n"
-
-
 def fleet_mission(path: Path, cases: list[tuple[str, int]], out: Path,
                   barrier: str | None = None) -> Path:
     """One mission holding a copy of every group of the mission ``path`` per ``(case, seed)``:
@@ -148,7 +121,7 @@ def fleet_mission(path: Path, cases: list[tuple[str, int]], out: Path,
         pinning |= {k + tag: w for k, w in doc["topology"]["pinning"].items()}
     new.update(groups=groups, leaders=leaders, followers=followers,
                topology={"edges": edges, "pinning": pinning})
-    out.write_text(_toml(new))
+    out.write_text(dump(new))
     return out
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import io
-import json
 import math
 import os
 import re
@@ -26,7 +25,6 @@ import signal
 import tomllib
 import warnings
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -36,6 +34,7 @@ from hypothesis import strategies as st
 from gfmav.cli import main
 from gfmav.errors import ConfigError
 from gfmav.vehicle import load_vehicle
+from tests.toml_dump import Raw, dump
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSION_TEXT = (ROOT / "mission" / "atmospheric_monitoring.toml").read_text()
@@ -59,47 +58,6 @@ SAMPLES: dict = {}
 
 
 # ---------------------------------------------------------------------------- TOML out
-
-@dataclass(frozen=True)
-class Raw:
-    """TOML text written as it is: deep nesting, dates, dotted keys."""
-
-    text: str
-
-
-_BARE = re.compile(r"[A-Za-z0-9_-]+")
-
-
-def dump_string(s: str) -> str:
-    return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")
-
-
-def dump_key(k: str) -> str:
-    return k if _BARE.fullmatch(k) else dump_string(k)
-
-
-def dump_value(v) -> str:
-    if isinstance(v, Raw):
-        return v.text
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
-    if isinstance(v, str):
-        return dump_string(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(dump_value(e) for e in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{dump_key(k)} = {dump_value(e)}" for k, e in v.items()) + "}"
-    raise TypeError(type(v))
-
-
-def dump(doc: dict) -> str:
-    """A document as top-level ``key = value`` lines (tables and arrays of tables inline)."""
-    return "".join(f"{dump_key(k)} = {dump_value(v)}\n" for k, v in doc.items())
-
 
 def test_dump_round_trips_the_shipped_files():
     for doc in (MISSION, *PROFILES.values()):

@@ -676,9 +676,9 @@ class AgentProcess:
             next_tele = 0.0
             while True:
                 verdict = follower.latest
-                target = verdict.targets.get(a.id) if not verdict.final else None
                 if verdict.final:
                     return
+                target = verdict.targets.get(a.id)
                 if target is None:
                     raise GfmavError(f"agent {a.id}: the supervisor's assembly has no target "
                                      f"for it")

@@ -47,7 +47,7 @@ from gfmav.core.dynamics import state_from_output
 from gfmav.errors import GfmavError
 
 __all__ = ["Verdict", "VerdictFollower", "assembly_plan", "preflight_key", "predict",
-           "PreflightGate", "wait_verdict"]
+           "PreflightGate"]
 
 PUBLISH_EVERY_S = 0.2
 """The verdict is put again at this interval until the run ends (an agent may subscribe late)."""
@@ -339,28 +339,3 @@ class VerdictFollower:
 
     def close(self) -> None:
         self._sub.undeclare()
-
-
-async def wait_verdict(session, mission: str, timeout_s: float) -> Verdict:
-    """An agent's side: the supervisor's verdict, or a :class:`GfmavError` after ``timeout_s``."""
-    got: list[Verdict] = []
-    arrived = threading.Event()
-
-    def on(sample):
-        try:
-            got.append(Verdict.decode(sample.payload.to_bytes()))
-            arrived.set()
-        except (ValueError, UnicodeDecodeError):
-            pass
-
-    sub = session.declare_subscriber(preflight_key(mission), on)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while not arrived.is_set():
-            if time.monotonic() > deadline:
-                raise GfmavError(f"pre-flight: no verdict from the supervisor on "
-                                 f"{preflight_key(mission)} within {timeout_s:g} s")
-            await asyncio.sleep(0.05)
-        return got[0]
-    finally:
-        sub.undeclare()

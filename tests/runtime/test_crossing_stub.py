@@ -35,26 +35,32 @@ T_END = 20.0
 
 
 def _fly(name, case, tmp_path, barrier="braking", seed=0, preflight=True):
-    from sim_stub.cli import mission_server
-    from sim_stub.server import StubThread
-
     shipped = ROOT / "mission" / f"{name}.toml"
     m0 = load_mission(shipped)
     # the agents read the mission from its file
     m = load_mission(mission_with_starts(shipped, m0, starts(m0, case, seed), tmp_path / "m.toml",
                                          barrier=barrier))
     assert m.safety.barrier == barrier
+    return _fly_mission(m, tmp_path, T_END, preflight=preflight)
+
+
+def _fly_mission(m, tmp_path, t_end, **run):
+    """``m`` flown by its agents against its own stubs in lockstep (``run``: more of
+    :func:`run_mission`'s options), and its twin from the states they started from."""
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
     d = design(m.problem())
     base = free_udp_base(10 * len(m.agents), listen_offset=5)
     server = mission_server(m, base_port=base, lockstep=True, speedup=4.0)
     urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
     lines: list[str] = []
     with StubThread(server):
-        result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=T_END,
+        result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=t_end,
                                          zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
                                          mavlink_urls=urls, log=lines.append, clock="vehicle",
-                                         preflight=preflight))
-    twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run))
+                                         **run))
+    twin = simulate_sampled(m, d, t_end=t_end, initial_states=initial_states(m, result.run))
     return m, result, twin, lines
 
 
@@ -98,24 +104,11 @@ def test_the_whole_crossing_matrix_keeps_d_ca_min_on_delayed_stubs_like_its_twin
     tier the one process hosting 78 agents and their stubs fell behind (a vehicle without
     telemetry for 10 s before the start; the stubs' gates giving up on late setpoints, and a
     group 1.0 m from its twin), and the suite's 20 minutes do not hold it."""
-    from sim_stub.cli import mission_server
-    from sim_stub.server import StubThread
-
     path = fleet_mission(ROOT / "mission" / f"{name}.toml", FLEET_CASES, tmp_path / "fleet.toml",
                          barrier="braking")
-    m = load_mission(path)
-    d = design(m.problem())
-    base = free_udp_base(10 * len(m.agents), listen_offset=5)
-    server = mission_server(m, base_port=base, lockstep=True, speedup=4.0)
-    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
-    lines: list[str] = []
-    with StubThread(server):
-        result = asyncio.run(run_mission(m, d, tmp_path / "run", t_end=FLEET_T_END,
-                                         in_process=True, preflight=False,
-                                         zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
-                                         mavlink_urls=urls, log=lines.append, clock="vehicle"))
+    m, result, twin, lines = _fly_mission(load_mission(path), tmp_path, FLEET_T_END,
+                                          in_process=True, preflight=False)
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
-    twin = simulate_sampled(m, d, t_end=FLEET_T_END, initial_states=initial_states(m, result.run))
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)
     rows = sorted((group_of_copy(g)[1], group_of_copy(g)[0], D, predicted[g]) for g, D in flown.items())
     print(f"\n{name}: closest approach per case and group, stub (twin), m")

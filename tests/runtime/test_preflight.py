@@ -76,14 +76,29 @@ def test_a_verdict_survives_its_wire_form_and_garbage_is_refused():
             Verdict.decode(junk)
 
 
-def _fly(m_agents, m_vehicles, tmp_path, clock):
+def _parked(m, tmp_path):
+    """The vehicles of ``m`` booted at its starts but for A2, parked 1 m north of A1's."""
+    x0 = [np.asarray(a.x0, float).copy() for a in m.followers]
+    ia1, ia2 = [k for k, a in enumerate(m.followers) if a.id in ("A1", "A2")]
+    C = m.followers[ia1].vehicle.model.C
+    x0[ia2] = np.linalg.pinv(C) @ (C @ x0[ia1] + [1.0, 0.0])
+    return load_mission(mission_with_starts(QUAD, m, x0, tmp_path / "parked.toml"))
+
+
+def _stubs(m_agents, m_vehicles, lockstep: bool):
+    """A stub server flying ``m_vehicles`` and the agents' links to it."""
     from sim_stub.cli import mission_server
+
+    base = free_udp_base(10 * len(m_agents.agents), listen_offset=5)
+    server = mission_server(m_vehicles, base_port=base, lockstep=lockstep, speedup=4.0)
+    return server, {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m_agents.agents}
+
+
+def _fly(m_agents, m_vehicles, tmp_path, clock):
     from sim_stub.server import StubThread
 
     d = design(m_agents.problem())
-    base = free_udp_base(10 * len(m_agents.agents), listen_offset=5)
-    server = mission_server(m_vehicles, base_port=base, lockstep=clock == "vehicle", speedup=4.0)
-    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m_agents.agents}
+    server, urls = _stubs(m_agents, m_vehicles, clock == "vehicle")
     lines: list[str] = []
     with StubThread(server):
         try:
@@ -97,13 +112,7 @@ def _fly(m_agents, m_vehicles, tmp_path, clock):
 
 def test_a_start_from_elsewhere_is_refused_before_anything_flies(quad, tmp_path):
     m, _ = quad
-    x0 = [np.asarray(a.x0, float).copy() for a in m.followers]
-    ia1, ia2 = [k for k, a in enumerate(m.followers) if a.id in ("A1", "A2")]
-    C = m.followers[ia1].vehicle.model.C
-    # the vehicles: A2 parked 1 m north of A1's start
-    x0[ia2] = np.linalg.pinv(C) @ (C @ x0[ia1] + [1.0, 0.0])
-    vehicles = load_mission(mission_with_starts(QUAD, m, x0, tmp_path / "parked.toml"))
-    e, lines = _fly(m, vehicles, tmp_path, "vehicle")
+    e, lines = _fly(m, _parked(m, tmp_path), tmp_path, "vehicle")
     assert isinstance(e, GfmavError), "the run started"
     assert str(e).startswith("pre-flight:") and "A1 and A2" in str(e), e
     refused = [s for s in lines if "exit 2" in s or str(e) in s]
@@ -119,18 +128,10 @@ def test_with_assemble_a_start_from_elsewhere_is_flown_to_the_starts_first(quad,
     than D_CA,min."""
     import threading
 
-    from sim_stub.cli import mission_server
     from sim_stub.server import StubThread
 
     m, d = quad
-    x0 = [np.asarray(a.x0, float).copy() for a in m.followers]
-    ia1, ia2 = [k for k, a in enumerate(m.followers) if a.id in ("A1", "A2")]
-    C = m.followers[ia1].vehicle.model.C
-    x0[ia2] = np.linalg.pinv(C) @ (C @ x0[ia1] + [1.0, 0.0])
-    vehicles = load_mission(mission_with_starts(QUAD, m, x0, tmp_path / "parked.toml"))
-    base = free_udp_base(10 * len(m.agents), listen_offset=5)
-    server = mission_server(vehicles, base_port=base, lockstep=True, speedup=4.0)
-    urls = {a.id: f"udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents}
+    server, urls = _stubs(m, _parked(m, tmp_path), lockstep=True)
     lines: list[str] = []
     track: list[np.ndarray] = []
     stop = threading.Event()
