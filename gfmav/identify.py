@@ -85,7 +85,10 @@ TELEMETRY_HZ = 50.0
 HOLD_BEFORE_ENGAGE_S = 1.5
 """Hold setpoints streamed before the external mode is requested (PX4 needs 1 s)."""
 SAMPLE_STALE_S = 0.5
-"""Telemetry older than this aborts the excitation."""
+"""Telemetry older than this aborts the excitation, judged by a loop that has been running:
+after a stall of this process its telemetry waits in the socket, read one datagram per turn
+of the event loop (a CI run beside a flying mission went 0.9-1.0 s without running and took
+its vehicle's telemetry for lost)."""
 DEFAULT_AMPLITUDE = {"velocity": 1.0, "acceleration": 1.0, "attitude": 0.08}
 """Default excitation amplitude per input kind (m/s, m/s², rad)."""
 UNIT = {"velocity": "m/s", "acceleration": "m/s^2", "attitude": "rad"}
@@ -361,8 +364,9 @@ class _Streamer:
         self.exciting = False
 
     def _check(self, s, now: float) -> None:
+        """``now`` inf: the bounds only (not the telemetry's age)."""
         plan = self.plan
-        if now - s.t_rx > SAMPLE_STALE_S or not self.v.alive:
+        if math.isfinite(now) and (now - s.t_rx > SAMPLE_STALE_S or not self.v.alive):
             raise _Abort(f"vehicle telemetry lost for {now - s.t_rx:.1f} s during the excitation")
         dist = float(np.linalg.norm(s.pos_ne - self.centre))
         speed = float(np.linalg.norm(s.vel_ne))
@@ -386,13 +390,15 @@ class _Streamer:
                 self.abort = e
                 self.aborted.set()
 
-    def command(self, now: float) -> np.ndarray:
+    def command(self, now: float, stalled: bool = False) -> np.ndarray:
+        """The setpoint at ``now``; ``stalled``: this process has just not run for longer
+        than a few periods, so the latest sample's age says nothing about the link."""
         s = self.v.sample
         offset = s.pos_ne - self.centre
         u = _feedback(self.profile.input, offset, s.vel_ne, self.dead_zone_m)
         if self.exciting and self.abort is None:
             try:
-                self._check(s, now)
+                self._check(s, math.inf if stalled else now)
             except _Abort as e:
                 self.abort = e
                 self.aborted.set()
@@ -404,10 +410,13 @@ class _Streamer:
         period = 1.0 / self.plan.rate_hz
         loop = asyncio.get_running_loop()
         due = loop.time()
+        last = None
         while True:
             if self.v.sample is not None:
                 now = time.time()
-                u = self.command(now)
+                stalled = last is not None and now - last > max(3 * period, 0.1)
+                last = now
+                u = self.command(now, stalled)
                 msg = self.strategy.setpoint(self.v, self.profile.input, u, self.alt_m, 0)
                 self.t_u.append(time.time())
                 self.u.append(u)

@@ -482,6 +482,10 @@ class StubVehicle(VehiclePhysics, MavlinkProtocol, TelemetryStreams):
         self.hold_ne = self.position_ne_m
 
     def disarm(self) -> None:
+        if not self.in_air:
+            # touched down (within AIR_M): on the ground from the disarm on, not from the next
+            # step (a client that saw the disarm between two steps read 0.096 m)
+            self.alt_m = 0.0
         self.armed = False
         self.alt_target_m = 0.0
         mode = self.flavour.mode_after_disarm(self)

@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +50,14 @@ FLIGHTS = {
     "abort": ("multirotor_velocity", 0.3, []),
     # the stub flies arducopter_velocity's bounds; identify starts from wrong ones
     "reversals": ("arducopter_velocity", 10.0, ["--excitation", "reversals", "--duration", "15"]),
+    # gfmav identify itself stopped for STALL_S during the excitation (SIGSTOP, SIGCONT)
+    "stalled": ("multirotor_velocity", MAX_DISTANCE_M, []),
+    # its stub stopped for good during the excitation
+    "silenced": ("multirotor_velocity", MAX_DISTANCE_M, []),
 }
+STALL_S = 1.2
+"""Beyond the 0.5 s after which telemetry counts as lost, and the 0.9-1.0 s for which a CI
+run's ``gfmav identify`` did not run beside a flying mission."""
 WRONG_SHAPING = {"shaping_accel_m_s2": 1.2, "shaping_jerk_m_s3": 12.0}
 
 
@@ -90,10 +100,14 @@ def flights(tmp_path_factory):
                  "--mavlink", f"udpin:127.0.0.1:{base + i}", "--duration", str(DURATION_S),
                  "--altitude", "2", "--max-distance", str(max_distance), "--timeout", "20",
                  "--out", str(out / f"{case}.toml"), "--save-data", str(out / f"{case}.npz"), "--json"],
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                stdout=subprocess.PIPE, stderr=open(out / f"{case}.err", "w"), text=True)
+        cases = list(FLIGHTS)
+        _stop_during_excitation(out / "stalled.err", procs["stalled"], STALL_S)
+        _stop_during_excitation(out / "silenced.err", stubs[cases.index("silenced")], None)
         results = {}
         for case, p in procs.items():
-            stdout, stderr = p.communicate(timeout=90)
+            stdout, _ = p.communicate(timeout=90)
+            stderr = (out / f"{case}.err").read_text()
             results[case] = (p.returncode, json.loads(stdout) if p.returncode == 0 else None, stderr, out)
         return results
     finally:
@@ -101,8 +115,27 @@ def flights(tmp_path_factory):
             if p.poll() is None:
                 p.kill()
         for s in stubs:
+            s.send_signal(signal.SIGCONT)
             s.terminate()
             s.wait(10)
+
+
+def _stop_during_excitation(err: Path, proc, for_s: float | None) -> None:
+    """2 s into the excitation ``gfmav identify`` announces in ``err``, stop ``proc``
+    (SIGSTOP) for ``for_s`` (``None``: until the end), in a thread of its own."""
+    def run():
+        deadline = time.monotonic() + 60
+        while "excitation of" not in err.read_text():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                return
+            time.sleep(0.05)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGSTOP)
+        if for_s is not None:
+            time.sleep(for_s)
+            proc.send_signal(signal.SIGCONT)
+
+    threading.Thread(target=run, daemon=True).start()
 
 
 def test_reversals_recover_the_stubs_shaping_bounds_from_wrong_ones(flights):
@@ -167,6 +200,25 @@ def test_leaving_max_distance_aborts_to_hold_with_one_line(flights):
     assert lines[-1].startswith("gfmav: error: vehicle ") and "beyond --max-distance 0.3 m" in lines[-1]
     assert "released in AUTO.LOITER" in stderr
     assert not (out / "abort.toml").exists()
+
+
+def test_a_stall_of_identify_itself_is_not_taken_for_lost_telemetry(flights):
+    """Stopped for longer than telemetry may be old, the process finds its vehicle's samples
+    waiting in the socket when it runs again, and flies on."""
+    rc, result, stderr, out = flights["stalled"]
+    assert rc == 0, stderr
+    t = np.load(out / "stalled.npz")["t_u"]
+    assert np.diff(t).max() > STALL_S - 0.1     # it was stopped
+    assert "released in AUTO.LOITER" in stderr
+
+
+def test_a_vehicle_that_goes_silent_aborts_the_excitation_with_one_line(flights):
+    rc, _, stderr, out = flights["silenced"]
+    lines = stderr.strip().splitlines()
+    assert rc == 2, stderr
+    assert re.fullmatch(r"gfmav: error: vehicle telemetry lost for 0\.[5-9] s during the excitation",
+                        lines[-1]), lines[-3:]
+    assert not (out / "silenced.toml").exists()
 
 
 def test_delay_fitted_to_the_stub_flight_is_below_the_pade_threshold(flights):

@@ -87,14 +87,17 @@ lost in a row at 1 Hz, one in 10 million on a link losing 20 % (about 1 in 3,000
 At 5 s (five in a row, one in 3,125) the 20 % loss fault test, about 100 heartbeats of nine
 agents, would take a vehicle for lost about once in 30 runs (its CI run did); fresh
 telemetry already says the link is up, and a heartbeat only adds its mode."""
-NEIGHBOUR_WAIT_S = 2.0
+NEIGHBOUR_WAIT_S = 4.0
 """On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s).
-The clock waits for this tick's setpoint meanwhile (the stub's gate gives a controller 5 s),
-so the wait costs real time only. At 10 ms a loaded host (a SITL tier beside the lockstep
-one) left neighbours 100-150 ms old at the 99th percentile, two and three ticks where the
-twin has one, and a crossing run 0.73 m from its twin; at 0.3 s an overloaded one still did
-now and then. A neighbour waited for in vain is not waited for again until a newer state of
-it comes: a neighbour that stops costs one wait."""
+A lockstep clock waits for this tick's setpoint meanwhile, so the wait costs real time only;
+shorter than the stub's gate (5 s), so that a neighbour that stopped does not get this
+agent's own vehicle released. A clock that does not wait (SITL faster than real time) ends
+the wait with its next sample. At 10 ms a loaded host (a SITL tier beside the lockstep one)
+left neighbours 100-150 ms old at the 99th percentile, two and three ticks where the twin
+has one, and a crossing run 0.73 m from its twin; at 0.3 s an overloaded one still did now
+and then, and at 2 s a CI run starved by its SITL tier once. A neighbour waited for in vain
+is not waited for again until a newer state of it comes: a neighbour that stops costs one
+wait."""
 STALLED_CLOCK_S = 20.0
 REAL_TIME_MIN = 0.9
 """On the wall clock, a vehicle whose clock runs slower than this against ours (over
@@ -1017,7 +1020,8 @@ class AgentProcess:
         the clock moved on only once every setpoint was in, so it is on its way; without the
         wait the race between Zenoh and the next sample now and then left a neighbour two
         ticks old (the offline twin's are one). A neighbour silent, degraded or refused is
-        not waited for beyond the limit. Neighbours hosted in this process are not waited
+        not waited for beyond the limit, and none once a sample past this tick has come (a
+        clock that does not wait for the setpoint flies on meanwhile). Neighbours hosted in this process are not waited
         for: each one's state was in this table before its setpoint left, so before the
         clock moved on to this sample."""
         table = self._table
@@ -1028,11 +1032,14 @@ class AgentProcess:
             return
         due, recent = t - self.period - 1e-6, t - 10 * self.period
         deadline = time.monotonic() + NEIGHBOUR_WAIT_S
+        # a sample past this tick: the vehicle's clock went on without this tick's setpoint
+        moved_on = self.epoch + t + 0.5 * self.period
         gave_up = self._waited_in_vain
+        v = self.vehicle
         while True:
             late = {n: s for n, s in table.ticking_before(recent, due).items()
                     if gave_up.get(n) != s}
-            if not late:
+            if not late or (v.sample is not None and v.sample.t_vehicle > moved_on):
                 return
             if time.monotonic() > deadline:
                 gave_up.update(late)

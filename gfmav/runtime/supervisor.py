@@ -621,6 +621,10 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
     )
 
 
+GRID_ROUNDING_S = 1e-6
+"""How far a grid point may lie beyond an agent's last tick and still take it."""
+
+
 def _on_grid(grid: np.ndarray, t: np.ndarray, vals: np.ndarray, max_gap: float) -> np.ndarray:
     """Linear interpolation of ``vals`` (rows at times ``t``) onto ``grid``; NaN where the
     nearest samples are more than ``max_gap`` apart or the grid is outside them."""
@@ -640,6 +644,10 @@ def _on_grid(grid: np.ndarray, t: np.ndarray, vals: np.ndarray, max_gap: float) 
     # the first grid point may precede an agent's first tick by its phase: take that tick
     first = (grid <= t[0]) & (t[0] - grid <= max_gap)
     out[first] = vals[0]
+    # a tick's measured time is a difference of clock readings (t = 3.9999999999999982 for
+    # the tick at 4 s): the last grid point may follow the last tick by rounding alone
+    last = (grid > t[-1]) & (grid - t[-1] <= GRID_ROUNDING_S)
+    out[last] = vals[-1]
     return out
 
 

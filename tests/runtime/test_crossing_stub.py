@@ -75,8 +75,11 @@ def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp
     age = result.loop["neighbour_age_max_ms"]
     print(f"{name} {case}: stub {flown}, twin {predicted}, neighbour age max {age:.1f} ms")
     # lockstep's contract with the twin: every neighbour one tick old (a loaded host once left
-    # them 2-3 ticks old, and the run 0.73 m from its twin)
-    assert age == pytest.approx(1e3 / m.rate_hz, abs=0.5), (age, result.loop["agents"])
+    # them 2-3 ticks old, and the run 0.73 m from its twin); older only where an agent waited
+    # for one in vain and said so (a CI run starved by the SITL tier beside it, once)
+    vain = [line for line in lines if "for the previous tick within" in line]
+    assert age == pytest.approx(1e3 / m.rate_hz, abs=0.5) or vain, (age, result.loop["agents"])
+    assert len(vain) <= 2, vain
     for g, D in flown.items():
         assert D > m.safety.params.D_CA_min, (g, flown, predicted)
         # the same inner loop and the same law: the twin predicts the stub's closest approach

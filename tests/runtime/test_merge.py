@@ -25,6 +25,20 @@ def test_staggered_ticks_are_interpolated_and_gaps_stay_empty():
     assert np.isnan(out[8, 0])                       # after the last tick: nothing
 
 
+def test_a_last_tick_a_rounding_before_the_grids_end_is_taken():
+    """On the vehicles' clock a tick's time is a difference of clock readings: a run's tick
+    at 4 s was logged at 3.9999999999999982 s (every agent's, so a lockstep run's last grid
+    row was empty, and a CI run's comparison with its twin at the end all NaN)."""
+    grid = np.arange(201) * 0.02
+    t = grid.copy()
+    t[-1] = 3.9999999999999982
+    vals = t[:, None] * 3.0
+    out = _on_grid(grid, t, vals, 0.06)
+    assert out[-1, 0] == vals[-1, 0]
+    # a grid point a tick beyond the last tick is still empty
+    assert np.isnan(_on_grid(np.append(grid, 4.02), t, vals, 0.06)[-1, 0])
+
+
 def test_a_twin_of_a_run_that_stalled_starts_from_each_first_tick_and_skips_its_ticks(
         mission, paper_design, tmp_path):
     """Free-running, a follower whose loop stalled at the start ticks first a few ticks late,
