@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(VENV)/bin/gfmav demo
 
-# on two workers, one per group of tests/conftest.py (see README, Development); the 25
+# on two workers, one per group of tests/conftest.py (see docs/development.md); the 25
 # slowest tests are listed at the end (where a CI run's time went)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25

@@ -1071,7 +1071,7 @@ def bench_hosted(sizes: list[int], t_end: float, out: Path, timeout_s: float) ->
         skipped = sum(v["skipped_ticks"] for v in per_agent)
         # setpoints sent again after 0.1 s without the next sample (the wait at the start
         # included): a run whose steps take longer than that (the slow regime of the
-        # README's hosted figures) resends many more
+        # docs/performance.md's hosted figures) resends many more
         all_ticks = sum(v.get("ticks", 0) for v in per_agent)
         resent = (1e3 * sum(v.get("resent_setpoints", 0) for v in per_agent) / all_ticks
                   if all_ticks else None)

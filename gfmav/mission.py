@@ -1,7 +1,7 @@
 """Mission files (``mission/*.toml``): groups, leaders, followers, topology, formation,
 safety, design parameters, horizon. Parsed once into frozen dataclasses, validated at load.
 
-The format is documented in the README ("Mission files"); ``mission/atmospheric_monitoring.toml``
+The format is documented in docs/files.md ("Mission files"); ``mission/atmospheric_monitoring.toml``
 is the paper's example (SPEC §2) and the embedded default.
 """
 

@@ -22,7 +22,7 @@ A refused state is counted and never becomes the neighbour's latest; a neighbour
 every state is refused goes stale and is left out as a silent one. A forged leader is
 refused at any rate and for any length of time. A compromised follower can bend the
 formation only within physically possible states: a plausible lie (a position 1 m off,
-moving as the vehicle could) still passes — ``docs`` and the README say what it costs.
+moving as the vehicle could) still passes — docs/security.md and docs/live-system.md say what it costs.
 """
 
 from __future__ import annotations

@@ -95,7 +95,7 @@ def test_every_agent_flew_and_exited_cleanly(live):
 
 def test_live_run_keeps_the_safety_band(live, mission):
     """In lockstep the band holds. Free-running it holds unless the host stalls every
-    process at the worst moment for longer than the barrier horizon (README, two clocks;
+    process at the worst moment for longer than the barrier horizon (docs/live-system.md, two clocks;
     seen on this machine in 2 of about 12 free-running runs): then the agents must have reported it."""
     result, lines, _ = live
     m = metrics(result.run)
@@ -133,7 +133,7 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     3 s; tracking 0.4-1.5 m above the twin's at the end, with 5.5-18.6 % of the ticks
     skipped), and only bounds that a wrong observer or law would break still apply: η̂
     within a quarter of its scale, a tenth in the last 3 s (in lockstep: a thousandth), the
-    tracking error within the 3 m the README gives for a machine's stalls."""
+    tracking error within the 3 m docs/development.md gives for a machine's stalls."""
     result, _, _ = live
     run = result.run
     t_end = T_END[result.variant]
@@ -177,7 +177,7 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
     assert np.nanmax(so[run.t >= t_end - 3]) < (0.01 if lockstep else 0.1) * np.nanmax(so[run.t <= 2.0])
     if lockstep:
         assert abs(te_live - te_twin) < 0.01, (te_live, te_twin)
-    else:  # the host's stalls add error (README: 0.2-3 m at the end of the mission here)
+    else:  # the host's stalls add error (docs/performance.md: 0.17-3.2 m at the end of the free-running demo here)
         assert -0.5 < te_live - te_twin < (1.0 if kept_up else 3.0), (te_live, te_twin, skipped)
 
 
@@ -185,7 +185,7 @@ def test_live_run_follows_its_offline_twin(live, mission, paper_design):
 def test_in_lockstep_the_live_run_meets_the_fidelity_criteria(live, mission):
     """The issue's criteria, on what the vehicles did: final tracking error within 0.1 m,
     the band held all the time, no violations, observers converged (``gfmav demo``'s check).
-    Free-running, this machine's stalls cost more than 0.1 m (README, two clocks)."""
+    Free-running, this machine's stalls cost more than 0.1 m (docs/live-system.md, two clocks)."""
     from gfmav.runtime.cli import fidelity
 
     result, _, _ = live

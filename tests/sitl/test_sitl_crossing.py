@@ -27,7 +27,9 @@ pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
 PREDICTION_M = 0.45  # the issue asks 0.3 m: head-on A was 0.17 and 0.305 m off in two runs (0.88 m before the
 #                     bounds were fitted to reversals), line and group B 0.05 m at most
-T_END = 25.0
+T_END = 15.0
+"""Every closest approach of these cases comes within the first 6 s (a run of 2026-12-25:
+2.4-5.2 s; after 12 s every pair was 9.5 m apart or more)."""
 
 
 def _check_above_the_agents(fleet) -> None:
