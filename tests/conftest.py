@@ -94,7 +94,7 @@ YIELDING = ("tests/core/", "tests/test_sim.py", "tests/test_sim_speed_paths.py",
             "tests/runtime/test_forgery.py", "tests/runtime/test_secure_run.py",
             "tests/runtime/test_merge.py", "tests/runtime/test_window_min.py",
             "tests/runtime/test_follow.py", "tests/runtime/test_peers.py",
-            "tests/runtime/test_preflight.py")
+            "tests/runtime/test_preflight.py", "tests/runtime/test_override.py")
 YIELDING_PARAMS = {"tests/runtime/test_live.py": ("[vehicle]", "[hosted]"),
                    "tests/runtime/test_faults.py": ("[vehicle]",),
                    "tests/sitl/test_sitl_clients.py": ("[stub]",),

@@ -99,6 +99,16 @@ and then, and at 2 s a CI run starved by its SITL tier once. A neighbour waited 
 is not waited for again until a newer state of it comes: a neighbour that stops costs one
 wait."""
 STALLED_CLOCK_S = 20.0
+EXPLAINED_S = 5.0
+"""A vehicle that leaves the external mode, or is disarmed, within this long (real s) of its
+agent's last interruption (the vehicle lost or restarted, the setpoints paused longer than
+:data:`SETPOINT_PAUSE_S`) left it for that reason: the autopilot's setpoint-loss failsafe
+(PX4 ``COM_OF_LOSS_T``, a restarted ArduCopter), and the agent takes it back. Otherwise
+somebody else changed it (a pilot, a ground station, the autopilot's battery or geofence
+failsafe): an operator override, which the agent does not fight."""
+SETPOINT_PAUSE_S = 0.5
+"""A gap between two setpoints longer than this is an interruption (PX4's ``COM_OF_LOSS_T``
+is 1 s by default: half of it, so that an override is never taken for a failsafe)."""
 REAL_TIME_MIN = 0.9
 """On the wall clock, a vehicle whose clock runs slower than this against ours (over
 :class:`~gfmav.runtime.vehicle.ClockRate`'s window) is reported behind real time: a
@@ -427,6 +437,17 @@ class AgentProcess:
         self.vehicle: VehicleClient | None = None
         self._reengaging = False
         self._preparing = False
+        self.override: str | None = None
+        """What somebody else did to the vehicle (``"switched to POSCTL"``, ``"disarmed"``).
+        Until it is handed back (armed, in the external mode) the agent changes none of its
+        modes, arms nothing and sends it only a position target where it is: a setpoint no
+        other mode flies (ArduCopter takes them in GUIDED only, ``ArduCopter/
+        GCS_MAVLink_Copter.cpp``: "exit if vehicle is not in Guided mode"; PX4 in OFFBOARD
+        only), and the stream PX4 needs before it lets the operator switch to OFFBOARD. Its
+        agent ticks on as a neighbour: its measured state is published, so the others keep
+        avoiding it."""
+        self._interrupted_at = -math.inf
+        self._reboots_seen = 0
         """A restarted vehicle is being prepared again (armed, climbed, engaged)."""
         self._resume = False
         """The vehicle was lost: the next tick starts the own-state observer again."""
@@ -838,9 +859,14 @@ class AgentProcess:
     def _send(self, u: np.ndarray, stamp: float | None = None) -> None:
         """Stream ``u``; ``stamp`` (vehicle time, s) marks it as the command from then on."""
         v = self.vehicle
+        if self.override is not None:
+            self._send_hold()            # never the law's command to an overridden vehicle
+            return
         now = time.time()
         if self._last_setpoint_wall is not None and self.started:
             self.stats.setpoint_gaps_ms.append((now - self._last_setpoint_wall) * 1e3)
+            if now - self._last_setpoint_wall > SETPOINT_PAUSE_S:
+                self._interrupted_at = now
         self._last_setpoint_wall = now
         self._cmd_hist.append((self._now() if stamp is None else stamp,
                                np.asarray(u, float).copy()))
@@ -1011,6 +1037,7 @@ class AgentProcess:
             logf.write(json.dumps({"summary": self.stats.summary(), "agent": a.id,
                                    "safety_events": self.safety_events,
                                    "follows": self.follow.following,
+                                   "override": self.override,
                                    "neighbours": self._neighbour_counters()}) + "\n")
         self.log(f"done: {self.stats.ticks} ticks, {json.dumps(self.stats.summary())}")
 
@@ -1107,8 +1134,22 @@ class AgentProcess:
             self._streams_asked = wall
             asyncio.ensure_future(self._request_streams())
         lost = silent or clock_behind_s > CLOCK_SPREAD_S
+        if lost or v.reboots != self._reboots_seen:
+            self._interrupted_at, self._reboots_seen = wall, v.reboots
+        explained = wall - self._interrupted_at <= EXPLAINED_S
+        if self.override is not None:
+            self.degraded = lost
+            if not lost and v.armed and self.strategy.in_mode(v, self.strategy.external):
+                self.log(f"vehicle {v.sysid} handed back ({self.strategy.mode_name(v)}); "
+                         f"flying the mission again")
+                self.override = None
+                self._resume = True
+            return
         # back, but disarmed: restarted (or landed by a failsafe); degraded until prepared
         down = not lost and (self._preparing or not v.armed)
+        if down and not self._preparing and not explained:
+            self._take_override(v, "disarmed")
+            return
         if lost and not self.degraded:
             self.log(f"vehicle {v.sysid} lost ({_silence_cause(v, wall, hb_age, self.vehicle_clock)}); "
                      f"degraded, {self._hold_kind()}" if silent else
@@ -1122,8 +1163,19 @@ class AgentProcess:
             asyncio.ensure_future(self._prepare_again())
         elif not self.degraded and not self.strategy.in_mode(v, self.strategy.external) \
                 and not self._reengaging:
+            if not explained:
+                self._take_override(v, f"switched to {self.strategy.mode_name(v)}")
+                return
             self._reengaging = True
             asyncio.ensure_future(self._reengage())
+
+    def _take_override(self, v: VehicleClient, what: str) -> None:
+        """Somebody else took the vehicle: hands off until it is handed back."""
+        self.override = what
+        self.log(f"warning: vehicle {v.sysid} {what} by somebody else (no lost link, restart "
+                 f"or pause of the setpoints within {EXPLAINED_S:g} s explains it): operator "
+                 f"override, not taking it back; arm it and switch it to "
+                 f"{self.strategy.external} to hand it back")
 
     async def _prepare_again(self) -> None:
         """A vehicle that is back but disarmed (restarted, or landed by a failsafe): the
@@ -1247,6 +1299,8 @@ class AgentProcess:
             self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
 
     def _check_follow(self, at: float, x_meas, vel, u) -> None:
+        if self.override is not None:
+            return                       # flown by somebody else: not our setpoints
         line = self.follow.update(at, x_meas, vel, u)
         if line is not None:
             self.log(f"{'warning: ' if not self.follow.following else ''}vehicle "
@@ -1306,6 +1360,8 @@ class AgentProcess:
 
     def _warning(self) -> str | None:
         """The telemetry's one-line warning: the worst thing wrong now."""
+        if self.override is not None:
+            return f"operator override: {self.override}"[:64]
         if not self.follow.following:
             return "not following its setpoints"
         recent = [n for n, t in self._refusal_said.items() if time.monotonic() - t < 5.0]
@@ -1387,6 +1443,10 @@ class AgentProcess:
         if self._released or v is None or v.heartbeat is None or not self._answers():
             return
         self._released = True
+        if self.override is not None:
+            self.log(f"vehicle {v.sysid} left to its operator ({self.override}, "
+                     f"{self.strategy.mode_name(v)})")
+            return
         try:
             left = await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit),
                                           RELEASE_TIMEOUT_S)
