@@ -96,13 +96,7 @@ YIELDING = ("tests/core/", "tests/test_sim.py", "tests/test_sim_speed_paths.py",
             "tests/runtime/test_follow.py", "tests/runtime/test_peers.py",
             "tests/runtime/test_preflight.py", "tests/runtime/test_override.py")
 YIELDING_PARAMS = {"tests/runtime/test_live.py": ("[vehicle]", "[hosted]"),
-                   "tests/runtime/test_faults.py": ("[vehicle]",),
-                   "tests/sitl/test_sitl_clients.py": ("[stub]",),
-                   "tests/sitl/test_sitl_signing.py": ("[stub]",)}
-FIRST_CLIENTS = ("tests/sitl/",)
-"""The client flows' stub halves (a minute), on the yielding worker's first rank at normal
-priority: timed against the stub's clock at real time, they need no more than the light
-tests they run beside, and the real-time worker carries the SITL tier (ten minutes)."""
+                   "tests/runtime/test_faults.py": ("[vehicle]",)}
 YIELDING_NICE = 10
 FIRST_LOCKSTEP = ("tests/runtime/test_fault_matrix.py", "tests/runtime/test_secure_run.py",
                   "tests/runtime/test_sitl_mission_stub.py")
@@ -135,7 +129,7 @@ def _rank(item) -> int:
     path = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
     if _group(item) == "yielding":
         # the runs that lose most to a busy machine first, while the other worker is lightest
-        if path.startswith(FIRST_LOCKSTEP + FIRST_CLIENTS):
+        if path.startswith(FIRST_LOCKSTEP):
             return 0
         if path.startswith(LAST_LOCKSTEP):
             return 2
