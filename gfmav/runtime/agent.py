@@ -1048,9 +1048,9 @@ class AgentProcess:
         wait the race between Zenoh and the next sample now and then left a neighbour two
         ticks old (the offline twin's are one). A neighbour silent, degraded or refused is
         not waited for beyond the limit, and none once a sample past this tick has come (a
-        clock that does not wait for the setpoint flies on meanwhile). Neighbours hosted in this process are not waited
-        for: each one's state was in this table before its setpoint left, so before the
-        clock moved on to this sample."""
+        clock that does not wait for the setpoint flies on meanwhile). Neighbours hosted in
+        this process are not waited for: each one's state was in this table before its
+        setpoint left, so before the clock moved on to this sample."""
         table = self._table
         if table is None:
             return
