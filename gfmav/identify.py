@@ -73,6 +73,7 @@ import numpy as np
 
 from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.geo import GeoPoint
+from gfmav.runtime.priority import raised_priority
 from gfmav.vehicle import GRAVITY_M_S2, VehicleProfile, load_vehicle
 from gfmav.vehicle import MAX_DELAY_S as PROFILE_MAX_DELAY_S
 
@@ -969,7 +970,11 @@ def cmd_identify(args) -> int:
         raise ConfigError(f"--name must be letters, digits, '_', '-' or '.', got {name!r}")
     out = _out_path(args, name)
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
-    flight = asyncio.run(fly_excitation(profile, args.mavlink, plan, args.sysid, log))
+    # a control loop while it flies, at the agents' priority (a CI run's at nice 10 beside a
+    # flying mission went 0.9-1.0 s without running, and its fresh flight was predicted
+    # 0.21-0.22 m/s RMS off instead of 0.12-0.155); the fits afterwards at the caller's
+    with raised_priority():
+        flight = asyncio.run(fly_excitation(profile, args.mavlink, plan, args.sysid, log))
     if args.save_data:
         flight.save(Path(args.save_data))
     reversals = plan.excitation == "reversals"

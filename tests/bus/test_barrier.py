@@ -97,7 +97,9 @@ def test_a_far_future_epoch_is_refused_and_counted_and_the_start_is_agreed(mesh)
         with StartBarrier(b, MISSION, "b", ("a", "b"), clock=lambda: 101.0) as second:
             as_b.put(encode(ReadyMsg("b", True, 1e12)))
             assert _wait_all([first, second]) == [103.0, 103.0]
-        assert first.refused == 2 and first.conflict is None
+        # the second forgery may arrive after the agreement (a CI run: counted 1 when asked)
+        wait_until(lambda: first.refused == 2, what="the second refusal")
+        assert first.conflict is None
         assert "1000000000000.000" in first.last_refusal and "forgery" in first.last_refusal
         # 10 s beyond the clock plus the lead is still taken (clock offsets)
         as_b.put(encode(ReadyMsg("b", True, 111.9, own_s=111.9)))

@@ -29,7 +29,9 @@ PREDICTION_M = 0.45  # the issue asks 0.3 m: head-on A was 0.17 and 0.305 m off 
 #                     bounds were fitted to reversals), line and group B 0.05 m at most
 T_END = 15.0
 """Every closest approach of these cases comes within the first 6 s (a run of 2026-12-25:
-2.4-5.2 s; after 12 s every pair was 9.5 m apart or more)."""
+2.4-5.2 s; after 12 s every pair was 9.5 m apart or more). The formation has not converged by
+then (tracking error 9-10 m at 15 s, 0.15 m at 25 s): the crossing cases are judged by their
+closest approach; the shipped missions' tracking by ``test_sitl_mission.py``."""
 
 
 def _check_above_the_agents(fleet) -> None:
@@ -58,7 +60,8 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, fligh
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)
     live = metrics(result.run)
     report = {"case": case, "closest_sitl": flown, "closest_twin": predicted,
-              "events": live["safety_violations"], "final": live["final_tracking_error_max"],
+              "events": live["safety_violations"], "t_end_s": T_END,
+              "final": live["final_tracking_error_max"],
               "vehicle_clock_min": counters(result)["vehicle_rate_min"]}
     (tmp_path / "crossing.json").write_text(json.dumps(report, indent=2))
     print(f"{name} {case}: {report}")

@@ -73,8 +73,10 @@ def _identify_twice(profile, m, fleet, work):
     default policy: started while the agents' supervisor holds its threads real-time
     (``raised_priority``), it would inherit that, and its fits would take the flying
     instances' time (two runs in which they did: the velocity mission's tracking error
-    0.265 m and 0.943 m, against 0.152 m with nothing beside it). The instances here run at
-    the normal priority (:func:`_boot`)."""
+    0.265 m and 0.943 m, against 0.152 m with nothing beside it). It raises itself to the
+    agents' priority for its flights only (a control loop; at nice 10 two CI runs' fresh
+    flights were predicted 0.207 and 0.219 m/s RMS off). The instances here run at the
+    normal priority (:func:`_boot`)."""
     a = m.agent("LA")
     common = [str(profile), "--mavlink", fleet.urls[a.id], "--sysid", str(a.instance + 1),
               "--order", "1", "--delay", "--altitude", str(a.altitude_m), "--duration", "20",
