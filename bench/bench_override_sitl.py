@@ -8,9 +8,10 @@ final tracking error and what A1's agent said (the override, the hand-back).
 
 Not part of the suite: ``gfmav sitl`` starts instances 0-5 of the mission, whose TCP ports
 are fixed by the instance number, so it must not run beside another SITL fleet. About 4
-minutes (two boots of 45 s, two 30 s missions). Measured 2026-12-25: override logged at
-8.08 s, handed back at 16.18 s, exit 0, 0 events, final tracking error 0.344 m (A1 flew 8 s
-under its pilot; a clean run of that day 0.151 m).
+minutes (two boots of 45 s, two 30 s missions). Measured 2026-12-25: clean, exit 0, 0
+events, final tracking error 0.154 m; override logged at 8.08 s, handed back at 16.18 s,
+exit 0, 0 events, final tracking error 0.340 m (A1 flew 8 s under its pilot: in LOITER with
+SITL's default throttle it came down to the ground, and climbed back at 1 m/s after).
 """
 
 from __future__ import annotations
