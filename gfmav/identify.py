@@ -364,10 +364,10 @@ class _Streamer:
     def stop(self) -> None:
         self.exciting = False
 
-    def _check(self, s, now: float) -> None:
-        """``now`` inf: the bounds only (not the telemetry's age)."""
+    def _check(self, s, now: float | None) -> None:
+        """The bounds, and at ``now`` (``None``: not now) the telemetry's age."""
         plan = self.plan
-        if math.isfinite(now) and (now - s.t_rx > SAMPLE_STALE_S or not self.v.alive):
+        if now is not None and (now - s.t_rx > SAMPLE_STALE_S or not self.v.alive):
             raise _Abort(f"vehicle telemetry lost for {now - s.t_rx:.1f} s during the excitation")
         dist = float(np.linalg.norm(s.pos_ne - self.centre))
         speed = float(np.linalg.norm(s.vel_ne))
@@ -399,7 +399,7 @@ class _Streamer:
         u = _feedback(self.profile.input, offset, s.vel_ne, self.dead_zone_m)
         if self.exciting and self.abort is None:
             try:
-                self._check(s, math.inf if stalled else now)
+                self._check(s, None if stalled else now)
             except _Abort as e:
                 self.abort = e
                 self.aborted.set()
