@@ -127,7 +127,8 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                      hold_s: float | None = None, plant_delays: bool = True,
                      agent_stalls: tuple[tuple[int, float, float], ...] = (),
                      loss_timeout_s: float = 1.0, silent_after_s: float = 0.5,
-                     silent_fields: str = "drop") -> RunData:
+                     silent_fields: str = "drop", plant_gain=1.0,
+                     plant_offset=None) -> RunData:
     """Simulate the sampled-data loop; ``initial_states`` (one per follower) replaces the
     mission's ``x0``, e.g. with the states a live run actually started from;
     ``actuation_delay_s`` makes every command reach its vehicle that much after its tick
@@ -150,7 +151,12 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     observer sums and the potential fields (``silent_fields="drop"``, what the live agents
     do after ``max_neighbour_age_s``), or it stays in the fields as
     :meth:`gfmav.core.sampled.Peer.held` (``"hold"``: a what-if, its vehicle is still there).
-    Lockstep needs none of this: the stub's clock waits for a stopped agent."""
+    Lockstep needs none of this: the stub's clock waits for a stopped agent.
+
+    ``plant_gain`` (one number, or one per follower) and ``plant_offset`` (an input vector)
+    make every vehicle fly ``gain · u + offset`` for a command ``u``: a profile that is wrong
+    (:class:`gfmav.core.plant.InnerLoop`), e.g. SIH's drag holding 0.75 of a velocity
+    setpoint, or a steady wind of 2 m/s on a velocity input."""
     t_end = mission.horizon_s if t_end is None else float(t_end)
     if silent_fields not in ("hold", "drop"):
         raise ValueError(f"silent_fields must be 'hold' or 'drop', got {silent_fields!r}")
@@ -188,12 +194,14 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
     us = [np.zeros(a.vehicle.model.m) for a in fol]
     x = [np.asarray(s0 if initial_states is not None else a.x0, float).copy()
          for s0, a in zip(initial_states or [None] * len(fol), fol, strict=True)]
+    gains = np.broadcast_to(np.asarray(plant_gain, float), (len(fol),))
     # every command reaches its vehicle after the link's delay and the profile's inner-loop
     # delay, and flies within the autopilot's acceleration bound (gfmav.core.plant)
     plants = [InnerLoop(a.vehicle.model, x[i],
                         delay_s=delay + (a.vehicle.delay_s if plant_delays else 0.0),
                         accel_m_s2=a.vehicle.limits.shaping_accel_m_s2 if plant_delays else None,
-                        jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3)
+                        jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3,
+                        gain=gains[i], offset=plant_offset)
               for i, a in enumerate(fol)]
     x0 = np.array([a.x0 for a in lead], float)
     EA = sla.expm(d.A0 * dt)

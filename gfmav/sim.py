@@ -91,8 +91,11 @@ class ClosedLoop:
         self.leader_of = np.array([groups.index(a.group) for a in mission.followers])
         nx = st.nx
         self.sx = slice(0, nx)
-        self.sxh = slice(nx, 2 * nx)
-        self.seta = slice(2 * nx, 2 * nx + self.M * self.n0)
+        self.measures_y = all(not f.disturbance for f in d.followers)
+        """Every own-state observer measures the output alone (law (21) as the paper has it)."""
+        self.sxh = slice(nx, nx + st.nxo)
+        """The own-state observers: ``x̂`` (with ``d̂`` where a follower estimates it)."""
+        self.seta = slice(nx + st.nxo, nx + st.nxo + self.M * self.n0)
         self.sl = slice(self.seta.stop, self.seta.stop + self.N * self.n0)
         self.size = self.sl.stop
         self.nfev = 0
@@ -141,7 +144,8 @@ class ClosedLoop:
         u = control(st.K1, st.K2, st.K3Ct, xh, eta_plus_h, r, Fv)
         dz = np.empty(z.shape)
         dz[self.sx] = st.A @ x + st.B @ u
-        dz[self.sxh] = state_observer_rate(st.A, st.B, st.C, st.L0, xh, u, y)
+        dz[self.sxh] = state_observer_rate(st.A_obs, st.B_obs, st.C_obs, st.L0, xh, u,
+                                           y if self.measures_y else st.C_meas @ x)
         yhat = eta @ d.C0.T
         y0 = (x0 @ d.C0.T)[self.leader_of]
         if z.ndim == 1:
@@ -799,7 +803,7 @@ def _sampled_run(mission, d, loop: ClosedLoop, ts, Z, safety, wall, extra) -> Ru
         leader_group=[a.group for a in mission.leaders],
         t=ts, y=Y, h_y=H @ d.C0.T, x0=x0, y0=x0 @ d.C0.T, eta=eta,
         x=_per_follower(Z[:, loop.sx], st.x_slices),
-        xhat=_per_follower(Z[:, loop.sxh], st.x_slices),
+        xhat=_per_follower(Z[:, loop.sxh], st.xhat_slices),
         u=_per_follower(U, st.u_slices), F=Fs,
         follower_alt_m=np.tile([a.altitude_m for a in mission.followers], (T, 1)),
         leader_alt_m=np.tile([a.altitude_m for a in mission.leaders], (T, 1)),

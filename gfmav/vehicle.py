@@ -28,6 +28,8 @@ PARAM_NAME = re.compile(r"[A-Z][A-Z0-9_]{0,15}")
 GRAVITY_M_S2 = 9.80665
 MAX_DELAY_S = 2.0
 """Longest inner-loop input delay a profile may declare, s."""
+DISTURBANCES = ("none", "input")
+"""``[gains] disturbance``: what the own-state observer estimates besides the state."""
 MAX_STATES = 16
 """Most states of a profile's model (the regulator equations (4) have ``n n0`` unknowns per
 matrix and are solved densely: 16 states take milliseconds, 64 take a minute)."""
@@ -109,6 +111,13 @@ class VehicleProfile:
     """``[identified_at]``: autopilot parameters the profile's model and bounds were
     identified at (``WP_ACC = 2.5``); before the start an agent reads them from its vehicle
     and refuses to fly one where they differ (:mod:`gfmav.runtime.vehicle_params`)."""
+    disturbance: str = "none"
+    """``[gains] disturbance``: ``"input"`` makes the own-state observer estimate a constant
+    input disturbance and the law cancel it (a gain error, drag, wind, battery sag: what the
+    vehicle does that the model does not say); ``"none"`` flies law (21) as the paper has it.
+    With ``"input"`` a given ``L0`` is the gain of that observer: ``n + m`` rows, and a
+    column per measurement (position, and velocity where ``C B = 0``); the design checks
+    its shape."""
 
     def available_accel(self) -> float:
         """The horizontal acceleration a vehicle of this profile can fly in any direction,
@@ -241,9 +250,11 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
     gt = t.table("gains", None)
     K1 = L0 = None
     lqr_Q = lqr_R = None
+    disturbance = "none"
     if gt is not None:
+        disturbance = gt.str("disturbance", "none", choices=DISTURBANCES)
         K1 = gt.matrix("K1", None, shape=(m, n))
-        L0 = gt.matrix("L0", None, shape=(n, 2))
+        L0 = gt.matrix("L0", None, shape=None if disturbance == "input" else (n, 2))
         lqr_Q = gt.matrix("lqr_Q", None, shape=(n, n), definite="semidefinite")
         lqr_R = gt.matrix("lqr_R", None, shape=(m, m), definite="positive")
         gt.done()
@@ -271,4 +282,5 @@ def load_vehicle(name_or_path: str | Path, relative_to: Path | None = None) -> V
         name=name, path=str(path), autopilot=autopilot, frame=frame, input=kind,
         model=LinearModel(A, B, C), limits=limits, K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R,
         description=description, stub=stub, delay_s=delay_s, identified_at=identified_at,
+        disturbance=disturbance,
     )

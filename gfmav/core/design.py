@@ -19,7 +19,8 @@ from gfmav.errors import DesignError
 
 __all__ = [
     "FollowerSpec", "Problem", "FollowerGains", "Design", "design",
-    "solve_regulator", "left_inverse", "left_null", "lqr", "observer_gain", "feasibility",
+    "solve_regulator", "disturbance_model", "measures_velocity", "measurement_matrix",
+    "left_inverse", "left_null", "lqr", "observer_gain", "feasibility",
     "REGULATOR_TOL", "FEASIBILITY_TOL",
 ]
 
@@ -40,6 +41,9 @@ class FollowerSpec:
     L0: np.ndarray | None = None
     lqr_Q: np.ndarray | None = None
     lqr_R: np.ndarray | None = None
+    disturbance: bool = False
+    """Estimate a constant input disturbance ``d`` in the own-state observer and cancel it
+    (``x' = A x + B (u + d)``: a gain error, drag, wind; :func:`disturbance_model`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,6 +82,23 @@ class FollowerGains:
     feasibility_time_s: float
     K1_designed: bool = False
     L0_designed: bool = False
+    disturbance: bool = False
+    """The own-state observer also estimates a constant input disturbance: its model is
+    :attr:`observer_model`, ``L0`` its gain, and the law feeds back :attr:`K1_observer`."""
+
+    @property
+    def observer_model(self) -> LinearModel:
+        """The model the own-state observer runs: the vehicle's, or with
+        :attr:`disturbance` the vehicle's with a constant input disturbance appended."""
+        return disturbance_model(self.model) if self.disturbance else self.model
+
+    @property
+    def K1_observer(self) -> np.ndarray:
+        """The law's feedback of the observer's state: ``K1``, or ``[K1, −I]`` with
+        :attr:`disturbance` (``u = K1 x̂ − d̂ + …`` cancels the estimated disturbance)."""
+        if not self.disturbance:
+            return self.K1
+        return np.hstack([self.K1, -np.eye(self.model.m)])
 
     @property
     def R(self) -> np.ndarray:
@@ -105,6 +126,42 @@ class Design:
             if f.id == follower_id:
                 return k
         raise KeyError(follower_id)
+
+
+def measures_velocity(model: LinearModel) -> bool:
+    """Whether the output's rate ``y' = C A x`` is a measurement of the state alone
+    (``C B = 0``: every velocity, acceleration and attitude profile), so that an observer can
+    use the velocity every autopilot reports beside the position."""
+    scale = max(1.0, float(np.abs(model.B).max()))
+    return bool(np.abs(model.C @ model.B).max() <= 1e-12 * scale)
+
+
+def disturbance_model(model: LinearModel) -> LinearModel:
+    """``x' = A x + B (u + d)``, ``d' = 0`` as one model of the state ``[x; d]``, measured
+    by ``[y; y'] = [C x; C A x]`` (position and velocity) where :func:`measures_velocity`,
+    else by ``y = C x``.
+
+    Its observer estimates the constant ``d``; the law ``u = K1 x̂ − d̂ + K2 (η̂ + h) + r − …``
+    cancels it. The estimation error ``[x̂ − x; d̂ − d]`` obeys ``A_a + L C_a`` alone and the
+    loop of ``x`` is law (21)'s with an exponentially vanishing input error, so Algorithm 1's
+    ``X``, ``U``, ``K1``, ``K2`` and ``K3`` stand unchanged (``docs/mathematics.md``).
+    """
+    A, B, C = model.A, model.B, model.C
+    n, m = model.n, model.m
+    Aa = np.block([[A, B], [np.zeros((m, n)), np.zeros((m, m))]])
+    Ba = np.vstack([B, np.zeros((m, m))])
+    Cm = np.vstack([C, C @ A]) if measures_velocity(model) else C
+    Ca = np.hstack([Cm, np.zeros((Cm.shape[0], m))])
+    return LinearModel(Aa, Ba, Ca)
+
+
+def measurement_matrix(gains: FollowerGains) -> np.ndarray:
+    """What the own-state observer measures of the vehicle's state: ``C``, or ``[C; C A]``
+    (position and velocity) with a disturbance estimate (:func:`disturbance_model`)."""
+    m = gains.model
+    if gains.disturbance and measures_velocity(m):
+        return np.vstack([m.C, m.C @ m.A])
+    return m.C
 
 
 def solve_regulator(model: LinearModel, A0: np.ndarray, C0: np.ndarray
@@ -241,14 +298,22 @@ def _design_follower(f: FollowerSpec, A0, C0, horizon_s, role: str = "follower")
     if not is_hurwitz(A + B @ K1):
         ev = np.linalg.eigvals(A + B @ K1).real.max()
         raise DesignError(f"{who}: A + B K1 is not Hurwitz (largest Re λ = {ev:.4g}; Step 5)")
+    obs, name = f.model, "A + L0 C"
+    if f.disturbance:
+        obs, name = disturbance_model(f.model), "A_d + L0 C_d (with the disturbance state)"
+        if not is_detectable(obs.C, obs.A):
+            raise DesignError(f"{who}: disturbance = \"input\" needs rank [A B; C 0] = n + m "
+                              "(a zero of the model at s = 0 hides a constant input disturbance)")
     L0, l0_designed = f.L0, False
     if L0 is None:
-        L0, l0_designed = observer_gain(A, C), True
-    elif L0.shape != (f.model.n, C.shape[0]):
-        raise DesignError(f"{who}: L0 must be {f.model.n}x{C.shape[0]}, got {L0.shape}")
-    if not is_hurwitz(A + L0 @ C):
-        ev = np.linalg.eigvals(A + L0 @ C).real.max()
-        raise DesignError(f"{who}: A + L0 C is not Hurwitz (largest Re λ = {ev:.4g}; Step 5)")
+        L0, l0_designed = observer_gain(obs.A, obs.C), True
+    elif L0.shape != (obs.n, obs.C.shape[0]):
+        raise DesignError(f"{who}: L0 must be {obs.n}x{obs.C.shape[0]}, got {L0.shape}"
+                          + (" (the state and the input disturbance, from the position and the "
+                             "velocity)" if f.disturbance else ""))
+    if not is_hurwitz(obs.A + L0 @ obs.C):
+        ev = np.linalg.eigvals(obs.A + L0 @ obs.C).real.max()
+        raise DesignError(f"{who}: {name} is not Hurwitz (largest Re λ = {ev:.4g}; Step 5)")
     K2 = U - K1 @ X
     Acl = A + B @ K1
     M = sla.solve_continuous_lyapunov(Acl.T, -2.0 * np.eye(f.model.n))  # Eq. (22)
@@ -256,7 +321,7 @@ def _design_follower(f: FollowerSpec, A0, C0, horizon_s, role: str = "follower")
     return FollowerGains(
         id=f.id, model=f.model, X=X, U=U, K1=K1, K2=K2, K3=K3, L0=L0, M=M, B_bar=B_bar,
         B_hat=B_hat, regulator_residual=res, feasibility_residual=feas, feasibility_time_s=feas_t,
-        K1_designed=k1_designed, L0_designed=l0_designed,
+        K1_designed=k1_designed, L0_designed=l0_designed, disturbance=f.disturbance,
     )
 
 
@@ -302,8 +367,8 @@ def design(problem: Problem) -> Design:
 
 def design_tracker(vehicle_id: str, model: LinearModel, A0: np.ndarray, C0: np.ndarray,
                    K1: np.ndarray | None = None, L0: np.ndarray | None = None,
-                   lqr_Q: np.ndarray | None = None, lqr_R: np.ndarray | None = None
-                   ) -> FollowerGains:
+                   lqr_Q: np.ndarray | None = None, lqr_R: np.ndarray | None = None,
+                   disturbance: bool = False) -> FollowerGains:
     """Gains that make a leader's vehicle track its own reference ``x_0(t)``: Steps 1, 2 and 5
     of Algorithm 1 for one vehicle with no formation (``u = K1 x̂ + K2 x_0``).
 
@@ -316,5 +381,5 @@ def design_tracker(vehicle_id: str, model: LinearModel, A0: np.ndarray, C0: np.n
 
     spec = FollowerSpec(id=vehicle_id, model=model,
                         formation=ExpressionFormation.parse(["0"] * A0.shape[0]),
-                        K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R)
+                        K1=K1, L0=L0, lqr_Q=lqr_Q, lqr_R=lqr_R, disturbance=disturbance)
     return _design_follower(spec, np.asarray(A0, float), np.asarray(C0, float), 1.0, role="leader")

@@ -143,11 +143,18 @@ class InnerLoop:
     accel_m_s2 : float or None
         Bound on the output's acceleration (None: the linear model alone).
     t0 : float
+    gain, offset : float, (m,) array or None
+        What the vehicle does that its model does not say: it flies ``gain · u + offset``
+        for a command ``u`` (a gain error, drag, a steady wind). The offline twin's what-if;
+        1 and None are the model.
     """
 
     def __init__(self, model: LinearModel, x0, delay_s: float = 0.0,
-                 accel_m_s2: float | None = None, t0: float = 0.0, jerk_m_s3: float | None = None):
+                 accel_m_s2: float | None = None, t0: float = 0.0, jerk_m_s3: float | None = None,
+                 gain: float = 1.0, offset=None):
         self.model = model
+        self.gain = float(gain)
+        self.offset = None if offset is None else np.asarray(offset, float)
         self.x = np.asarray(x0, float).copy()
         self.t = float(t0)
         self.line = DelayLine(model.m, delay_s)
@@ -159,6 +166,8 @@ class InnerLoop:
 
     def command(self, t_sent: float, u) -> None:
         """``u`` is sent at ``t_sent`` (not before the last command's time)."""
+        if self.gain != 1.0 or self.offset is not None:
+            u = self.gain * np.asarray(u, float) + (0.0 if self.offset is None else self.offset)
         self.line.command(t_sent, u)
 
     def advance(self, t: float) -> np.ndarray:

@@ -206,9 +206,14 @@ class SampledFollower:
         self.u_old = np.zeros(gains.model.m)
         self.g, self.d, self.formation = gains, d, formation
         self.w0, self.period, self.bound, self.safety = float(pinning), float(period_s), bound, safety
-        A, B, C, L0 = gains.model.A, gains.model.B, gains.model.C, gains.L0
+        obs = gains.observer_model
+        A, B, C, L0 = obs.A, obs.B, obs.C, gains.L0
         self._Px = LinearPropagator(A + L0 @ C)
         self._B, self._mL0 = B, -L0
+        self._K1 = gains.K1_observer
+        self._n = gains.model.n
+        self._velocity = obs.C.shape[0] > gains.model.C.shape[0]
+        """The own-state observer measures the velocity too (:func:`disturbance_model`)."""
         self._P0 = LinearPropagator(d.A0)
         self._Pe: dict[float, LinearPropagator] = {}
         self._muK0 = d.mu * d.K0
@@ -218,13 +223,29 @@ class SampledFollower:
                        L0.tobytes())
         """Followers of one class share their own-state observer's matrices (stepped in one
         stack by :func:`tick_many`)."""
-        self.xhat = np.zeros(gains.model.n)
+        self._z = np.zeros(obs.n)
+        """The own-state observer's state: ``x̂``, then ``d̂`` when the profile estimates an
+        input disturbance (:func:`gfmav.core.design.disturbance_model`)."""
         self.eta = np.zeros(d.A0.shape[0])
         self.u = np.zeros(gains.model.m)
         self.t: float | None = None
         self.y: np.ndarray | None = None
         self.t_eta: float | None = None
         """Time of ``eta`` (it runs on without own measurements: :meth:`observe`)."""
+
+    @property
+    def xhat(self) -> np.ndarray:
+        """The estimate of the vehicle's state."""
+        return self._z[:self._n]
+
+    @xhat.setter
+    def xhat(self, value) -> None:
+        self._z = np.concatenate([np.asarray(value, float), self._z[self._n:]])
+
+    @property
+    def dhat(self) -> np.ndarray | None:
+        """The estimated input disturbance (the law cancels it); None when not estimated."""
+        return self._z[self._n:] if self.g.disturbance else None
 
     def _leader_propagator(self, degree: float) -> LinearPropagator:
         """Of ``A0 − μ d K0 C0``, for the degree ``d`` of the neighbours present now."""
@@ -240,13 +261,25 @@ class SampledFollower:
         current estimate of its leader."""
         _observe_many([self], np.array([float(t)]), [peers], [leader])
 
-    def resume(self, t: float, y: np.ndarray, xhat: np.ndarray | None) -> None:
+    def resume(self, t: float, y: np.ndarray, xhat: np.ndarray | None,
+               v: np.ndarray | None = None) -> None:
         """Start the own-state observer again at ``t`` from a measured state (after the
-        vehicle was lost: the held output of before the gap says nothing about now)."""
+        vehicle was lost: the held output of before the gap says nothing about now); the
+        disturbance estimate is kept (the vehicle's error did not go away)."""
         if xhat is not None:
             self.xhat = np.asarray(xhat, float).copy()
-        self.t, self.y = t, np.asarray(y, float)
+        self.t, self.y = t, self._measurement(y, v)
         self.u_old = self.u
+
+    def _measurement(self, y, v) -> np.ndarray:
+        """What the own-state observer measures: ``y``, or ``[y; y']``."""
+        y = np.asarray(y, float)
+        if not self._velocity:
+            return y
+        if v is None:
+            m = self.g.model
+            v = m.C @ m.A @ self.xhat
+        return np.concatenate([y, np.asarray(v, float)])
 
     def tick(self, t: float, y: np.ndarray, v: np.ndarray, peers: list[tuple[float, Peer]],
              leader: Peer | None, others: list[Peer]) -> TickResult:
@@ -375,7 +408,7 @@ def tick_many(items) -> list[TickResult]:
     out: list[TickResult | None] = [None] * N
     for idx in _group(f._class for f in fs).values():
         c = fs[idx[0]]
-        y = Y[idx]
+        y = np.hstack([Y[idx], V[idx]]) if c._velocity else Y[idx]
         xh = _own_observer_many([fs[i] for i in idx], t[idx], y, c)
         # the law at the middle of the interval, the output held at its latest value
         Fm, Bm, Y0m, Y1m = c._Px.holds_many(c._B, c._mL0, tau[idx])
@@ -384,7 +417,7 @@ def tick_many(items) -> list[TickResult]:
         for k, i in enumerate(idx):
             f = fs[i]
             r = f._R @ comp[i]
-            u_law = control(f.g.K1, f.g.K2, f._K3Ct, xhat_m[k], eta_m[i] + H[i], r,
+            u_law = control(f._K1, f.g.K2, f._K3Ct, xhat_m[k], eta_m[i] + H[i], r,
                             F[i] if f.safety is not None else None)
             u, clipped = f.bound.apply(u_law)
             extra = {}
@@ -404,7 +437,10 @@ def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom)
     b = f.barrier
     horizon = f.lead_s + f.plant_delay_s
     loop = f._loop
-    x_now = f._T @ np.concatenate([y, v]) if f._T is not None else np.asarray(xhat, float)
+    xhat = np.asarray(xhat, float)
+    # the vehicle flies u + d̂ as far as the observer knows it (0: no disturbance estimated)
+    dh = xhat[f._n:] if f.g.disturbance else np.zeros_like(u_nom)
+    x_now = f._T @ np.concatenate([y, v]) if f._T is not None else xhat[:f._n]
     t_c = t + horizon
     # the loop flies its own commands open-loop for the acceleration it is at now (the jerk
     # bound's memory), from the measured state on
@@ -430,7 +466,7 @@ def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom)
         # a_i = C A² x_c + C A B u: e·a_i >= r  <=>  (e C A B) u >= r − e·C A² x_c
         a_free = f._CA2 @ x_c
         G = e @ f._CAB
-        c = r - e @ a_free
+        c = r - e @ a_free - G @ dh
         if np.any(G @ u_nom < c - 1e-9):
             disks, box = [], None
             if f.bound.kind == "norm":
@@ -439,10 +475,11 @@ def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom)
                 box = f.bound.limit
             if f._accel_disk is not None:
                 # the acceleration the autopilot flies is bounded: ask for no more
-                disks.append((-a_free * f._accel_disk, b.accel_limit_m_s2 * abs(f._accel_disk)))
+                disks.append((-a_free * f._accel_disk - dh,
+                              b.accel_limit_m_s2 * abs(f._accel_disk)))
             u_nom, extra["barrier_feasible"] = nearest_feasible(u_nom, G, c, disks, box)
             extra["barrier_acted"] = True
-    loop.command(t_c, u_nom)
+    loop.command(t_c, u_nom + dh)
     return u_nom, extra
 
 
@@ -451,7 +488,7 @@ def _own_observer_many(fs: list[SampledFollower], t: np.ndarray, Y: np.ndarray,
     """The own-state observers of followers of one model (``c``'s) to their times ``t``
     from the outputs ``Y``: the previous command held until the new one reached the
     vehicle (``lead``), then this one; returns the stacked ``x̂``."""
-    X = np.array([f.xhat for f in fs], float)
+    X = np.array([f._z for f in fs], float)
     due = [k for k, f in enumerate(fs) if f.t is not None and t[k] > f.t]
     if due:
         dt = np.array([t[k] - fs[k].t for k in due])
@@ -477,7 +514,7 @@ def _own_observer_many(fs: list[SampledFollower], t: np.ndarray, Y: np.ndarray,
                 + _apply(Y1, Yn[s])
         X[due] = new
     for k, f in enumerate(fs):
-        f.xhat = X[k]
+        f._z = X[k]
         f.t, f.y = float(t[k]), Y[k]
     return X
 
@@ -537,33 +574,68 @@ class SampledLeader:
         self.g, self.A0, self.C0 = gains, A0, C0
         self.x0 = np.asarray(x0, float)
         self.period, self.bound = float(period_s), bound
-        A, B, C, L0 = gains.model.A, gains.model.B, gains.model.C, gains.L0
+        obs = gains.observer_model
+        A, B, C, L0 = obs.A, obs.B, obs.C, gains.L0
         self._Px = LinearPropagator(A + L0 @ C)
         self._P0 = LinearPropagator(A0)
         self._B, self._mL0 = B, -L0
-        self.xhat: np.ndarray | None = None
+        self._K1 = gains.K1_observer
+        self._n = gains.model.n
+        self._velocity = obs.C.shape[0] > gains.model.C.shape[0]
+        self._z: np.ndarray | None = None
+        """``x̂`` (then ``d̂`` when estimated); None until the first tick."""
+        self._d = np.zeros(obs.n - self._n)
+        """``d̂`` kept over a restart of the observer (the vehicle's error is still there)."""
         self.u = np.zeros(gains.model.m)
         self.t: float | None = None
         self.y: np.ndarray | None = None
+
+    @property
+    def xhat(self) -> np.ndarray | None:
+        """The estimate of the vehicle's state; set None to start it again from a
+        measured state at the next tick (the disturbance estimate is kept)."""
+        return None if self._z is None else self._z[:self._n]
+
+    @xhat.setter
+    def xhat(self, value) -> None:
+        if value is None:
+            if self._z is not None:
+                self._d = self._z[self._n:].copy()
+            self._z = None
+        else:
+            self._z = np.concatenate([np.asarray(value, float), self._d])
+
+    @property
+    def dhat(self) -> np.ndarray | None:
+        """The estimated input disturbance; None when not estimated or before the first tick."""
+        return self._z[self._n:] if self.g.disturbance and self._z is not None else None
 
     def reference(self, t: float) -> np.ndarray:
         """``x_0(t)``."""
         return self._P0.expm(t) @ self.x0
 
-    def tick(self, t: float, y: np.ndarray, initial_state: np.ndarray | None = None) -> TickResult:
+    def tick(self, t: float, y: np.ndarray, initial_state: np.ndarray | None = None,
+             v: np.ndarray | None = None) -> TickResult:
+        """The command for ``[t, t + period]`` from the measured position ``y`` (and velocity
+        ``v``, which an observer with a disturbance estimate needs)."""
         y = np.asarray(y, float)
-        if self.xhat is None:
+        if self._velocity:
+            if v is None:
+                raise ValueError(f"leader {self.g.id}: its observer estimates a disturbance "
+                                 "and needs the measured velocity")
+            y = np.concatenate([y, np.asarray(v, float)])
+        if self._z is None:
             self.xhat = (np.zeros(self.g.model.n) if initial_state is None
                          else np.asarray(initial_state, float))
         elif t > self.t:
             Fd, Bd, Y0, Y1 = self._Px.holds(self._B, self._mL0, t - self.t)
-            self.xhat = Fd @ self.xhat + Bd @ self.u + Y0 @ self.y + Y1 @ y
+            self._z = Fd @ self._z + Bd @ self.u + Y0 @ self.y + Y1 @ y
         self.t, self.y = t, y
         tau = self.period / 2
         Fd, Bd, Y0m, Y1m = self._Px.holds(self._B, self._mL0, tau)
-        xhat_m = Fd @ self.xhat + Bd @ self.u + (Y0m + Y1m) @ y
+        xhat_m = Fd @ self._z + Bd @ self.u + (Y0m + Y1m) @ y
         ref = self.reference(t + tau)
-        u_law = control(self.g.K1, self.g.K2, 0.0, xhat_m, ref, 0.0)
+        u_law = control(self._K1, self.g.K2, 0.0, xhat_m, ref, 0.0)
         u, clipped = self.bound.apply(u_law)
         self.u = u
         return TickResult(u=u, u_law=u_law, clipped=clipped, F=np.zeros(self.C0.shape[0]),

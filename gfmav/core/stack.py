@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from gfmav.core.design import Design
+from gfmav.core.design import Design, measurement_matrix
 
 __all__ = ["Stack", "stack", "SPARSE_ABOVE"]
 
@@ -34,11 +34,24 @@ class Stack:
     B: object
     C: object
     K1: object
+    """The law's feedback of the observer state (:attr:`FollowerGains.K1_observer`)."""
     K2: object
     K3Ct: object
     L0: object
     R: object
     group: np.ndarray
+    A_obs: object = None
+    """The own-state observers' models (:attr:`FollowerGains.observer_model`): ``A``, ``B``,
+    ``C`` where no follower estimates a disturbance."""
+    B_obs: object = None
+    C_obs: object = None
+    C_meas: object = None
+    """What each own-state observer measures of its vehicle's state
+    (:func:`gfmav.core.design.measurement_matrix`)."""
+    xhat_slices: tuple[slice, ...] = ()
+    """Where each follower's ``x̂`` is in the stacked observer state (its ``d̂`` follows it)."""
+    nxo: int = 0
+    """Size of the stacked observer state."""
 
     @property
     def nx(self) -> int:
@@ -75,12 +88,20 @@ def stack(d: Design, sparse: bool | None = None) -> Stack:
     if sparse is None:
         sparse = nx > SPARSE_ABOVE
     bd = lambda blocks: _blockdiag(blocks, sparse)  # noqa: E731
+    obs = [f.observer_model for f in fs]
+    o_slices = _slices([o.n for o in obs])
     return Stack(
         M=len(fs), n0=d.A0.shape[0], p=d.C0.shape[0],
         x_slices=_slices([f.model.n for f in fs]),
         u_slices=_slices([f.model.m for f in fs]),
         A=bd([f.model.A for f in fs]), B=bd([f.model.B for f in fs]),
-        C=bd([f.model.C for f in fs]), K1=bd([f.K1 for f in fs]), K2=bd([f.K2 for f in fs]),
+        C=bd([f.model.C for f in fs]), K1=bd([f.K1_observer for f in fs]),
+        K2=bd([f.K2 for f in fs]),
         K3Ct=bd([f.K3 @ f.model.C.T for f in fs]), L0=bd([f.L0 for f in fs]),
         R=bd([f.R for f in fs]), group=np.asarray(d.topology.group),
+        A_obs=bd([o.A for o in obs]), B_obs=bd([o.B for o in obs]), C_obs=bd([o.C for o in obs]),
+        C_meas=bd([measurement_matrix(f) for f in fs]),
+        xhat_slices=tuple(slice(sl.start, sl.start + f.model.n)
+                          for sl, f in zip(o_slices, fs, strict=True)),
+        nxo=o_slices[-1].stop,
     )

@@ -481,7 +481,8 @@ class AgentProcess:
         self.leader_id = m.leader_of(a.group).id
         if a.is_leader:
             g = design_tracker(a.id, a.vehicle.model, d.A0, d.C0, a.vehicle.K1, a.vehicle.L0,
-                               a.vehicle.lqr_Q, a.vehicle.lqr_R)
+                               a.vehicle.lqr_Q, a.vehicle.lqr_R,
+                               disturbance=a.vehicle.disturbance == "input")
             self.controller = SampledLeader(g, d.A0, d.C0, a.x0, self.period, bound_for(a.vehicle))
             self.comm: list[tuple[float, str]] = []
             self.partners: list[str] = []
@@ -1241,11 +1242,11 @@ class AgentProcess:
             if a.is_leader:
                 self.controller.xhat = None
             else:
-                self.controller.resume(t, y, x0)
+                self.controller.resume(t, y, x0, vel)
         peers = self._peers(time.monotonic(), t)
         if a.is_leader:
             res = self.controller.tick(t, y, None if self.controller.xhat is not None else
-                                       _state_from_output(self.profile.model, y, vel))
+                                       _state_from_output(self.profile.model, y, vel), v=vel)
             self._emit(res, stamp, wall, t, y, vel)
             self._check_follow(at, x_meas, vel, res.u)
             return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(),

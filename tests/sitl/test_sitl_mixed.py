@@ -2,11 +2,13 @@
 of one mission, launched together as ``gfmav sitl`` plans them (each kind from its profile's
 ``autopilot``), flown by ``gfmav run``'s agents on the wall clock at ``--speedup 1``.
 
-The follower flies the generic PX4 velocity profile (first-order lag, τ = 0.5 s, gain 1),
-not one identified on SIH, whose linear drag holds a velocity setpoint near 0.75 of its
-value: the loop has nothing to absorb that gain error, so the tracking error is 0.3 to 2.7 m
-from flight to flight, not the twin's millimetres (the issue measured 1.43 and 2.35 m with a
-2 m/s leader; this leader flies 1 m/s)."""
+The follower flies the generic PX4 velocity profile (``px4_velocity``: first-order lag,
+τ = 0.5 s, gain 1, with the input-disturbance estimate), not one identified on SIH. SIH's
+linear drag holds a velocity setpoint near 0.75 of its value, and PX4's integrator closes the
+rest slowly. The estimate absorbs the constant part: 0.554 and 1.310 m in two flights
+(docs/mathematics.md). Without it, ``multirotor_velocity`` gave 0.27 to 2.65 m. The twin's
+figure is millimetres. The issue measured 1.43 and 2.35 m with a 2 m/s leader; this leader
+flies 1 m/s."""
 
 from __future__ import annotations
 
@@ -26,10 +28,11 @@ pytestmark = [pytest.mark.sitl, pytest.mark.timeout(400)]
 
 T_END = 30.0
 TRACKING_BOUND_M = 4.0
-"""What the generic profile holds here, not what a user needs: its final tracking error spread
-over 0.27-2.65 m in six flights (SIH's drag and PX4's velocity integrator; the issue's worst
-PX4 run was 3.31 m). Flying within 0.3 m needs a loop that absorbs the gain error (the PX4
-issue's item 4); until then this bounds a follower that keeps to its formation, no more."""
+"""What the generic profile holds here, not what a user needs. Without the estimate, the final
+tracking error spread over 0.27-2.65 m in six flights; with it, 0.55-1.31 m in three. The
+issue's worst PX4 run was 3.31 m. Flying within 0.3 m needs a profile that models PX4's
+velocity loop (an identified one). Until then this bound checks that the follower keeps to
+its formation, no more."""
 
 
 def test_an_arducopter_leader_and_a_px4_follower_fly_one_mission(px4_launcher, flight_fleets,
