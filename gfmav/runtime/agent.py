@@ -1277,7 +1277,9 @@ class AgentProcess:
         self._check_follow(at, x_meas, vel, res.u)
         self._count_events(y, named, t, res.distances)
         ctl = self.controller
+        dhat = ctl.dhat
         return {"k": k, "t": t, "y": y.tolist(), "v": vel.tolist(), "xhat": ctl.xhat.tolist(),
+                **({} if dhat is None else {"dhat": dhat.tolist()}),
                 "eta": ctl.eta.tolist(), "u": res.u_law.tolist(), "u_sent": res.u.tolist(),
                 "F": res.F.tolist(), "h": a.formation.h(t).tolist(),
                 "x": None if x_meas is None else x_meas.tolist(), "alt": self.vehicle.sample.alt_m,

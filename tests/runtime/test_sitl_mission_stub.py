@@ -16,7 +16,7 @@ from gfmav.core.design import design
 from gfmav.metrics import metrics
 from gfmav.mission import load_mission
 from gfmav.runtime.cli import initial_states
-from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
+from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, run_mission
 from gfmav.sampled_sim import simulate_sampled
 
 pytestmark = [pytest.mark.timeout(240)]
@@ -151,3 +151,38 @@ def test_a_vehicle_that_disarmed_before_its_takeoff_is_armed_again(autopilot, pr
     assert armed and alt == pytest.approx(6.0, abs=0.5)
     assert len(calls) == 2, calls
     assert any("disarmed before its takeoff: arming again" in s for s in said), said
+
+
+def test_a_px4_follower_with_a_disturbance_estimate_flies_the_mixed_mission_like_its_twin(tmp_path):
+    """The mixed SITL mission (tests/sitl/sitl_mixed.toml: an ArduCopter leader, a PX4
+    follower on ``px4_velocity``) on the stubs, lockstep: the follower's agent runs the
+    observer with the input-disturbance estimate, logs it, and flies as its twin does. The
+    stub flies the profile exactly, so the estimate stays near zero."""
+    from sim_stub.cli import mission_server
+    from sim_stub.server import StubThread
+
+    m = load_mission(ROOT / "tests" / "sitl" / "sitl_mixed.toml")
+    assert {a.id: a.vehicle.disturbance for a in m.agents} == {"L": "none", "F": "input"}
+    d = design(m.problem())
+    base = free_udp_base(10 * len(m.agents), listen_offset=5)
+    server = mission_server(m, base_port=base, lockstep=True, speedup=4.0)
+    # each flavour at its autopilot's port layout: where each vehicle streams to
+    urls = {ep.vehicle.name: f"udpin:127.0.0.1:{ep.remote[1]}" for ep in server.endpoints}
+    assert sorted(urls) == ["F", "L"]
+    lines: list[str] = []
+    with StubThread(server):
+        result = asyncio.run(run_mission(m, d, tmp_path, t_end=20.0,
+                                         zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+                                         mavlink_urls=urls, log=lines.append, clock="vehicle"))
+    assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-10:])
+    ticks, _ = read_tick_log(tmp_path / "agents" / "F.jsonl")
+    dhat = np.array([r["dhat"] for r in ticks if "dhat" in r])
+    assert len(dhat) > 0.9 * len(ticks) and np.all(np.isfinite(dhat))
+    assert np.abs(dhat[len(dhat) // 2:]).max() < 0.1, np.abs(dhat).max(axis=0)
+    live = metrics(result.run)
+    twin = metrics(simulate_sampled(m, d, t_end=20.0, initial_states=initial_states(m, result.run)))
+    te, te_twin = live["final_tracking_error_max"], twin["final_tracking_error_max"]
+    print(f"mixed on stubs: final {te:.4f} m, twin {te_twin:.4f} m, "
+          f"|d̂| late max {np.abs(dhat[len(dhat) // 2:]).max():.4f}")
+    assert live["safety_violations"] == 0
+    assert te < 0.1 and abs(te - te_twin) < 0.05, (te, te_twin)
