@@ -801,11 +801,19 @@ def cmd_monitor(args) -> int:
     timeout_s = _positive(args.timeout, "--timeout", allow_zero=True)
     connect = list(args.zenoh_connect) or [DEFAULT_CONNECT]
     secure = {}
-    if args.secure is not None:
+    folder = args.secure
+    if folder is None:
+        # as gfmav run finds its keys: gfmav keys output beside the mission file
+        from gfmav.bus.security import keys_beside
+
+        beside = keys_beside(args.mission if args.mission and args.mission.endswith(".toml")
+                             else None, info.name)
+        folder = str(beside) if beside.is_dir() else None
+    if folder is not None:
         # the read-only monitor identity of the mission's key folder, through its router
         from gfmav.bus.security import MONITOR, load_keys
 
-        secure = {"tls": load_keys(args.secure, info.name).identity(MONITOR)}
+        secure = {"tls": load_keys(folder, info.name).identity(MONITOR)}
         connect = [e.replace("tcp/", "tls/", 1) if e.startswith("tcp/") else e for e in connect]
     clock = time.monotonic
     # The session first: a bad endpoint must not leave an empty recording behind.
@@ -878,7 +886,8 @@ def add_subcommands(sub) -> None:
     s.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
     s.add_argument("--secure", metavar="DIR",
                    help="key folder of gfmav keys: connect over mutual TLS as the mission's "
-                        "read-only monitor identity (tcp/ endpoints become tls/)")
+                        "read-only monitor identity (tcp/ endpoints become tls/; default: the "
+                        "folder beside the mission file, as gfmav run finds it, else plain)")
     s.add_argument("--once", action="store_true", help="print one snapshot and exit")
     s.add_argument("--json", action="store_true", help="JSON snapshots instead of the dashboard")
     s.add_argument("--timeout", type=float, default=3.0, metavar="S",

@@ -790,17 +790,35 @@ def status_line(inst: SitlInstance, st: VehicleStatus, pid: int | None) -> str:
 
 
 def run_command(mission_arg: str | None, plan: list[SitlInstance], base_port: int | None,
-                speedup: float) -> str:
-    """The ``gfmav run`` command line that flies the mission on these instances."""
+                speedup: float, keys: Path | None = None) -> str:
+    """The ``gfmav run`` command line that flies the mission on these instances (with
+    ``--secure keys`` where the bus keys are not where ``gfmav run`` finds them itself)."""
     parts = ["gfmav", "run"]
     if mission_arg:
         parts.append(mission_arg)
+    if keys is not None:
+        parts += ["--secure", str(keys)]
     if base_port is not None:
         for inst in plan:
             parts += ["--mavlink", f"{inst.agent_id}={inst.url}"]
     if speedup != 1.0:
         parts += ["--clock", "vehicle"]
     return shlex.join(parts)
+
+
+def _bus_keys(mission_arg: str | None, m, workdir: Path, out) -> Path | None:
+    """The bus keys for the run command: None where ``gfmav run`` finds ``gfmav keys`` output
+    beside the mission; else throw-away keys for every agent written to ``workdir/keys``."""
+    from gfmav.bus.security import keys_beside, write_mission_keys
+
+    if keys_beside(mission_arg, m.name).is_dir():
+        return None
+    keys = workdir / "keys"
+    if not (keys / "ca.crt").exists():
+        write_mission_keys(m.name, [a.id for a in m.agents], keys, days=7.0)
+        print(f"gfmav sitl: throw-away bus keys for mission {m.name} in {keys}/ (gfmav keys "
+              f"makes lasting ones)", file=out, flush=True)
+    return keys
 
 
 def cmd_sitl(args) -> int:
@@ -841,7 +859,8 @@ def cmd_sitl(args) -> int:
             for inst in plan:
                 print(status_line(inst, fleet.status[inst.agent_id], fleet.pids.get(inst.agent_id)),
                       file=out, flush=True)
-        command = run_command(args.mission, plan, args.base_port, fleet.speedup)
+        command = run_command(args.mission, plan, args.base_port, fleet.speedup,
+                              keys=_bus_keys(args.mission, m, workdir, out))
         if args.json:
             print(json.dumps({
                 "ready": bool(args.wait), "binary": str(fleet.binary), "px4": str(fleet.px4),

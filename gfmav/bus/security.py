@@ -62,7 +62,7 @@ from gfmav.errors import GfmavError
 
 __all__ = ["MissionKeyError", "SUPERVISOR", "MONITOR", "DEFAULT_DAYS", "Identity", "MissionKeys",
            "write_mission_keys", "load_keys", "access_control", "tls_settings",
-           "add_subcommands"]
+           "keys_beside", "add_subcommands"]
 
 SUPERVISOR = "_supervisor"
 """Common name of the run's router (cannot be an agent id)."""
@@ -439,6 +439,15 @@ def access_control(mission: str, agents) -> dict:
             "subjects": subjects, "policies": policies}
 
 
+def keys_beside(mission_arg: str | None, mission: str) -> Path:
+    """Where ``gfmav keys`` writes a mission's key folder by default and where ``gfmav run``
+    looks for it: beside the mission file (``mission/sitl_quad.toml`` →
+    ``mission/sitl_quad.keys``), or ``./<name>.keys`` for the embedded default mission."""
+    if mission_arg:
+        return Path(mission_arg).with_suffix(".keys")
+    return Path.cwd() / f"{mission}.keys"
+
+
 # ---- gfmav keys
 
 
@@ -446,6 +455,8 @@ def cmd_keys(args) -> int:
     from gfmav.mission import load_mission
 
     m = load_mission(args.mission)
+    if args.out is None:
+        args.out = str(keys_beside(args.mission, m.name))
     written = write_mission_keys(m.name, [a.id for a in m.agents], Path(args.out),
                                  days=args.days, force=args.force)
     keys = load_keys(args.out, m.name)
@@ -461,7 +472,9 @@ def add_subcommands(sub) -> None:
     s = sub.add_parser("keys", help="write a mission CA and one TLS identity per agent, the "
                                     "supervisor and a read-only monitor (for --zenoh-tls)")
     s.add_argument("mission", nargs="?", help="mission file (default: the embedded default)")
-    s.add_argument("--out", required=True, metavar="DIR", help="key folder to write")
+    s.add_argument("--out", metavar="DIR",
+                   help="key folder to write (default: beside the mission file, MISSION.keys, "
+                        "where gfmav run finds it; ./NAME.keys for the embedded default)")
     s.add_argument("--days", type=positive("days"), default=DEFAULT_DAYS, metavar="D",
                    help=f"validity of the certificates (default {DEFAULT_DAYS:g} days)")
     s.add_argument("--force", action="store_true", help="replace an existing key folder's files")

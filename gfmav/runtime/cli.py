@@ -147,6 +147,40 @@ def check_tls(m, folder, agent_ids=None) -> None:
 _TLS_HELP = ("key folder of gfmav keys: Zenoh over mutual TLS with the mission's certificates "
              "and access control (each agent may put on its own keys only)")
 
+INSECURE_WARNING = ("warning: --insecure: the agents' Zenoh bus is plain TCP without access "
+                    "control; any process that reaches {listen} can read every state and "
+                    "publish forged ones (a leader's position, a neighbour's, a start epoch)")
+"""The one line ``gfmav run --insecure`` and ``gfmav demo --insecure`` print."""
+
+
+def bus_keys(args, m, *, out: Path | None = None) -> str | None:
+    """The key folder a run's bus is secured with, or None on ``--insecure`` (after its
+    warning line). ``--secure DIR`` first, then ``gfmav keys`` output beside the mission
+    (:func:`gfmav.bus.security.keys_beside`); with neither, the demo makes throw-away keys in
+    its run folder ``out`` and ``gfmav run`` refuses in one line saying how to make them."""
+    from gfmav.bus.security import keys_beside, write_mission_keys
+
+    if args.insecure:
+        if args.zenoh_tls is not None:
+            raise GfmavError("--insecure and --secure contradict each other: choose one")
+        print(INSECURE_WARNING.format(listen=args.zenoh_listen), file=sys.stderr)
+        return None
+    folder = args.zenoh_tls
+    if folder is None:
+        beside = keys_beside(args.mission, m.name)
+        if beside.is_dir():
+            folder = str(beside)
+        elif out is not None:
+            folder = str(out / "keys")
+            write_mission_keys(m.name, [a.id for a in m.agents], Path(folder), days=1.0)
+        else:
+            made = "gfmav keys" + (f" {args.mission}" if args.mission else "")
+            raise GfmavError(f"mission {m.name} flies on a secure bus and has no keys at {beside}: "
+                             f"make them with `{made}`, or give --secure DIR, or fly the plain "
+                             f"bus with --insecure")
+    check_tls(m, folder)
+    return folder
+
 
 def _progress_bar(total: float, enabled: bool):
     from gfmav.cli_common import progress as _progress
@@ -161,8 +195,7 @@ def cmd_run(args) -> int:
 
     key = _link_key(args)  # a bad key file fails here, before any agent starts
     m, d = _mission_and_design(args.mission)
-    if args.zenoh_tls is not None:
-        check_tls(m, args.zenoh_tls)
+    tls = bus_keys(args, m)
     out = Path(args.out) if args.out else default_out("run", m.name)
     t_end = args.t_end if args.t_end is not None else m.horizon_s
     quiet = args.json
@@ -175,7 +208,7 @@ def cmd_run(args) -> int:
             m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
             zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t),
             log=log if not show else (lambda s: None), clock=args.clock, mavlink_urls=urls,
-            on_exit=args.on_exit, zenoh_tls=args.zenoh_tls, preflight=not args.no_preflight,
+            on_exit=args.on_exit, zenoh_tls=tls, preflight=not args.no_preflight,
             assemble=args.assemble,
             agent_extra=["--mavlink-key", args.mavlink_key] if args.mavlink_key else None))
     result.loop["wall_time_s"] = time.time() - t0
@@ -300,16 +333,18 @@ def cmd_demo(args) -> int:
     for n, _, _ in args.reboot:
         if n not in {a.id for a in m.agents}:
             raise GfmavError(f"--reboot: mission {m.name} has no agent {n!r}")
-    if args.zenoh_tls is not None:
-        check_tls(m, args.zenoh_tls)  # before the stubs start
     out = Path(args.out) if args.out else default_out("demo", m.name)
     out.mkdir(parents=True, exist_ok=True)
+    tls = bus_keys(args, m, out=out)  # before the stubs start
     t_end = args.t_end if args.t_end is not None else m.horizon_s
     say = (lambda s: print(s, file=sys.stderr)) if not args.json else (lambda s: None)
     clock = "wall" if args.realtime else "vehicle"
     say(f"demo: {len(m.agents)} stub vehicles and {len(m.agents)} agents for mission {m.name}, "
         f"{t_end:g} s in real time ({'free-running' if args.realtime else 'lockstep'}); "
         f"run folder {out}/")
+    if tls is not None:
+        say(f"demo: secure bus (mutual TLS and access control, keys in {tls}/); watch it with "
+            f"`gfmav monitor --secure {tls}`")
     stub_log = open(out / "stubs.log", "w")
     argv = [sys.executable, "-m", "gfmav", "stub", "--exit-with-parent"] \
         + ([args.mission] if args.mission else []) \
@@ -346,7 +381,7 @@ def cmd_demo(args) -> int:
             result = run_until_stopped(run_mission(
                 m, d, out, safety=not args.no_safety, t_end=args.t_end, in_process=args.in_process,
                 zenoh_listen=args.zenoh_listen, progress=lambda t, n: bar(t), log=log,
-                clock=clock, faults=faults, zenoh_tls=args.zenoh_tls,
+                clock=clock, faults=faults, zenoh_tls=tls,
                 preflight=not args.no_preflight, assemble=args.assemble))
         agent_log.close()
         result.loop["wall_time_s"] = time.time() - t0
@@ -452,7 +487,13 @@ def add_subcommands(sub) -> None:
                             "core steps batched")
         s.add_argument("--zenoh-listen", default=DEFAULT_ZENOH_LISTEN, metavar="EP")
         s.add_argument("--zenoh-tls", "--secure", metavar="DIR",
-                       help=_TLS_HELP + "; the run listens on tls/ as the mission router")
+                       help=_TLS_HELP + "; the run listens on tls/ as the mission router "
+                            "(default: the gfmav keys folder beside the mission, MISSION.keys"
+                            + ("; else throw-away keys in the run folder)" if name == "demo"
+                               else ")"))
+        s.add_argument("--insecure", action="store_true",
+                       help="fly the plain Zenoh bus: no TLS, no access control (any process "
+                            "that reaches it can read and forge states)")
         s.add_argument("--no-preflight", action="store_true",
                        help="start without the pre-flight check (default: before the start the "
                             "sampled twin is flown from where the vehicles are, and a predicted "

@@ -1,5 +1,7 @@
-"""``gfmav run --zenoh-tls``: the default mission on lockstep stub vehicles with every agent a
-mutual-TLS client of the run's router and its access control, a short horizon."""
+"""``gfmav run``, secure by default: the default mission on lockstep stub vehicles with every
+agent a mutual-TLS client of the run's router and its access control, a short horizon. The
+keys are ``gfmav keys`` output where ``gfmav run`` looks for them without being told
+(``./<mission>.keys`` for the embedded default mission)."""
 
 from __future__ import annotations
 
@@ -16,11 +18,13 @@ pytestmark = [pytest.mark.timeout(120)]
 T_END = 4.0
 
 
-def test_default_mission_flies_over_tls_with_access_control(mission, tmp_path):
+def test_default_mission_flies_over_tls_with_access_control(mission, tmp_path, monkeypatch):
     from gfmav.cli import main
 
-    keys = tmp_path / "keys"
-    assert main(["keys", "--out", str(keys)]) == 0
+    monkeypatch.chdir(tmp_path)
+    assert main(["keys"]) == 0
+    keys = tmp_path / f"{mission.name}.keys"
+    assert (keys / "ca.crt").is_file()
     base = free_udp_base(len(mission.agents))
     stub = subprocess.Popen([sys.executable, "-m", "gfmav", "stub", "--base-port", str(base),
                              "--lockstep"], stdout=open(tmp_path / "stubs.log", "w"),
@@ -31,9 +35,9 @@ def test_default_mission_flies_over_tls_with_access_control(mission, tmp_path):
         urls = [f"--mavlink={a.id}=udpin:127.0.0.1:{base + a.instance}" for a in mission.agents]
         run = subprocess.run(
             [sys.executable, "-m", "gfmav", "run", "--out", str(out), "--json", "--in-process",
-             "--clock", "vehicle", "--t-end", repr(T_END), "--zenoh-tls", str(keys),
+             "--clock", "vehicle", "--t-end", repr(T_END),
              "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", *urls],
-            capture_output=True, text=True, timeout=100)
+            capture_output=True, text=True, timeout=100, cwd=tmp_path)
     finally:
         stub.terminate()
         stub.wait(10)

@@ -30,7 +30,7 @@ def _run(m, base, out: Path, *extra: str) -> subprocess.Popen:
     urls = [f"--mavlink={a.id}=udpin:127.0.0.1:{base + 10 * a.instance}" for a in m.agents]
     return subprocess.Popen(
         [sys.executable, "-m", "gfmav", "run", str(MISSION), "--out", str(out), "--json",
-         "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", *urls, *extra],
+         "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--insecure", *urls, *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -86,6 +86,7 @@ def test_sigterm_holds_every_vehicle_writes_the_run_and_the_next_run_works(tmp_p
         held_after = time.monotonic() - t_sig
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 130, err[-2000:]
+        assert err.startswith("warning: --insecure: the agents' Zenoh bus is plain TCP"), err[:300]
         assert not _agents_alive(first)
         summary = json.loads((first / "metrics.json").read_text())
         assert summary["interrupted"]["flown_s"] >= 3.0

@@ -113,7 +113,9 @@ def test_gfmav_sitl_launches_waits_armable_releases_the_port_and_stops_on_sigter
         line = p.stdout.readline()           # one JSON object once every vehicle is armable
         assert line, p.stderr.read() if p.poll() is not None else "no output"
         doc = json.loads(line)
-        assert doc["ready"] and doc["run"] == f"gfmav run {MISSION} --clock vehicle"
+        # no gfmav keys output beside the mission: throw-away keys in the fleet's folder
+        assert doc["ready"] and doc["run"] == f"gfmav run {MISSION} --secure {workdir / 'keys'} --clock vehicle"
+        assert (workdir / "keys" / "ca.crt").is_file()
         (v,) = doc["vehicles"]
         assert (v["agent"], v["instance"], v["sysid"], v["url"]) == ("F", 1, 2, "udpin:127.0.0.1:14560")
         pids = [v["pid"]]
