@@ -17,6 +17,14 @@ Two clocks (:attr:`AgentOptions.clock`): ``wall`` ticks on this computer's clock
 staggered phases (real vehicles); ``vehicle`` ticks on each sample stamped at a tick time
 and stamps its command with that time, so that a lockstep stub (``gfmav stub --lockstep``)
 waits for it — the simulation then does not depend on how busy the computer is.
+
+:class:`AgentProcess` is put together from its concerns, one module each: the vehicle's
+lifecycle (:mod:`gfmav.runtime.lifecycle`: prepare, engage, hold, watch, prepare again,
+release), the clocks (:mod:`gfmav.runtime.clocks`), what it publishes
+(:mod:`gfmav.runtime.publishing`), its options and counters (:mod:`gfmav.runtime.options`)
+and the in-process host (:mod:`gfmav.runtime.hosted`). This module keeps the flight's
+sequence and the tick loop: the tick, its inputs (the vehicle's sample propagated to the
+tick, the neighbours) and its command, one idea at about 700 lines.
 """
 
 from __future__ import annotations
@@ -27,66 +35,49 @@ import gc
 import json
 import math
 import signal
-import statistics
 import time
 from collections import deque
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
-import orjson
 
-from gfmav.bus.barrier import BarrierError, StartBarrier
+from gfmav.bus.barrier import StartBarrier
 from gfmav.bus.neighbours import NeighbourTable, StatePublisher
-from gfmav.bus.payload import StateMsg, TelemetryMsg
+from gfmav.bus.payload import StateMsg
 from gfmav.bus.plausibility import for_mission as plausibility_for
 from gfmav.bus.presence import declare_presence
 from gfmav.bus.session import open_session
 from gfmav.bus.telemetry import TelemetryPublisher
 from gfmav.core.barrier import BarrierPlan
 from gfmav.core.design import Design, design, design_tracker
-from gfmav.core.dynamics import LinearPropagator, state_from_output
+from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.memo import IdentityMemo
 from gfmav.core.potential import pair_indices
-from gfmav.core.sampled import Peer, SampledFollower, SampledLeader, TickInput, tick_many
+from gfmav.core.sampled import Peer, SampledFollower, SampledLeader, TickInput
 from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint
-from gfmav.mission import Agent as AgentSpec
 from gfmav.mission import Mission
 from gfmav.runtime.autopilot import strategy_for
+from gfmav.runtime.clocks import FREE_RUNNING_HOLD_S, AgentClocks, _Stopped
 from gfmav.runtime.follow import FollowMonitor
-from gfmav.runtime.preflight import PHASES, Verdict, VerdictFollower
+from gfmav.runtime.hosted import HostedStart, TickBatcher
+from gfmav.runtime.lifecycle import (
+    CLOCK_SPREAD_S,
+    SAMPLE_STALE_S,
+    VehicleLifecycle,
+    _state_from_output,
+)
+from gfmav.runtime.options import AgentOptions, LoopStats, default_mavlink_url
+from gfmav.runtime.preflight import VerdictFollower
 from gfmav.runtime.priority import raise_priority
-from gfmav.runtime.vehicle import HEARTBEAT_TIMEOUT_S, VehicleClient
+from gfmav.runtime.publishing import TELEMETRY_EVERY, Publishing, _tick_line
+from gfmav.runtime.vehicle import VehicleClient
 from gfmav.runtime.vehicle_params import read_and_check
 from gfmav.sampled_sim import bound_for, follower_barrier
 
-__all__ = ["AgentOptions", "AgentProcess", "default_mavlink_url", "SAMPLE_STALE_S"]
+__all__ = ["AgentOptions", "AgentProcess", "HostedStart", "TickBatcher", "default_mavlink_url",
+           "SAMPLE_STALE_S", "FREE_RUNNING_HOLD_S"]
 
-SAMPLE_STALE_S = 0.5
-"""Vehicle telemetry older than this makes the agent degraded."""
-FREE_RUNNING_HOLD_S = 0.2
-"""On the wall clock a command may be held this long (a stalled host): the barrier is
-predicted over it. The offline twin with a 160 ms stall at the worst moment of the default
-mission leaves the band with one period's horizon and holds with 0.2 s
-(``tests/core/test_sampled.py``); the nominal tracking error is unchanged."""
-PRESTART_SILENCE_S = 10.0
-"""On the vehicle's clock, no telemetry this long before the start is an error."""
-CLOCK_SPREAD_S = 2.0
-"""On the vehicles' clock, a start this much later than this agent proposed means the
-vehicles' clocks differ (the barrier's wait is far shorter)."""
-HOLD_STAMP_AHEAD_S = 0.5
-"""Without ``AgentOptions.engage_early``, a hold setpoint is stamped with the start when that
-is this close (the stub accepts stamps within 1 s behind its clock); with it, from the
-agreement on."""
-TELEMETRY_EVERY = 5
-HEARTBEAT_LOST_S = 10.0
-"""With fresh telemetry, a vehicle is lost only after this long without a heartbeat: ten
-lost in a row at 1 Hz, one in 10 million on a link losing 20 % (about 1 in 3,000 an hour).
-At 5 s (five in a row, one in 3,125) the 20 % loss fault test, about 100 heartbeats of nine
-agents, would take a vehicle for lost about once in 30 runs (its CI run did); fresh
-telemetry already says the link is up, and a heartbeat only adds its mode."""
 NEIGHBOUR_WAIT_S = 4.0
 """On the vehicles' clock, the longest a tick waits for a neighbour's previous state (real s).
 A lockstep clock waits for this tick's setpoint meanwhile, so the wait costs real time only;
@@ -99,39 +90,10 @@ and then, and at 2 s a CI run starved by its SITL tier once. A neighbour waited 
 is not waited for again until a newer state of it comes: a neighbour that stops costs one
 wait."""
 STALLED_CLOCK_S = 20.0
-EXPLAINED_S = 5.0
-"""A vehicle that leaves the external mode, or is disarmed, within this long (real s) of its
-agent's last interruption (the vehicle lost or restarted, the setpoints paused longer than
-:data:`SETPOINT_PAUSE_S`) left it for that reason: the autopilot's setpoint-loss failsafe
-(PX4 ``COM_OF_LOSS_T``, a restarted ArduCopter), and the agent takes it back. Otherwise
-somebody else changed it (a pilot, a ground station, the autopilot's battery or geofence
-failsafe): an operator override, which the agent does not fight."""
-SETPOINT_PAUSE_S = 0.5
-"""A gap between two setpoints longer than this is an interruption (PX4's ``COM_OF_LOSS_T``
-is 1 s by default: half of it, so that an override is never taken for a failsafe)."""
-REAL_TIME_MIN = 0.9
-"""On the wall clock, a vehicle whose clock runs slower than this against ours (over
-:class:`~gfmav.runtime.vehicle.ClockRate`'s window) is reported behind real time: a
-simulated autopilot its host starves answers every command late, which no delay the
-profile was identified with allows for."""
 """On the vehicles' clock, the run ends once the mission's clock (the vehicle's, or with it
 silent the neighbours') has not moved for this long (real s). A lockstep clock may run far
 slower than real time (it waits for the slowest controller and for lost datagrams), but it
 never stands still longer than the stub's gate timeout (5 s) while anybody flies."""
-RELEASE_TIMEOUT_S = 8.0
-"""The longest the end of a run waits for the vehicle to take ``--on-exit``'s mode (real s)."""
-RESEND_S = 0.02
-"""On the vehicle's clock, the last setpoint is repeated this often (real s) while the
-vehicle's next sample is awaited: a lost setpoint would hold a lockstep clock."""
-"""Telemetry goes out every 5th tick (10 Hz at 50 Hz)."""
-
-
-def default_mavlink_url(agent: AgentSpec) -> str:
-    """The PX4-SITL port layout of the stub: instance i streams to udp 14540+i
-    (ArduPilot profiles: 14550+10 i)."""
-    if agent.vehicle.autopilot == "ardupilot":
-        return f"udpin:127.0.0.1:{14550 + 10 * agent.instance}"
-    return f"udpin:127.0.0.1:{14540 + agent.instance}"
 
 
 def _tls_session(mission: str, agent_id: str, folder) -> dict:
@@ -145,262 +107,7 @@ def _tls_session(mission: str, agent_id: str, folder) -> dict:
     return {"tls": load_keys(folder, mission).identity(agent_id), "mode": "client"}
 
 
-@dataclass
-class AgentOptions:
-    mavlink_url: str | None = None
-    system_id: int | None = None
-    """Expected system id (default: instance + 1)."""
-    zenoh_connect: tuple[str, ...] = ()
-    zenoh_listen: tuple[str, ...] = ()
-    zenoh_config: str | None = None
-    zenoh_tls: str | Path | None = None
-    """A key folder of ``gfmav keys``: connect over mutual TLS as this agent's identity, as a
-    client of the mission router (whose access control lets it put on its own keys only)."""
-    safety: bool = True
-    on_exit: str = "hold"
-    """``hold`` (hover where it is), ``brake``, ``land`` or ``rtl``
-    (:meth:`gfmav.runtime.autopilot.Autopilot.release`)."""
-    log_path: Path | None = None
-    """JSON lines, one per tick."""
-    t_end: float | None = None
-    max_neighbour_age_s: float = 0.5
-    start_timeout_s: float = 180.0
-    preflight: bool = False
-    """Wait for the supervisor's pre-flight verdict before the start barrier
-    (:mod:`gfmav.runtime.preflight`); refused, exit 2 with its line."""
-    barrier_lead_s: float = 3.0
-    lead_s: float | None = None
-    """Actuation latency the law compensates (default: measured, :meth:`AgentProcess._lead`)."""
-    barrier_hold_s: float | None = None
-    """Horizon over which the barrier is predicted, i.e. how long a command may be held
-    (default: on the vehicle's clock one period, which is exact; on the wall clock
-    :data:`FREE_RUNNING_HOLD_S` or the longest recent tick period, whichever is longer)."""
-    phase_s: float | None = None
-    """Offset of this agent's ticks within a period (default: spread by instance)."""
-    priority: bool = True
-    """Ask for a higher CPU priority (:mod:`gfmav.runtime.priority`)."""
-    telemetry_rate_hz: float | None = None
-    """Rate requested for LOCAL_POSITION_NED (default: twice the mission's tick rate)."""
-    timesync_hz: float = 4.0
-    """TIMESYNC requests per real second, at least 1 (the link's delay, which the wall
-    clock's lead compensates; on the vehicle's clock the lead is 0 and the delay is only
-    reported)."""
-    plausibility: bool = True
-    """Refuse neighbours' states that are physically impossible (:mod:`gfmav.bus.plausibility`)."""
-    zenoh_loss: float = 0.0
-    """Fault injection: drop this fraction of the neighbours' states on arrival (a lossy
-    network between agents; ``gfmav demo --zenoh-loss``)."""
-    handle_signals: bool = True
-    """Stop on SIGINT/SIGTERM (off when several agents share a process: its owner stops them)."""
-    session: object | None = None
-    """An open Zenoh session the agent shares with others of its process (``gfmav run
-    --in-process``); the agent declares its keys on it and leaves it open. None: the agent
-    opens its own."""
-    state_feed: object | None = None
-    """With ``session``: the process's :class:`gfmav.bus.neighbours.StateFeed`, through
-    which the agent publishes and follows states."""
-    engage_early: bool = True
-    """On the vehicle's clock, ask for the external mode before the start barrier, and stamp
-    the hold with the start as soon as it is agreed, not 1 s and 0.5 s before the start. A
-    lockstep clock waits at the start only for vehicles already in the external mode: a mode
-    command lost 1 s before the start (its retry comes 1.5 s later) left the agent starting
-    late (the 20 % loss fault test: agents up to 1.9 s late in 8 of 9 runs); and a host of
-    many agents reads its vehicles up to a second late."""
-    only_read_streams: bool = False
-    """Stop the vehicle's fast streams the agent does not read (a host of many agents)."""
-    start: object | None = None
-    """The process's :class:`HostedStart` (agents sharing a process): one participant in
-    the start barrier for all of them. None: the agent's own."""
-    resend_s: float = RESEND_S
-    """On the vehicle's clock, how often (real s) the last setpoint is repeated while the
-    next sample is awaited."""
-    batcher: object | None = None
-    """The process's :class:`TickBatcher` (agents sharing a process): the followers' core
-    steps that fall due together are computed together. None: each on its own."""
-    clock: str = "wall"
-    """``wall``: ticks on this computer's clock, the start epoch in unix time (real
-    vehicles). ``vehicle``: ticks on the vehicle's clock (``time_boot_ms``), one per
-    sample at a tick time, setpoints stamped with it, the epoch in vehicle time: for
-    simulated vehicles sharing one simulation clock (``gfmav stub --lockstep``)."""
-
-
-@dataclass
-class LoopStats:
-    periods_ms: list = field(default_factory=list)
-    setpoint_gaps_ms: list = field(default_factory=list)
-    neighbour_ages_ms: list = field(default_factory=list)
-    late_ms: list = field(default_factory=list)
-    compute_ms: list = field(default_factory=list)
-    ticks: int = 0
-    clipped: int = 0
-    barrier: int = 0
-    """Ticks whose command the braking barrier changed."""
-    barrier_infeasible: int = 0
-    """Ticks on which no command kept every pair's barrier (the least bad one was sent)."""
-    degraded_ticks: int = 0
-    skipped: int = 0
-    resent: int = 0
-    """Setpoints repeated while waiting for the vehicle's clock (lost datagrams)."""
-    behind_real_time_s: float = 0.0
-    """Seconds (ours) during which the vehicle's clock ran below ``REAL_TIME_MIN`` of ours."""
-    vehicle_rate_min: float | None = None
-    """The slowest the vehicle's clock ran against ours over a window (1: real time)."""
-    vehicle_params: dict | None = None
-    """The autopilot parameters read before the start (:mod:`gfmav.runtime.vehicle_params`)."""
-    t_first: float | None = None
-    t_last: float | None = None
-
-    def summary(self) -> dict:
-        def p(a, q):
-            return float(np.percentile(a, q)) if len(a) else None
-        dur = (self.t_last - self.t_first) if self.ticks > 1 else None
-        return {
-            "ticks": self.ticks,
-            "rate_hz": (self.ticks - 1) / dur if dur else None,
-            "period_p99_ms": p(self.periods_ms, 99),
-            "period_max_ms": max(self.periods_ms) if self.periods_ms else None,
-            "setpoint_gap_max_ms": max(self.setpoint_gaps_ms) if self.setpoint_gaps_ms else None,
-            "neighbour_age_p99_ms": p(self.neighbour_ages_ms, 99),
-            "neighbour_age_max_ms": max(self.neighbour_ages_ms) if self.neighbour_ages_ms else None,
-            "late_p99_ms": p(self.late_ms, 99),
-            "compute_p50_ms": p(self.compute_ms, 50),
-            "compute_p99_ms": p(self.compute_ms, 99),
-            "clipped_ticks": self.clipped,
-            "barrier_ticks": self.barrier,
-            "barrier_infeasible_ticks": self.barrier_infeasible,
-            "degraded_ticks": self.degraded_ticks,
-            "skipped_ticks": self.skipped,
-            "resent_setpoints": self.resent,
-            "behind_real_time_s": round(self.behind_real_time_s, 2),
-            "vehicle_rate_min": self.vehicle_rate_min,
-            "vehicle_params": self.vehicle_params,
-            "cpu_s": time.process_time(),
-        }
-
-
-class HostedStart:
-    """The start barrier of the agents one process hosts: one participant for all of them
-    (:class:`gfmav.bus.barrier.StartBarrier` with ``hosted``).
-
-    Each agent of its own proposes its clock plus the lead when it is ready. Here the
-    process proposes once its last agent is ready, from that agent's clock: the same epoch
-    the agents would have agreed on, without every agent's ready messages going to every
-    other (agents × agents messages a round: with 112 agents the barrier alone took 9 s
-    and held the process's event loop up long enough to miss the start).
-    """
-
-    def __init__(self, session, mission: str, hosted: list[str], expected: list[str],
-                 lead_s: float) -> None:
-        self.session, self.mission = session, mission
-        self.hosted, self.expected, self.lead_s = list(hosted), list(expected), lead_s
-        self._ready: set[str] = set()
-        self._barrier: StartBarrier | None = None
-        self._created = asyncio.Event()
-        self._closing = None
-
-    async def wait(self, agent: str, clock, timeout_s: float) -> float:
-        """``agent`` is ready: the agreed start, once every hosted agent is and the other
-        processes agree (BarrierError after ``timeout_s``, naming who is missing)."""
-        self._ready.add(agent)
-        if not self._created.is_set() and self._ready >= set(self.hosted):
-            self._barrier = StartBarrier(self.session, self.mission, self.hosted[0],
-                                         self.expected, clock=clock, lead_s=self.lead_s,
-                                         hosted=self.hosted[1:])
-            self._created.set()
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        try:
-            await asyncio.wait_for(self._created.wait(), timeout_s)
-        except TimeoutError:
-            missing = sorted(set(self.hosted) - self._ready)
-            raise BarrierError(f"start barrier of mission {self.mission} timed out after "
-                               f"{timeout_s:g} s; agents of this process not ready: "
-                               f"{', '.join(missing)}") from None
-        b = self._barrier
-        while (epoch := b.poll()) is None:
-            if loop.time() > deadline:
-                raise BarrierError(b.describe_wait(timeout_s))
-            await asyncio.sleep(0.02)
-        if self._closing is None:
-            # keep answering until the other processes have agreed too
-            self._closing = loop.call_later(5.0, self.close)
-        return epoch
-
-    @property
-    def conflict(self) -> str | None:
-        """:attr:`gfmav.bus.barrier.StartBarrier.conflict` of the process's barrier."""
-        return self._barrier.conflict if self._barrier is not None else None
-
-    @property
-    def refused(self) -> int:
-        return self._barrier.refused if self._barrier is not None else 0
-
-    @property
-    def last_refusal(self) -> str | None:
-        return self._barrier.last_refusal if self._barrier is not None else None
-
-    def close(self) -> None:
-        if self._barrier is not None:
-            self._barrier.close()
-            self._barrier = None
-
-
-class TickBatcher:
-    """The core steps of the followers one process hosts, computed together.
-
-    An agent whose tick is due hands its inputs over and waits. The steps handed over are
-    computed by one :func:`gfmav.core.sampled.tick_many` once every hosted follower has
-    handed its step over, or ``window_s`` after the first one (a follower whose vehicle is
-    lost ticks no step): on the vehicles' clock the followers tick at the same time, their
-    samples arriving within a fraction of a millisecond. With ``window_s`` 0 the batch is
-    what was handed over within one turn of the event loop. Each result is exactly the
-    agent's own ``tick``: batching changes the cost, not the law.
-    """
-
-    def __init__(self, followers: int = 0, window_s: float = 0.0) -> None:
-        self.followers = int(followers)
-        self.window_s = float(window_s)
-        self._pending: list[tuple[object, TickInput, asyncio.Future]] = []
-        self._timer: asyncio.Handle | None = None
-        self.batches = 0
-        self.steps = 0
-
-    def step(self, controller, x: TickInput) -> asyncio.Future:
-        loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        self._pending.append((controller, x, fut))
-        if self.followers and len(self._pending) >= self.followers:
-            if self._timer is not None:
-                self._timer.cancel()
-            self._flush()
-        elif self._timer is None:
-            self._timer = (loop.call_later(self.window_s, self._flush) if self.window_s > 0
-                           else loop.call_soon(self._flush))
-        return fut
-
-    def _flush(self) -> None:
-        self._timer = None
-        pending, self._pending = self._pending, []
-        live = [(c, x, f) for c, x, f in pending if not f.done()]
-        if not live:
-            return
-        try:
-            results = tick_many([(c, x) for c, x, _ in live])
-        except Exception:
-            # one agent's inputs broke the step: each one alone, so that only its tick fails
-            for c, x, f in live:
-                try:
-                    f.set_result(tick_many([(c, x)])[0])
-                except Exception as e:
-                    f.set_exception(e)
-            return
-        self.batches += 1
-        self.steps += len(live)
-        for (_, _, f), r in zip(live, results, strict=True):
-            f.set_result(r)
-
-
-class AgentProcess:
+class AgentProcess(AgentClocks, VehicleLifecycle, Publishing):
     """Everything one agent does, from the vehicle's boot to letting it go."""
 
     def __init__(self, mission: Mission, agent_id: str, options: AgentOptions, log=print,
@@ -560,41 +267,6 @@ class AgentProcess:
             v.close()
         return self.exit_code
 
-    async def _gcs_heartbeat(self) -> None:
-        """HEARTBEAT at 1 Hz (a ground station's), TIMESYNC at ``timesync_hz`` (the link's
-        delay)."""
-        v = self.vehicle
-        every = 1.0 / max(self.opt.timesync_hz, 1.0)
-        next_hb = 0.0
-        while True:
-            now = time.monotonic()
-            if now >= next_hb:
-                v.send(v.link.mav.heartbeat_encode(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID,
-                                                   0, 0, ml.MAV_STATE_ACTIVE))
-                next_hb = now + 1.0 - 1e-3
-            v.send_timesync()
-            await asyncio.sleep(every)
-
-    def _lead(self) -> float:
-        """Expected time from a tick to its command acting: our compute until the send plus
-        the link's one-way delay (TIMESYNC); bounded by half a period."""
-        if self.opt.lead_s is not None:
-            return self.opt.lead_s
-        if self.vehicle_clock:
-            return 0.0  # a stamped command acts from its stamp on (lockstep)
-        # statistics.median: the same value as np.median, without making an array per tick
-        send = statistics.median(self._send_delays) if self._send_delays else 0.0
-        link = self.vehicle.link_delay_s or 0.0
-        return float(np.clip(send + link, 0.0, self.period / 2))
-
-    def _barrier_hold(self) -> float:
-        if self.opt.barrier_hold_s is not None:
-            return self.opt.barrier_hold_s
-        if self.vehicle_clock:
-            return self.period
-        recent = self.stats.periods_ms[-500:]
-        longest = max(recent) * 1e-3 if recent else 0.0
-        return min(max(FREE_RUNNING_HOLD_S, longest), SAMPLE_STALE_S)
 
     async def _fly(self, session, logf) -> None:
         m, a, v = self.mission, self.spec, self.vehicle
@@ -689,209 +361,6 @@ class AgentProcess:
         # the hold stream goes on until the first tick: no gap in the setpoints
         await self._ticks(logf, streamer)
 
-    async def _assemble(self, follower) -> Verdict:
-        """Fly the supervisor's assembly (:mod:`gfmav.runtime.preflight`): a position target
-        for each phase, streamed until the verdict is final; telemetry at 5 Hz says where the
-        vehicle is. The external mode is asked for once targets stream (PX4's OFFBOARD needs
-        them; ArduPilot is in GUIDED since its takeoff)."""
-        v, a = self.vehicle, self.spec
-        said = [0]
-
-        async def stream():
-            next_tele = 0.0
-            while True:
-                verdict = follower.latest
-                if verdict.final:
-                    return
-                target = verdict.targets.get(a.id)
-                if target is None:
-                    raise GfmavError(f"agent {a.id}: the supervisor's assembly has no target "
-                                     f"for it")
-                if verdict.phase != said[0]:
-                    said[0] = verdict.phase
-                    self.log(f"assembling: phase {verdict.phase}/3 "
-                             f"({PHASES[verdict.phase - 1]}), to {target[0]:.1f} m N, "
-                             f"{target[1]:.1f} m E, {target[2]:.1f} m")
-                if v.sample is not None:
-                    self._last_frame = self.strategy.position_setpoint(
-                        v, np.array(target[:2]), target[2])
-                    v.send(self._last_frame)
-                    self._publish_state(None, time.time(), pre_start=True)
-                    if time.monotonic() >= next_tele:
-                        next_tele = time.monotonic() + 0.2
-                        self._publish_telemetry(0.0, time.time(), None)
-                await asyncio.sleep(self.period)
-
-        task = asyncio.create_task(stream())
-        try:
-            await asyncio.sleep(15 * self.period)
-            if not task.done():
-                await self._engage()
-            await task
-        finally:
-            task.cancel()
-        return follower.latest
-
-    def _refuse_a_split_start(self) -> None:
-        """Before the start: a start barrier that has seen two own proposals of one agent
-        since it agreed (:mod:`gfmav.bus.barrier`) means the others may start at another
-        time, or not at all; the vehicle holds (``--on-exit``) and the agent says why."""
-        b = self._start_barrier
-        why = b.conflict if b is not None else None
-        if why is not None:
-            raise GfmavError(f"agent {self.spec.id}: not starting: {why}")
-
-    async def _engage(self) -> None:
-        """The external mode, confirmed by a heartbeat or, on the vehicles' clock, no longer
-        awaited once that clock is at the start: a lockstep clock parks there (and sends no
-        heartbeat) until every first tick is in, so a confirmation still missing then would
-        hold the whole clock for the stub's gate timeout and start this agent late."""
-        v = self.vehicle
-        parked = (lambda: self.epoch is not None and
-                  self._now() >= self.epoch - self.period - 5e-4) if self.vehicle_clock else None
-        if await self._until(self.strategy.engage(v, stop_waiting=parked)):
-            self.log(f"{self.strategy.mode_name(v)} confirmed")
-
-    async def _until(self, aw):
-        """Await ``aw`` unless a stop is requested first."""
-        task = asyncio.ensure_future(aw)
-        stop = asyncio.ensure_future(self._stop.wait())
-        done, _ = await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
-        if task in done:
-            stop.cancel()
-            return task.result()
-        task.cancel()
-        raise _Stopped()
-
-    async def _sleep_until(self, wall: float) -> None:
-        delay = wall - time.time()
-        if delay > 0:
-            await asyncio.sleep(delay)
-
-    def _now(self) -> float:
-        """Now on the agent's clock: unix time, or the latest vehicle time stamp."""
-        if not self.vehicle_clock:
-            return time.time()
-        s = self.vehicle.sample
-        return 0.0 if s is None else s.t_vehicle
-
-    def _barrier_clock(self) -> float:
-        """The agent's clock for its start proposal (which adds the barrier's lead); on the
-        vehicle's clock such that the proposal is a whole number of periods, so that every
-        tick falls on a sample."""
-        if not self.vehicle_clock:
-            return time.time()
-        lead = self.opt.barrier_lead_s
-        return math.ceil((self._now() + lead) / self.period - 1e-9) * self.period - lead
-
-    async def _wait_clock(self, t: float) -> None:
-        """Until ``t`` on the agent's clock."""
-        if not self.vehicle_clock:
-            return await self._sleep_until(t)
-        v = self.vehicle
-        for _ in range(int(PRESTART_SILENCE_S / SAMPLE_STALE_S)):
-            if await v.wait_vehicle_time(t, SAMPLE_STALE_S):
-                return
-            if v.sample is None or time.time() - v.sample.t_rx > SAMPLE_STALE_S:
-                self.log("waiting for the vehicle's clock (no telemetry)")
-        raise LinkError(f"vehicle {self.vehicle.sysid}: no telemetry for {PRESTART_SILENCE_S:g} s "
-                        f"before the start")
-
-    def _sample_time(self, s) -> float:
-        return s.t_vehicle if self.vehicle_clock else s.t_wall
-
-    async def _request_streams(self) -> None:
-        await self.vehicle.request_streams(self.opt.telemetry_rate_hz or 2 * self.mission.rate_hz,
-                                           self.log, only_these=self.opt.only_read_streams)
-
-    def _hold_command(self, hold_ne: np.ndarray) -> np.ndarray:
-        """A command of the profile's input kind that keeps the vehicle near ``hold_ne``:
-        the equilibrium input of the model at the measured state plus a damping term."""
-        s = self.vehicle.sample
-        model = self.profile.model
-        x = _state_from_output(model, s.pos_ne, s.vel_ne)
-        target = _state_from_output(model, hold_ne, np.zeros(2))
-        if x is None or target is None:
-            return np.zeros(2)
-        if self._hold_gains is None:
-            self._hold_gains = (-np.linalg.pinv(model.B) @ model.A, self.controller.g.K1,
-                                bound_for(self.profile))
-        eq, K, bound = self._hold_gains
-        return bound.apply(eq @ target + K @ (x - target))[0]
-
-    async def _stream_hold(self, hold_ne: np.ndarray) -> None:
-        v = self.vehicle
-        while True:
-            if v.sample is not None:
-                self._send(self._hold_command(hold_ne), self._hold_stamp())
-                self._publish_state(None, time.time(), pre_start=True)
-            await asyncio.sleep(self.period)
-
-    def _hold_stamp(self) -> float | None:
-        """On the vehicle's clock, once the start is near: the hold holds until the start
-        (a lockstep vehicle's clock then waits there for the first tick's command, so that
-        every agent's first tick is at the start); otherwise unstamped."""
-        if not self.vehicle_clock or self.epoch is None:
-            return None
-        stamp = self.epoch - self.period
-        # engaged early, the agent stamps from the agreement on (the stub takes stamps up to
-        # 10 s ahead of its clock, sim_stub.protocol.STAMP_AHEAD_S): the clock then waits at
-        # the start for everybody, however late an agent's view of the clock is
-        ahead = 8.0 if self.opt.engage_early else HOLD_STAMP_AHEAD_S
-        return stamp if 0 < stamp - self._now() < ahead else None
-
-    async def _wait_vehicle_resending(self, t: float, timeout_s: float) -> bool:
-        """Wait for the vehicle's sample at ``t``; meanwhile repeat the last setpoint every
-        :data:`RESEND_S` of real time. A lockstep vehicle's clock waits for that setpoint,
-        so one lost datagram would otherwise cost the stub's whole gate timeout (and every
-        other vehicle's clock with it)."""
-        v = self.vehicle
-        waited = 0.0
-        while waited < timeout_s:
-            step = min(self.opt.resend_s, timeout_s - waited)
-            if await v.wait_vehicle_time(t, step):
-                return True
-            waited += step
-            if self._last_frame is not None:
-                v.send(self._last_frame)
-                self.stats.resent += 1
-        return False
-
-    def _send(self, u: np.ndarray, stamp: float | None = None) -> None:
-        """Stream ``u``; ``stamp`` (vehicle time, s) marks it as the command from then on."""
-        v = self.vehicle
-        if self.override is not None:
-            self._send_hold()            # never the law's command to an overridden vehicle
-            return
-        now = time.time()
-        if self._last_setpoint_wall is not None and self.started:
-            self.stats.setpoint_gaps_ms.append((now - self._last_setpoint_wall) * 1e3)
-            if now - self._last_setpoint_wall > SETPOINT_PAUSE_S:
-                self._interrupted_at = now
-        self._last_setpoint_wall = now
-        self._cmd_hist.append((self._now() if stamp is None else stamp,
-                               np.asarray(u, float).copy()))
-        ms = 0 if stamp is None else int(round(stamp * 1e3)) & 0xFFFFFFFF
-        self._last_frame = self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m,
-                                                  ms)
-        v.send(self._last_frame)
-
-    def _hold_kind(self) -> str:
-        return ("holding the last measured position (position target)"
-                if self.vehicle.sample is not None else "no position known: nothing to hold")
-
-    def _send_hold(self) -> None:
-        """While degraded: a position target at the last measured position, so that the
-        vehicle neither flies on a stale command nor waits out its setpoint timeout
-        (ArduCopter GUID_TIMEOUT, PX4 COM_OF_LOSS_T) and its failsafe."""
-        v = self.vehicle
-        s = v.sample
-        if s is None:
-            return
-        self._last_setpoint_wall = time.time()
-        # what a wait for the vehicle repeats from now on: never an old command
-        self._last_frame = self.strategy.position_setpoint(v, s.pos_ne, self.spec.altitude_m)
-        v.send(self._last_frame)
 
     @property
     def started(self) -> bool:
@@ -1076,139 +545,6 @@ class AgentProcess:
                 return
             await asyncio.sleep(0.0005)
 
-    def _mission_time_without_vehicle(self, t_tick: float, wall: float) -> float:
-        """On the vehicles' clock with the own vehicle silent: the latest mission time a
-        neighbour has published (a lockstep clock that waits for a stalled agent stops for
-        everybody, and real time would run ahead of it), never less than the last sample's;
-        with no neighbour heard, the last sample's plus the real time since it came."""
-        s = self.vehicle.sample
-        latest = self._table.latest_stamp() if self._table is not None else None
-        if latest is not None:
-            return max(latest, t_tick if s is None else self._sample_time(s) - self.epoch)
-        return t_tick if s is None else s.t_vehicle - self.epoch + wall - s.t_rx
-
-    def _heartbeat_age(self, wall: float) -> float:
-        """Since the latest heartbeat: on the vehicle's clock in its time (a lockstep clock
-        slowed by lost datagrams spaces its 1 Hz heartbeats out in real time), else real."""
-        v = self.vehicle
-        if self.vehicle_clock and (age := v.heartbeat_vehicle_age()) is not None:
-            return age
-        return v.heartbeat_age(wall)
-
-    def _check_real_time(self, wall: float) -> None:
-        """Once a second on the wall clock: is the vehicle's clock keeping up with ours? Said
-        when it falls below ``REAL_TIME_MIN`` and when it is back; the time spent behind and
-        the slowest rate go into the summary."""
-        last = self._rate_checked
-        if last is not None and wall - last < 1.0:
-            return
-        self._rate_checked = wall
-        rate = self.vehicle.clock_rate.rate()
-        if rate is None:
-            return
-        st = self.stats
-        st.vehicle_rate_min = rate if st.vehicle_rate_min is None else min(st.vehicle_rate_min, rate)
-        slow = rate < REAL_TIME_MIN
-        if slow and last is not None:
-            st.behind_real_time_s += wall - last
-        if slow != self._behind_real_time:
-            self._behind_real_time = slow
-            sysid = self.vehicle.sysid
-            self.log(f"vehicle {sysid}'s clock runs at {rate:.2f}x real time over the last "
-                     f"{self.vehicle.clock_rate.window_s:g} s: its commands act late (is the host "
-                     f"starving its autopilot?)" if slow else
-                     f"vehicle {sysid} keeps real time again ({rate:.2f}x)")
-
-    def _check_link(self, wall: float, clock_behind_s: float = 0.0) -> None:
-        """Degraded while the vehicle is silent (or, on its clock, when fresh samples come
-        from a clock far behind the mission: a restarted vehicle)."""
-        v = self.vehicle
-        s = v.sample
-        # fresh telemetry is the vehicle's pulse; heartbeats (1 Hz) only count once several
-        # in a row are missing, so that a lossy link is not taken for a lost vehicle
-        hb_age = self._heartbeat_age(wall)
-        hb_fresh = hb_age <= HEARTBEAT_LOST_S
-        silent = not hb_fresh or s is None or \
-            wall - (s.t_rx if self.vehicle_clock else s.t_wall) > SAMPLE_STALE_S
-        if silent and hb_fresh and not self._preparing and wall - self._streams_asked > 2.0:
-            # heartbeats without samples: a restarted ArduPilot streams nothing unasked
-            self._streams_asked = wall
-            asyncio.ensure_future(self._request_streams())
-        lost = silent or clock_behind_s > CLOCK_SPREAD_S
-        if lost or v.reboots != self._reboots_seen:
-            self._interrupted_at, self._reboots_seen = wall, v.reboots
-        explained = wall - self._interrupted_at <= EXPLAINED_S
-        if self.override is not None:
-            self.degraded = lost
-            if not lost and v.armed and self.strategy.in_mode(v, self.strategy.external):
-                self.log(f"vehicle {v.sysid} handed back ({self.strategy.mode_name(v)}); "
-                         f"flying the mission again")
-                self.override = None
-                self._resume = True
-            return
-        # back, but disarmed: restarted (or landed by a failsafe); degraded until prepared
-        down = not lost and (self._preparing or not v.armed)
-        if down and not self._preparing and not explained:
-            self._take_override(v, "disarmed")
-            return
-        if lost and not self.degraded:
-            self.log(f"vehicle {v.sysid} lost ({_silence_cause(v, wall, hb_age, self.vehicle_clock)}); "
-                     f"degraded, {self._hold_kind()}" if silent else
-                     f"vehicle {v.sysid}'s clock is {clock_behind_s:.1f} s behind the mission "
-                     f"(restarted?); degraded, {self._hold_kind()}")
-        elif not lost and not down and self.degraded:
-            self.log(f"vehicle {v.sysid} back")
-        self.degraded = lost or down
-        if down and not self._preparing:
-            self._preparing = True
-            asyncio.ensure_future(self._prepare_again())
-        elif not self.degraded and not self.strategy.in_mode(v, self.strategy.external) \
-                and not self._reengaging:
-            if not explained:
-                self._take_override(v, f"switched to {self.strategy.mode_name(v)}")
-                return
-            self._reengaging = True
-            asyncio.ensure_future(self._reengage())
-
-    def _take_override(self, v: VehicleClient, what: str) -> None:
-        """Somebody else took the vehicle: hands off until it is handed back."""
-        self.override = what
-        self.log(f"warning: vehicle {v.sysid} {what} by somebody else (no lost link, restart "
-                 f"or pause of the setpoints within {EXPLAINED_S:g} s explains it): operator "
-                 f"override, not taking it back; arm it and switch it to "
-                 f"{self.strategy.external} to hand it back")
-
-    async def _prepare_again(self) -> None:
-        """A vehicle that is back but disarmed (restarted, or landed by a failsafe): the
-        preparation of the start again (streams, arm, climb to the mission altitude), then
-        the external mode; meanwhile the agent is degraded (its hold setpoints stream, its
-        neighbours leave it out). A failed attempt is logged and tried again at the next
-        check."""
-        v = self.vehicle
-        try:
-            self.log(f"vehicle {v.sysid} is back disarmed"
-                     + (f" (restarted {v.reboots}x)" if v.reboots else "")
-                     + f"; preparing it again (arm, climb to {self.spec.altitude_m:g} m)")
-            await self._request_streams()
-            await self.strategy.prepare(v, self.spec.altitude_m)
-            await asyncio.sleep(self.period * 3)       # hold setpoints are streaming
-            await self.strategy.engage(v)
-            self.log(f"vehicle {v.sysid} prepared again; {self.strategy.mode_name(v)} confirmed")
-        except GfmavError as e:
-            self.log(f"preparing vehicle {v.sysid} again failed: {e}")
-        finally:
-            self._preparing = False
-
-    async def _reengage(self) -> None:
-        try:
-            self.log(f"vehicle in {self.strategy.mode_name(self.vehicle)}; re-engaging "
-                     f"{self.strategy.external}")
-            await asyncio.sleep(1.0)  # setpoints are streaming again by now
-            await self.strategy.engage(self.vehicle)
-        except GfmavError as e:
-            self.log(f"re-engage failed: {e}")
-        finally:
-            self._reengaging = False
 
     def _comm_peers(self, peers: dict) -> list:
         """``(a_ij, Peer)`` of the communication neighbours with fresh data."""
@@ -1309,156 +645,11 @@ class AgentProcess:
             self.log(f"{'warning: ' if not self.follow.following else ''}vehicle "
                      f"{self.vehicle.sysid} ({self.strategy.mode_name(self.vehicle)}): {line}")
 
-    def _count_events(self, y, others: list[tuple[str, Peer]], t: float,
-                      distances: np.ndarray | None = None) -> None:
-        """Count pairs entering the violated region; keep the nearest distance for telemetry.
-        ``distances``: to ``others`` at ``t``, as the core's fields measured them (else
-        measured here)."""
-        if not others:
-            self._nearest = None
-            return
-        s = self.mission.safety.params
-        Ds = (distances.tolist() if distances is not None else
-              [math.hypot(*(y - p.position_at(t)).tolist()) for _, p in others])
-        self._nearest = min(Ds)
-        if not self._in_violation and s.D_CA_min < self._nearest and max(Ds) < s.D_CM_max:
-            return
-        for (name, _), D in zip(others, Ds, strict=True):
-            bad = D <= s.D_CA_min or D >= s.D_CM_max
-            if bad and name not in self._in_violation:
-                self._in_violation.add(name)
-                self.safety_events += 1
-                self.log(f"safety event: distance to {name} {D:.3f} m outside "
-                         f"({s.D_CA_min:g}, {s.D_CM_max:g})")
-            elif not bad:
-                self._in_violation.discard(name)
 
     # ------------------------------------------------------------------ publishing
-    def _publish_state(self, res, wall: float, pre_start: bool, t: float | None = None,
-                       y=None, vel=None) -> None:
-        v = self.vehicle
-        if v.sample is None:
-            return
-        if t is None:
-            t = self._now() - self.epoch if self.epoch is not None else 0.0
-        if y is None:
-            y, vel = v.sample.pos_ne, v.sample.vel_ne
-        ctl = self.controller
-        if self.spec.is_leader:
-            eta = ctl.reference(t)
-        else:
-            eta = ctl.eta
-        yhat = self.d.C0 @ eta
-        self._seq += 1
-        plan = getattr(res, "plan", None)
-        try:
-            self._state_pub.publish(StateMsg(
-                agent=self.spec.id, seq=self._seq % 2**32, stamp_s=float(t), wall_s=wall,
-                y=np.asarray(y, float), yhat=yhat, degraded=self.degraded,
-                leader=self.spec.is_leader, vel=np.asarray(vel, float),
-                eta=np.asarray(eta, float),
-                plan=None if plan is None else (plan.t_s, plan.y, plan.vel)))
-        except GfmavError as e:
-            self.log(f"state not published: {e}")
 
-    def _warning(self) -> str | None:
-        """The telemetry's one-line warning: the worst thing wrong now."""
-        if self.override is not None:
-            return f"operator override: {self.override}"[:64]
-        if not self.follow.following:
-            return "not following its setpoints"
-        recent = [n for n, t in self._refusal_said.items() if time.monotonic() - t < 5.0]
-        return f"refusing states of {', '.join(recent)}"[:64] if recent else None
-
-    def _neighbour_counters(self) -> dict:
-        if self._table is None:
-            return {}
-        return {name: {"received": st.received, "malformed": st.malformed, "refused": st.refused,
-                       "lost": st.lost, "last_refusal": st.last_refusal,
-                       **({"dropped_injected": st.dropped} if st.dropped else {})}
-                for name, st in self._table.stats().items()}
-
-    def _report_refusals(self) -> None:
-        """One line per neighbour whose states start being refused (again after 5 s)."""
-        if self._table is None:
-            return
-        for name, st in self._table.stats().items():
-            seen = self._refused.get(name, 0)
-            if st.refused > seen:
-                last = self._refusal_said.get(name, -math.inf)
-                if time.monotonic() - last > 5.0:
-                    self._refusal_said[name] = time.monotonic()
-                    self.log(f"warning: refusing states of {name} ({st.refused} so far): "
-                             f"{st.last_refusal}")
-                self._refused[name] = st.refused
-
-    def _publish_telemetry(self, t: float, wall: float, rec: dict | None) -> None:
-        self._report_refusals()
-        v = self.vehicle
-        ages = self._table.ages(time.monotonic()) if self._table is not None else {}
-        te = lo = so = None
-        near = self._nearest if rec and "y" in rec else None
-        if rec and not self.spec.is_leader and "y" in rec:
-            if rec.get("x0_leader") is not None:
-                x0 = np.array(rec["x0_leader"])
-                te = float(np.linalg.norm(np.array(rec["y"]) - self.d.C0 @ np.array(rec["h"])
-                                          - self.d.C0 @ x0))
-                lo = float(np.linalg.norm(np.array(rec["eta"]) - x0))
-            if rec.get("x") is not None:
-                so = float(np.linalg.norm(np.array(rec["xhat"]) - np.array(rec["x"])))
-        st = self.stats
-        # the payload's loop rate is a number: 0 until two ticks have been timed
-        rate = (st.ticks - 1) / (st.t_last - st.t_first) if st.ticks > 1 and st.t_last > st.t_first \
-            else 0.0
-        self._tseq += 1
-        try:
-            self._tele_pub.publish(TelemetryMsg(
-                agent=self.spec.id, seq=self._tseq % 2**32, stamp_s=float(t), wall_s=wall,
-                role=self.spec.role, group=self.spec.group,
-                mode=self.strategy.mode_name(v), armed=v.armed, degraded=self.degraded,
-                heartbeat_age_s=_finite_or_none(v.heartbeat_age()),
-                neighbour_ages_s={k: float(x) for k, x in ages.items() if math.isfinite(x)},
-                loop_rate_hz=rate, tracking_error_m=te, leader_observer_error=lo,
-                state_observer_error=so, nearest_distance_m=near, safety_events=self.safety_events,
-                alt_m=0.0 if v.sample is None else float(v.sample.alt_m),
-                y=tuple(map(float, rec["y"])) if rec and "y" in rec else
-                (tuple(map(float, v.sample.pos_ne)) if v.sample is not None else (0.0, 0.0)),
-                warning=self._warning()))
-        except GfmavError as e:
-            self.log(f"telemetry not published: {e}")
 
     # ------------------------------------------------------------------ the end
-    def _answers(self) -> bool:
-        """Whether the vehicle is there to be released. On the vehicles' clock its heartbeats
-        count in its time and its samples in real time: a lockstep clock parked at the end
-        (waiting for every last setpoint) sends no heartbeat, only repeated samples, and one
-        that ran slower than real time spaced its heartbeats out (judged in real time, the
-        agents of the 20 % loss fault test left their vehicles in OFFBOARD, and the clock
-        waited 5 s for each)."""
-        v = self.vehicle
-        age = v.heartbeat_vehicle_age() if self.vehicle_clock else None
-        if age is None:
-            return v.alive
-        return age <= HEARTBEAT_LOST_S and time.time() - v.sample.t_rx <= HEARTBEAT_TIMEOUT_S
-
-    async def _release(self) -> None:
-        v = self.vehicle
-        if self._released or v is None or v.heartbeat is None or not self._answers():
-            return
-        self._released = True
-        if self.override is not None:
-            self.log(f"vehicle {v.sysid} left to its operator ({self.override}, "
-                     f"{self.strategy.mode_name(v)})")
-            return
-        try:
-            left = await asyncio.wait_for(self.strategy.release(v, self.opt.on_exit),
-                                          RELEASE_TIMEOUT_S)
-            self.log(f"released in {left}")
-        except TimeoutError:
-            self.log(f"warning: could not switch to {self.opt.on_exit}: no confirmation "
-                     f"within {RELEASE_TIMEOUT_S:g} s")
-        except GfmavError as e:
-            self.log(f"warning: could not switch to {self.opt.on_exit}: {e}")
 
 
 _FROZEN_AT = [-math.inf]
@@ -1474,20 +665,6 @@ def _freeze_heap() -> None:
         _FROZEN_AT[0] = time.monotonic()
 
 
-class _Stopped(GfmavError):
-    """Raised inside the agent when Ctrl-C/SIGTERM asks it to stop."""
-
-
-def _silence_cause(v: VehicleClient, wall: float, hb: float, vehicle_clock: bool) -> str:
-    """Why a vehicle counts as lost: no heartbeat (``hb``: the age judged, on the vehicle's
-    clock in its time), or heartbeats without fresh telemetry."""
-    s = v.sample
-    if s is None:
-        return f"no position telemetry, heartbeat age {hb:.1f} s"
-    age = wall - (s.t_rx if vehicle_clock else s.t_wall)
-    if hb > HEARTBEAT_LOST_S:
-        return f"no heartbeat for {hb:.1f} s, telemetry {age:.1f} s old"
-    return f"telemetry {age:.1f} s old while heartbeats arrive (age {hb:.1f} s)"
 
 
 _PEERS = IdentityMemo(4096)
@@ -1514,37 +691,3 @@ def _make_peer(msg: StateMsg) -> Peer:
                 plan=plan)
 
 
-def _tick_line(rec: dict) -> str:
-    """A tick's row as one line of JSON. orjson writes it (a host of 100 agents writes 5,000
-    rows a second); it would write NaN and infinities as null, so a row that holds one (a
-    diverged controller: what its log is read for) goes through json, which keeps them, as
-    does one that orjson cannot write (a NumPy scalar)."""
-    total = 0.0
-    for v in rec.values():
-        if isinstance(v, float):
-            total += v
-        elif type(v) is list and v and isinstance(v[0], float):
-            total += sum(v)
-    if math.isfinite(total):
-        try:
-            return orjson.dumps(rec).decode() + "\n"
-        except TypeError:
-            pass
-    return json.dumps(rec) + "\n"
-
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-_RECONSTRUCT: dict[int, np.ndarray | None] = {}
-
-
-def _state_from_output(model, y, vel) -> np.ndarray | None:
-    """The state with output ``y`` and output rate ``vel`` (``[C; C A] x = [y; y']``), when
-    that determines it (position-velocity models); None otherwise."""
-    key = id(model)
-    if key not in _RECONSTRUCT:
-        _RECONSTRUCT[key] = state_from_output(model)
-    P = _RECONSTRUCT[key]
-    return None if P is None else P @ np.concatenate([y, vel])

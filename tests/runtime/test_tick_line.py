@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from gfmav.runtime.agent import _tick_line
+from gfmav.runtime.publishing import _tick_line
 
 
 def _row(rng):
