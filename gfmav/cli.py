@@ -32,6 +32,7 @@ def design_json(d) -> dict:
             "K3": _matrix(f.K3), "L0": _matrix(f.L0), "M": _matrix(f.M),
             "feasibility_residual": f.feasibility_residual,
             "K1_designed": f.K1_designed, "L0_designed": f.L0_designed,
+            "disturbance": "input" if f.disturbance else "none",
         } for f in d.followers},
     }
 
@@ -51,6 +52,8 @@ def design_text(m, d) -> str:
         out.append(f"follower {f.id} ({next(a for a in m.followers if a.id == f.id).vehicle.name})")
         for name in ("X", "U", "K1", "K2", "K3", "L0", "M"):
             tag = " (designed)" if (name == "K1" and f.K1_designed) or (name == "L0" and f.L0_designed) else ""
+            if name == "L0" and f.disturbance:
+                tag += " (state and input disturbance, from position and velocity)"
             out.append(f"  {name}{tag} =")
             out.append("      " + _fmt(getattr(f, name), "      "))
         out.append(f"  feasibility residual (6) = {f.feasibility_residual:.3g}")

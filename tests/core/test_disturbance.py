@@ -117,3 +117,14 @@ def test_the_continuous_simulator_carries_the_estimate(tmp_path):
     assert metrics(samp)["final_tracking_error_max"] < 0.01
     np.testing.assert_allclose(cont.xhat[-1], cont.x[-1], atol=1e-3)
     np.testing.assert_allclose(cont.y[-1], samp.y[-1], atol=0.05)
+
+
+def test_gfmav_design_says_which_followers_estimate_a_disturbance(tmp_path):
+    from gfmav.cli import design_json, design_text
+
+    m, d = _mission(tmp_path, ROOT / "tests" / "sitl" / "sitl_mixed.toml", "px4_velocity")
+    out = design_json(d)["followers"]["F"]
+    assert out["disturbance"] == "input" and np.array(out["L0"]).shape == (6, 4)
+    assert "L0 (designed) (state and input disturbance, from position and velocity) =" in design_text(m, d)
+    plain = design_json(design(load_mission(ROOT / "mission" / "sitl_quad.toml").problem()))
+    assert {f["disturbance"] for f in plain["followers"].values()} == {"none"}
