@@ -73,6 +73,7 @@ import numpy as np
 
 from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.geo import GeoPoint
+from gfmav.runtime.lifecycle import HEARTBEAT_LOST_S
 from gfmav.runtime.priority import raised_priority
 from gfmav.vehicle import GRAVITY_M_S2, VehicleProfile, load_vehicle
 from gfmav.vehicle import MAX_DELAY_S as PROFILE_MAX_DELAY_S
@@ -367,8 +368,15 @@ class _Streamer:
     def _check(self, s, now: float | None) -> None:
         """The bounds, and at ``now`` (``None``: not now) the telemetry's age."""
         plan = self.plan
-        if now is not None and (now - s.t_rx > SAMPLE_STALE_S or not self.v.alive):
-            raise _Abort(f"vehicle telemetry lost for {now - s.t_rx:.1f} s during the excitation")
+        if now is not None:
+            if now - s.t_rx > SAMPLE_STALE_S:
+                raise _Abort(f"vehicle telemetry lost for {now - s.t_rx:.1f} s during the excitation")
+            # with fresh telemetry the link is up: only a long silence of the heartbeat counts
+            # (an agent's rule; a 1 Hz heartbeat late under load is not a lost vehicle)
+            hb = self.v.heartbeat_age(now)
+            if hb > HEARTBEAT_LOST_S:
+                raise _Abort(f"vehicle heartbeat lost for {hb:.1f} s during the excitation "
+                             "(telemetry still arrives)")
         dist = float(np.linalg.norm(s.pos_ne - self.centre))
         speed = float(np.linalg.norm(s.vel_ne))
         self.max_distance = max(self.max_distance, dist)

@@ -406,3 +406,28 @@ def test_the_clock_line_follows_a_vehicle_clock_that_drifts():
     assert np.abs(err).max() < 0.002, np.abs(err).max()
     one_offset = (wall + latency - tv).min() + tv - wall
     assert np.abs(one_offset).max() > 0.3
+
+
+def test_a_late_heartbeat_with_fresh_telemetry_is_not_a_lost_vehicle():
+    """The excitation's check follows the agents' rule: with telemetry fresh, a heartbeat
+    some seconds late (a loaded host: a CI run aborted with "lost for 0.0 s" on one) is not
+    a lost vehicle; a heartbeat silent for HEARTBEAT_LOST_S is."""
+    from types import SimpleNamespace
+
+    from gfmav.identify import _Abort, _Streamer
+    from gfmav.runtime.lifecycle import HEARTBEAT_LOST_S
+
+    now = 1000.0
+    hb = {"age": 3.0}
+    v = SimpleNamespace(alive=False, heartbeat_age=lambda t: hb["age"])
+    plan = SimpleNamespace(max_distance_m=10.0, max_speed_m_s=3.0)
+    streamer = _Streamer(v, None, load_vehicle("arducopter_velocity"), plan, None,
+                         np.zeros(2), 10.0)
+    fresh = SimpleNamespace(t_rx=now - 0.05, pos_ne=np.array([0.5, 0.0]), vel_ne=np.array([0.3, 0.0]))
+    streamer._check(fresh, now)                               # 3 s late: flies on
+    hb["age"] = HEARTBEAT_LOST_S + 0.5
+    with pytest.raises(_Abort, match=r"heartbeat lost for 10.5 s .*telemetry still arrives"):
+        streamer._check(fresh, now)
+    stale = SimpleNamespace(t_rx=now - 0.8, pos_ne=np.zeros(2), vel_ne=np.zeros(2))
+    with pytest.raises(_Abort, match=r"telemetry lost for 0.8 s"):
+        streamer._check(stale, now)

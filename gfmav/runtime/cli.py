@@ -83,7 +83,13 @@ def cmd_agent(args) -> int:
     say = OutliveStdout(Path(args.log).with_suffix(".out") if args.log else None)
     agent = AgentProcess(m, args.id, opt, log=say, d=d)
     with link_signing(key):
-        return asyncio.run(agent.run())
+        rc = asyncio.run(agent.run())
+    # the run is over and said so (tick log closed, summary written, vehicle released): leave
+    # without the interpreter's finalization, where a native runtime's thread can still abort
+    # the process (a leader released in GUIDED, its summary written, then exit -6 in a CI run)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 class OutliveStdout:
