@@ -176,13 +176,13 @@ class Mission:
                                     K1=a.K1 if a.K1 is not None else a.vehicle.K1,
                                     L0=a.L0 if a.L0 is not None else a.vehicle.L0,
                                     lqr_Q=a.vehicle.lqr_Q, lqr_R=a.vehicle.lqr_R,
-                                    disturbance=a.vehicle.disturbance == "input")
+                                    disturbance=a.vehicle.estimates_disturbance)
                        for a in self.followers],
             leaders=[FollowerSpec(id=a.id, model=a.vehicle.model,
                                   formation=ExpressionFormation.parse(["0"] * self.A0.shape[0]),
                                   K1=a.vehicle.K1, L0=a.vehicle.L0, lqr_Q=a.vehicle.lqr_Q,
                                   lqr_R=a.vehicle.lqr_R,
-                                  disturbance=a.vehicle.disturbance == "input")
+                                  disturbance=a.vehicle.estimates_disturbance)
                      for a in self.leaders],
         )
 
@@ -377,7 +377,7 @@ def load_mission(path: str | Path | None = None) -> Mission:
             raise ft.error("x0", f"missing (and no [initial] seed to draw it from) for follower {aid}")
         alt = _altitude(ft, "altitude_m", groups_raw[gid]["altitude"])
         K1 = ft.matrix("K1", None, shape=(vehicle.model.m, n))
-        L0 = ft.matrix("L0", None, shape=None if vehicle.disturbance == "input" else (n, 2))
+        L0 = ft.matrix("L0", None, shape=None if vehicle.estimates_disturbance else (n, 2))
         h = ft.list("h", None, max_len=MAX_STATES)
         ft.done()
         agents.append(dict(id=aid, role="follower", group=gid, vehicle=vehicle, x0=x0,

@@ -119,6 +119,11 @@ class VehicleProfile:
     column per measurement (position, and velocity where ``C B = 0``); the design checks
     its shape."""
 
+    @property
+    def estimates_disturbance(self) -> bool:
+        """``[gains] disturbance = "input"``."""
+        return self.disturbance == "input"
+
     def available_accel(self) -> float:
         """The horizontal acceleration a vehicle of this profile can fly in any direction,
         m/s²: its input bound through ``C A B`` (the least singular value: a disk of inputs

@@ -158,10 +158,7 @@ def disturbance_model(model: LinearModel) -> LinearModel:
 def measurement_matrix(gains: FollowerGains) -> np.ndarray:
     """What the own-state observer measures of the vehicle's state: ``C``, or ``[C; C A]``
     (position and velocity) with a disturbance estimate (:func:`disturbance_model`)."""
-    m = gains.model
-    if gains.disturbance and measures_velocity(m):
-        return np.vstack([m.C, m.C @ m.A])
-    return m.C
+    return gains.observer_model.C[:, :gains.model.n]
 
 
 def solve_regulator(model: LinearModel, A0: np.ndarray, C0: np.ndarray

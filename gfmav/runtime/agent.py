@@ -189,7 +189,7 @@ class AgentProcess(AgentClocks, VehicleLifecycle, Publishing):
         if a.is_leader:
             g = design_tracker(a.id, a.vehicle.model, d.A0, d.C0, a.vehicle.K1, a.vehicle.L0,
                                a.vehicle.lqr_Q, a.vehicle.lqr_R,
-                               disturbance=a.vehicle.disturbance == "input")
+                               disturbance=a.vehicle.estimates_disturbance)
             self.controller = SampledLeader(g, d.A0, d.C0, a.x0, self.period, bound_for(a.vehicle))
             self.comm: list[tuple[float, str]] = []
             self.partners: list[str] = []
