@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-matrix test-serial lint bench clean
+.PHONY: demo test test-matrix test-serial fuzz lint bench clean
 
 # MAVProxy (a client the tests drive) without its declared map and camera dependencies (vtk,
 # opencv, ~200 MB): its console needs only what the test extra lists.
@@ -28,6 +28,9 @@ test: $(STAMP)
 
 test-matrix: $(STAMP)  # the whole crossing matrix on delayed stubs, 78 hosted agents a mission
 	GFMAV_MATRIX=1 $(PY) -m pytest -q -s tests/runtime/test_crossing_stub.py -k whole_crossing_matrix
+
+fuzz: $(STAMP)  # the loaders' fuzz at 25x the suite's cases
+	GFMAV_FUZZ_EXAMPLES=5000 $(PY) -m pytest -q tests/test_fuzz_files.py
 
 # the suite on one worker, one test after the other
 test-serial: $(STAMP)

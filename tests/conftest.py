@@ -134,9 +134,10 @@ def _rank(item) -> int:
         if path.startswith(LAST_LOCKSTEP):
             return 2
         return 1 if path.startswith("tests/runtime/") else 3
-    if path.startswith(("tests/sitl/test_sitl_mission.py", "tests/sitl/test_sitl_crossing.py",
-                        "tests/sitl/test_sitl_mixed.py")):
-        return 4
+    if path.startswith(("tests/sitl/test_sitl_crossing.py", "tests/sitl/test_sitl_mixed.py")):
+        return 4  # one session fixture boots their fleets together: flown one after the other
+    if path.startswith("tests/sitl/test_sitl_mission.py"):
+        return 5
     if path.startswith("tests/runtime/"):
         return 3
     return 2 if path.startswith("tests/sitl/") else 0

@@ -42,8 +42,9 @@ MISSION = tomllib.loads(MISSION_TEXT)
 PROFILE_TEXTS = {p.stem: p.read_text() for p in sorted((ROOT / "vehicles").glob("*.toml"))}
 PROFILES = {name: tomllib.loads(text) for name, text in PROFILE_TEXTS.items()}
 
-EXAMPLES = int(os.environ.get("GFMAV_FUZZ_EXAMPLES", "500"))
-"""Cases per test (the suite's 2 x 500 take ~25 s)."""
+EXAMPLES = int(os.environ.get("GFMAV_FUZZ_EXAMPLES", "200"))
+"""Cases per test: the suite's 2 x 200 take ~40 s of a CI run's niced worker (2 x 500 took
+94 s there); ``make fuzz`` runs 2 x 5000."""
 CASE_LIMIT_S = 10.0
 """Longest a single case may take (the default mission designs in ~0.1 s)."""
 MAX_LINE = 1000

@@ -142,6 +142,17 @@ def initial_states(mission, states: dict[str, StateMsg]) -> list[np.ndarray]:
     return out
 
 
+def _predict_unraised(mission, d, states, t_end) -> Verdict:
+    """:func:`predict` in a worker thread of the supervisor at the default policy: a twin of
+    the whole fleet is computation, and the supervisor's threads run at the agents'
+    real-time priority (:func:`gfmav.runtime.priority.raised_priority`), above the
+    autopilots and stubs at the default one."""
+    from gfmav.runtime.priority import normal_priority
+
+    normal_priority()
+    return predict(mission, d, states, t_end)
+
+
 def predict(mission, d, states: dict[str, StateMsg], t_end: float | None = None) -> Verdict:
     """The twin from the measured followers' states: a refusal naming the first pair that
     leaves ``(D_CA,min, D_CM,max)``, or ``go``."""
@@ -222,7 +233,8 @@ class PreflightGate:
     async def _predict(self, states, say: bool = True) -> Verdict:
         t0 = time.monotonic()
         try:
-            v = await asyncio.to_thread(predict, self.mission, self.d, states, self.t_end)
+            v = await asyncio.to_thread(_predict_unraised, self.mission, self.d, states,
+                                        self.t_end)
         except GfmavError as e:
             v = Verdict(False, f"pre-flight: the twin could not be flown: {e}")
         self._took_s = time.monotonic() - t0

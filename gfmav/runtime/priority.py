@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 __all__ = ["raise_priority", "raised_priority", "normal_priority", "autopilot_priority",
-           "RT_PRIORITY", "PRIORITY_NICE", "AUTOPILOT_RT_PRIORITY", "AUTOPILOT_NICE"]
+           "start_unraised", "RT_PRIORITY", "PRIORITY_NICE", "AUTOPILOT_RT_PRIORITY", "AUTOPILOT_NICE"]
 
 RT_PRIORITY = 10
 PRIORITY_NICE = -10
@@ -103,6 +103,25 @@ def normal_priority(nice: int = 0) -> None:
     current = os.getpriority(os.PRIO_PROCESS, 0)
     if nice > current:
         os.setpriority(os.PRIO_PROCESS, 0, nice)
+
+
+def start_unraised() -> bool:
+    """Leave a real-time policy inherited from the parent (an agent started by a supervisor
+    at ``SCHED_RR``) for the default one, keeping the nice value; True if it did.
+
+    What a process does before its loop (the interpreter, numpy, the design) is computation:
+    a dozen agents starting at once at ``SCHED_RR`` took both CPUs for seconds (the kernel
+    leaves the rest 5 %: ``sched_rt_runtime_us``), starving every process at the default
+    policy beside them (an autopilot, a lockstep stub, a second run). The agent raises its
+    own priority once it flies (:func:`raise_priority`)."""
+    try:
+        if os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) not in (
+                os.SCHED_RR, os.SCHED_FIFO):
+            return False
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (PermissionError, OSError, AttributeError):
+        return False
 
 
 def _threads() -> list[int]:

@@ -99,3 +99,39 @@ def test_a_process_started_in_the_block_drops_the_raised_priority_with_normal_pr
     else:
         assert inherited[2] <= PRIORITY_NICE
     assert dropped == (os.SCHED_OTHER, 0, 10), (inherited, dropped)
+
+
+@pytest.mark.parametrize("want", ["rr", "nice"])
+def test_an_agent_starts_at_the_default_policy_and_keeps_its_nice_value(monkeypatch, want):
+    """An agent started by a raised supervisor leaves the inherited real-time policy before
+    its start-up's computation (``python -m gfmav agent`` calls ``start_unraised`` first);
+    an inherited nice value stays (lowering it again would take privilege)."""
+    import subprocess
+    import sys
+
+    monkeypatch.setenv("GFMAV_PRIORITY", want)
+    probe = [sys.executable, "-c",
+             "import os; from gfmav.runtime.priority import start_unraised; d = start_unraised(); "
+             "print(int(d), os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))"]
+    with raised_priority() as got:
+        if got == "normal":
+            pytest.skip("no permission to raise the priority here")
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        dropped, policy, child_nice = map(int, subprocess.run(
+            probe, capture_output=True, text=True, check=True).stdout.split())
+    assert policy == os.SCHED_OTHER
+    assert dropped == (got == "SCHED_RR")
+    assert child_nice == nice
+
+
+def test_python_m_gfmav_agent_leaves_the_inherited_policy_before_importing_the_cli():
+    """``gfmav/__main__.py`` reads the subcommand before importing anything heavy."""
+    import ast
+    from pathlib import Path
+
+    tree = ast.parse((Path(__file__).resolve().parents[2] / "gfmav" / "__main__.py").read_text())
+    calls = [n.lineno for n in ast.walk(tree)
+             if isinstance(n, ast.Call) and getattr(n.func, "id", None) == "start_unraised"]
+    cli = [n.lineno for n in ast.walk(tree)
+           if isinstance(n, ast.ImportFrom) and n.module == "gfmav.cli"]
+    assert calls and cli and min(calls) < min(cli), (calls, cli)

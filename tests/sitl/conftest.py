@@ -133,17 +133,53 @@ def sitl_binary() -> Path:
     return _sitl_binary()
 
 
-@pytest.fixture(scope="session")
+class _SharedSitl:
+    """One armable ArduCopter SITL at :data:`SPEEDUP`, booted on first use and shared by the
+    flows of ``test_sitl_clients.py``; :func:`retire` stops it before the fleets fly (idle, it
+    took 12 % of a CPU through the missions' ten minutes) and a later use boots it again."""
+
+    def __init__(self) -> None:
+        self.stack: contextlib.ExitStack | None = None
+        self.fleet: SitlFleet | None = None
+
+    def get(self, sitl_binary: Path, tmp_path_factory) -> SitlFleet:
+        if self.fleet is None:
+            with contextlib.ExitStack() as stack:
+                i, serial0 = stack.enter_context(lease_instance())
+                inst = SitlInstance(agent_id="sitl", instance=i, system_id=i + 1, home=HOME,
+                                    serial0_port=serial0, workdir=tmp_path_factory.mktemp("sitl"))
+                fleet = stack.enter_context(SitlFleet(
+                    [inst], binary=sitl_binary, defaults=find_defaults(sitl_binary),
+                    speedup=SPEEDUP, detach=False))
+                fleet.wait_armable(BOOT_TIMEOUT_S)
+                self.stack, self.fleet = stack.pop_all(), fleet
+        return self.fleet
+
+    def retire(self) -> None:
+        if self.stack is not None:
+            stack, self.stack, self.fleet = self.stack, None, None
+            stack.close()
+
+
+_SHARED = _SharedSitl()
+
+FLEET_MODULES = ("test_sitl_crossing.py", "test_sitl_mission.py", "test_sitl_mixed.py")
+"""The tests that boot fleets of their own (the last of the suite's real-time worker)."""
+
+
+@pytest.fixture(scope="module")
 def sitl_fleet(sitl_binary, tmp_path_factory):
-    """One armable ArduCopter SITL at :data:`SPEEDUP`, shared by every test of the session."""
-    with lease_instance() as (i, serial0):
-        inst = SitlInstance(agent_id="sitl", instance=i, system_id=i + 1, home=HOME,
-                            serial0_port=serial0, workdir=tmp_path_factory.mktemp("sitl"))
-        fleet = SitlFleet([inst], binary=sitl_binary, defaults=find_defaults(sitl_binary),
-                          speedup=SPEEDUP, detach=False)
-        with fleet:
-            fleet.wait_armable(BOOT_TIMEOUT_S)
-            yield fleet
+    """The shared SITL (:class:`_SharedSitl`)."""
+    return _SHARED.get(sitl_binary, tmp_path_factory)
+
+
+def pytest_runtest_setup(item):
+    if Path(str(item.fspath)).name in FLEET_MODULES:
+        _SHARED.retire()
+
+
+def pytest_sessionfinish(session):
+    _SHARED.retire()
 
 
 @dataclasses.dataclass
