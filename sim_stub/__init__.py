@@ -171,10 +171,14 @@ sends its LOCAL_POSITION_NED at the gate's time when its stream has none there (
 ArduPilot stream is 25 ms, not a whole number of 10 ms physics steps): a controller ticks on
 the sample at its tick time, and the clock waits for that tick's command.
 
-Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies),
+Modules: :mod:`sim_stub.vehicle` (pure), :mod:`sim_stub.flavours` (autopilot strategies:
+:mod:`sim_stub.flavour_base`, :mod:`sim_stub.flavour_px4`, :mod:`sim_stub.flavour_ardupilot`),
 :mod:`sim_stub.mavlink_extras` (PROTOCOL_VERSION, MAVLink FTP replies), :mod:`sim_stub.server`
-(asyncio UDP and TCP), :mod:`sim_stub.ports` (SITL swarm port rules), :mod:`sim_stub.signing`
-(MAVLink 2 signing), :mod:`sim_stub.faults`, :mod:`sim_stub.clock`, :mod:`sim_stub.cli`.
+(the clock; the asyncio UDP and TCP links in :mod:`sim_stub.endpoints`, the thread host in
+:mod:`sim_stub.stub_thread`), :mod:`sim_stub.fleet` (array rows; their messaging in
+:mod:`sim_stub.fleet_messaging`, :mod:`sim_stub.fleet_frames`), :mod:`sim_stub.ports` (SITL
+swarm port rules), :mod:`sim_stub.signing` (MAVLink 2 signing), :mod:`sim_stub.faults`,
+:mod:`sim_stub.clock`, :mod:`sim_stub.cli`.
 """
 
 __all__ = ["StubVehicle", "StubServer", "StubThread", "ManualClock", "RealTimeClock"]
