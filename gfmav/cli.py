@@ -62,13 +62,13 @@ def design_text(m, d) -> str:
 
 def cmd_design(args) -> int:
     from gfmav.errors import DesignError
-    from gfmav.sampled_sim import barrier_problems
+    from gfmav.sampled_sim import barrier_problems, vertical_problems
 
     m, d = _load(args.mission)
-    problems = barrier_problems(m, d)
-    if problems:
-        raise DesignError(f"{m.path}: [safety] barrier: {problems[0]}"
-                          + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+    for key, problems in (("barrier", barrier_problems(m, d)), ("vertical", vertical_problems(m))):
+        if problems:
+            raise DesignError(f"{m.path}: [safety] {key}: {problems[0]}"
+                              + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
     if args.json:
         print(json.dumps(design_json(d)))
     else:

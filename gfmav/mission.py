@@ -104,6 +104,9 @@ class Agent:
 
 
 BARRIER_KINDS = ("braking", "none")
+VERTICAL_KINDS = ("slots", "none")
+VERTICAL_ALLOWANCE_M = 0.5
+"""The default slot step's allowance over ``D_CA,min``: what the altitude loops may be off."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,6 +132,12 @@ class Safety:
     follower's profile can fly (:func:`gfmav.sampled_sim.available_accel`)."""
     barrier_gamma_per_s: float = 1.0
     """``γ`` of the barrier condition ``ḣ ≥ −γ h``, 1/s."""
+    vertical: str = "none"
+    """``slots``: a follower whose pair the barrier can no longer keep apart in the plane
+    takes an altitude slot of its own (:mod:`gfmav.core.vertical`); ``none``: the plane only."""
+    vertical_step_m: float = 0.0
+    """``Δ`` between two slots, m (with ``vertical = "slots"``: > ``D_CA,min``; default
+    ``D_CA,min`` + :data:`VERTICAL_ALLOWANCE_M`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -479,6 +488,19 @@ def load_mission(path: str | Path | None = None) -> Mission:
     if b_gamma > rate:
         raise sft.error("barrier_gamma_per_s", f"{b_gamma:g} 1/s exceeds the tick rate {rate:g} Hz "
                         "(the discrete barrier needs gamma * period <= 1)")
+    vertical = sft.str("vertical", "none", VERTICAL_KINDS)
+    step = sft.float("vertical_step_m", params.D_CA_min + VERTICAL_ALLOWANCE_M, gt=0,
+                     le=MAX_DISTANCE_M)
+    if vertical == "slots":
+        if not step > params.D_CA_min:
+            raise sft.error("vertical_step_m", f"{step:g} m must exceed D_CA,min = "
+                            f"{params.D_CA_min:g} m (two slots, or a slot and the group "
+                            "altitude, farther apart than a collision)")
+        for a in agents:
+            if a["role"] == "follower" and a["vehicle"].input != "velocity":
+                raise sft.error("vertical", f"follower {a['id']}: altitude slots need velocity "
+                                f"setpoints (their climb rate is the altitude loop), its profile "
+                                f"{a['vehicle'].name} flies {a['vehicle'].input}")
     sft.done()
     t.done()
 
@@ -498,5 +520,6 @@ def load_mission(path: str | Path | None = None) -> Mission:
         name=name, path=str(path), description=description, horizon_s=horizon, rate_hz=rate,
         A0=A0, C0=C0, Q=Q, mu=mu, origin=origin, groups=groups, agents=built, topology=topology,
         safety=Safety(params=params, pairs=pairs, barrier=barrier, barrier_margin_m=margin,
-                      barrier_accel_m_s2=b_accel, barrier_gamma_per_s=b_gamma),
+                      barrier_accel_m_s2=b_accel, barrier_gamma_per_s=b_gamma,
+                      vertical=vertical, vertical_step_m=step if vertical == "slots" else 0.0),
     )

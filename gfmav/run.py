@@ -11,8 +11,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["RunData", "LEADER_MEASURED"]
+__all__ = ["RunData", "LEADER_MEASURED", "VERTICAL"]
 
+VERTICAL = "vertical_slots"
+"""Key of :attr:`RunData.extra`: True when the followers flew altitude slots
+(:mod:`gfmav.core.vertical`); their distances are then taken in three dimensions, with
+:attr:`RunData.follower_alt_m`."""
 LEADER_MEASURED = "leader_y_measured"
 """Key of :attr:`RunData.extra`: (T, N, p) where the leader vehicles were in a live run (the
 leaders' ``y0`` is their reference, which the followers track)."""
@@ -105,6 +109,8 @@ class RunData:
         pairs = self.pairs if pairs is None else np.asarray(pairs, dtype=int).reshape(-1, 2)
         block = max(1, values // max(1, len(self.t)))
         coords = [np.ascontiguousarray(self.y[:, :, c]) for c in range(self.y.shape[2])]
+        if self.extra.get(VERTICAL):
+            coords.append(np.ascontiguousarray(self.follower_alt_m, dtype=float))
         for s in range(0, len(pairs), block):
             I, J = pairs[s:s + block, 0], pairs[s:s + block, 1]
             sq = sum((np.take(c, I, axis=1) - np.take(c, J, axis=1)) ** 2 for c in coords)

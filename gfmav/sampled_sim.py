@@ -19,12 +19,21 @@ from gfmav.core.plant import InnerLoop
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Bound, Peer, SampledFollower, TickInput, tick_many
 from gfmav.core.tracker import OutputTracker
+from gfmav.core.vertical import (
+    ESCAPE_CLIMB_M_S,
+    MIN_SLOT_ALTITUDE_M,
+    VerticalGuard,
+    VerticalSlots,
+    climb_rate,
+    slot_offset,
+)
 from gfmav.mission import Mission
-from gfmav.run import RunData
+from gfmav.run import VERTICAL, RunData
 from gfmav.vehicle import VehicleProfile
 
 __all__ = ["available_accel", "barrier_for", "barrier_problems", "bound_for", "follower_controllers",
-           "simulate_sampled"]
+           "simulate_sampled", "vertical_for", "vertical_problems", "follower_vertical",
+           "VerticalAltitude"]
 
 BARRIER_ACCEL_FRACTION = 0.5
 """Of the least acceleration any follower can fly, what the barrier brakes with by default:
@@ -46,8 +55,16 @@ def available_accel(profile: VehicleProfile) -> float:
 def barrier_for(mission: Mission) -> BarrierParams | None:
     """The mission's braking barrier (one for every follower: both ends of a pair must see the
     same ``h``), or None when the mission flies law (21) alone."""
+    if mission.safety.barrier == "none":
+        return None
+    return _barrier_params(mission)
+
+
+def _barrier_params(mission: Mission) -> BarrierParams | None:
+    """The braking barrier's parameters, whether or not the barrier filters the law: the
+    vertical separation decides on its ``h`` (:mod:`gfmav.core.vertical`)."""
     s = mission.safety
-    if s.barrier == "none" or not mission.followers:
+    if not mission.followers:
         return None
     a = s.barrier_accel_m_s2
     if a is None:
@@ -96,6 +113,73 @@ def follower_barrier(mission: Mission, profile: VehicleProfile) -> BarrierParams
     return replace(b, accel_limit_m_s2=profile.limits.shaping_accel_m_s2)
 
 
+def vertical_for(mission: Mission) -> VerticalSlots | None:
+    """The mission's altitude slots (``[safety] vertical = "slots"``), or None."""
+    s = mission.safety
+    if s.vertical != "slots":
+        return None
+    offsets, seen = [], {}
+    for f in mission.followers:
+        k = seen.get(f.group, 0)
+        seen[f.group] = k + 1
+        offsets.append(slot_offset(k, s.vertical_step_m))
+    return VerticalSlots(step_m=s.vertical_step_m, offsets_m=tuple(offsets))
+
+
+def vertical_problems(mission: Mission) -> list[str]:
+    """Where an altitude slot is unsafe, one line each naming the follower: below
+    :data:`gfmav.core.vertical.MIN_SLOT_ALTITUDE_M`, or within ``D_CA,min`` of an altitude a
+    leader or another group's follower flies at."""
+    v = vertical_for(mission)
+    if v is None:
+        return []
+    D = mission.safety.params.D_CA_min
+    out = []
+    for f, off in zip(mission.followers, v.offsets_m, strict=True):
+        alt = f.altitude_m + off
+        if alt < MIN_SLOT_ALTITUDE_M:
+            out.append(f"follower {f.id}: its altitude slot {alt:g} m ({f.altitude_m:g} "
+                       f"{off:+g} m) is below {MIN_SLOT_ALTITUDE_M:g} m")
+        for a in mission.agents:
+            # the own group's followers fly its altitude or slots of their own (Δ apart)
+            if (a.group != f.group or a.is_leader) and abs(a.altitude_m - alt) <= D:
+                out.append(f"follower {f.id}: its altitude slot {alt:g} m is within D_CA,min "
+                           f"= {D:g} m of {a.id} of group {a.group} at {a.altitude_m:g} m")
+                break
+    return out
+
+
+def follower_vertical(mission: Mission, index: int) -> VerticalGuard | None:
+    """Follower ``index``'s (mission order) vertical separation, or None."""
+    v = vertical_for(mission)
+    return None if v is None else VerticalGuard(v.offsets_m[index])
+
+
+class VerticalAltitude:
+    """The followers' altitudes in the twin: each agent's altitude loop
+    (:func:`gfmav.core.vertical.climb_rate`, at :data:`ESCAPE_CLIMB_M_S` with slots) sent as
+    a climb rate to a vehicle that flies it as the stub does (``sim_stub.physics``): the
+    climb moves an altitude target, the vehicle follows it with the profile's ``alt_tau_s``,
+    no faster than its ``limits.climb_m_s``."""
+
+    def __init__(self, mission: Mission, dt: float) -> None:
+        fol = mission.followers
+        self.nominal = np.array([a.altitude_m for a in fol], float)
+        self.alt = self.nominal.copy()
+        self.target = self.nominal.copy()
+        self.decay = np.array([np.exp(-dt / a.vehicle.stub.alt_tau_s) for a in fol])
+        self.rate = np.array([a.vehicle.limits.climb_m_s for a in fol]) * dt
+        self.dt = dt
+
+    def step(self, offsets: np.ndarray) -> None:
+        """One tick: every agent commands its climb toward ``nominal + offsets``."""
+        climb = np.array([climb_rate(z_t, z, ESCAPE_CLIMB_M_S) for z_t, z in
+                          zip(self.nominal + offsets, self.alt, strict=True)])
+        self.target = np.maximum(0.0, self.target + climb * self.dt)
+        new = self.target + (self.alt - self.target) * self.decay
+        self.alt = np.clip(new, self.alt - self.rate, self.alt + self.rate)
+
+
 def follower_controllers(mission: Mission, d: Design, period_s: float, safety: bool,
                          lead_s: float = 0.0) -> list[SampledFollower]:
     params = mission.safety.params if safety else None
@@ -104,8 +188,19 @@ def follower_controllers(mission: Mission, d: Design, period_s: float, safety: b
                             barrier=follower_barrier(mission, a.vehicle),
                             plant_delay_s=a.vehicle.delay_s,
                             plant_accel_m_s2=a.vehicle.limits.shaping_accel_m_s2,
-                            plant_jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3)
+                            plant_jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3,
+                            vertical=follower_vertical(mission, k),
+                            vertical_barrier=follower_vertical_barrier(mission, a.vehicle))
             for k, (a, g) in enumerate(zip(mission.followers, d.followers, strict=True))]
+
+
+def follower_vertical_barrier(mission: Mission, profile: VehicleProfile) -> BarrierParams | None:
+    """The barrier parameters the vertical separation decides on (with slots), the barrier
+    filtering the law or not."""
+    if mission.safety.vertical != "slots":
+        return None
+    b = _barrier_params(mission)
+    return None if b is None else replace(b, accel_limit_m_s2=profile.limits.shaping_accel_m_s2)
 
 
 def field_partners(mission: Mission, d: Design) -> list[list[int]]:
@@ -204,6 +299,10 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
                         gain=gains[i], offset=plant_offset)
               for i, a in enumerate(fol)]
     x0 = np.array([a.x0 for a in lead], float)
+    # the followers' altitudes: flown (and recorded) with altitude slots, else the mission's
+    vertical = VerticalAltitude(mission, dt) if vertical_for(mission) is not None else None
+    offsets = np.zeros(M)
+    alt_rec = np.tile([a.altitude_m for a in fol], (K + 1, 1)).astype(float)
     EA = sla.expm(d.A0 * dt)
     nmax = max(a.vehicle.model.n for a in fol)
     mmax = max(a.vehicle.model.m for a in fol)
@@ -266,6 +365,7 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         for (i, _), res in zip(batch, results, strict=True):
             c = ctl[i]
             us[i] = res.u
+            offsets[i] = res.alt_offset_m
             rec["u"][k, i, :len(res.u_law)] = res.u_law
             rec["F"][k, i] = res.F
             rec["eta"][k, i] = c.eta
@@ -278,6 +378,9 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
             rec["h"][k, i] = a.formation.h(t)
         rec["x0"][k] = x0
         published = new_pub
+        if vertical is not None:
+            alt_rec[k] = vertical.alt
+            vertical.step(offsets)
         for i in range(M):
             plants[i].command(t, us[i])
             x[i] = plants[i].advance(t + dt)
@@ -292,9 +395,10 @@ def simulate_sampled(mission: Mission, d: Design, safety: bool = True, t_end: fl
         follower_group=[a.group for a in fol], leader_group=[a.group for a in lead],
         t=np.arange(T) * dt, y=rec["y"], h_y=rec["h"] @ d.C0.T, x0=rec["x0"],
         y0=rec["x0"] @ d.C0.T, eta=rec["eta"], x=rec["x"], xhat=rec["xhat"], u=rec["u"], F=rec["F"],
-        follower_alt_m=np.tile([a.altitude_m for a in fol], (T, 1)),
+        follower_alt_m=alt_rec,
         leader_alt_m=np.tile([a.altitude_m for a in lead], (T, 1)),
         pairs=np.stack([I, J], axis=1), D_CA_min=mission.safety.params.D_CA_min,
         D_CM_max=mission.safety.params.D_CM_max, wall_time_s=wall,
-        extra={"rate_hz": rate, "latency_ticks": 1},
+        extra={"rate_hz": rate, "latency_ticks": 1,
+               **({VERTICAL: True} if vertical is not None else {})},
     )

@@ -61,14 +61,20 @@ def starts(m: Mission, case: str, seed: int = 0) -> list[np.ndarray]:
 
 
 def closest_by_group(run) -> dict[str, float]:
-    """The closest approach of any two followers of a group over the run, m."""
+    """The closest approach of any two followers of a group over the run, m (in three
+    dimensions when they flew altitude slots)."""
+    from gfmav.run import VERTICAL
+
     out = {}
+    pos = run.y
+    if run.extra.get(VERTICAL):
+        pos = np.concatenate([run.y, run.follower_alt_m[:, :, None]], axis=2)
     for g in sorted(set(run.follower_group)):
         idx = [k for k, gg in enumerate(run.follower_group) if gg == g]
         best = np.inf
         for i in range(len(idx)):
             for j in range(i + 1, len(idx)):
-                D = np.linalg.norm(run.y[:, idx[i]] - run.y[:, idx[j]], axis=1)
+                D = np.linalg.norm(pos[:, idx[i]] - pos[:, idx[j]], axis=1)
                 if np.isfinite(D).any():
                     best = min(best, float(np.nanmin(D)))
         out[g] = best
@@ -76,14 +82,16 @@ def closest_by_group(run) -> dict[str, float]:
 
 
 def mission_with_starts(path: Path, m: Mission, x0: list[np.ndarray], out: Path,
-                        barrier: str | None = None) -> Path:
+                        barrier: str | None = None, vertical: str | None = None) -> Path:
     """A copy of the mission file ``path`` with the followers' ``x0`` replaced (for the
     tiers that boot vehicles at the mission's starts, and whose agents read the file), and
-    ``[safety] barrier`` set when given."""
+    ``[safety] barrier`` and ``vertical`` set when given."""
     text = path.read_text()
-    if barrier is not None:
-        text, n = re.subn(r"^\[safety\]\n", f'[safety]\nbarrier = "{barrier}"\n', text, flags=re.M)
-        assert n == 1
+    for key, value in (("barrier", barrier), ("vertical", vertical)):
+        if value is not None:
+            text, n = re.subn(r"^\[safety\]\n", f'[safety]\n{key} = "{value}"\n', text,
+                              flags=re.M)
+            assert n == 1
     for a, x in zip(m.followers, x0, strict=True):
         block = re.compile(r'(\[\[followers\]\]\s*\nid = "' + re.escape(a.id) + r'"[^\[]*?x0 = )\[[^\]]*\]')
         text, n = block.subn(lambda mt, x=x: mt.group(1) + "[" + ", ".join(f"{v:.4f}" for v in x) + "]", text)

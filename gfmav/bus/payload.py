@@ -75,6 +75,7 @@ _FLAG_DEGRADED = 0x01
 _FLAG_LEADER = 0x02
 _FLAG_EXTENDED = 0x04
 _FLAG_PLAN = 0x08
+_FLAG_ALT = 0x10
 
 
 class PayloadError(GfmavError, ValueError):
@@ -189,6 +190,10 @@ class StateMsg:
     37+n+32p+8n0     8p     ``plan_vel``, p × f64
     ===============  =====  ==============================================
 
+    With flag bit 4 (``alt``) the measured altitude (m above the mission origin) ends the
+    message, 8 bytes (f64): what a follower flying altitude slots (:mod:`gfmav.core.vertical`)
+    needs to judge its distances in three dimensions.
+
     Sequences (lists, tuples, 1-D arrays) given for `y` and `yhat` are stored as
     tuples of float.
     """
@@ -215,9 +220,13 @@ class StateMsg:
     """Optional ``η̂_i`` (a leader: its state ``x_0``) at ``stamp_s``."""
     plan: tuple[float, tuple[float, ...], tuple[float, ...]] | None = None
     """Optional barrier prediction ``(t, y, y')``: the output when the latest command acts."""
+    alt_m: float | None = None
+    """Optional measured altitude, m above the mission origin."""
 
     def __post_init__(self) -> None:
         _set(self, "agent", _agent(self.agent))
+        if self.alt_m is not None:
+            _set(self, "alt_m", _float("alt_m", self.alt_m))
         if self.plan is not None:
             if self.vel is None:
                 raise PayloadError("plan is sent only with vel and eta")
@@ -390,6 +399,9 @@ def _encode_state(msg: StateMsg) -> bytes:
         if msg.plan is not None:
             flags |= _FLAG_PLAN
             ext += struct.pack(f"<d{2 * p}d", msg.plan[0], *msg.plan[1], *msg.plan[2])
+    if msg.alt_m is not None:
+        flags |= _FLAG_ALT
+        ext += struct.pack("<d", msg.alt_m)
     return b"".join(
         (
             _header(_KIND_STATE),
@@ -468,13 +480,14 @@ def _decode_state(data: bytes) -> StateMsg:
     start = _HEADER.size + _STATE_FIXED.size
     _need(data, start, "state")
     seq, stamp_s, wall_s, flags, p, n = _STATE_FIXED.unpack_from(data, _HEADER.size)
-    if flags & ~(_FLAG_DEGRADED | _FLAG_LEADER | _FLAG_EXTENDED | _FLAG_PLAN):
+    if flags & ~(_FLAG_DEGRADED | _FLAG_LEADER | _FLAG_EXTENDED | _FLAG_PLAN | _FLAG_ALT):
         raise PayloadError(f"state payload has unknown flag bits 0x{flags:02x}")
     if not 1 <= p <= MAX_DIM:
         raise PayloadError(f"state payload dimension {p} is outside 1..{MAX_DIM}")
     if not 1 <= n <= MAX_NAME_LEN:
         raise PayloadError(f"state payload name length {n} is outside 1..{MAX_NAME_LEN}")
-    vel = eta = plan = None
+    vel = eta = plan = alt = None
+    tail = 8 if flags & _FLAG_ALT else 0
     if flags & _FLAG_PLAN and not flags & _FLAG_EXTENDED:
         raise PayloadError("state payload has a plan without the extended fields")
     if flags & _FLAG_EXTENDED:
@@ -484,19 +497,22 @@ def _decode_state(data: bytes) -> StateMsg:
         if not 1 <= n0 <= MAX_DIM:
             raise PayloadError(f"state payload eta dimension {n0} is outside 1..{MAX_DIM}")
         end = base + 1 + 8 * n0
-        _exact(data, end + (8 + 16 * p if flags & _FLAG_PLAN else 0), "state")
+        _exact(data, end + (8 + 16 * p if flags & _FLAG_PLAN else 0) + tail, "state")
         vel = struct.unpack_from(f"<{p}d", data, start + n + 16 * p)
         eta = struct.unpack_from(f"<{n0}d", data, base + 1)
         if flags & _FLAG_PLAN:
             raw = struct.unpack_from(f"<d{2 * p}d", data, end)
             plan = (raw[0], raw[1:1 + p], raw[1 + p:])
     else:
-        _exact(data, start + n + 16 * p, "state")
+        _exact(data, start + n + 16 * p + tail, "state")
+    if tail:
+        (alt,) = struct.unpack_from("<d", data, len(data) - 8)
     values = struct.unpack_from(f"<{2 * p}d", data, start + n)
     return StateMsg(
         vel=vel,
         eta=eta,
         plan=plan,
+        alt_m=alt,
         agent=_name(data[start : start + n]),
         seq=seq,
         stamp_s=stamp_s,

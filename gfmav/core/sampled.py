@@ -35,6 +35,7 @@ from gfmav.core.formation import Formation
 from gfmav.core.law import bound_box, bound_norm, control
 from gfmav.core.plant import InnerLoop
 from gfmav.core.potential import SafetyParams, force_magnitude
+from gfmav.core.vertical import VerticalGuard
 
 __all__ = ["Peer", "SampledFollower", "SampledLeader", "predicted_forces", "pair_terms",
            "tick_many", "TickInput", "TickResult", "LOOKAHEAD_MARGIN_M", "Bound"]
@@ -57,6 +58,8 @@ class Peer:
     stamp_s: float
     plan: BarrierPlan | None = None
     """Its predicted output when its latest command acts (:mod:`gfmav.core.barrier`)."""
+    alt_m: float | None = None
+    """Its measured altitude (sent by followers flying altitude slots), m."""
 
     def position_at(self, t: float) -> np.ndarray:
         return self.y if self.vel is None else self.y + self.vel * (t - self.stamp_s)
@@ -105,6 +108,9 @@ class TickResult:
     """True when the barrier changed the bounded law (21)."""
     barrier_feasible: bool = True
     """False when no command met every pair's barrier inside the limits (the least bad was sent)."""
+    alt_offset_m: float = 0.0
+    """The altitude to fly relative to the group's: this follower's slot while one of its
+    pairs is predicted past what braking can keep (:mod:`gfmav.core.vertical`), else 0."""
 
 
 def predicted_forces(y: np.ndarray, v: np.ndarray, others_y: np.ndarray, others_v: np.ndarray,
@@ -180,9 +186,15 @@ class SampledFollower:
                  period_s: float, bound: Bound, safety: SafetyParams | None,
                  lead_s: float = 0.0, barrier: BarrierParams | None = None,
                  plant_delay_s: float = 0.0, plant_accel_m_s2: float | None = None,
-                 plant_jerk_m_s3: float | None = None):
+                 plant_jerk_m_s3: float | None = None, vertical: VerticalGuard | None = None,
+                 vertical_barrier: BarrierParams | None = None):
         self.barrier = barrier if safety is not None else None
         """The braking barrier over law (21) (:mod:`gfmav.core.barrier`); None: law (21) alone."""
+        self.vertical = vertical if safety is not None else None
+        """The altitude slot taken when braking cannot keep a pair (:mod:`gfmav.core.vertical`)."""
+        self._predict_b = self.barrier or (vertical_barrier if self.vertical is not None else None)
+        """The barrier parameters ``h`` is evaluated with (the barrier's, or the vertical
+        separation's when law (21) flies alone)."""
         self.plant_delay_s = float(plant_delay_s)
         """The inner loop's input delay the barrier predicts over (the profile's ``delay_s``)."""
         model = gains.model
@@ -421,7 +433,7 @@ def tick_many(items) -> list[TickResult]:
                             F[i] if f.safety is not None else None)
             u, clipped = f.bound.apply(u_law)
             extra = {}
-            if f.barrier is not None:
+            if f._predict_b is not None:
                 u_b, extra = _barrier_step(f, ins[i], t[i], Y[i], V[i], xh[k], u)
                 u = u_b
             f.u_old, f.u = f.u, u
@@ -433,8 +445,10 @@ def tick_many(items) -> list[TickResult]:
 def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom):
     """The braking barrier over the bounded command ``u_nom`` (:mod:`gfmav.core.barrier`):
     the own output predicted to when this command acts, the others' from their plans, the
-    nearest command that keeps every pair's half of the barrier."""
-    b = f.barrier
+    nearest command that keeps every pair's half of the barrier; with altitude slots, the
+    slot to fly (:mod:`gfmav.core.vertical`). Without the barrier (law (21) alone, slots on)
+    the prediction and ``h`` only."""
+    b = f._predict_b
     horizon = f.lead_s + f.plant_delay_s
     loop = f._loop
     xhat = np.asarray(xhat, float)
@@ -461,13 +475,15 @@ def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom)
                 py = q.position_at(t_c)
             oy.append(py)
             ov.append(pv)
-        e, r, _, _ = pair_constraints(y_c[None, :] - np.array(oy), v_c[None, :] - np.array(ov),
+        e, r, h, _ = pair_constraints(y_c[None, :] - np.array(oy), v_c[None, :] - np.array(ov),
                                       b, f.period)
+        if f.vertical is not None:
+            extra["alt_offset_m"] = f.vertical.update(h)
         # a_i = C A² x_c + C A B u: e·a_i >= r  <=>  (e C A B) u >= r − e·C A² x_c
         a_free = f._CA2 @ x_c
         G = e @ f._CAB
         c = r - e @ a_free - G @ dh
-        if np.any(G @ u_nom < c - 1e-9):
+        if f.barrier is not None and np.any(G @ u_nom < c - 1e-9):
             disks, box = [], None
             if f.bound.kind == "norm":
                 disks.append((np.zeros(2), f.bound.limit))
@@ -479,6 +495,8 @@ def _barrier_step(f: SampledFollower, x: TickInput, t: float, y, v, xhat, u_nom)
                               b.accel_limit_m_s2 * abs(f._accel_disk)))
             u_nom, extra["barrier_feasible"] = nearest_feasible(u_nom, G, c, disks, box)
             extra["barrier_acted"] = True
+    elif f.vertical is not None:
+        extra["alt_offset_m"] = f.vertical.update(None)
     loop.command(t_c, u_nom + dh)
     return u_nom, extra
 

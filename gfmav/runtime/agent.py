@@ -53,6 +53,7 @@ from gfmav.core.dynamics import LinearPropagator
 from gfmav.core.memo import IdentityMemo
 from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Peer, SampledFollower, SampledLeader, TickInput
+from gfmav.core.vertical import ALT_MAX_CLIMB_M_S, ESCAPE_CLIMB_M_S
 from gfmav.errors import ConfigError, GfmavError, LinkError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.geo import GeoPoint
@@ -73,7 +74,12 @@ from gfmav.runtime.priority import raise_priority
 from gfmav.runtime.publishing import TELEMETRY_EVERY, Publishing, _tick_line
 from gfmav.runtime.vehicle import VehicleClient
 from gfmav.runtime.vehicle_params import read_and_check
-from gfmav.sampled_sim import bound_for, follower_barrier
+from gfmav.sampled_sim import (
+    bound_for,
+    follower_barrier,
+    follower_vertical,
+    follower_vertical_barrier,
+)
 
 __all__ = ["AgentOptions", "AgentProcess", "HostedStart", "TickBatcher", "default_mavlink_url",
            "SAMPLE_STALE_S", "FREE_RUNNING_HOLD_S"]
@@ -132,6 +138,11 @@ class AgentProcess(AgentClocks, VehicleLifecycle, Publishing):
         self.strategy = strategy_for(self.profile.autopilot, self.profile.frame, self.log)
         self.stats = LoopStats()
         self.degraded = False
+        self.alt_offset_m = 0.0
+        """Flown above (or below) the group altitude: the altitude slot (:meth:`_fly_slot`)."""
+        self.climb_max_m_s = (ESCAPE_CLIMB_M_S if mission.safety.vertical == "slots"
+                              else ALT_MAX_CLIMB_M_S)
+        """The altitude loop's largest climb or sink rate (faster with altitude slots)."""
         self.safety_events = 0
         self._in_violation: set[str] = set()
         self._stop = asyncio.Event()
@@ -204,7 +215,9 @@ class AgentProcess(AgentClocks, VehicleLifecycle, Publishing):
             gains, d, a.formation, float(d.topology.pinning[i]), self.period, bound_for(a.vehicle),
             params, barrier=follower_barrier(m, a.vehicle), plant_delay_s=a.vehicle.delay_s,
             plant_accel_m_s2=a.vehicle.limits.shaping_accel_m_s2,
-            plant_jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3)
+            plant_jerk_m_s3=a.vehicle.limits.shaping_jerk_m_s3,
+            vertical=follower_vertical(m, i),
+            vertical_barrier=follower_vertical_barrier(m, a.vehicle))
         adj = d.topology.adjacency
         self.comm = [(float(adj[i, j]), fids[j]) for j in np.flatnonzero(adj[i])]
         I, J = pair_indices(d.topology.group, m.safety.pairs, adj)
@@ -609,6 +622,7 @@ class AgentProcess(AgentClocks, VehicleLifecycle, Publishing):
                 self.log(f"warning: at t = {t:.2f} s no command keeps every pair's braking barrier "
                          "within the vehicle's limits; the least bad one is sent")
             self.stats.barrier_infeasible += 1
+        self._fly_slot(res.alt_offset_m, t)
         self._emit(res, stamp, wall, t, y, vel)
         self._check_follow(at, x_meas, vel, res.u)
         self._count_events(y, named, t, res.distances)
@@ -622,6 +636,7 @@ class AgentProcess(AgentClocks, VehicleLifecycle, Publishing):
                 "x0_leader": None if leader is None or leader.eta is None else
                 (ctl._P0.expm(t - leader.stamp_s) @ leader.eta).tolist(),
                 "clipped": res.clipped, "barrier": res.barrier_acted, "sample_age_ms": age * 1e3, "lead_ms": lead * 1e3,
+                **({"alt_offset": res.alt_offset_m} if ctl.vertical is not None else {}),
                 "missing": [n for n in self.watch if n not in peers and n not in self._degraded_peers],
                 "degraded_peers": list(self._degraded_peers)}
 
@@ -636,6 +651,18 @@ class AgentProcess(AgentClocks, VehicleLifecycle, Publishing):
         self._send_delays.append(time.time() - wall)
         if not self.vehicle_clock:
             self._publish_state(res, wall, pre_start=False, t=t, y=y, vel=vel)
+
+    def _fly_slot(self, offset_m: float, t: float) -> None:
+        """Fly the group altitude plus ``offset_m`` (its altitude slot while a pair is past
+        what braking keeps: :mod:`gfmav.core.vertical`), and say when that changes."""
+        if offset_m != self.alt_offset_m:
+            self.log(f"vertical separation at t = {t:.2f} s: to the altitude slot "
+                     f"{self.spec.altitude_m + offset_m:g} m ({offset_m:+g} m): braking cannot "
+                     "keep a pair apart in the plane" if offset_m else
+                     f"vertical separation over at t = {t:.2f} s: back to "
+                     f"{self.spec.altitude_m:g} m, every pair separating")
+            self.stats.vertical_escapes += bool(offset_m)
+        self.alt_offset_m = offset_m
 
     def _check_follow(self, at: float, x_meas, vel, u) -> None:
         if self.override is not None:
@@ -688,6 +715,6 @@ def _make_peer(msg: StateMsg) -> Peer:
         t_plan, y_plan, v_plan = msg.plan
         plan = BarrierPlan(t_s=t_plan, y=np.array(y_plan), vel=np.array(v_plan))
     return Peer(y=arrays[0], vel=arrays[1], eta=arrays[2], yhat=arrays[3], stamp_s=msg.stamp_s,
-                plan=plan)
+                plan=plan, alt_m=msg.alt_m)
 
 

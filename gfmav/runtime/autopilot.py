@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from gfmav.core.vertical import ALT_MAX_CLIMB_M_S, climb_rate
 from gfmav.errors import LinkError
 from gfmav.mavlink.codec import mavlink2 as ml
 from gfmav.mavlink.codec import position_target_type_mask, quaternion_from_tilt
@@ -36,18 +37,14 @@ _VEL_MASK = position_target_type_mask(vel_ne=True, vel_d=True, yaw=True)
 _ACC_MASK = position_target_type_mask(acc_ne=True, acc_d=True, yaw=True)
 _POS_MASK = position_target_type_mask(pos_ne=True, pos_d=True, yaw=True)
 
-ALT_GAIN_1_S = 1.0
-"""Altitude loop of velocity setpoints: climb rate = gain x altitude error."""
-ALT_MAX_CLIMB_M_S = 1.0
-"""Largest climb or sink rate the altitude loop asks for while the formation flies."""
 ALT_ACC_KP, ALT_ACC_KD, ALT_MAX_ACC_M_S2 = 1.0, 2.0, 2.0
 """Altitude loop of acceleration setpoints (critically damped, 1 rad/s) and its bound."""
 
 
-def climb_for(alt_target_m: float, alt_m: float) -> float:
-    """Climb rate (m/s, up) of the altitude loop that holds ``alt_target_m``."""
-    return float(np.clip(ALT_GAIN_1_S * (alt_target_m - alt_m), -ALT_MAX_CLIMB_M_S,
-                         ALT_MAX_CLIMB_M_S))
+def climb_for(alt_target_m: float, alt_m: float, max_m_s: float = ALT_MAX_CLIMB_M_S) -> float:
+    """Climb rate (m/s, up) of the altitude loop that holds ``alt_target_m``
+    (:func:`gfmav.core.vertical.climb_rate`: the twin flies the same loop)."""
+    return climb_rate(alt_target_m, alt_m, max_m_s)
 
 
 MODE_CONFIRM_S = 8.0
@@ -229,7 +226,7 @@ class Autopilot:
 
     # ---------------------------------------------------------------- setpoints
     def setpoint(self, v: VehicleClient, kind: str, u: np.ndarray, alt_m: float,
-                 time_boot_ms: int = 0):
+                 time_boot_ms: int = 0, climb_max_m_s: float = ALT_MAX_CLIMB_M_S):
         """The message that streams ``u`` (the law's input kind) holding ``alt_m``.
 
         Velocity and acceleration setpoints carry all three axes, the vertical one from an
@@ -242,7 +239,7 @@ class Autopilot:
         s = v.sample
         alt_now = s.alt_m if s is not None else alt_m
         if kind == "velocity":
-            vz = -climb_for(alt_m, alt_now)
+            vz = -climb_for(alt_m, alt_now, climb_max_m_s)
             return mav.set_position_target_local_ned_encode(
                 time_boot_ms, target, 1, ml.MAV_FRAME_LOCAL_NED, _VEL_MASK,
                 0, 0, 0, float(u[0]), float(u[1]), vz, 0, 0, 0, 0.0, 0.0)

@@ -233,8 +233,9 @@ class VehicleLifecycle:
         self._cmd_hist.append((self._now() if stamp is None else stamp,
                                np.asarray(u, float).copy()))
         ms = 0 if stamp is None else int(round(stamp * 1e3)) & 0xFFFFFFFF
-        self._last_frame = self.strategy.setpoint(v, self.profile.input, u, self.spec.altitude_m,
-                                                  ms)
+        self._last_frame = self.strategy.setpoint(
+            v, self.profile.input, u, self.spec.altitude_m + self.alt_offset_m, ms,
+            climb_max_m_s=self.climb_max_m_s)
         v.send(self._last_frame)
 
     def _hold_kind(self) -> str:
@@ -251,7 +252,9 @@ class VehicleLifecycle:
             return
         self._last_setpoint_wall = time.time()
         # what a wait for the vehicle repeats from now on: never an old command
-        self._last_frame = self.strategy.position_setpoint(v, s.pos_ne, self.spec.altitude_m)
+        # at the altitude slot it may be in (a pair may still be below or above it)
+        self._last_frame = self.strategy.position_setpoint(v, s.pos_ne,
+                                                           self.spec.altitude_m + self.alt_offset_m)
         v.send(self._last_frame)
 
     def _check_real_time(self, wall: float) -> None:

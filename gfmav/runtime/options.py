@@ -121,6 +121,8 @@ class LoopStats:
     """Ticks whose command the braking barrier changed."""
     barrier_infeasible: int = 0
     """Ticks on which no command kept every pair's barrier (the least bad one was sent)."""
+    vertical_escapes: int = 0
+    """How many times the vehicle took its altitude slot (:mod:`gfmav.core.vertical`)."""
     degraded_ticks: int = 0
     skipped: int = 0
     resent: int = 0
@@ -152,6 +154,7 @@ class LoopStats:
             "clipped_ticks": self.clipped,
             "barrier_ticks": self.barrier,
             "barrier_infeasible_ticks": self.barrier_infeasible,
+            "vertical_escapes": self.vertical_escapes,
             "degraded_ticks": self.degraded_ticks,
             "skipped_ticks": self.skipped,
             "resent_setpoints": self.resent,

@@ -61,6 +61,11 @@ class Publishing:
         s = self.mission.safety.params
         Ds = (distances.tolist() if distances is not None else
               [math.hypot(*(y - p.position_at(t)).tolist()) for _, p in others])
+        if self.mission.safety.vertical == "slots" and self.vehicle.sample is not None:
+            # followers in altitude slots: a pair is as far apart as in three dimensions
+            alt = float(self.vehicle.sample.alt_m)
+            Ds = [D if p.alt_m is None else math.hypot(D, alt - p.alt_m)
+                  for D, (_, p) in zip(Ds, others, strict=True)]
         self._nearest = min(Ds)
         if not self._in_violation and s.D_CA_min < self._nearest and max(Ds) < s.D_CM_max:
             return
@@ -97,7 +102,8 @@ class Publishing:
                 y=np.asarray(y, float), yhat=yhat, degraded=self.degraded,
                 leader=self.spec.is_leader, vel=np.asarray(vel, float),
                 eta=np.asarray(eta, float),
-                plan=None if plan is None else (plan.t_s, plan.y, plan.vel)))
+                plan=None if plan is None else (plan.t_s, plan.y, plan.vel),
+                alt_m=float(v.sample.alt_m) if self.mission.safety.vertical == "slots" else None))
         except GfmavError as e:
             self.log(f"state not published: {e}")
 

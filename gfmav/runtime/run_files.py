@@ -60,7 +60,7 @@ def counters(result) -> dict:
     per = result.loop.get("agents", {})
     out = {k: int(sum(a.get(k) or 0 for a in per.values()))
            for k in ("degraded_ticks", "clipped_ticks", "skipped_ticks", "barrier_ticks",
-                     "barrier_infeasible_ticks")}
+                     "barrier_infeasible_ticks", "vertical_escapes")}
     for k in ("malformed", "refused", "lost"):
         out[f"neighbour_states_{k}"] = int(sum(n.get(k) or 0 for a in per.values()
                                                for n in (a.get("neighbours") or {}).values()))

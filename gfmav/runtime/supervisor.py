@@ -28,7 +28,7 @@ from gfmav.core.design import Design
 from gfmav.core.potential import pair_indices
 from gfmav.errors import ConfigError, GfmavError
 from gfmav.mission import Mission
-from gfmav.run import LEADER_MEASURED, RunData
+from gfmav.run import LEADER_MEASURED, VERTICAL, RunData
 from gfmav.runtime.priority import raised_priority
 
 __all__ = ["free_port", "free_udp_base", "RunResult", "run_mission", "Faults", "merge_logs", "loop_summary",
@@ -617,7 +617,8 @@ def merge_logs(mission: Mission, d: Design, logs: Path, t_end: float, safety: bo
         D_CA_min=mission.safety.params.D_CA_min, D_CM_max=mission.safety.params.D_CM_max,
         # the followers track the leaders' reference (what the leaders publish); where the
         # leader vehicles actually flew is drawn beside it
-        extra={"rate_hz": mission.rate_hz, LEADER_MEASURED: ly.tolist()},
+        extra={"rate_hz": mission.rate_hz, LEADER_MEASURED: ly.tolist(),
+               **({VERTICAL: True} if mission.safety.vertical == "slots" else {})},
     )
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from gfmav.core.design import design
 from gfmav.metrics import metrics
 from gfmav.mission import load_mission
 from gfmav.runtime.cli import initial_states
+from gfmav.runtime.run_files import counters
 from gfmav.runtime.supervisor import free_port, free_udp_base, run_mission
 from gfmav.sampled_sim import simulate_sampled
 from tests.crossing import (
@@ -34,12 +36,12 @@ ROOT = Path(__file__).resolve().parents[2]
 T_END = 20.0
 
 
-def _fly(name, case, tmp_path, barrier="braking", seed=0, preflight=True):
+def _fly(name, case, tmp_path, barrier="braking", seed=0, preflight=True, vertical=None):
     shipped = ROOT / "mission" / f"{name}.toml"
     m0 = load_mission(shipped)
     # the agents read the mission from its file
     m = load_mission(mission_with_starts(shipped, m0, starts(m0, case, seed), tmp_path / "m.toml",
-                                         barrier=barrier))
+                                         barrier=barrier, vertical=vertical))
     assert m.safety.barrier == barrier
     return _fly_mission(m, tmp_path, T_END, preflight=preflight)
 
@@ -133,6 +135,27 @@ def test_law_21_alone_flies_through_on_delayed_stubs(tmp_path):
     flown = closest_by_group(result.run)
     assert min(flown.values()) < m.safety.params.D_CA_min, flown
     assert any("safety" in ln.lower() for ln in lines) or metrics(result.run)["safety_violations"] > 0
+
+
+def test_law_21_alone_with_altitude_slots_passes_over_at_d_ca_min_on_delayed_stubs(tmp_path):
+    """The same start with ``[safety] vertical = "slots"``: the followers still meet in the
+    plane, but each takes its altitude slot first (the pre-flight twin, which flies the
+    slots, lets them start); in three dimensions no pair comes within D_CA,min, as its twin."""
+    m, result, twin, lines = _fly("sitl_quad", "headon", tmp_path, barrier="none",
+                                  vertical="slots")
+    assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
+    D = m.safety.params.D_CA_min
+    flown, predicted = closest_by_group(result.run), closest_by_group(twin)
+    plane = closest_by_group(replace(result.run, extra={}))
+    print(f"slots: stub {flown} (plane {plane}), twin {predicted}")
+    assert min(plane.values()) < D, plane
+    for g, d in flown.items():
+        assert d > D, (g, flown, predicted)
+        assert abs(d - predicted[g]) < 0.3, (g, flown, predicted)
+    escapes = [ln for ln in lines if "vertical separation at" in ln]
+    assert escapes and all("to the altitude slot" in ln for ln in escapes), lines[-20:]
+    assert counters(result)["vertical_escapes"] == len(escapes)
+    assert metrics(result.run)["safety_violations"] == 0
 
 
 def test_a_stub_reverses_its_velocity_at_the_autopilots_bound(tmp_path):
