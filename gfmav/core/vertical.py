@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["VerticalSlots", "VerticalGuard", "slot_offset", "climb_rate", "ALT_GAIN_1_S",
-           "ALT_MAX_CLIMB_M_S", "ESCAPE_CLIMB_M_S", "MIN_SLOT_ALTITUDE_M", "RELEASE_H_M_S"]
+           "ALT_MAX_CLIMB_M_S", "ESCAPE_CLIMB_M_S", "MIN_SLOT_ALTITUDE_M", "ENTER_H_M_S", "RELEASE_H_M_S"]
 
 ALT_GAIN_1_S = 1.0
 """Altitude loop of velocity setpoints: climb rate = gain x altitude error."""
@@ -46,9 +46,15 @@ autopilots fly by default (ArduCopter ``WPNAV_SPEED_UP`` 2.5 m/s and ``WPNAV_SPE
 1.5 m/s; PX4 ``MPC_Z_VEL_MAX_UP`` 3 m/s and ``MPC_Z_VEL_MAX_DN`` 1.5 m/s)."""
 MIN_SLOT_ALTITUDE_M = 3.0
 """Lowest altitude a slot may take (above the mission origin), m."""
-RELEASE_H_M_S = 0.5
+ENTER_H_M_S = 1.0
+"""A follower takes its slot once a pair's barrier value falls below this, m/s: ``h`` is
+the closing speed braking at ``a`` still has in hand, and a slot takes seconds to reach
+(ArduCopter climbs at ``WPNAV_ACCEL_Z`` 1 m/s² to ``WPNAV_SPEED_DN`` 1.5 m/s in GUIDED:
+``ModeGuided::pva_control_start``), so the slot is taken a little before braking has run
+out; at ``h < 0`` a head-on pair on ArduCopter SITL came to 2.04 m."""
+RELEASE_H_M_S = 1.5
 """A follower leaves its slot once every pair's barrier value exceeds this, m/s (a pair
-just at ``h = 0`` would otherwise go up and down with every tick's noise)."""
+just at the entry would otherwise go up and down with every tick's noise)."""
 
 
 def slot_offset(k: int, step_m: float) -> float:
@@ -77,8 +83,8 @@ class VerticalGuard:
 
     :meth:`update` takes the barrier values ``h`` of this follower's pairs at the predicted
     acting state (:func:`gfmav.core.barrier.pair_constraints`) and returns the altitude
-    offset to fly: the slot from the first tick a pair has ``h < 0``, until every pair has
-    ``h > RELEASE_H_M_S`` (separating, or far enough to brake)."""
+    offset to fly: the slot from the first tick a pair has ``h <`` :data:`ENTER_H_M_S`, until
+    every pair has ``h >`` :data:`RELEASE_H_M_S` (separating, or far enough to brake)."""
 
     def __init__(self, offset_m: float) -> None:
         self.offset_m = float(offset_m)
@@ -88,7 +94,7 @@ class VerticalGuard:
 
     def update(self, h: np.ndarray | None) -> float:
         h = np.zeros(0) if h is None else np.asarray(h, float)
-        if not self.escaping and h.size and np.any(h < 0):
+        if not self.escaping and h.size and np.any(h < ENTER_H_M_S):
             self.escaping = True
             self.escapes += 1
         elif self.escaping and (h.size == 0 or np.all(h > RELEASE_H_M_S)):

@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 from gfmav.core.design import design
-from gfmav.core.vertical import RELEASE_H_M_S, VerticalGuard, climb_rate, slot_offset
+from gfmav.core.vertical import (
+    ENTER_H_M_S,
+    RELEASE_H_M_S,
+    VerticalGuard,
+    climb_rate,
+    slot_offset,
+)
 from gfmav.errors import ConfigError
 from gfmav.metrics import metrics
 from gfmav.mission import load_mission
@@ -36,16 +42,17 @@ def test_any_two_slots_and_any_slot_and_the_group_altitude_are_a_step_apart(n):
     assert min(gaps) == pytest.approx(step)
 
 
-def test_the_guard_takes_the_slot_on_a_negative_barrier_value_and_leaves_it_past_the_release():
+def test_the_guard_takes_the_slot_below_the_entry_and_leaves_it_past_the_release():
     g = VerticalGuard(2.5)
-    assert g.update(np.array([3.0, 0.1])) == 0.0
-    assert g.update(np.array([3.0, -0.01])) == 2.5          # braking cannot keep D_s
-    assert g.update(np.array([3.0, 0.2])) == 2.5            # not yet separating enough
-    assert g.update(np.array([3.0, RELEASE_H_M_S])) == 2.5  # the release is strict
+    assert g.update(np.array([3.0, ENTER_H_M_S])) == 0.0       # the entry is strict
+    assert g.update(np.array([3.0, ENTER_H_M_S - 1e-6])) == 2.5
+    assert g.update(np.array([3.0, ENTER_H_M_S + 0.1])) == 2.5  # not yet separating enough
+    assert g.update(np.array([3.0, RELEASE_H_M_S])) == 2.5      # the release is strict
     assert g.update(np.array([3.0, RELEASE_H_M_S + 1e-6])) == 0.0
     assert g.update(None) == 0.0 and g.escapes == 1
     assert g.update(np.array([-1.0])) == 2.5 and g.escapes == 2
-    assert g.update(None) == 0.0                            # nobody left in range
+    assert g.update(None) == 0.0                                # nobody left in range
+    assert ENTER_H_M_S < RELEASE_H_M_S
 
 
 def test_the_altitude_loop_is_proportional_and_bounded():

@@ -416,9 +416,10 @@ def boot_fleet(m, sitl_binary, work, stack, priority="above-agents"):
     return fleet
 
 
-FLIGHTS = ("headon", "line", "mixed")
+FLIGHTS = ("headon", "line", "headon_slots", "mixed")
 """The fleets :func:`flight_fleets` boots at once: the crossing cases of ``sitl_quad``
-(``test_sitl_crossing.py``) and the mixed ArduCopter + PX4 pair (``test_sitl_mixed.py``)."""
+(``test_sitl_crossing.py``; ``headon_slots``: head-on with law (21) alone and altitude slots)
+and the mixed ArduCopter + PX4 pair (``test_sitl_mixed.py``)."""
 
 
 @pytest.fixture(scope="session")
@@ -440,8 +441,10 @@ def flight_fleets(sitl_binary, tmp_path_factory):
                 m = load_mission(HERE / "sitl_mixed.toml")
             else:
                 m0 = load_mission(quad)
-                m = load_mission(mission_with_starts(quad, m0, starts(m0, name),
-                                                     work / f"sitl_quad_{name}.toml"))
+                case, _, slots = name.partition("_")
+                m = load_mission(mission_with_starts(
+                    quad, m0, starts(m0, case), work / f"sitl_quad_{name}.toml",
+                    barrier="none" if slots else None, vertical="slots" if slots else None))
             out[name] = (m, boot_fleet(m, sitl_binary, work / name, stack))
         for _, fleet in out.values():
             fleet.wait_armable(150.0)

@@ -75,3 +75,37 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, fligh
         assert D > s.D_CA_min, (g, D, report)
         assert abs(D - predicted[g]) < PREDICTION_M, (g, D, predicted[g])
     assert live["safety_violations"] == 0, report
+
+
+def test_law_21_alone_with_altitude_slots_passes_over_at_d_ca_min_on_real_arducopter(
+        flight_fleets, tmp_path):
+    """Head-on with law (21) alone, which flies the followers through each other (0.07-0.54 m
+    on SITL), and ``[safety] vertical = "slots"``: each follower takes its slot first; in
+    three dimensions no pair comes within D_CA,min."""
+    from dataclasses import replace
+
+    m, fleet = flight_fleets["headon_slots"]
+    d = design(m.problem())
+    lines: list[str] = []
+    try:
+        result = asyncio.run(run_mission(
+            m, d, tmp_path / "run", t_end=T_END, zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
+            mavlink_urls=fleet.urls, log=lines.append, clock="wall"))
+    finally:
+        fleet.stop()
+    twin = simulate_sampled(m, d, t_end=T_END, initial_states=initial_states(m, result.run))
+    flown, predicted = closest_by_group(result.run), closest_by_group(twin)
+    plane = closest_by_group(replace(result.run, extra={}))
+    live = metrics(result.run)
+    report = {"case": "headon, law (21) alone, slots", "closest_sitl": flown,
+              "closest_sitl_plane": plane, "closest_twin": predicted,
+              "events": live["safety_violations"],
+              "vertical_escapes": counters(result)["vertical_escapes"]}
+    (tmp_path / "crossing.json").write_text(json.dumps(report, indent=2))
+    print(f"slots: {report}")
+    assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
+    D = m.safety.params.D_CA_min
+    assert report["vertical_escapes"] >= 2, report
+    for g, dist in flown.items():
+        assert dist > D, (g, report)
+    assert live["safety_violations"] == 0, report
