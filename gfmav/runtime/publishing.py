@@ -114,7 +114,12 @@ class Publishing:
         if not self.follow.following:
             return "not following its setpoints"
         recent = [n for n, t in self._refusal_said.items() if time.monotonic() - t < 5.0]
-        return f"refusing states of {', '.join(recent)}"[:64] if recent else None
+        if recent:
+            return f"refusing states of {', '.join(recent)}"[:64]
+        if self.alt_offset_m:
+            # not a fault: the monitor shows it beside the mode while the slot is flown
+            return f"vertical separation: slot {self.alt_offset_m:+g} m"
+        return None
 
     def _neighbour_counters(self) -> dict:
         if self._table is None:

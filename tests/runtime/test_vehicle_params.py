@@ -87,7 +87,12 @@ def test_a_stub_vehicle_off_its_identified_parameters_is_not_flown(tmp_path):
                                 mavlink_urls=urls, log=lines.append, clock="vehicle"))
     text = "\n".join(lines) + "\n" + str(e.value)
     assert "agent A2 (vehicle" in text and "WP_ACC = 1, but profile arducopter_velocity" in text, lines[-20:]
-    assert any("parameters: WPNAV_SPEED 1000" in s and "WP_ACC 2.5" in s for s in lines), lines[-40:]
+    # whether another agent read (and printed) its vehicle's parameters before A2's refusal
+    # stopped them all is a race: agents start at the default policy and raise their priority
+    # one by one (a CI run: A2 refused first); an accepted vehicle's line is the SITL tier's
+    # (test_sitl_crossing.py: every agent's "parameters: ... WP_SPD 10 m/s")
+    read = [s for s in lines if "parameters:" in s]
+    assert all("WPNAV_SPEED 1000" in s and "WP_ACC 2.5" in s for s in read), read
     ticks = (tmp_path / "run" / "agents").glob("*.jsonl")
     assert all(p.stat().st_size == 0 for p in ticks), "an agent ticked"
 
