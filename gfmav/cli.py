@@ -65,7 +65,7 @@ def cmd_design(args) -> int:
     from gfmav.sampled_sim import barrier_problems, vertical_problems
 
     m, d = _load(args.mission)
-    for key, problems in (("barrier", barrier_problems(m, d)), ("vertical", vertical_problems(m))):
+    for key, problems in (("barrier", barrier_problems(m, d)), ("vertical", vertical_problems(m, d))):
         if problems:
             raise DesignError(f"{m.path}: [safety] {key}: {problems[0]}"
                               + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))

@@ -491,6 +491,9 @@ def load_mission(path: str | Path | None = None) -> Mission:
     vertical = sft.str("vertical", "none", VERTICAL_KINDS)
     step = sft.float("vertical_step_m", params.D_CA_min + VERTICAL_ALLOWANCE_M, gt=0,
                      le=MAX_DISTANCE_M)
+    if vertical != "slots" and sft.has("vertical_step_m"):
+        raise sft.error("vertical_step_m", 'is read only with vertical = "slots" (here '
+                        f'vertical = "{vertical}")')
     if vertical == "slots":
         if not step > params.D_CA_min:
             raise sft.error("vertical_step_m", f"{step:g} m must exceed D_CA,min = "

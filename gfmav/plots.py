@@ -295,7 +295,8 @@ def _pair_distances(run: RunData, ids: tuple[str, str]) -> np.ndarray | None:
         i, j = run.follower_ids.index(ids[0]), run.follower_ids.index(ids[1])
     except ValueError:
         return None
-    return np.linalg.norm(run.y[:, i] - run.y[:, j], axis=1)
+    # three-dimensional where the followers flew altitude slots (RunData.pair_distance_chunks)
+    return next(run.pair_distance_chunks(np.array([[i, j]])))[1][:, 0]
 
 
 def _group_distances(run: RunData, group: str) -> np.ndarray:

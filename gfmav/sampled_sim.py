@@ -20,6 +20,7 @@ from gfmav.core.potential import pair_indices
 from gfmav.core.sampled import Bound, Peer, SampledFollower, TickInput, tick_many
 from gfmav.core.tracker import OutputTracker
 from gfmav.core.vertical import (
+    ENTER_H_M_S,
     ESCAPE_CLIMB_M_S,
     MIN_SLOT_ALTITUDE_M,
     VerticalGuard,
@@ -126,33 +127,64 @@ def vertical_for(mission: Mission) -> VerticalSlots | None:
     return VerticalSlots(step_m=s.vertical_step_m, offsets_m=tuple(offsets))
 
 
-def vertical_problems(mission: Mission) -> list[str]:
-    """Where an altitude slot is unsafe, one line each naming the follower: below
-    :data:`gfmav.core.vertical.MIN_SLOT_ALTITUDE_M`, or within ``D_CA,min`` of an altitude a
-    leader or another group's follower flies at."""
+def vertical_problems(mission: Mission, d: Design | None = None, samples: int = 400) -> list[str]:
+    """Where altitude slots are unsafe, one line each naming the follower: a slot below
+    :data:`gfmav.core.vertical.MIN_SLOT_ALTITUDE_M`; a slot within ``D_CA,min`` of a
+    leader's altitude or of another follower's altitude or slot (followers of one group at
+    one altitude are ``Δ`` apart by construction); and, given the design ``d``, formation
+    slots of a pair so close that at rest its barrier value stays below the release
+    (:data:`gfmav.core.vertical.RELEASE_H_M_S`: the slot would never be left)."""
     v = vertical_for(mission)
     if v is None:
         return []
     D = mission.safety.params.D_CA_min
+    fol = mission.followers
+    slot = [f.altitude_m + off for f, off in zip(fol, v.offsets_m, strict=True)]
     out = []
-    for f, off in zip(mission.followers, v.offsets_m, strict=True):
-        alt = f.altitude_m + off
-        if alt < MIN_SLOT_ALTITUDE_M:
-            out.append(f"follower {f.id}: its altitude slot {alt:g} m ({f.altitude_m:g} "
-                       f"{off:+g} m) is below {MIN_SLOT_ALTITUDE_M:g} m")
-        for a in mission.agents:
-            # the own group's followers fly its altitude or slots of their own (Δ apart)
-            if (a.group != f.group or a.is_leader) and abs(a.altitude_m - alt) <= D:
-                out.append(f"follower {f.id}: its altitude slot {alt:g} m is within D_CA,min "
-                           f"= {D:g} m of {a.id} of group {a.group} at {a.altitude_m:g} m")
-                break
+    for i, f in enumerate(fol):
+        if slot[i] < MIN_SLOT_ALTITUDE_M:
+            out.append(f"follower {f.id}: its altitude slot {slot[i]:g} m ({f.altitude_m:g} "
+                       f"{v.offsets_m[i]:+g} m) is below {MIN_SLOT_ALTITUDE_M:g} m")
+            continue
+        levels = [(a.altitude_m, f"{a.id} of group {a.group} at {a.altitude_m:g} m")
+                  for a in mission.leaders]
+        for j, g in enumerate(fol):
+            if j == i or (g.group == f.group and g.altitude_m == f.altitude_m):
+                continue
+            levels += [(g.altitude_m, f"{g.id} of group {g.group} at {g.altitude_m:g} m"),
+                       (slot[j], f"the slot of {g.id} of group {g.group} at {slot[j]:g} m")]
+        near = [what for alt, what in levels if abs(alt - slot[i]) <= D]
+        if near:
+            out.append(f"follower {f.id}: its altitude slot {slot[i]:g} m is within D_CA,min "
+                       f"= {D:g} m of {near[0]}")
+    b = _barrier_params(mission)
+    if d is not None and b is not None:
+        from gfmav.core.vertical import RELEASE_H_M_S
+
+        gap_min = b.D_safe_m + RELEASE_H_M_S ** 2 / (4 * b.accel_m_s2)
+        I, J = pair_indices(d.topology.group, mission.safety.pairs, d.topology.adjacency)
+        ts = np.linspace(0.0, mission.horizon_s, samples)
+        for i, j in zip(I.tolist(), J.tolist(), strict=True):
+            a, c = fol[i], fol[j]
+            gaps = [float(np.linalg.norm(d.C0 @ (a.formation.h(t) - c.formation.h(t)))) for t in ts]
+            k = int(np.argmin(gaps))
+            if gaps[k] < gap_min:
+                out.append(f"pair {a.id}-{c.id}: formation slots {gaps[k]:.3g} m apart at t = "
+                           f"{ts[k]:.3g} s, too close to leave an altitude slot (at rest the "
+                           f"barrier value stays below {RELEASE_H_M_S:g} m/s: under "
+                           f"{gap_min:.3g} m)")
     return out
 
 
 def follower_vertical(mission: Mission, index: int) -> VerticalGuard | None:
-    """Follower ``index``'s (mission order) vertical separation, or None."""
+    """Follower ``index``'s (mission order) vertical separation, or None: it enters at
+    ``h < 0`` when the braking barrier filters the law, else at
+    :data:`gfmav.core.vertical.ENTER_H_M_S`."""
     v = vertical_for(mission)
-    return None if v is None else VerticalGuard(v.offsets_m[index])
+    if v is None:
+        return None
+    return VerticalGuard(v.offsets_m[index],
+                         enter_h=0.0 if mission.safety.barrier == "braking" else ENTER_H_M_S)
 
 
 class VerticalAltitude:

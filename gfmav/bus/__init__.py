@@ -42,7 +42,7 @@ offset     size   field
 4          4      ``seq``, u32
 8          8      ``stamp_s``, f64: mission-clock time the values refer to
 16         8      ``wall_s``, f64: unix time of publication
-24         1      flags: bit 0 degraded, bit 1 leader, other bits 0
+24         1      flags: bit 0 degraded, bit 1 leader (bits 2-4: gfmav.bus.payload.StateMsg)
 25         1      ``p``, u8, 1 to 16
 26         1      ``n``, u8, 1 to 64
 27         n      agent id, ASCII

@@ -47,7 +47,8 @@ autopilots fly by default (ArduCopter ``WPNAV_SPEED_UP`` 2.5 m/s and ``WPNAV_SPE
 MIN_SLOT_ALTITUDE_M = 3.0
 """Lowest altitude a slot may take (above the mission origin), m."""
 ENTER_H_M_S = 1.0
-"""A follower takes its slot once a pair's barrier value falls below this, m/s: ``h`` is
+"""With law (21) alone, a follower takes its slot once a pair's barrier value falls below
+this, m/s: ``h`` is
 the closing speed braking at ``a`` still has in hand, and a slot takes seconds to reach
 (ArduCopter climbs at ``WPNAV_ACCEL_Z`` 1 m/s² to ``WPNAV_SPEED_DN`` 1.5 m/s in GUIDED:
 ``ModeGuided::pva_control_start``), so the slot is taken a little before braking has run
@@ -83,20 +84,34 @@ class VerticalGuard:
 
     :meth:`update` takes the barrier values ``h`` of this follower's pairs at the predicted
     acting state (:func:`gfmav.core.barrier.pair_constraints`) and returns the altitude
-    offset to fly: the slot from the first tick a pair has ``h <`` :data:`ENTER_H_M_S`, until
-    every pair has ``h >`` :data:`RELEASE_H_M_S` (separating, or far enough to brake)."""
+    offset to fly: the slot from the first tick a pair has ``h < enter_h``, until every pair
+    it had then is heard from again and has ``h >`` :data:`RELEASE_H_M_S` (separating, or far
+    enough to brake). A partner that falls silent keeps the slot taken: its vehicle flies on
+    (its last setpoint, then the autopilot's hold) where nobody can see it.
 
-    def __init__(self, offset_m: float) -> None:
+    ``enter_h`` is :data:`ENTER_H_M_S` for law (21) alone and 0 when the braking barrier
+    filters the law (which brings ``h`` toward 0 itself in every encounter it handles: the
+    slot is then taken only once braking has run out)."""
+
+    def __init__(self, offset_m: float, enter_h: float = ENTER_H_M_S) -> None:
         self.offset_m = float(offset_m)
+        self.enter_h = float(enter_h)
         self.escaping = False
         self.escapes = 0
         """How many times this follower took its slot."""
+        self._pairs = 0
+        """How many pairs it had when it took the slot."""
 
     def update(self, h: np.ndarray | None) -> float:
         h = np.zeros(0) if h is None else np.asarray(h, float)
-        if not self.escaping and h.size and np.any(h < ENTER_H_M_S):
+        if not self.escaping and h.size and np.any(h < self.enter_h):
             self.escaping = True
             self.escapes += 1
-        elif self.escaping and (h.size == 0 or np.all(h > RELEASE_H_M_S)):
+            self._pairs = h.size
+        elif self.escaping and h.size >= self._pairs and np.all(h > RELEASE_H_M_S):
             self.escaping = False
         return self.offset_m if self.escaping else 0.0
+
+    def reset(self) -> None:
+        """Back at the group altitude (a vehicle prepared again from the ground)."""
+        self.escaping = False

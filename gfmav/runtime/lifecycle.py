@@ -351,6 +351,11 @@ class VehicleLifecycle:
             self.log(f"vehicle {v.sysid} is back disarmed"
                      + (f" (restarted {v.reboots}x)" if v.reboots else "")
                      + f"; preparing it again (arm, climb to {self.spec.altitude_m:g} m)")
+            # from the ground to the group altitude: an altitude slot it flew before is over
+            # (its hold would pull it there, and the climb waits for the group altitude)
+            self.alt_offset_m = 0.0
+            if getattr(self.controller, "vertical", None) is not None:
+                self.controller.vertical.reset()
             await self._request_streams()
             await self.strategy.prepare(v, self.spec.altitude_m)
             await asyncio.sleep(self.period * 3)       # hold setpoints are streaming

@@ -26,7 +26,7 @@ import numpy as np
 
 from gfmav.core.design import Design
 from gfmav.core.potential import pair_indices
-from gfmav.errors import ConfigError, GfmavError
+from gfmav.errors import ConfigError, DesignError, GfmavError
 from gfmav.mission import Mission
 from gfmav.run import LEADER_MEASURED, VERTICAL, RunData
 from gfmav.runtime.priority import raised_priority
@@ -263,6 +263,14 @@ async def run_mission(mission: Mission, d: Design, out_dir: Path, *, safety: boo
     unknown = [a for a, _, _ in faults.stalls if a not in {x.id for x in mission.agents}]
     if unknown:
         raise GfmavError(f"--stall: mission {mission.name} has no agent {unknown[0]!r}")
+    from gfmav.sampled_sim import vertical_problems
+
+    unsafe = vertical_problems(mission, d)
+    if unsafe:
+        # never flown: a slot in the ground or at another vehicle's altitude (gfmav design
+        # says the same)
+        raise DesignError(f"{mission.path}: [safety] vertical: {unsafe[0]}"
+                          + (f" (and {len(unsafe) - 1} more)" if len(unsafe) > 1 else ""))
 
     out_dir.mkdir(parents=True, exist_ok=True)
     logs = out_dir / "agents"

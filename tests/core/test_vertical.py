@@ -49,10 +49,23 @@ def test_the_guard_takes_the_slot_below_the_entry_and_leaves_it_past_the_release
     assert g.update(np.array([3.0, ENTER_H_M_S + 0.1])) == 2.5  # not yet separating enough
     assert g.update(np.array([3.0, RELEASE_H_M_S])) == 2.5      # the release is strict
     assert g.update(np.array([3.0, RELEASE_H_M_S + 1e-6])) == 0.0
-    assert g.update(None) == 0.0 and g.escapes == 1
-    assert g.update(np.array([-1.0])) == 2.5 and g.escapes == 2
-    assert g.update(None) == 0.0                                # nobody left in range
-    assert ENTER_H_M_S < RELEASE_H_M_S
+    assert g.escapes == 1 and ENTER_H_M_S < RELEASE_H_M_S
+    # with the braking barrier the slot is taken only once braking has run out
+    b = VerticalGuard(-2.5, enter_h=0.0)
+    assert b.update(np.array([0.01])) == 0.0 and b.update(np.array([-0.01])) == -2.5
+
+
+def test_a_partner_that_falls_silent_keeps_the_slot_taken():
+    """Its vehicle flies on where nobody sees it: the slot is left only once every pair of
+    the escape is heard from again and separating."""
+    g = VerticalGuard(2.5)
+    assert g.update(np.array([0.5, 3.0])) == 2.5
+    assert g.update(None) == 2.5                                # everybody silent
+    assert g.update(np.array([3.0])) == 2.5                     # one of the two is back
+    assert g.update(np.array([3.0, 3.0])) == 0.0
+    g.update(np.array([-1.0]))
+    g.reset()
+    assert not g.escaping and g.update(np.array([3.0])) == 0.0
 
 
 def test_the_altitude_loop_is_proportional_and_bounded():
@@ -136,3 +149,29 @@ def test_gfmav_design_refuses_a_slot_at_another_groups_altitude(tmp_path):
     assert "[safety] vertical: follower A1" in r.stderr
     ok = load_mission(_edited(tmp_path, 'vertical = "slots"\n'))
     assert vertical_problems(ok) == [] and vertical_for(ok).step_m == 2.5
+
+
+def test_a_slot_at_another_followers_slot_is_refused_and_never_flown(tmp_path):
+    """Group B at 20 m: B2's slot (17.5 m) is A1's; gfmav run refuses before anything flies."""
+    import asyncio
+
+    from gfmav.errors import DesignError
+    from gfmav.runtime.supervisor import run_mission
+
+    text = QUAD.read_text().replace("altitude_m = 25.0", "altitude_m = 20.0", 1)
+    path = tmp_path / "m.toml"
+    path.write_text(text.replace("[safety]\n", '[safety]\nvertical = "slots"\n', 1))
+    m = load_mission(path)
+    assert [f.altitude_m for f in m.followers] == [15.0, 15.0, 20.0, 20.0]
+    problems = vertical_problems(m)
+    assert "follower A1: its altitude slot 17.5 m is within D_CA,min = 2 m of the slot of B2 " \
+           "of group B at 17.5 m" in problems, problems
+    with pytest.raises(DesignError, match=r"\[safety\] vertical: follower A1"):
+        asyncio.run(run_mission(m, design(m.problem()), tmp_path / "run", t_end=1.0,
+                                log=lambda s: None))
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_slot_step_without_slots_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match=r'vertical_step_m: is read only with vertical = "slots"'):
+        load_mission(_edited(tmp_path, "vertical_step_m = 3.0\n"))
