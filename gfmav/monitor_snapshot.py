@@ -66,6 +66,9 @@ class MissionInfo:
     links: Mapping[frozenset[str], float] | None = None
     """Symmetrised weight of each follower pair of the topology, ``(a_ij + a_ji) / 2``;
     None when there is no mission file (then every pair of a group is a link, weight 1)."""
+    vertical: bool = False
+    """The followers fly altitude slots (``[safety] vertical = "slots"``): a group's distances
+    are then taken in three dimensions, with each agent's telemetry ``alt_m``."""
 
 
 def _looks_like_file(spec: str) -> bool:
@@ -121,6 +124,7 @@ def mission_info(spec: str | None = None) -> MissionInfo:
         name=check_name(m.name, "mission"), path=str(m.path),
         roles={a.id: a.role for a in m.agents}, groups={a.id: a.group for a in m.agents},
         D_CA_min=float(p.D_CA_min), D_CM_max=float(p.D_CM_max), links=links,
+        vertical=m.safety.vertical == "slots",
     )
 
 
@@ -233,7 +237,8 @@ def snapshot(entries: Mapping[str, AgentEntry], info: MissionInfo, now: float,
         row["y"] = None if y is None else list(y)
         agents[aid] = row
         if status == "live" and y is not None:
-            positions[aid] = y
+            positions[aid] = (tuple(y) + (float(t.alt_m),)
+                              if info.vertical and t is not None and t.alt_m is not None else y)
     order = sorted(agents, key=lambda a: (_natural(agents[a]["group"] or "~"),
                                           agents[a]["role"] != "leader", _natural(a)))
     agents = {a: agents[a] for a in order}

@@ -91,6 +91,16 @@ def test_lambda2_is_zero_for_a_disconnected_graph_and_ignores_foreign_edges():
 # --------------------------------------------------------------------------- snapshot
 
 
+def test_with_altitude_slots_a_groups_distances_are_three_dimensional():
+    """Two followers passing over each other: 0.5 m apart in the plane, 2.5 m in altitude."""
+    entries = {k: AgentEntry(telemetry=_telemetry(k, y, alt_m=alt), telemetry_s=10.0, present=True)
+               for k, y, alt in (("a", (0.0, 0.0), 15.0), ("b", (0.5, 0.0), 17.5))}
+    plane = snapshot(entries, MissionInfo(name="m"), now=10.5)["groups"]["g"]
+    slots = snapshot(entries, MissionInfo(name="m", vertical=True), now=10.5)["groups"]["g"]
+    assert plane["min_distance"] == pytest.approx(0.5)
+    assert slots["min_distance"] == pytest.approx(math.hypot(0.5, 2.5))
+
+
 def test_group_distances_and_lambda2_of_a_square_against_the_topology_and_range():
     ring = _ring(["a", "b", "c", "d"])
     info = MissionInfo(name="m", D_CA_min=1.0, D_CM_max=5.0, links=ring)
