@@ -134,10 +134,14 @@ def _rank(item) -> int:
         if path.startswith(LAST_LOCKSTEP):
             return 2
         return 1 if path.startswith("tests/runtime/") else 3
-    if path.startswith(("tests/sitl/test_sitl_crossing.py", "tests/sitl/test_sitl_mixed.py")):
-        return 4  # one session fixture boots their fleets together: flown one after the other
-    if path.startswith("tests/sitl/test_sitl_mission.py"):
+    # one session fixture boots their fleets together, flown one after the other: the mixed
+    # pair first (an idle PX4 SITL takes a quarter of a CPU)
+    if path.startswith("tests/sitl/test_sitl_mixed.py"):
+        return 4
+    if path.startswith("tests/sitl/test_sitl_crossing.py"):
         return 5
+    if path.startswith("tests/sitl/test_sitl_mission.py"):
+        return 6
     if path.startswith("tests/runtime/"):
         return 3
     return 2 if path.startswith("tests/sitl/") else 0

@@ -416,10 +416,15 @@ def boot_fleet(m, sitl_binary, work, stack, priority="above-agents"):
     return fleet
 
 
-FLIGHTS = ("headon", "line", "headon_slots", "mixed")
+SLOTS_ON_SITL = bool(os.environ.get("GFMAV_SITL_SLOTS"))
+"""``GFMAV_SITL_SLOTS=1``: the tier also flies head-on with law (21) alone and altitude slots
+(``test_sitl_crossing.py``). Off in ``make test``: its six more instances, idle beside the
+other flights, took the CPU the flying ones needed (a CI run: SITL at 0.81x real time)."""
+FLIGHTS = ("headon", "line", *(("headon_slots",) if SLOTS_ON_SITL else ()), "mixed")
 """The fleets :func:`flight_fleets` boots at once: the crossing cases of ``sitl_quad``
 (``test_sitl_crossing.py``; ``headon_slots``: head-on with law (21) alone and altitude slots)
-and the mixed ArduCopter + PX4 pair (``test_sitl_mixed.py``)."""
+and the mixed ArduCopter + PX4 pair (``test_sitl_mixed.py``, flown first: an idle PX4 SITL
+takes a quarter of a CPU)."""
 
 
 @pytest.fixture(scope="session")

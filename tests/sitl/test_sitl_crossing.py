@@ -22,6 +22,7 @@ from gfmav.runtime.priority import AUTOPILOT_NICE, AUTOPILOT_RT_PRIORITY, PRIORI
 from gfmav.runtime.supervisor import free_port, run_mission
 from gfmav.sampled_sim import simulate_sampled
 from tests.crossing import closest_by_group
+from tests.sitl.conftest import SLOTS_ON_SITL
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(600)]
 
@@ -77,6 +78,8 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, fligh
     assert live["safety_violations"] == 0, report
 
 
+@pytest.mark.skipif(not SLOTS_ON_SITL, reason="GFMAV_SITL_SLOTS=1 flies it (docs/barrier.md: "
+                    "two runs, 2.70 / 2.92 m and 4.17 / 4.48 m)")
 def test_law_21_alone_with_altitude_slots_passes_over_at_d_ca_min_on_real_arducopter(
         flight_fleets, tmp_path):
     """Head-on with law (21) alone, which flies the followers through each other (0.07-0.54 m
