@@ -74,6 +74,14 @@ def _barrier_params(mission: Mission) -> BarrierParams | None:
                          gamma_per_s=s.barrier_gamma_per_s, accel_limit_m_s2=None)
 
 
+def closest_formation_slots(a, c, d: Design, ts: np.ndarray) -> tuple[float, float]:
+    """How close the formation slots of followers ``a`` and ``c`` come over the times ``ts``,
+    and when: ``(distance m, t s)``."""
+    gaps = [float(np.linalg.norm(d.C0 @ (a.formation.h(t) - c.formation.h(t)))) for t in ts]
+    k = int(np.argmin(gaps))
+    return gaps[k], float(ts[k])
+
+
 def barrier_problems(mission: Mission, d: Design, samples: int = 400) -> list[str]:
     """Where the mission breaks a condition of the braking barrier (``docs/barrier.md``), one
     line each naming the follower or the pair: a braking acceleration a follower cannot fly,
@@ -98,10 +106,9 @@ def barrier_problems(mission: Mission, d: Design, samples: int = 400) -> list[st
         if D0 < b.D_safe_m:
             out.append(f"pair {a.id}-{c.id} starts {D0:.3g} m apart, inside the barrier's "
                        f"D_s = {b.D_safe_m:g} m (D_CA,min + barrier_margin_m)")
-        gaps = [float(np.linalg.norm(d.C0 @ (a.formation.h(t) - c.formation.h(t)))) for t in ts]
-        k = int(np.argmin(gaps))
-        if gaps[k] < b.D_safe_m:
-            out.append(f"pair {a.id}-{c.id}: formation slots {gaps[k]:.3g} m apart at t = {ts[k]:.3g} s, "
+        gap, t_gap = closest_formation_slots(a, c, d, ts)
+        if gap < b.D_safe_m:
+            out.append(f"pair {a.id}-{c.id}: formation slots {gap:.3g} m apart at t = {t_gap:.3g} s, "
                        f"inside the barrier's D_s = {b.D_safe_m:g} m")
     return out
 
@@ -166,11 +173,10 @@ def vertical_problems(mission: Mission, d: Design | None = None, samples: int = 
         ts = np.linspace(0.0, mission.horizon_s, samples)
         for i, j in zip(I.tolist(), J.tolist(), strict=True):
             a, c = fol[i], fol[j]
-            gaps = [float(np.linalg.norm(d.C0 @ (a.formation.h(t) - c.formation.h(t)))) for t in ts]
-            k = int(np.argmin(gaps))
-            if gaps[k] < gap_min:
-                out.append(f"pair {a.id}-{c.id}: formation slots {gaps[k]:.3g} m apart at t = "
-                           f"{ts[k]:.3g} s, too close to leave an altitude slot (at rest the "
+            gap, t_gap = closest_formation_slots(a, c, d, ts)
+            if gap < gap_min:
+                out.append(f"pair {a.id}-{c.id}: formation slots {gap:.3g} m apart at t = "
+                           f"{t_gap:.3g} s, too close to leave an altitude slot (at rest the "
                            f"barrier value stays below {RELEASE_H_M_S:g} m/s: under "
                            f"{gap_min:.3g} m)")
     return out
