@@ -57,7 +57,7 @@ import sys
 import time
 from pathlib import Path
 
-from gfmav.errors import GfmavError
+from gfmav.errors import ConfigError, GfmavError
 from gfmav.sitl_fleet import READY_TIMEOUT_S, STOP_GRACE_S, SitlFleet, VehicleStatus, _last_line
 from gfmav.sitl_host import (
     ENV_BINARY,
@@ -132,8 +132,11 @@ def cmd_sitl(args) -> int:
     agents = args.agents.split(",") if args.agents else None
     workdir = Path(args.workdir) if args.workdir else default_out("sitl", m.name)
     plan = plan_fleet(m, workdir, base_port=args.base_port, agents=agents, note=notes.append)
+    if args.boot_speedup is not None and not args.wait:
+        raise ConfigError("--boot-speedup needs --wait (the speedup is set back once armable)")
     fleet = SitlFleet(plan, binary=args.binary, defaults=args.defaults, speedup=args.speedup,
-                      root=workdir, detach=True, priority=args.priority, px4=args.px4)
+                      root=workdir, detach=True, priority=args.priority, px4=args.px4,
+                      boot_speedup=args.boot_speedup)
     out = sys.stderr if args.json else sys.stdout
     for n in notes:
         print(f"gfmav sitl: {n}", file=out, flush=True)
@@ -152,7 +155,8 @@ def cmd_sitl(args) -> int:
         kinds = [f"{n} {kind} SITL instance(s) of {path}" for kind, path in
                  (("ArduCopter", fleet.binary), ("PX4", fleet.px4))
                  if (n := sum(i.kind == kind for i in plan))]
-        print(f"gfmav sitl: {' and '.join(kinds)} at speedup {fleet.speedup:g}, priority "
+        boot = f" (ArduCopter booting at {fleet.boot_speedup:g})" if fleet.boot_speedup else ""
+        print(f"gfmav sitl: {' and '.join(kinds)} at speedup {fleet.speedup:g}{boot}, priority "
               f"{_priority_words(fleet)}, PIDs in {workdir / 'pids.json'}", file=out, flush=True)
         if args.wait:
             fleet.wait_armable(args.timeout, on_ready=lambda i, st: print(
@@ -240,6 +244,9 @@ def add_subcommands(sub) -> None:
                         "started by hand")
     s.add_argument("--speedup", type=_positive_float, default=1.0, metavar="K",
                    help="simulated seconds per wall second (default 1; above 1 fly with --clock vehicle)")
+    s.add_argument("--boot-speedup", type=_positive_float, default=None, metavar="K",
+                   help="boot ArduCopter instances K times faster and set them back to --speedup "
+                        "once armable (SIM_SPEEDUP): armable in seconds instead of 30-50 s")
     s.add_argument("--base-port", type=int, default=None, metavar="P",
                    help="ArduCopter: SERIAL0 of instance I goes to udp P+10 I (default 14550); "
                         "PX4's API link is 14540+I whatever this says")

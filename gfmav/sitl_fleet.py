@@ -35,6 +35,7 @@ _EXEC_DELAY_S = 1.0
 """The detached shell waits this long before it execs the binary: SITL records its parent's
 PID at start-up and exits when that parent goes, so the launcher must be gone by then."""
 _REQUEST_EVERY_S = 2.0
+_SLOW_DOWN_EVERY_S = 0.5
 _STREAM_HZ = 2
 _GCS_SYSID, _GCS_COMPID = 255, 190
 _STATUS_STREAMS = (2, 12)  # MAV_DATA_STREAM_EXTENDED_STATUS (SYS_STATUS), EXTRA3 (EKF_STATUS_REPORT)
@@ -52,13 +53,20 @@ class VehicleStatus:
     last_text: str = ""
     """Latest STATUSTEXT (a pre-arm refusal explains a wait)."""
     ready_s: float | None = None
-    """Wall time from start to armable, s."""
+    """Wall time from start to armable (and, booted faster, back at the fleet's speedup), s."""
+    booting: bool = False
+    """Booted faster than the fleet flies (:class:`SitlFleet` ``boot_speedup``) and not yet
+    confirmed back at its speedup (``SIM_SPEEDUP`` echoed in PARAM_VALUE)."""
     sysid_seen: int | None = None
     addr: tuple | None = field(default=None, repr=False)
 
     @property
     def armable(self) -> bool:
         return self.heartbeat and self.prearm_ok and self.ekf_ok
+
+    @property
+    def ready(self) -> bool:
+        return self.armable and not self.booting
 
 
 def _die_with_parent() -> None:
@@ -139,13 +147,21 @@ class SitlFleet:
         at real-time priority and other work cannot slow its clock; faster than real time it
         runs as fast as it can, and stays at the normal priority. ``normal``: as started by
         hand. What was obtained is in :attr:`priority_obtained` and ``pids.json``.
+    boot_speedup : float, optional
+        Boot each ArduCopter instance this many times faster than real time, and set it back
+        to ``speedup`` (``SIM_SPEEDUP``, which SITL applies at its next frame:
+        ``libraries/SITL/SIM_Aircraft.cpp``, ``Aircraft::fill_fdm``) as soon as it is armable,
+        before :meth:`wait_armable` returns: its EKF converges in a fifth of the 30-50 wall
+        seconds at 5. A booting instance stays at the normal priority (faster than real time
+        it runs as fast as it can) and is raised above the agents once it is back at
+        ``speedup`` 1. PX4 instances boot at ``speedup``.
     """
 
     PRIORITIES = ("above-agents", "normal")
 
     def __init__(self, instances: Iterable[SitlInstance], *, binary=None, defaults=None,
                  speedup: float = 1.0, root: str | os.PathLike | None = None, detach: bool = True,
-                 priority: str = "above-agents", px4=None):
+                 priority: str = "above-agents", px4=None, boot_speedup: float | None = None):
         self.instances = list(instances)
         if not self.instances:
             raise ConfigError("no SITL instance to launch")
@@ -159,15 +175,40 @@ class SitlFleet:
         if "px4" in kinds:
             self.px4 = find_px4(px4)
         self.speedup = float(speedup)
+        if boot_speedup is not None and not (boot_speedup >= speedup):
+            raise ConfigError(f"--boot-speedup must be at least --speedup ({speedup:g}), "
+                              f"got {boot_speedup:g}")
+        self.boot_speedup = None if boot_speedup in (None, speedup) else float(boot_speedup)
         self.root = Path(root) if root is not None else self.instances[0].workdir.parent
         self.detach = detach
         if priority not in self.PRIORITIES:
             raise ConfigError(f"--priority must be one of {', '.join(self.PRIORITIES)}, got {priority!r}")
         self.priority = priority
         self.priority_obtained = "normal"
-        self.status = {i.agent_id: VehicleStatus() for i in self.instances}
+        self.status = {i.agent_id: VehicleStatus(booting=self._boots_fast(i))
+                       for i in self.instances}
         self._procs: dict[str, _Proc] = {}
         self._t_start: float | None = None
+
+    def _boots_fast(self, inst: SitlInstance) -> bool:
+        return self.boot_speedup is not None and inst.autopilot != "px4"
+
+    def _launch_speedup(self, inst: SitlInstance) -> float:
+        return self.boot_speedup if self._boots_fast(inst) else self.speedup
+
+    def _raise_when_real_time(self, inst: SitlInstance, before_exec: bool) -> None:
+        """Above the agents (``priority`` ``above-agents``), once the instance keeps real
+        time: before its binary execs, or, booted faster, every thread once it is back."""
+        if self.priority != "above-agents" or self.speedup > 1.0:
+            return
+        if before_exec != (not self._boots_fast(inst)):
+            return
+        pid = self._procs[inst.agent_id].pid
+        tids = [pid] if before_exec else _threads(pid)
+        for tid in tids:
+            self.priority_obtained = autopilot_priority(tid)
+        if not before_exec:
+            self._write_pids()
 
     @property
     def urls(self) -> dict[str, str]:
@@ -211,11 +252,10 @@ class SitlFleet:
         try:
             for inst in self.instances:
                 inst.workdir.mkdir(parents=True, exist_ok=True)
-                proc = self._procs[inst.agent_id] = self._launch(inst)
-                if self.priority == "above-agents" and self.speedup <= 1.0:
-                    # set before the binary execs (its threads inherit it): the detached
-                    # launch sleeps first, the child one is raised within milliseconds
-                    self.priority_obtained = autopilot_priority(proc.pid)
+                self._procs[inst.agent_id] = self._launch(inst)
+                # set before the binary execs (its threads inherit it): the detached
+                # launch sleeps first, the child one is raised within milliseconds
+                self._raise_when_real_time(inst, before_exec=True)
             deadline = time.monotonic() + _EXEC_DELAY_S + 10.0
             while not all(p.execed() or not p.alive() for p in self._procs.values()):
                 if time.monotonic() > deadline:
@@ -233,7 +273,7 @@ class SitlFleet:
             argv = inst.argv(bin_dir, self.px4.parent, self.speedup)
         else:
             launcher = program = self.binary
-            argv = inst.argv(self.binary, self.defaults, self.speedup)
+            argv = inst.argv(self.binary, self.defaults, self._launch_speedup(inst))
         env = dict(os.environ, **inst.env(self.speedup))
         if not self.detach:
             with open(inst.log_path, "wb") as log:
@@ -257,6 +297,7 @@ class SitlFleet:
     def _write_pids(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
         doc = {"binary": str(self.binary), "px4": str(self.px4), "speedup": self.speedup,
+               "boot_speedup": self.boot_speedup,
                "priority": self.priority_obtained, "instances": [
             {"agent": i.agent_id, "autopilot": i.autopilot, "instance": i.instance,
              "sysid": i.system_id,
@@ -327,8 +368,14 @@ class SitlFleet:
                 send(agent_id, ml.MAVLink_request_data_stream_message(
                     sysid, 1, stream, _STREAM_HZ if start else 0, 1 if start else 0))
 
+        def slow_down(agent_id):
+            # back to the fleet's speedup; ArduPilot echoes a PARAM_SET with PARAM_VALUE
+            send(agent_id, ml.MAVLink_param_set_message(
+                by_id[agent_id].system_id, 1, b"SIM_SPEEDUP", self.speedup,
+                ml.MAV_PARAM_TYPE_REAL32))
+
         while True:
-            pending = [a for a, st in self.status.items() if not st.armable]
+            pending = [a for a, st in self.status.items() if not st.ready]
             if not pending:
                 return dict(self.status)
             now = time.monotonic()
@@ -338,7 +385,11 @@ class SitlFleet:
                     raise GfmavError(f"SITL {a} (instance {inst.instance}) exited during start-up; "
                                      f"see {inst.log_path}: {_last_line(inst.log_path)}")
                 st = self.status[a]
-                if st.addr is not None and now - asked.get(a, -1e9) > _REQUEST_EVERY_S:
+                if st.armable and now - asked.get(a, -1e9) > _SLOW_DOWN_EVERY_S:
+                    slow_down(a)
+                    asked[a] = now
+                elif (not st.armable and st.addr is not None
+                      and now - asked.get(a, -1e9) > _REQUEST_EVERY_S):
                     streams(a, True)
                     asked[a] = now
             if now > deadline:
@@ -348,6 +399,8 @@ class SitlFleet:
                     missing = f"heartbeats from system {st.sysid_seen}, expected {by_id[a].system_id}"
                 elif not st.heartbeat:
                     missing = "no heartbeat"
+                elif st.armable:
+                    missing = f"armable, but SIM_SPEEDUP {self.speedup:g} not confirmed"
                 else:
                     missing = "pre-arm checks failing" if not st.prearm_ok else "EKF without GPS position"
                 raise GfmavError(f"SITL {a} not armable after {timeout:g} s ({missing}"
@@ -367,11 +420,17 @@ class SitlFleet:
                         st.sysid_seen = m.get_srcSystem()
                         if m.get_srcSystem() != inst.system_id:
                             continue
-                        was_ready = st.armable
+                        was_ready, was_armable = st.ready, st.armable
                         self._observe(st, m, addr, ml, inst.autopilot)
-                        if st.armable and not was_ready:
-                            st.ready_s = time.monotonic() - (self._t_start or time.monotonic())
+                        if st.booting and m.get_type() == "PARAM_VALUE" and \
+                                m.param_id == "SIM_SPEEDUP" and abs(m.param_value - self.speedup) < 1e-3:
+                            st.booting = False
+                            self._raise_when_real_time(inst, before_exec=False)
+                        if st.armable and not was_armable:
                             streams(inst.agent_id, False)
+                            asked.pop(inst.agent_id, None)
+                        if st.ready and not was_ready:
+                            st.ready_s = time.monotonic() - (self._t_start or time.monotonic())
                             if on_ready is not None:
                                 on_ready(inst, st)
 
@@ -406,6 +465,14 @@ class SitlFleet:
         self._procs.clear()
         with contextlib.suppress(OSError):
             (self.root / "pids.json").unlink()
+
+
+def _threads(pid: int) -> list[int]:
+    """The thread ids of process ``pid`` (``/proc/PID/task``); ``[pid]`` where unreadable."""
+    try:
+        return sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+    except (OSError, ValueError):
+        return [pid]
 
 
 def _last_line(path: Path) -> str:

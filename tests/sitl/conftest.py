@@ -60,6 +60,8 @@ HOME = GeoPoint(-35.363262, 149.165237, 584.0)
 GCS_SYSID = 255
 BOOT_TIMEOUT_S = 90.0
 """Wall seconds for SITL to become armable (about 9 s at speedup 5 here)."""
+FLEET_BOOT_SPEEDUP = 5.0
+"""The fleets' ArduCopters boot at this speedup and fly at 1 (``SitlFleet(boot_speedup=)``)."""
 
 
 def _sitl_binary() -> Path:
@@ -394,7 +396,8 @@ def reset_after(backend):
 def boot_fleet(m, sitl_binary, work, stack, priority="above-agents"):
     """One SITL per agent of mission ``m`` (ArduCopter or PX4 as its profile says), homes from
     its ``x0``, on leased instance numbers (released with ``stack``); started, not yet
-    armable; ``priority`` as ``gfmav sitl``'s. ``fleet.system_ids``: the agents whose
+    armable (each ArduCopter boots at :data:`FLEET_BOOT_SPEEDUP`, back at 1 once armable);
+    ``priority`` as ``gfmav sitl``'s. ``fleet.system_ids``: the agents whose
     vehicle's system id is not the mission's (PX4's is its leased instance + 1)."""
     from gfmav.sitl import SitlFleet, find_defaults, plan_fleet
 
@@ -411,49 +414,43 @@ def boot_fleet(m, sitl_binary, work, stack, priority="above-agents"):
         instances.append(p)
     fleet = stack.enter_context(SitlFleet(
         instances, binary=sitl_binary, defaults=find_defaults(sitl_binary), detach=False,
-        priority=priority, px4=find_px4() if ids else None))
+        priority=priority, px4=find_px4() if ids else None, boot_speedup=FLEET_BOOT_SPEEDUP))
     fleet.system_ids = ids
     return fleet
 
 
 SLOTS_ON_SITL = bool(os.environ.get("GFMAV_SITL_SLOTS"))
 """``GFMAV_SITL_SLOTS=1``: the tier also flies head-on with law (21) alone and altitude slots
-(``test_sitl_crossing.py``). Off in ``make test``: its six more instances, idle beside the
-other flights, took the CPU the flying ones needed (a CI run: SITL at 0.81x real time)."""
-FLIGHTS = ("headon", "line", *(("headon_slots",) if SLOTS_ON_SITL else ()), "mixed")
-"""The fleets :func:`flight_fleets` boots at once: the crossing cases of ``sitl_quad``
-(``test_sitl_crossing.py``; ``headon_slots``: head-on with law (21) alone and altitude slots)
-and the mixed ArduCopter + PX4 pair (``test_sitl_mixed.py``, flown first: an idle PX4 SITL
-takes a quarter of a CPU)."""
+(``test_sitl_crossing.py``). Off in ``make test`` (a CI run's time: docs/development.md)."""
 
 
-@pytest.fixture(scope="session")
-def flight_fleets(sitl_binary, tmp_path_factory):
-    """``{name: (mission, fleet)}`` for :data:`FLIGHTS`, every fleet started together and
-    armable: an ArduCopter takes some 40 s to become armable, mostly waiting, so booting the
-    three fleets side by side instead of one after another saves two of those waits in the
-    suite's real-time worker. Each test flies its fleet once (and may stop it)."""
+@pytest.fixture
+def flight_fleet(sitl_binary, tmp_path):
+    """``flight_fleet(name)``: ``(mission, fleet)`` of one flight, booted for this test alone
+    and armable: the crossing cases of ``sitl_quad`` (``headon``, ``line``; ``headon_slots``:
+    head-on with law (21) alone and altitude slots) and the mixed ArduCopter + PX4 pair
+    (``mixed``). Its ArduCopters boot at :data:`FLEET_BOOT_SPEEDUP` (8 s instead of 42 s
+    here); an idle instance takes 6 % of a CPU, so no fleet waits beside another's flight."""
     from tests.crossing import mission_with_starts, starts
 
     with contextlib.ExitStack() as stack:
-        out = {}
-        work = tmp_path_factory.mktemp("flights")
-        quad = ROOT / "mission" / "sitl_quad.toml"
-        for name in FLIGHTS:
+        def boot(name: str):
             if name == "mixed":
                 if not _px4_available():
-                    continue
+                    pytest.skip("no PX4 SITL")
                 m = load_mission(HERE / "sitl_mixed.toml")
             else:
+                quad = ROOT / "mission" / "sitl_quad.toml"
                 m0 = load_mission(quad)
                 case, _, slots = name.partition("_")
                 m = load_mission(mission_with_starts(
-                    quad, m0, starts(m0, case), work / f"sitl_quad_{name}.toml",
+                    quad, m0, starts(m0, case), tmp_path / f"sitl_quad_{name}.toml",
                     barrier="none" if slots else None, vertical="slots" if slots else None))
-            out[name] = (m, boot_fleet(m, sitl_binary, work / name, stack))
-        for _, fleet in out.values():
+            fleet = boot_fleet(m, sitl_binary, tmp_path / name, stack)
             fleet.wait_armable(150.0)
-        yield out
+            return m, fleet
+
+        yield boot
 
 
 def _px4_available() -> bool:

@@ -99,13 +99,33 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
+CLOCK_PROBE = """
+import time
+from pymavlink import mavutil
+c = mavutil.mavlink_connection("udpin:127.0.0.1:14560", source_system=255)
+c.wait_heartbeat(timeout=10)
+def boot_s():
+    for _ in range(5):
+        c.mav.command_long_send(2, 1, 512, 0, 2, 0, 0, 0, 0, 0, 0)  # REQUEST_MESSAGE SYSTEM_TIME
+        m = c.recv_match(type="SYSTEM_TIME", blocking=True, timeout=1)
+        if m is not None:
+            return m.time_boot_ms / 1000.0, time.monotonic()
+    raise SystemExit("no SYSTEM_TIME")
+t0, w0 = boot_s()
+time.sleep(3)
+t1, w1 = boot_s()
+print((t1 - t0) / (w1 - w0))
+"""
+"""Vehicle seconds per wall second of instance 1 (system 2), from two SYSTEM_TIME replies."""
+
+
 def test_gfmav_sitl_launches_waits_armable_releases_the_port_and_stops_on_sigterm(tmp_path):
     binary = _sitl_binary()
     if not _unshare_works():
         pytest.skip("no private network namespace here (unshare -n needs root or user namespaces)")
     workdir = tmp_path / "fleet"
     cmd = (f'ip link set lo up && exec "{sys.executable}" -m gfmav sitl "{MISSION}" --agents F '
-           f'--speedup {SPEEDUP:g} --binary "{binary}" --workdir "{workdir}" --json --timeout 90')
+           f'--boot-speedup {SPEEDUP:g} --binary "{binary}" --workdir "{workdir}" --json --timeout 90')
     p = subprocess.Popen(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     pids: list[int] = []
@@ -114,7 +134,8 @@ def test_gfmav_sitl_launches_waits_armable_releases_the_port_and_stops_on_sigter
         assert line, p.stderr.read() if p.poll() is not None else "no output"
         doc = json.loads(line)
         # no gfmav keys output beside the mission: throw-away keys in the fleet's folder
-        assert doc["ready"] and doc["run"] == f"gfmav run {MISSION} --secure {workdir / 'keys'} --clock vehicle"
+        # (at --speedup 1, on the wall clock)
+        assert doc["ready"] and doc["run"] == f"gfmav run {MISSION} --secure {workdir / 'keys'}"
         assert (workdir / "keys" / "ca.crt").is_file()
         (v,) = doc["vehicles"]
         assert (v["agent"], v["instance"], v["sysid"], v["url"]) == ("F", 1, 2, "udpin:127.0.0.1:14560")
@@ -135,6 +156,13 @@ def test_gfmav_sitl_launches_waits_armable_releases_the_port_and_stops_on_sigter
         kinds = json.loads(seen.stdout.strip() or "{}")
         assert kinds.get("HEARTBEAT", 0) >= 3, seen
         assert set(kinds) <= {"HEARTBEAT", "TIMESYNC", "STATUSTEXT"}, kinds
+        # booted at --boot-speedup, it flies at --speedup 1: its clock (SYSTEM_TIME, asked
+        # for twice) keeps the wall clock's pace
+        rate = subprocess.run(["nsenter", "-t", str(p.pid), "-n", sys.executable, "-c", CLOCK_PROBE],
+                              capture_output=True, text=True, timeout=30)
+        assert rate.returncode == 0, rate.stderr
+        assert 0.8 < float(rate.stdout) < 1.25, rate.stdout
+        assert recorded["boot_speedup"] == SPEEDUP and recorded["speedup"] == 1.0
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=20) == 0, p.stderr.read()
         deadline = time.monotonic() + 10

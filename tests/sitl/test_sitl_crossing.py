@@ -3,8 +3,8 @@ each other's slot (head-on) or 3 m apart on the line between their slots must ne
 within ``D_CA,min`` of each other, and the twin, flown from the measured start with the
 profile's delay and acceleration bound, must predict the closest approach within 0.3 m.
 
-One fleet per case, booted at the case's starts (SITL homes; all booted together,
-``flight_fleets``), ``--speedup 1``, wall clock, every agent its own process, as a user flies
+One fleet per case, booted for its test at the case's starts (SITL homes,
+``flight_fleet``), ``--speedup 1``, wall clock, every agent its own process, as a user flies
 it (``gfmav sitl`` + ``gfmav run``)."""
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ def _check_above_the_agents(fleet) -> None:
 
 
 @pytest.mark.parametrize("name,case", [("sitl_quad", "headon"), ("sitl_quad", "line")])
-def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, flight_fleets, tmp_path):
-    m, fleet = flight_fleets[case]
+def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, flight_fleet, tmp_path):
+    m, fleet = flight_fleet(case)
     d = design(m.problem())
     lines: list[str] = []
     _check_above_the_agents(fleet)
@@ -81,13 +81,13 @@ def test_followers_that_cross_keep_d_ca_min_on_real_arducopter(name, case, fligh
 @pytest.mark.skipif(not SLOTS_ON_SITL, reason="GFMAV_SITL_SLOTS=1 flies it (docs/barrier.md: "
                     "two runs, 2.70 / 2.92 m and 4.17 / 4.48 m)")
 def test_law_21_alone_with_altitude_slots_passes_over_at_d_ca_min_on_real_arducopter(
-        flight_fleets, tmp_path):
+        flight_fleet, tmp_path):
     """Head-on with law (21) alone, which flies the followers through each other (0.07-0.54 m
     on SITL), and ``[safety] vertical = "slots"``: each follower takes its slot first; in
     three dimensions no pair comes within D_CA,min."""
     from dataclasses import replace
 
-    m, fleet = flight_fleets["headon_slots"]
+    m, fleet = flight_fleet("headon_slots")
     d = design(m.problem())
     lines: list[str] = []
     try:

@@ -7,10 +7,10 @@ profiles' identified inner-loop delay (the law does not know it).
 On the wall clock at ``--speedup 1``: every instance has a clock of its own, so the agents
 cannot tick on a shared vehicle clock.
 
-Both fleets boot together. The attitude mission flies first, alone (its margin to the
-twin is the smaller one); then the velocity mission flies while ``gfmav identify``, in a
-process of its own, fits the velocity profile on the attitude fleet's leader, left
-hovering by its flight (the same ArduCopter, parameters and GUIDED velocity control).
+Each fleet boots when its mission flies (at the tier's boot speedup). The attitude mission
+flies first, alone (its margin to the twin is the smaller one); then the velocity mission
+flies while ``gfmav identify``, in a process of its own, fits the velocity profile on the
+attitude fleet's leader, left hovering by its flight (the same ArduCopter, parameters and GUIDED velocity control).
 """
 
 from __future__ import annotations
@@ -93,26 +93,31 @@ def _identify_twice(profile, m, fleet, work):
 
 @pytest.fixture(scope="module")
 def fleets(sitl_binary, tmp_path_factory):
-    """Both missions' fleets, booted together (the EKFs converge in one wait instead of
-    two); the second waits, armable on the ground, while the first flies."""
+    """``fleets(name)``: the mission's fleet, booted on first use (its ArduCopters at the
+    tier's boot speedup, armable in seconds) and kept for the module: the attitude fleet
+    stays up for ``gfmav identify`` while the velocity mission flies."""
     with contextlib.ExitStack() as stack:
         booted = {}
-        for name in MISSIONS:
-            work = tmp_path_factory.mktemp(name)
-            booted[name] = (*_boot(name, sitl_binary, work, stack), work)
-        for _, fleet, _ in booted.values():
-            fleet.wait_armable(120.0)
-        yield booted
+
+        def get(name):
+            if name not in booted:
+                work = tmp_path_factory.mktemp(name)
+                m, fleet = _boot(name, sitl_binary, work, stack)
+                fleet.wait_armable(120.0)
+                booted[name] = (m, fleet, work)
+            return booted[name]
+
+        yield get
 
 
 @pytest.fixture(scope="module", params=MISSIONS)
 def flight(request, fleets):
-    m, fleet, work = fleets[request.param]
+    m, fleet, work = fleets(request.param)
     if request.param != "sitl_quad":
         return (*_fly(m, fleet, work), None)
     # the attitude fleet has flown: its leader is identified while this mission flies (its
     # outcome, a future, is for the test of the identified profile alone)
-    m_att, fleet_att, _ = fleets["sitl_quad_attitude"]
+    m_att, fleet_att, _ = fleets("sitl_quad_attitude")
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         identified = pool.submit(_identify_twice, m.agent("LA").vehicle.path, m_att, fleet_att,
                                  work)

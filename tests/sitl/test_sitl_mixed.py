@@ -35,9 +35,9 @@ velocity loop (an identified one). Until then this bound checks that the followe
 its formation, no more."""
 
 
-def test_an_arducopter_leader_and_a_px4_follower_fly_one_mission(px4_launcher, flight_fleets,
+def test_an_arducopter_leader_and_a_px4_follower_fly_one_mission(px4_launcher, flight_fleet,
                                                                   tmp_path):
-    m, fleet = flight_fleets["mixed"]
+    m, fleet = flight_fleet("mixed")
     assert {a.vehicle.autopilot for a in m.agents} == {"ardupilot", "px4"}
     assert sorted(i.kind for i in fleet.instances) == ["ArduCopter", "PX4"]
     status = fleet.status
