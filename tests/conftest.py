@@ -171,3 +171,28 @@ def _yield_the_machine(request):
                 pass  # lowering a nice value takes privilege: the run stays niced
         os.environ["GFMAV_PRIORITY"] = "normal"
     yield
+
+
+_CPU_LOG = os.environ.get("GFMAV_TEST_CPU")
+"""``GFMAV_TEST_CPU=FILE``: each test's CPU seconds (this process and the children it waited
+for: agents, stub processes, SITL) and wall seconds are appended to FILE, one line a test:
+where a suite's machine time goes (``docs/development.md``)."""
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not _CPU_LOG:
+        yield
+        return
+    import resource
+    import time
+
+    def cpu() -> float:
+        s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+    c0, w0 = cpu(), time.monotonic()
+    yield
+    with open(_CPU_LOG, "a") as f:
+        f.write(f"{cpu() - c0:.2f} {time.monotonic() - w0:.2f} "
+                f"{os.environ.get('PYTEST_XDIST_WORKER', '-')} {item.nodeid}\n")

@@ -16,6 +16,7 @@ One implementation for the offline twin (:mod:`gfmav.sampled_sim`), the stub veh
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -68,31 +69,35 @@ class AccelShaper:
         return self.CAB_inv @ (a * (self.limit / n) - self.CA2 @ x)
 
     def shape_step(self, x: np.ndarray, u: np.ndarray, Ad: np.ndarray, Bd: np.ndarray,
-                   h: float, a_prev: np.ndarray | None = None) -> np.ndarray:
+                   h: float, a_prev: np.ndarray | None = None,
+                   CAx: np.ndarray | None = None) -> np.ndarray:
         """The input held over a step of ``h`` (``x⁺ = Ad x + Bd u``) whose *mean*
         acceleration over the step is the bounded one, in the direction of the acceleration
         ``u`` asks for now (exact for a held input: no drift with the step's length); with a
-        jerk bound, also within ``jerk · h`` of ``a_prev``, the previous step's."""
-        a = self.accel(x, u)
-        n = float(np.linalg.norm(a))
+        jerk bound, also within ``jerk · h`` of ``a_prev``, the previous step's. ``CAx``:
+        ``C A x`` where the caller has it (a loop of steps carries it from the last one)."""
+        a = self.CA2 @ x + self.CAB @ u
+        n = math.sqrt(a @ a)  # np.linalg.norm's sum, at a fifth of its cost on a 2-vector
         if n > self.limit:
             a = a * (self.limit / n)
         elif self.jerk is None or a_prev is None:
             return u
         if self.jerk is not None and a_prev is not None:
             step = a - a_prev
-            sn = float(np.linalg.norm(step))
+            sn = math.sqrt(step @ step)
             if sn > self.jerk * h:
                 a = a_prev + step * (self.jerk * h / sn)
             elif n <= self.limit:
                 return u
-        CA = self._CA
         key = id(Bd)
         inv = self._step_inv.get(key)
-        if inv is None or inv[0] is not Bd:
-            inv = (Bd, np.linalg.inv(CA @ Bd))
+        if inv is None or inv[0] is not Bd or inv[1] is not Ad:
+            # per step matrices: (C A Bd)⁻¹ and C A Ad
+            inv = (Bd, Ad, np.linalg.inv(self._CA @ Bd), self._CA @ Ad)
             self._step_inv[key] = inv
-        return inv[1] @ (CA @ x + a * h - CA @ (Ad @ x))
+        if CAx is None:
+            CAx = self._CA @ x
+        return inv[2] @ (CAx + a * h - inv[3] @ x)
 
 
 class DelayLine:
@@ -198,9 +203,11 @@ class InnerLoop:
             k = max(1, int(np.ceil((b - a) / SHAPING_STEP_S - 1e-9)))
             h = (b - a) / k
             Ad, Bd = self._prop.zoh(B, h)
-            CA = self._CA
+            CA, shape = self._CA, self.shaper.shape_step
+            CAx = CA @ x
             for _ in range(k):
-                x_new = Ad @ x + Bd @ self.shaper.shape_step(x, u, Ad, Bd, h, acc)
-                acc = (CA @ x_new - CA @ x) / h
-                x = x_new
+                x = Ad @ x + Bd @ shape(x, u, Ad, Bd, h, acc, CAx)
+                CAx_new = CA @ x
+                acc = (CAx_new - CAx) / h
+                CAx = CAx_new
         return x, acc
