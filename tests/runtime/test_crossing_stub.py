@@ -129,6 +129,18 @@ def test_the_whole_crossing_matrix_keeps_d_ca_min_on_delayed_stubs_like_its_twin
     assert metrics(result.run)["safety_violations"] == 0
 
 
+def _lockstep_broken(m, result, lines) -> str | None:
+    """What broke lockstep's contract with the twin (every neighbour one tick old, no agent
+    waiting in vain for one), or None."""
+    age = result.loop["neighbour_age_max_ms"]
+    vain = [line for line in lines if "for the previous tick within" in line]
+    if vain:
+        return f"{len(vain)} agent(s) waited in vain for a neighbour: {vain[0]}"
+    if age != pytest.approx(1e3 / m.rate_hz, abs=0.5):
+        return f"a neighbour's state {age:.1f} ms old (one tick: {1e3 / m.rate_hz:g} ms)"
+    return None
+
+
 def test_law_21_alone_flies_through_on_delayed_stubs(tmp_path):
     # without the barrier the pre-flight check would refuse this start (what it is for)
     m, result, _, lines = _fly("sitl_quad", "headon", tmp_path, barrier="none", preflight=False)
@@ -141,8 +153,17 @@ def test_law_21_alone_with_altitude_slots_passes_over_at_d_ca_min_on_delayed_stu
     """The same start with ``[safety] vertical = "slots"``: the followers still meet in the
     plane, but each takes its altitude slot first (the pre-flight twin, which flies the
     slots, lets them start); in three dimensions no pair comes within D_CA,min, as its twin."""
-    m, result, twin, lines = _fly("sitl_quad", "headon", tmp_path, barrier="none",
-                                  vertical="slots")
+    for k in range(2):
+        (tmp_path / f"flight{k}").mkdir()
+        m, result, twin, lines = _fly("sitl_quad", "headon", tmp_path / f"flight{k}",
+                                      barrier="none", vertical="slots")
+        broken = _lockstep_broken(m, result, lines)
+        if broken is None:
+            break
+        # the twin is this run's only while lockstep's contract holds; a loaded host broke it
+        # in a CI run (the stub's closest approach 0.75 m off its twin's)
+        print(f"flight {k + 1}: {broken}")
+    assert broken is None, broken
     assert all(c == 0 for c in result.exit_codes.values()), (result.exit_codes, lines[-20:])
     D = m.safety.params.D_CA_min
     flown, predicted = closest_by_group(result.run), closest_by_group(twin)

@@ -9,12 +9,14 @@ is still taken back (``tests/runtime/test_faults.py``). Lockstep on the stubs' c
 from __future__ import annotations
 
 import asyncio
+import time
 from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
 
 from gfmav.mavlink.modes import mode_table
+from gfmav.runtime.lifecycle import EXPLAINED_S
 from gfmav.runtime.supervisor import free_port, free_udp_base, read_tick_log, run_mission
 from sim_stub.modes import FORCE_MAGIC
 
@@ -30,8 +32,36 @@ def _mission_time(logs: Path) -> float:
     return rows[-1]["t"] if rows else -1.0
 
 
+FLIGHTS = 3
+"""The override is flown again (at most this many flights) when its precondition failed: a
+loaded host can starve the stub thread half a second, the agent counts its vehicle lost,
+and an operator's change within EXPLAINED_S of that is rightly taken for the failsafe's."""
+
+
+def _interrupted_before(lines_at, events_at, agent_id: str, event: str) -> str | None:
+    """A line of ``agent_id`` saying its vehicle was lost within EXPLAINED_S before the
+    operator's ``event`` (wall times), or None."""
+    t = events_at.get(event)
+    for at, line in lines_at:
+        if t is not None and line.startswith(f"[{agent_id}]") and " lost (" in line \
+                and t - EXPLAINED_S <= at <= t:
+            return line
+    return None
+
+
 @pytest.fixture(scope="module")
 def overridden(mission, paper_design, tmp_path_factory):
+    for k in range(FLIGHTS):
+        flown, lines_at, events_at = _fly_overridden(mission, paper_design, tmp_path_factory)
+        why = (_interrupted_before(lines_at, events_at, "3", "loiter")
+               or _interrupted_before(lines_at, events_at, "6", "disarm"))
+        if why is None:
+            return flown
+        print(f"flight {k + 1}: the link was not healthy before the override ({why}); again")
+    pytest.fail(f"{FLIGHTS} flights, each with a vehicle lost just before the override")
+
+
+def _fly_overridden(mission, paper_design, tmp_path_factory):
     from sim_stub.cli import mission_server
     from sim_stub.server import StubThread
 
@@ -43,6 +73,8 @@ def overridden(mission, paper_design, tmp_path_factory):
     out = tmp_path_factory.mktemp("override")
     logs = out / "agents"
     events: dict[str, float] = {}
+    events_at: dict[str, float] = {}
+    lines_at: list[tuple[float, str]] = []
     table = mode_table("px4", "multirotor")
 
     def gcs(agent_id: str):
@@ -66,13 +98,13 @@ def overridden(mission, paper_design, tmp_path_factory):
             t = _mission_time(logs)
             if "loiter" not in events and t >= LOITER_AT:
                 set_mode("3", "AUTO.LOITER")
-                events["loiter"] = t
+                events["loiter"], events_at["loiter"] = t, time.monotonic()
             if "disarm" not in events and t >= DISARM_AT:
                 force_disarm("6")
-                events["disarm"] = t
+                events["disarm"], events_at["disarm"] = t, time.monotonic()
             if "back" not in events and t >= BACK_AT:
                 set_mode("3", "OFFBOARD")
-                events["back"] = t
+                events["back"], events_at["back"] = t, time.monotonic()
             if len(events) == 3 or t >= T_END:
                 return
             await asyncio.sleep(0.02)
@@ -83,15 +115,20 @@ def overridden(mission, paper_design, tmp_path_factory):
                                    zenoh_listen=f"tcp/127.0.0.1:{free_port()}",
                                    mavlink_urls={a.id: f"udpin:127.0.0.1:{base + a.instance}"
                                                  for a in mission.agents},
-                                   log=lines.append, clock="vehicle")
+                                   log=log, clock="vehicle")
         await task
         return result
 
     lines: list[str] = []
+
+    def log(line: str) -> None:
+        lines.append(line)
+        lines_at.append((time.monotonic(), line))
+
     with StubThread(server) as stub:
         result = asyncio.run(main())
         final = stub.call(lambda: {k: (v.mode, v.armed) for k, v in vehicles.items()})
-    return result, lines, events, logs, final
+    return (result, lines, events, logs, final), lines_at, events_at
 
 
 def test_a_mode_changed_by_an_operator_is_not_taken_back_until_handed_back(overridden):
