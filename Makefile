@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-matrix test-serial fuzz lint bench clean
+.PHONY: demo test test-full test-matrix test-serial fuzz lint bench clean
 
 # MAVProxy (a client the tests drive) without its declared map and camera dependencies (vtk,
 # opencv, ~200 MB): its console needs only what the test extra lists.
@@ -25,6 +25,10 @@ demo: $(STAMP)
 # slowest tests are listed at the end (where a CI run's time went)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25
+
+# make test and the second variants of what it checks once (tests marked `full`)
+test-full: $(STAMP)
+	GFMAV_FULL=1 $(PY) -m pytest -q -n 2 --dist loadgroup --durations=25
 
 test-matrix: $(STAMP)  # the whole crossing matrix on delayed stubs, 78 hosted agents a mission
 	GFMAV_MATRIX=1 $(PY) -m pytest -q -s tests/runtime/test_crossing_stub.py -k whole_crossing_matrix

@@ -147,9 +147,19 @@ def _rank(item) -> int:
     return 2 if path.startswith("tests/sitl/") else 0
 
 
+FULL = bool(os.environ.get("GFMAV_FULL"))
+"""``make test-full`` (``GFMAV_FULL=1``) also runs the tests marked ``full``: a second variant
+of a behaviour ``make test`` checks once (the lockstep twin of a free-running fault test, the
+attitude twin of a stub mission, the crossing twins' random starts past the third). ``make
+test`` leaves them out to stay within its CI time (docs/development.md)."""
+
+
 def pytest_collection_modifyitems(config, items):
+    skip_full = pytest.mark.skip(reason="a second variant: make test-full (GFMAV_FULL=1)")
     for item in items:
         item.add_marker(pytest.mark.xdist_group(_group(item)))
+        if not FULL and item.get_closest_marker("full") is not None:
+            item.add_marker(skip_full)
     items.sort(key=_rank)  # stable: each file keeps its order
 
 

@@ -17,8 +17,11 @@ from tests.crossing import CASES, RANDOM_STARTS, closest_by_group, starts
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSIONS = ("sitl_quad", "sitl_quad_attitude")
+RANDOM_IN_TEST = 3
+"""Random starts flown by ``make test`` per mission; the others by ``make test-full``."""
 MATRIX = [(m, c, 0) for m in MISSIONS for c in CASES] + \
-         [(m, "random", s) for m in MISSIONS for s in range(RANDOM_STARTS)]
+         [pytest.param(m, "random", s, marks=() if s < RANDOM_IN_TEST else pytest.mark.full)
+          for m in MISSIONS for s in range(RANDOM_STARTS)]
 
 
 def _fly(name: str, case: str, seed: int, barrier: str = "braking"):

@@ -82,8 +82,13 @@ def test_crossing_followers_keep_d_ca_min_on_delayed_stubs(name, case, seed, tmp
     vain = [line for line in lines if "for the previous tick within" in line]
     assert age == pytest.approx(1e3 / m.rate_hz, abs=0.5) or vain, (age, result.loop["agents"])
     assert len(vain) <= 2, vain
+    # where the followers were at the go and at the start (a CI run's attitude case once
+    # started where its twin, too, came to 1.43 m)
+    went = [line for line in lines if line.startswith("pre-flight")]
+    start = {a.id: np.round(a.vehicle.model.C @ x, 2).tolist()
+             for a, x in zip(m.followers, initial_states(m, result.run) or [], strict=False)}
     for g, D in flown.items():
-        assert D > m.safety.params.D_CA_min, (g, flown, predicted)
+        assert D > m.safety.params.D_CA_min, (g, flown, predicted, went, start)
         # the same inner loop and the same law: the twin predicts the stub's closest approach
         assert abs(D - predicted[g]) < 0.3, (g, flown, predicted)
     assert metrics(result.run)["safety_violations"] == 0

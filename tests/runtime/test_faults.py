@@ -38,7 +38,7 @@ def _pid_of(agent_id: str, log: Path) -> int | None:
     return None
 
 
-@pytest.fixture(scope="module", params=["wall", "vehicle"])
+@pytest.fixture(scope="module", params=["wall", pytest.param("vehicle", marks=pytest.mark.full)])
 def faulty(request, mission, paper_design, tmp_path_factory):
     from sim_stub.cli import mission_server
     from sim_stub.faults import LossyLink

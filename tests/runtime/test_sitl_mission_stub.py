@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[2]
 T_END = 30.0
 
 
-@pytest.fixture(scope="module", params=["sitl_quad", "sitl_quad_attitude"])
+@pytest.fixture(scope="module", params=["sitl_quad",
+                                        pytest.param("sitl_quad_attitude", marks=pytest.mark.full)])
 def flown(request, tmp_path_factory):
     from sim_stub.cli import mission_server
     from sim_stub.server import StubThread
