@@ -143,10 +143,11 @@ def test_gfmav_sitl_launches_waits_armable_releases_the_port_and_stops_on_sigter
         recorded = json.loads((workdir / "pids.json").read_text())
         assert [i["pid"] for i in recorded["instances"]] == pids
         assert Path(f"/proc/{pids[0]}/cmdline").read_bytes().split(b"\0")[0].decode() == str(binary)
-        # the port is free again, and the vehicle sends there: heartbeats only
+        # the port is free again, and the vehicle sends there: heartbeats only (1 Hz: 4 s
+        # of them, at --speedup 1)
         probe = ("from pymavlink import mavutil; import collections, json, time; "
                  "c = mavutil.mavlink_connection('udpin:127.0.0.1:14560'); n = collections.Counter(); "
-                 "t = time.monotonic() + 2\n"
+                 "t = time.monotonic() + 4\n"
                  "while time.monotonic() < t:\n"
                  "    m = c.recv_match(blocking=True, timeout=0.2)\n"
                  "    n.update([m.get_type()] if m else [])\n"
