@@ -61,6 +61,8 @@ def test_plan_puts_each_copter_at_origin_plus_its_initial_output_on_its_own_port
     ((str(MISSION), "--binary", "/nonexistent/arducopter"), {}, "/nonexistent/arducopter (--binary) not found"),
     ((str(MISSION),), {"GFMAV_SITL": str(MISSION)}, "($GFMAV_SITL) is not executable"),
     ((str(MISSION), "--agents", "F,nobody"), {}, "no agent 'nobody'"),
+    ((str(MISSION), "--boot-speedup", "0.5"), {}, "--boot-speedup must be at least --speedup (1), got 0.5"),
+    ((str(MISSION), "--boot-speedup", "5", "--no-wait"), {}, "--boot-speedup needs --wait"),
 ])
 def test_errors_are_one_line(args, env, message):
     r = gfmav("sitl", *args, env={**os.environ, **env})

@@ -10,7 +10,9 @@ cannot tick on a shared vehicle clock.
 Each fleet boots when its mission flies (at the tier's boot speedup). The attitude mission
 flies first, alone (its margin to the twin is the smaller one); then the velocity mission
 flies while ``gfmav identify``, in a process of its own, fits the velocity profile on the
-attitude fleet's leader, left hovering by its flight (the same ArduCopter, parameters and GUIDED velocity control).
+attitude fleet's leader, left hovering by its flight, and a second one records a fresh
+flight of its other leader at the same time (the same ArduCopter, parameters and GUIDED
+velocity control).
 """
 
 from __future__ import annotations
@@ -67,27 +69,36 @@ def _fly(m, fleet, work):
 
 
 def _identify_twice(profile, m, fleet, work):
-    """On the leader of fleet ``m``, left hovering by its flight: identify ``profile`` from
-    one excitation, then record a second one with another seed (a fresh run to predict).
-    Each is ``gfmav identify`` as a user runs it, a process of its own at nice 10 and the
-    default policy: started while the agents' supervisor holds its threads real-time
-    (``raised_priority``), it would inherit that, and its fits would take the flying
-    instances' time (two runs in which they did: the velocity mission's tracking error
+    """On two copters of fleet ``m``, left hovering by its flight, at once: identify
+    ``profile`` from one excitation of its leader LA, and record a second excitation (another
+    seed) of its leader LB, a fresh flight of the same ArduCopter, parameters and GUIDED
+    velocity control, to predict. Each is ``gfmav identify`` as a user runs it, a process of
+    its own at nice 10 and the default policy: started while the agents' supervisor holds its
+    threads real-time (``raised_priority``), it would inherit that, and its fits would take the
+    flying instances' time (two runs in which they did: the velocity mission's tracking error
     0.265 m and 0.943 m, against 0.152 m with nothing beside it). It raises itself to the
     agents' priority for its flights only (a control loop; at nice 10 two CI runs' fresh
     flights were predicted 0.207 and 0.219 m/s RMS off). The instances here run at the
     normal priority (:func:`_boot`)."""
-    a = m.agent("LA")
-    common = [str(profile), "--mavlink", fleet.urls[a.id], "--sysid", str(a.instance + 1),
-              "--order", "1", "--delay", "--altitude", str(a.altitude_m), "--duration", "20",
-              "--max-distance", "15", "--force"]
     fitted, fresh = work / "identified.toml", work / "fresh.npz"
-    for extra in (["--seed", "3", "--out", str(fitted)],
-                  ["--seed", "4", "--out", str(work / "second.toml"), "--save-data", str(fresh)]):
-        r = subprocess.run([sys.executable, "-m", "gfmav", "identify", *common, *extra],
-                           capture_output=True, text=True, timeout=240,
-                           preexec_fn=lambda: normal_priority(10))
-        assert r.returncode == 0, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+    runs = []
+    for agent_id, extra in (("LA", ["--seed", "3", "--out", str(fitted)]),
+                            ("LB", ["--seed", "4", "--out", str(work / "second.toml"),
+                                    "--save-data", str(fresh)])):
+        a = m.agent(agent_id)
+        cmd = [sys.executable, "-m", "gfmav", "identify", str(profile), "--mavlink",
+               fleet.urls[a.id], "--sysid", str(a.instance + 1), "--order", "1", "--delay",
+               "--altitude", str(a.altitude_m), "--duration", "20", "--max-distance", "15",
+               "--force", *extra]
+        runs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     preexec_fn=lambda: normal_priority(10)))
+    for r in runs:
+        try:
+            out, err = r.communicate(timeout=240)
+        except subprocess.TimeoutExpired:
+            r.kill()
+            out, err = r.communicate()
+        assert r.returncode == 0, (r.returncode, out[-2000:], err[-2000:])
     return fitted, fresh
 
 
