@@ -201,8 +201,8 @@ class SitlFleet:
         time: before its binary execs, or, booted faster, every thread once it is back."""
         if self.priority != "above-agents" or self.speedup > 1.0:
             return
-        if before_exec != (not self._boots_fast(inst)):
-            return
+        if before_exec == self._boots_fast(inst):
+            return  # booting faster: not yet (it runs as fast as it can); or raised already
         pid = self._procs[inst.agent_id].pid
         tids = [pid] if before_exec else _threads(pid)
         for tid in tids:
