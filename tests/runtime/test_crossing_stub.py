@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from gfmav.core.design import design
+from gfmav.errors import GfmavError
 from gfmav.metrics import metrics
 from gfmav.mission import load_mission
 from gfmav.runtime.cli import initial_states
@@ -43,7 +44,17 @@ def _fly(name, case, tmp_path, barrier="braking", seed=0, preflight=True, vertic
     m = load_mission(mission_with_starts(shipped, m0, starts(m0, case, seed), tmp_path / "m.toml",
                                          barrier=barrier, vertical=vertical))
     assert m.safety.barrier == barrier
-    return _fly_mission(m, tmp_path, T_END, preflight=preflight)
+    for k in (1, 2):
+        (tmp_path / f"flight{k}").mkdir(exist_ok=True)
+    try:
+        return _fly_mission(m, tmp_path / "flight1", T_END, preflight=preflight)
+    except GfmavError as e:
+        if "before the start" not in str(e):
+            raise
+        # a lockstep start that a starved host held past the agents' patience (a CI run:
+        # "vehicle 5: no telemetry for 10 s before the start"): nothing flew; once more
+        print(f"the run did not start ({e}); flown again")
+        return _fly_mission(m, tmp_path / "flight2", T_END, preflight=preflight)
 
 
 def _fly_mission(m, tmp_path, t_end, **run):
