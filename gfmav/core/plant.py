@@ -76,7 +76,7 @@ class AccelShaper:
         ``u`` asks for now (exact for a held input: no drift with the step's length); with a
         jerk bound, also within ``jerk · h`` of ``a_prev``, the previous step's. ``CAx``:
         ``C A x`` where the caller has it (a loop of steps carries it from the last one)."""
-        a = self.CA2 @ x + self.CAB @ u
+        a = self.accel(x, u)
         n = math.sqrt(a @ a)  # np.linalg.norm's sum, at a fifth of its cost on a 2-vector
         if n > self.limit:
             a = a * (self.limit / n)
